@@ -1,0 +1,35 @@
+# Two entry points for a fresh clone:
+#   make demo   set up .venv if needed and run the main job on its default
+#   make test   set up .venv if needed and run the whole test suite
+VENV   := .venv
+PY     := $(VENV)/bin/python
+PIP    := $(PY) -m pip
+STAMP  := $(VENV)/.installed
+OUT    ?= runs/demo
+
+.PHONY: setup demo test lint bench clean
+
+setup: $(STAMP)
+
+# The one place that knows how to install everything (lerobot recipe included).
+$(STAMP): pyproject.toml Makefile
+	test -x $(PY) || python3 -m venv $(VENV)
+	$(PIP) install --quiet torch==2.14.1 torchvision==0.29.1
+	$(PIP) install --quiet -e '.[lerobot,dev,bench]'
+	# lerobot 0.4.x pins torch<2.11; its dataset side works with torch 2.14, so
+	# install it without its dependency pins (the dataset requirements come from
+	# the [lerobot] extra above).
+	$(PIP) install --quiet --no-deps lerobot==0.4.4
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/torchpromp demo --out $(OUT)
+
+test: $(STAMP)
+	HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 MPLBACKEND=Agg $(PY) -m pytest
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache .hypothesis

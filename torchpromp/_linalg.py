@@ -1,0 +1,98 @@
+"""Small linear-algebra helpers with one job each. Nothing here inverts a matrix."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+__all__ = [
+    "batch_mv",
+    "check_finite",
+    "check_psd",
+    "check_symmetric",
+    "psd_repair",
+    "robust_cholesky",
+    "symmetrize",
+]
+
+
+def symmetrize(a: Tensor) -> Tensor:
+    """``(a + a^T) / 2`` over the last two dims."""
+    return 0.5 * (a + a.mT)
+
+
+def batch_mv(a: Tensor, v: Tensor) -> Tensor:
+    """Matrix-vector product ``(*b, m, n) x (*b, n) -> (*b, m)`` with broadcasting."""
+    return (a @ v.unsqueeze(-1)).squeeze(-1)
+
+
+def check_finite(x: Tensor, name: str) -> None:
+    if not torch.isfinite(x).all():
+        raise ValueError(f"{name} must be finite (it contains NaN or inf)")
+
+
+def _tol(a: Tensor) -> Tensor:
+    scale = a.diagonal(dim1=-2, dim2=-1).abs().amax(-1).clamp_min(1.0)
+    return 1e3 * torch.finfo(a.dtype).eps * scale
+
+
+def check_symmetric(a: Tensor, name: str) -> None:
+    if a.ndim < 2 or a.shape[-1] != a.shape[-2]:
+        raise ValueError(f"{name} must be a square matrix (*batch, n, n), got {tuple(a.shape)}")
+    err = (a - a.mT).abs().amax((-2, -1))
+    if (err > _tol(a)).any():
+        raise ValueError(f"{name} must be symmetric (max |A - A^T| = {err.max().item():.3g})")
+
+
+def check_psd(a: Tensor, name: str) -> None:
+    """Raise unless ``a`` is symmetric positive semi-definite up to round-off."""
+    check_finite(a, name)
+    check_symmetric(a, name)
+    lo = torch.linalg.eigvalsh(symmetrize(a).detach()).amin(-1)
+    if (lo < -_tol(a) * a.shape[-1]).any():
+        raise ValueError(
+            f"{name} must be positive semi-definite (smallest eigenvalue {lo.min().item():.3g})"
+        )
+
+
+def robust_cholesky(a: Tensor, name: str = "covariance", jitter: float | None = None) -> Tensor:
+    """Cholesky factor of a PSD matrix ``(*b, n, n)``.
+
+    Elements that are only semi-definite (a posterior after hard via-points is
+    singular) get a relative diagonal jitter, growing tenfold until the
+    factorisation succeeds; the jitter starts at ``jitter`` (default ``~1e3 eps``)
+    times the mean diagonal, so it is far below the scale of the matrix.
+    """
+    a = symmetrize(a)
+    chol, info = torch.linalg.cholesky_ex(a)
+    if not bool((info > 0).any()):
+        return chol
+    eps = jitter if jitter is not None else 1e3 * torch.finfo(a.dtype).eps
+    scale = a.diagonal(dim1=-2, dim2=-1).mean(-1).abs().clamp_min(torch.finfo(a.dtype).tiny)
+    eye = torch.eye(a.shape[-1], dtype=a.dtype, device=a.device)
+    for _ in range(8):
+        chol, info = torch.linalg.cholesky_ex(a + (eps * scale)[..., None, None] * eye)
+        if not bool((info > 0).any()):
+            return chol
+        eps *= 10.0
+    raise ValueError(f"{name} is not positive semi-definite: Cholesky failed even with jitter")
+
+
+def psd_repair(a: Tensor, floor: float = 0.0) -> tuple[Tensor, Tensor]:
+    """Project symmetric matrices ``(*b, n, n)`` onto the PSD cone.
+
+    Returns the repaired matrices and a bool mask ``(*b,)`` of those that needed it.
+    Matrices whose Cholesky factorisation already succeeds are returned as they are;
+    the others get their negative eigenvalues clipped to ``floor``.
+    """
+    a = symmetrize(a)
+    tol = _tol(a)[..., None, None] * torch.eye(a.shape[-1], dtype=a.dtype, device=a.device)
+    _, info = torch.linalg.cholesky_ex(a + tol)
+    bad = info > 0
+    if not bool(bad.any()):
+        return a, bad
+    evals, evecs = torch.linalg.eigh(a[bad])
+    fixed = (evecs * evals.clamp_min(floor).unsqueeze(-2)) @ evecs.mT
+    out = a.clone()
+    out[bad] = symmetrize(fixed)
+    return out, bad

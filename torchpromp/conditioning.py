@@ -1,0 +1,140 @@
+"""Gaussian conditioning of ProMP weights on via-points (paper Eqs. 4-8).
+
+The observation operator ``H`` maps weights ``w (n,)`` to what a via-point sees:
+positions and/or velocities of a subset of DoF at one time. With DoF-major
+weights ``w = [w_1; ...; w_d]`` it is never built densely: applying it is a
+contraction of ``w.view(d, Nf)`` with the basis rows at that time.
+
+Covariances travel as ``Sigma = C - V V^T`` (a base ``C`` and a low-rank
+downdate factor ``V``): a posterior is its prior minus a rank-``K m`` term, so
+thousands of posteriors of one prior cost ``n K m`` numbers each, and their
+marginals follow from the factors without forming ``Sigma'``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+from ._linalg import robust_cholesky
+
+__all__ = ["OBSERVE", "apply_observation", "condition_factors", "observation_rows"]
+
+# What a via-point observes -> the basis derivative orders that form its rows.
+OBSERVE: dict[str, tuple[int, ...]] = {
+    "position": (0,),
+    "velocity": (1,),
+    "state": (0, 1),
+}
+
+
+def observation_rows(basis, t: Tensor, duration: Tensor, observe: str = "position") -> Tensor:
+    """Basis rows for observations at times ``t (*shape)`` -> ``(*shape, R, Nf)``.
+
+    ``R`` is 1 for ``"position"``/``"velocity"`` and 2 for ``"state"``
+    (positions first). Velocity rows are ``dphi/dt = (dphi/dz) / duration``.
+    """
+    if observe not in OBSERVE:
+        raise ValueError(f"observe must be one of {sorted(OBSERVE)}, got {observe!r}")
+    derivs = OBSERVE[observe]
+    rows = basis.rows(t / duration, derivs)
+    scale = torch.stack([duration.to(rows) ** -k for k in derivs])  # (R,)
+    return rows * scale[:, None]
+
+
+def apply_observation(x: Tensor, rows: Tensor, n_dof: int, dofs: Tensor | None = None) -> Tensor:
+    """Apply ``H`` to the last dim of ``x``.
+
+    x:    ``(*a, n)`` with ``n = n_dof * Nf`` (DoF-major).
+    rows: ``(*b, K, R, Nf)``; ``*a`` and ``*b`` broadcast.
+    dofs: indices of the observed DoF (``m`` of them), or None for all.
+    Returns ``(*broadcast(a, b), K * R * m)``, ordered (via-point, row kind, DoF).
+    """
+    xv = x.unflatten(-1, (n_dof, -1))  # (*a, d, Nf)
+    # (*a, d, Nf), (*b, K, R, Nf) -> (*ab, K, R, d)
+    out = torch.einsum("...jf,...krf->...krj", xv, rows)
+    if dofs is not None:
+        out = out.index_select(-1, dofs)
+    return out.flatten(-3)
+
+
+def block_diag_cov(cov: Tensor) -> Tensor:
+    """``(*q, K, m, m)`` per-point covariances -> block-diagonal ``(*q, K m, K m)``."""
+    k = cov.shape[-3]
+    eye = torch.eye(k, dtype=cov.dtype, device=cov.device)
+    # (*q, K, m, m), (K, K) -> (*q, K, m, K, m)
+    return torch.einsum("...kab,kl->...kalb", cov, eye).flatten(-4, -3).flatten(-2)
+
+
+def project_cov(base: Tensor, factor: Tensor | None, rows: Tensor, n_dof: int,
+                dofs: Tensor | None) -> tuple[Tensor, Tensor]:
+    """``U = Sigma H^T`` and ``H Sigma H^T`` for ``Sigma = base - factor factor^T``.
+
+    base ``(*c, n, n)``, factor ``(*v, n, r)`` or None, rows ``(*q, K, R, Nf)``.
+    Returns U ``(*, n, Km)`` and ``H Sigma H^T`` ``(*, Km, Km)``.
+    """
+    rows_b = rows.unsqueeze(-4)  # broadcast against the matrix row index
+    u = apply_observation(base, rows_b, n_dof, dofs)  # (*, n, Km)
+    if factor is not None:
+        hv = apply_observation(factor.mT, rows_b, n_dof, dofs)  # (*, r, Km)
+        u = u - factor @ hv
+    huh = apply_observation(u.mT, rows_b, n_dof, dofs)  # (*, Km, Km)
+    return u, 0.5 * (huh + huh.mT)
+
+
+def condition_factors(
+    mean: Tensor,
+    base: Tensor,
+    factor: Tensor | None,
+    rows: Tensor,
+    n_dof: int,
+    dofs: Tensor | None,
+    y: Tensor,
+    obs_cov: Tensor | None,
+    prior_scale: float = 1.0,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Exact joint conditioning (Eqs. 4-6 with stacked via-points).
+
+    Conditions ``N(mean, prior_scale * Sigma)`` on ``y = H w + eps``,
+    ``eps ~ N(0, obs_cov)`` (``obs_cov=None``: hard constraints).
+
+    mean ``(*b, n)``, y ``(*q, K m)``, obs_cov ``(*q, K m, K m)`` or None.
+    Returns the posterior mean ``(*, n)``, base ``(*c, n, n)`` and factor
+    ``(*, n, r')`` with ``Sigma' = base - factor factor^T``.
+    """
+    u, huh = project_cov(base, factor, rows, n_dof, dofs)
+    u = prior_scale * u
+    a = prior_scale * huh
+    if obs_cov is not None:
+        a = a + obs_cov
+    chol = robust_cholesky(a, "the via-point covariance S* + Phi^T Sigma Phi")
+    resid = y - apply_observation(mean, rows, n_dof, dofs)  # (*, Km)
+    # W = U L^-T, so that U A^-1 U^T = W W^T and U A^-1 r = W (L^-1 r)
+    w_t = torch.linalg.solve_triangular(chol, u.mT, upper=False)  # (*, Km, n)
+    z = torch.linalg.solve_triangular(chol, resid.unsqueeze(-1), upper=False)  # (*, Km, 1)
+    new_mean = mean + (w_t.mT @ z).squeeze(-1)
+    new_base = base if prior_scale == 1.0 else prior_scale * base
+    w = w_t.mT
+    if factor is not None:
+        w = cat_factors(factor * prior_scale**0.5, w)
+    return new_mean, new_base, w
+
+
+def cat_factors(a: Tensor, b: Tensor) -> Tensor:
+    """Concatenate two factors ``(*a, n, r1)``, ``(*b, n, r2)`` along the rank dim."""
+    shape = torch.broadcast_shapes(a.shape[:-1], b.shape[:-1])
+    return torch.cat([a.expand(*shape, a.shape[-1]), b.expand(*shape, b.shape[-1])], dim=-1)
+
+
+def as_index(dofs: Sequence[int] | Tensor | None, n_dof: int, device) -> Tensor | None:
+    """Validate a DoF selection -> long tensor (or None for all DoF)."""
+    if dofs is None:
+        return None
+    idx = torch.as_tensor(dofs, dtype=torch.long, device=device).reshape(-1)
+    if idx.numel() == 0 or (idx < 0).any() or (idx >= n_dof).any():
+        raise ValueError(f"dofs must be indices in [0, {n_dof}), got {idx.tolist()}")
+    if idx.unique().numel() != idx.numel():
+        raise ValueError(f"dofs must not repeat, got {idx.tolist()}")
+    return idx
