@@ -1,0 +1,427 @@
+"""Demonstration-free contextual ProMPs (paper Sections III-B, III-C, Algorithm 3).
+
+The model maps the context ``s`` (offsets of the exploration via-points from the
+prior mean) and the precision ratios ``xi`` to a ProMP:
+
+    mu(s)       = mu^0 + K_w s_hat                                   (Eq. 11)
+    Sigma(s,xi) = Sigma^0 + K_w Sigma_s K_w^T + sum_p xi_p Lambda_p  (Eq. 13)
+
+``s_hat`` stacks ``s_p, s_p^2, ..., s_p^alpha`` for every exploration point p.
+``K_w`` (Eq. 12) and ``Lambda_p`` (Eqs. 14-15, with the printed
+``Sigma^k - Sigma^1`` read as ``Sigma^k - Sigma^0``) are fitted by least squares
+to synthetic conditioned ProMPs.
+
+How the fit stays cheap: every synthetic ProMP conditions the same prior at the
+same times, so with ``U = c Sigma^0 H^T`` (``c = 1`` for exact joint
+conditioning, ``1/P`` for the paper's product of the P independently
+conditioned ProMPs, see :meth:`ProMP.condition`) each sample is
+
+    mu^k    = mu^0 + U A_k^-1 s^k,    Sigma^k = c Sigma^0 - U A_k^-1 U^T,
+    A_k     = c H Sigma^0 H^T + blockdiag_p(lambda_kp^2 H_p Sigma^0 H_p^T),
+
+and only the ``(P d) x (P d)`` matrices ``A_k`` differ between samples. For P = 1
+this is the simplified Eq. 9, ``mu^k = mu^0 + xi G s``. The least-squares right-
+hand sides of Eq. 14 then reduce to running sums of ``xi_kp A_k^-1``: the fit
+streams over samples in chunks in ``O(P n^2)`` memory and never forms an
+``N x n^2`` matrix.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from ._linalg import check_finite, psd_repair, robust_cholesky, symmetrize
+from .conditioning import project_cov
+from .promp import ProMP
+
+__all__ = ["ContextualProMP", "SyntheticData", "synthesize"]
+
+
+# ----------------------------------------------------------------- synthetic data
+@dataclass
+class SyntheticData:
+    """Algorithm 3's synthetic conditioned ProMPs, kept in factored form.
+
+    Attributes
+    ----------
+    s:      contexts ``(N, P, d)``: via-point offsets from the prior mean.
+    xi:     precision ratios ``(N, P)``, ``xi = 1 / (1 + lambda^2)``.
+    u:      ``U = c Sigma^0 H^T`` ``(n, P d)``.
+    m:      ``c H Sigma^0 H^T`` ``(P d, P d)``.
+    m0:     ``H_p Sigma^0 H_p^T`` per point ``(P, d, d)`` (the unscaled blocks).
+    scale:  ``c`` (1 for ``combine="exact"``, ``1/P`` for ``"product"``).
+    """
+
+    prior: ProMP
+    explore_t: Tensor
+    s: Tensor
+    xi: Tensor
+    u: Tensor
+    m: Tensor
+    m0: Tensor
+    scale: float
+    combine: str
+
+    @property
+    def n_samples(self) -> int:
+        return self.s.shape[0]
+
+    def system(self, rows: slice) -> tuple[Tensor, Tensor]:
+        """``A_k`` ``(N', Pd, Pd)`` and ``A_k^-1 s^k`` ``(N', Pd)`` for samples ``rows``."""
+        lam2 = 1.0 / self.xi[rows] - 1.0  # (N', P)
+        n_p, d = self.m0.shape[:2]
+        eye = torch.eye(n_p, dtype=lam2.dtype, device=lam2.device)
+        # blockdiag_p(lam2_p * m0_p): (N', P), (P, d, d) -> (N', P, d, P, d)
+        s_star = torch.einsum("kp,pab,pq->kpaqb", lam2, self.m0, eye).reshape(-1, n_p * d,
+                                                                             n_p * d)
+        a = self.m + s_star
+        chol = robust_cholesky(a, "the synthetic via-point covariance")
+        coef = torch.cholesky_solve(self.s[rows].flatten(-2).unsqueeze(-1), chol).squeeze(-1)
+        return chol, coef
+
+    def chunks(self, chunk_size: int) -> Iterator[tuple[slice, Tensor, Tensor]]:
+        """Iterate ``(rows, chol(A_k), A_k^-1 s^k)`` over chunks of samples."""
+        for start in range(0, self.n_samples, chunk_size):
+            rows = slice(start, min(start + chunk_size, self.n_samples))
+            chol, coef = self.system(rows)
+            yield rows, chol, coef
+
+    def materialise(self, rows: slice = slice(None)) -> tuple[Tensor, Tensor]:
+        """Dense ``mu^k (N', n)`` and ``Sigma^k (N', n, n)`` (for oracles and small N)."""
+        chol, coef = self.system(rows)
+        mean = self.prior.mean + coef @ self.u.mT
+        w_t = torch.linalg.solve_triangular(chol, self.u.mT.expand(chol.shape[0], -1, -1),
+                                            upper=False)
+        cov = self.scale * self.prior.cov - w_t.mT @ w_t
+        return mean, symmetrize(cov)
+
+
+def synthesize(
+    prior: ProMP,
+    explore_t,
+    n_samples: int,
+    sigma_lambda: float,
+    generator: torch.Generator | None = None,
+    combine: str = "product",
+) -> SyntheticData:
+    """Algorithm 3, lines 1-5: sample contexts and precisions for the exploration points.
+
+    ``s_p ~ N(0, H_p Sigma^0 H_p^T)`` (the paper's ``y*_p ~ N(H_p mu^0, ...)``
+    written as an offset), ``lambda_p ~ U[0, sigma_lambda]``,
+    ``xi_p = 1 / (1 + lambda_p^2)``. The conditioned ProMPs are kept in factored
+    form (see :class:`SyntheticData`), all samples at once, with no Python loop
+    over samples.
+    """
+    if combine not in ("product", "exact"):
+        raise ValueError(f"combine must be 'product' or 'exact', got {combine!r}")
+    if not isinstance(n_samples, int) or n_samples < 2:
+        raise ValueError(f"n_samples must be an int >= 2, got {n_samples!r}")
+    if not (sigma_lambda >= 0):
+        raise ValueError(f"sigma_lambda must be >= 0, got {sigma_lambda!r}")
+    if prior.batch_shape != torch.Size([]):
+        raise ValueError("prior must be a single ProMP, got batch_shape "
+                         f"{tuple(prior.batch_shape)}")
+    t = prior._times(explore_t, "explore_t").reshape(-1)
+    if t.numel() == 0:
+        raise ValueError("explore_t must name at least one exploration time")
+    n_p, d = t.numel(), prior.n_dof
+    scale = 1.0 if combine == "exact" else 1.0 / n_p
+    rows = prior._rows(t, "position")  # (P, 1, Nf)
+    u, huh = project_cov(prior.cov, None, rows, d, None)  # (n, Pd), (Pd, Pd)
+    m0 = torch.stack([huh[p * d:(p + 1) * d, p * d:(p + 1) * d] for p in range(n_p)])
+    chol0 = robust_cholesky(m0, "the prior marginal covariance at explore_t")
+    eps = torch.randn(n_samples, n_p, d, 1, dtype=prior.dtype, device=prior.device,
+                      generator=generator)
+    s = (chol0 @ eps).squeeze(-1)
+    lam = sigma_lambda * torch.rand(n_samples, n_p, dtype=prior.dtype, device=prior.device,
+                                    generator=generator)
+    xi = 1.0 / (1.0 + lam.square())
+    return SyntheticData(prior, t, s, xi, scale * u, scale * huh, m0, scale, combine)
+
+
+def polynomial_features(s: Tensor, degree: int) -> Tensor:
+    """``s_hat``: ``s (*Q, P, d)`` -> ``(*Q, P * degree * d)``, ordered
+    ``[s_1, s_1^2, ..., s_1^alpha, s_2, ...]`` (Algorithm 3, lines 4-5)."""
+    powers = torch.stack([s**k for k in range(1, degree + 1)], dim=-2)  # (*Q, P, alpha, d)
+    return powers.flatten(-3)
+
+
+# ------------------------------------------------------------------------ model
+class ContextualProMP(nn.Module):
+    r"""Contextual ProMP ``(s, xi) -> N(mu(s), Sigma(s, xi))`` (Eqs. 11 and 13).
+
+    Build it with :meth:`fit_synthetic` (closed form, Algorithm 3), refine or fit
+    it by gradient (:meth:`fit_autograd`, :meth:`fit_demonstrations`), and call it
+    with via-point targets at the exploration times: ``ctx(y (*Q, P, d),
+    xi (*Q, P) | None) -> ProMP`` with batch shape ``Q``.
+
+    Parameters ``K_w (n, F)`` and ``Lambda (P, n, n)`` are ``nn.Parameter``\ s, so
+    the model composes with upstream modules that produce the context; the prior,
+    the exploration times and ``Sigma_s`` are buffers / submodules.
+
+    Every covariance handed out is PSD: where the linear-in-xi model leaves the
+    PSD cone it is projected back (negative eigenvalues clipped), and
+    :attr:`psd_repairs` / :attr:`evaluations` count how often that happened.
+    """
+
+    explore_t: Tensor
+    feature_cov: Tensor
+
+    def __init__(self, prior: ProMP, explore_t, degree: int = 3, combine: str = "product",
+                 sigma_lambda: float = 0.0) -> None:
+        super().__init__()
+        if not isinstance(degree, int) or degree < 1:
+            raise ValueError(f"degree must be an int >= 1, got {degree!r}")
+        if combine not in ("product", "exact"):
+            raise ValueError(f"combine must be 'product' or 'exact', got {combine!r}")
+        t = prior._times(explore_t, "explore_t").reshape(-1)
+        self.prior = ProMP(prior.mean, prior.cov, prior.basis, prior.duration, prior.noise_cov,
+                           validate=False)
+        self.degree = degree
+        self.combine = combine
+        self.sigma_lambda = float(sigma_lambda)
+        n, n_p, d = prior.n_weights, t.numel(), prior.n_dof
+        f = n_p * degree * d
+        self.register_buffer("explore_t", t)
+        self.register_buffer("feature_cov", torch.zeros(f, f, dtype=prior.dtype,
+                                                        device=prior.device))
+        self.K_w = nn.Parameter(torch.zeros(n, f, dtype=prior.dtype, device=prior.device))
+        self.Lambda = nn.Parameter(torch.zeros(n_p, n, n, dtype=prior.dtype,
+                                               device=prior.device))
+        self.psd_repairs = 0
+        self.evaluations = 0
+
+    @property
+    def n_points(self) -> int:
+        return self.explore_t.numel()
+
+    @property
+    def n_dof(self) -> int:
+        return self.prior.n_dof
+
+    # ------------------------------------------------------------- evaluation
+    def context(self, y: Tensor) -> Tensor:
+        """Context ``s = y - Phi_tp^T mu^0``: targets ``(*Q, P, d)`` -> ``(*Q, P, d)``."""
+        y = self.prior._tensor(y, "y")
+        shape = (self.n_points, self.n_dof)
+        if y.ndim < 2 or tuple(y.shape[-2:]) != shape:
+            raise ValueError(f"y must have shape (*Q, {shape[0]}, {shape[1]}) (one target per "
+                             f"exploration point), got {tuple(y.shape)}")
+        return y - self.prior.mean_trajectory(self.explore_t)
+
+    def _xi(self, xi, batch: torch.Size) -> Tensor:
+        if xi is None:
+            return torch.ones(*batch, self.n_points, dtype=self.prior.dtype,
+                              device=self.prior.device)
+        xi = self.prior._tensor(xi, "xi")
+        if xi.ndim == 0 or xi.shape[-1] != self.n_points:
+            raise ValueError(f"xi must have shape (*Q, {self.n_points}), got {tuple(xi.shape)}")
+        if ((xi <= 0) | (xi > 1)).any():
+            raise ValueError("xi must lie in (0, 1] (xi = 1 / (1 + lambda^2))")
+        return xi
+
+    def mean_of(self, y: Tensor) -> Tensor:
+        """``mu(s) = mu^0 + K_w s_hat`` ``(*Q, n)`` (Eq. 11)."""
+        s_hat = polynomial_features(self.context(y), self.degree)
+        return self.prior.mean + s_hat @ self.K_w.mT
+
+    def cov_of(self, xi: Tensor) -> Tensor:
+        """``Sigma^0 + K_w Sigma_s K_w^T + sum_p xi_p Lambda_p`` ``(*Q, n, n)`` (Eq. 13),
+        before any PSD repair."""
+        base = self.prior.cov + self.K_w @ self.feature_cov @ self.K_w.mT
+        return symmetrize(base + torch.einsum("...p,pab->...ab", xi, self.Lambda))
+
+    def forward(self, y: Tensor, xi: Tensor | None = None) -> ProMP:
+        """The contextual ProMP for targets ``y (*Q, P, d)`` at the exploration times and
+        precision ratios ``xi (*Q, P)`` (default 1: hard via-points)."""
+        mean = self.mean_of(y)
+        xi = self._xi(xi, mean.shape[:-1])
+        cov, repaired = psd_repair(self.cov_of(xi))
+        self.psd_repairs += int(repaired.sum())
+        self.evaluations += int(repaired.numel())
+        return ProMP(mean, cov.expand(*mean.shape[:-1], *cov.shape[-2:]), self.prior.basis,
+                     self.prior.duration, self.prior.noise_cov, validate=False)
+
+    def exact(self, y: Tensor, xi: Tensor | None = None) -> ProMP:
+        """The conditioned ProMP the model approximates: the prior conditioned on ``y``
+        at the exploration times with ``S*_p = lambda_p^2 Phi^T Sigma^0 Phi``, combined
+        like the training data (``combine``)."""
+        y = self.prior._tensor(y, "y")
+        self.context(y)  # shape check
+        xi = self._xi(xi, y.shape[:-2])
+        _, m0 = self.prior.marginals(self.explore_t, noise=False)  # (P, d, d)
+        lam2 = (1.0 / xi - 1.0)[..., None, None]
+        cov = None if bool((lam2 == 0).all()) else lam2 * m0
+        return self.prior.condition(self.explore_t, y, cov, method=self.combine)
+
+    # -------------------------------------------------------------- fitting
+    @classmethod
+    def fit_synthetic(
+        cls,
+        prior: ProMP,
+        explore_t,
+        degree: int = 3,
+        n_samples: int = 500,
+        sigma_lambda: float = 0.2,
+        generator: torch.Generator | None = None,
+        combine: str = "product",
+        chunk_size: int = 8192,
+    ) -> ContextualProMP:
+        """Algorithm 3: synthetic data, then ``K_w`` (Eq. 12) and ``Lambda`` (Eqs. 14-15)
+        in closed form, streaming over ``chunk_size`` samples at a time."""
+        model = cls(prior, explore_t, degree, combine, sigma_lambda)
+        data = synthesize(model.prior, model.explore_t, n_samples, sigma_lambda, generator,
+                          combine)
+        model.fit_closed_form(data, chunk_size)
+        return model
+
+    @torch.no_grad()
+    def fit_closed_form(self, data: SyntheticData, chunk_size: int = 8192) -> ContextualProMP:
+        """Least squares of Eqs. 12 and 14-15 on ``data``; returns ``self``."""
+        if chunk_size < 1:
+            raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+        s_hat = polynomial_features(data.s, self.degree)  # (N, F)
+        coef = torch.cat([c for _, _, c in data.chunks(chunk_size)])  # (N, Pd): A_k^-1 s^k
+        # Eq. 12: rows (mu^k - mu^0)^T = coef_k^T U^T, so K_w^T = pinv(S_hat) coef U^T.
+        x = _lstsq(s_hat, coef)  # (F, Pd)
+        k_w = data.u @ x.mT  # (n, F)
+        feature_cov = torch.cov(s_hat.mT).reshape(s_hat.shape[1], s_hat.shape[1])
+        # Eq. 14: rows vec(Sigma^k - C)^T regressed on xi^k (no intercept), with
+        # Sigma^k = c Sigma^0 - U A_k^-1 U^T. Its normal equations need only
+        # sum_k xi_k xi_k^T and sum_k xi_kp A_k^-1, accumulated chunk by chunk.
+        n_p, pd = data.xi.shape[1], data.u.shape[1]
+        xtx = data.xi.mT @ data.xi  # (P, P)
+        z = torch.zeros(n_p, pd, pd, dtype=coef.dtype, device=coef.device)
+        for rows, chol, _ in data.chunks(chunk_size):
+            # A_k^-1 is the small (Pd x Pd) matrix that Sigma^k needs; it is formed
+            # from the Cholesky factor, once per sample.
+            a_inv = torch.cholesky_inverse(chol)
+            z += torch.einsum("kp,kab->pab", data.xi[rows], a_inv)
+        c = self.prior.cov + k_w @ feature_cov @ k_w.mT  # Sigma^0 + K_w Sigma_s K_w^T
+        sum_xi = data.xi.sum(0)  # (P,)
+        xtr = (sum_xi[:, None, None] * (data.scale * self.prior.cov - c)
+               - data.u @ z @ data.u.mT)  # (P, n, n)
+        lam = _lstsq(xtx, xtr.flatten(1)).reshape_as(xtr)
+        self.K_w.copy_(k_w)
+        self.feature_cov.copy_(feature_cov)
+        self.Lambda.copy_(symmetrize(lam))
+        return self
+
+    def fit_autograd(
+        self,
+        data: SyntheticData,
+        steps: int = 20,
+        batch_size: int | None = None,
+    ) -> list[float]:
+        """Fit ``K_w`` and ``Lambda`` by gradient on the same least-squares objectives
+        as the closed form, evaluated on materialised synthetic ProMPs.
+
+        The loss is the mean squared error of the means plus the mean squared
+        Frobenius error of ``Sigma^k - Sigma^0 - K_w Sigma_s K_w^T`` against
+        ``sum_p xi_p Lambda_p`` (``K_w`` detached there, so the optimum is the
+        sequential least-squares solution of Eqs. 12-15). The polynomial features
+        and the nearly collinear ``xi`` make that problem badly conditioned for
+        first-order methods, so the optimiser (L-BFGS) works in whitened
+        coordinates: ``K_w = K~ L_s^-1`` with ``L_s L_s^T`` the features' Gram
+        matrix, and likewise for ``Lambda``. Uses the first ``batch_size`` samples
+        (all by default). Returns the losses.
+        """
+        rows = slice(None) if batch_size is None else slice(0, batch_size)
+        mean_k, cov_k = data.materialise(rows)
+        s_hat = polynomial_features(data.s[rows], self.degree)
+        xi = data.xi[rows]
+        with torch.no_grad():
+            self.feature_cov.copy_(torch.cov(polynomial_features(data.s, self.degree).mT))
+        s_white, s_chol = _whiten(s_hat)
+        xi_white, xi_chol = _whiten(xi)
+        dmu = mean_k - self.prior.mean
+        # optimise in whitened coordinates, start from the current parameters
+        k_white = nn.Parameter((self.K_w.detach() @ s_chol).clone())
+        lam_white = nn.Parameter(torch.einsum("qp,qab->pab", xi_chol,
+                                              self.Lambda.detach()).clone())
+        opt = torch.optim.LBFGS([k_white, lam_white], max_iter=50,
+                                line_search_fn="strong_wolfe")
+        mu_scale = dmu.square().mean().clamp_min(1e-300)
+        cov_scale = (cov_k - self.prior.cov).square().mean().clamp_min(1e-300)
+        losses: list[float] = []
+
+        def closure() -> Tensor:
+            opt.zero_grad()
+            loss_mu = (s_white @ k_white.mT - dmu).square().mean() / mu_scale
+            k_w = _unwhiten(k_white.detach(), s_chol)
+            target = cov_k - self.prior.cov - k_w @ self.feature_cov @ k_w.mT
+            model = torch.einsum("kp,pab->kab", xi_white, lam_white)
+            loss = loss_mu + (model - target).square().mean() / cov_scale
+            loss.backward()
+            return loss
+
+        for _ in range(steps):
+            losses.append(float(opt.step(closure).detach()))
+            if len(losses) > 1 and losses[-2] - losses[-1] <= 1e-12 * losses[-2]:
+                break
+        with torch.no_grad():
+            self.K_w.copy_(_unwhiten(k_white, s_chol))
+            # Lambda_p = sum_q (L_xi^-T)_pq Lambda~_q
+            lam = torch.linalg.solve_triangular(xi_chol.mT, lam_white.flatten(1), upper=True)
+            self.Lambda.copy_(symmetrize(lam.reshape_as(self.Lambda)))
+        return losses
+
+    def fit_demonstrations(
+        self,
+        y: Tensor,
+        demos: Tensor,
+        t,
+        steps: int = 200,
+        lr: float = 1e-2,
+        xi: Tensor | None = None,
+    ) -> list[float]:
+        """Fit ``K_w`` and ``Lambda`` to demonstrated pairs by maximum likelihood.
+
+        ``y (N, P, d)`` are the via-point targets (context) of each demonstration,
+        ``demos (N, T, d)`` the trajectories at times ``t (T,)``. Minimises the mean
+        negative log-likelihood ``-log N(demo | ctx(y, xi))`` (needs the prior's
+        ``noise_cov``) with Adam. Returns the losses.
+        """
+        if self.prior.noise_cov is None:
+            raise ValueError("fit_demonstrations needs a prior with noise_cov set")
+        demos = self.prior._tensor(demos, "demos")
+        opt = torch.optim.Adam([self.K_w, self.Lambda], lr=lr)
+        losses = []
+        for _ in range(steps):
+            opt.zero_grad()
+            loss = -self(y, xi).log_prob(demos, t).mean()
+            loss.backward()
+            opt.step()
+            losses.append(float(loss))
+        return losses
+
+    def extra_repr(self) -> str:
+        return (f"n_points={self.n_points}, degree={self.degree}, combine={self.combine!r}, "
+                f"sigma_lambda={self.sigma_lambda:g}")
+
+
+def _whiten(x: Tensor) -> tuple[Tensor, Tensor]:
+    """Features ``x (N, F)`` -> ``x L^-T`` (identity Gram / N) and ``L``, the Cholesky
+    factor of ``x^T x / N``."""
+    chol = robust_cholesky(x.mT @ x / x.shape[0], "the feature Gram matrix")
+    return torch.linalg.solve_triangular(chol, x.mT, upper=False).mT, chol
+
+
+def _unwhiten(k_white: Tensor, chol: Tensor) -> Tensor:
+    """``K = K~ L^-1`` for whitened coefficients ``K~ (n, F)``."""
+    return torch.linalg.solve_triangular(chol.mT, k_white.mT, upper=True).mT
+
+
+def _lstsq(a: Tensor, b: Tensor) -> Tensor:
+    """Minimum-norm least squares ``argmin ||a x - b||`` with column equilibration
+    (the polynomial features span orders of magnitude)."""
+    check_finite(a, "least-squares matrix")
+    norm = a.norm(dim=0).clamp_min(torch.finfo(a.dtype).tiny)
+    a_eq = a / norm
+    driver = "gelsd" if a.device.type == "cpu" else None
+    sol = torch.linalg.lstsq(a_eq, b, rcond=None, driver=driver).solution
+    return sol / norm[:, None]
