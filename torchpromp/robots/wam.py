@@ -1,0 +1,255 @@
+"""The 7-DoF Barrett WAM: shipped URDF, joint limits and link points.
+
+The URDF (``wam7.urdf`` beside this file) is written from Barrett's published
+standard DH table (``T_i = Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i)``, base frame
+at the shoulder); :data:`WAM7_DH` is that table. At ``q = 0`` the flange is at
+``(0, 0, 0.91)`` in the shoulder frame with identity rotation (``d7 = 0.06``, the
+manual's value; libbarrett uses 0.0609, see :func:`wam7`).
+
+pytorch-kinematics 0.10 parses URDF origins in float32 and keeps them in float32
+even after ``chain.to(torch.float64)``, so its float64 forward kinematics is off
+the DH product by ~2e-8. :func:`load_serial_chain` rebuilds every static offset in
+float64 from the URDF's own numbers, so float64 kinematics matches the DH product
+to round-off (and float32 chains get correctly rounded offsets).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from importlib import resources
+
+import pytorch_kinematics as pk
+import pytorch_kinematics.transforms as pk_tf
+import torch
+from pytorch_kinematics.urdf_parser_py.urdf import URDF
+from torch import Tensor
+
+from ..kinematics import LinkPoints
+
+__all__ = [
+    "WAM7_D7_LIBBARRETT",
+    "WAM7_D7_MANUAL",
+    "WAM7_DH",
+    "WAM7_JOINT_LIMITS",
+    "WAM_PEDESTAL_HEIGHT",
+    "load_serial_chain",
+    "wam7",
+    "wam7_link_points",
+    "wam7_urdf",
+]
+
+_PI_2 = math.pi / 2
+
+#: Barrett's standard DH table, one row per joint: ``(a, alpha, d, theta_offset)``.
+WAM7_DH: tuple[tuple[float, float, float, float], ...] = (
+    (0.0, -_PI_2, 0.0, 0.0),
+    (0.0, _PI_2, 0.0, 0.0),
+    (0.045, -_PI_2, 0.55, 0.0),
+    (-0.045, _PI_2, 0.0, 0.0),
+    (0.0, -_PI_2, 0.3, 0.0),
+    (0.0, _PI_2, 0.0, 0.0),
+    (0.0, 0.0, 0.06, 0.0),
+)
+
+#: Joint limits in radians, ``(lower, upper)`` per joint (Barrett's table).
+WAM7_JOINT_LIMITS: tuple[tuple[float, float], ...] = (
+    (-2.6, 2.6),
+    (-2.0, 2.0),
+    (-2.8, 2.8),
+    (-0.9, 3.1),
+    (-4.76, 1.24),
+    (-1.6, 1.6),
+    (-3.0, 3.0),
+)
+
+WAM7_D7_MANUAL = 0.06  # Barrett's manual (used by the shipped URDF)
+WAM7_D7_LIBBARRETT = 0.0609  # libbarrett's configuration files
+WAM_PEDESTAL_HEIGHT = 0.346  # shoulder above the mounting base on the usual pedestal
+
+_URDF_FILE = "wam7.urdf"
+_BASE_JOINT_CHILD = "wam_shoulder"
+_FLANGE = "wam_flange"
+
+
+def wam7_urdf() -> str:
+    """The shipped WAM URDF as a string."""
+    return resources.files(__package__).joinpath(_URDF_FILE).read_text(encoding="utf-8")
+
+
+def _rpy_matrix(xyz: Sequence[float], rpy: Sequence[float]) -> Tensor:
+    """URDF origin -> float64 homogeneous ``(4, 4)``: translate(xyz) Rz(y) Ry(p) Rx(r)."""
+    r, p, y = (float(v) for v in rpy)
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), \
+        math.cos(y), math.sin(y)
+    m = torch.eye(4, dtype=torch.float64)
+    m[:3, :3] = torch.tensor([
+        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+        [-sp, cp * sr, cp * cr],
+    ], dtype=torch.float64)
+    m[:3, 3] = torch.tensor([float(v) for v in xyz], dtype=torch.float64)
+    return m
+
+
+def _origin_matrix(origin) -> Tensor:
+    if origin is None:
+        return torch.eye(4, dtype=torch.float64)
+    return _rpy_matrix(origin.xyz or (0.0, 0.0, 0.0), origin.rpy or (0.0, 0.0, 0.0))
+
+
+def load_serial_chain(
+    urdf: str,
+    end_link: str,
+    root_link: str = "",
+    dtype: torch.dtype = torch.float64,
+    device: torch.device | str | None = None,
+    overrides: dict[str, Tensor] | None = None,
+) -> pk.SerialChain:
+    """Build a pytorch-kinematics ``SerialChain`` whose static offsets are exact.
+
+    The chain is built (in float32, as the parser does), moved to ``dtype`` and
+    ``device``, and then every frame's static offset (link origin times joint
+    origin) is recomputed in float64 from the URDF text and rounded once to
+    ``dtype``.
+
+    Parameters
+    ----------
+    urdf: URDF XML text.
+    end_link, root_link: the serial chain's end and (optional) root link names.
+    overrides: ``{child link name: (4, 4) transform}`` replacing the origin of the
+        joint that ends in that link (e.g. a base mount or a tool offset).
+    """
+    if not isinstance(urdf, str):
+        raise TypeError(f"urdf must be the URDF text (str), got {type(urdf).__name__}")
+    robot = URDF.from_xml_string(urdf)
+    if end_link not in robot.link_map:
+        raise ValueError(f"end_link {end_link!r} is not a link of the URDF; "
+                         f"links are {sorted(robot.link_map)}")
+    if root_link and root_link not in robot.link_map:
+        raise ValueError(f"root_link {root_link!r} is not a link of the URDF")
+    joint_origin = {j.child: _origin_matrix(j.origin) for j in robot.joints}
+    for name, mat in (overrides or {}).items():
+        if name not in joint_origin:
+            raise ValueError(f"override {name!r} is not the child link of any joint")
+        mat = torch.as_tensor(mat, dtype=torch.float64).cpu()
+        if mat.shape != (4, 4):
+            raise ValueError(f"override {name!r} must be a (4, 4) transform, got "
+                             f"{tuple(mat.shape)}")
+        joint_origin[name] = mat
+    link_origin = {name: _origin_matrix(link.origin) for name, link in robot.link_map.items()}
+
+    chain = pk.build_serial_chain_from_urdf(urdf, end_link, root_link)
+    chain = chain.to(dtype=dtype, device=device)  # SerialChain must exist before .to()
+    offsets = []
+    for i in range(chain._num_frames):
+        name = chain.idx_to_frame[i]
+        if i == 0:  # SerialChain makes its root the origin of the chain
+            offsets.append(torch.eye(4, dtype=torch.float64))
+        else:
+            offsets.append(link_origin[name] @ joint_origin[name])
+    exact = torch.stack(offsets).to(dtype=chain.dtype, device=chain.device)
+    # pytorch-kinematics' FK kernel reads _static_offsets; the per-frame objects
+    # are kept consistent for its other code paths.
+    chain._static_offsets = exact
+    for i, frame in enumerate(chain._serial_frames):
+        if i == 0:
+            continue
+        frame.link.offset = None
+        frame.joint.offset = pk_tf.Transform3d(matrix=exact[i].clone(), dtype=chain.dtype,
+                                               device=chain.device)
+        chain.link_offsets[i] = None
+        chain.joint_offsets[i] = exact[i].unsqueeze(0)
+    return chain
+
+
+def _base_matrix(base_offset) -> Tensor:
+    if base_offset is None:
+        return torch.eye(4, dtype=torch.float64)
+    b = torch.as_tensor(base_offset, dtype=torch.float64).detach().cpu()
+    if b.shape == (3,):
+        m = torch.eye(4, dtype=torch.float64)
+        m[:3, 3] = b
+        return m
+    if b.shape == (4, 4):
+        if not torch.allclose(b[3], torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64)):
+            raise ValueError("base_offset as a (4, 4) matrix must be homogeneous "
+                             "(last row 0 0 0 1)")
+        rot = b[:3, :3]
+        if not torch.allclose(rot.mT @ rot, torch.eye(3, dtype=torch.float64), atol=1e-9):
+            raise ValueError("base_offset's rotation block must be orthonormal")
+        return b
+    raise ValueError(f"base_offset must be a translation (3,) or a homogeneous (4, 4) "
+                     f"transform, got shape {tuple(b.shape)}")
+
+
+def wam7(
+    dtype: torch.dtype = torch.float64,
+    device: torch.device | str | None = None,
+    base_offset: Sequence[float] | Tensor | None = None,
+    d7: float = WAM7_D7_MANUAL,
+) -> pk.SerialChain:
+    """The 7-DoF Barrett WAM as a pytorch-kinematics ``SerialChain``.
+
+    The chain's root is the mounting base ``wam_base``, its end frame the tool
+    flange ``wam_flange`` (DH frame 7), with Barrett's joint limits
+    (``chain.get_joint_limits()``). Offsets are exact in float64 (see
+    :func:`load_serial_chain`).
+
+    Parameters
+    ----------
+    dtype, device: of the chain; inputs to it must match (``Kinematics`` converts).
+    base_offset: pose of the shoulder (DH frame 0) in the base frame, a translation
+        ``(3,)`` or a homogeneous ``(4, 4)``; None (default) puts the base at the
+        shoulder. On the usual pedestal use ``(0, 0, WAM_PEDESTAL_HEIGHT)``.
+    d7: flange distance from the wrist, 0.06 (manual, default) or
+        :data:`WAM7_D7_LIBBARRETT`.
+    """
+    if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+        raise TypeError(f"dtype must be a floating torch.dtype, got {dtype!r}")
+    if not (isinstance(d7, int | float) and math.isfinite(d7)):
+        raise ValueError(f"d7 must be a finite number (metres), got {d7!r}")
+    flange = torch.eye(4, dtype=torch.float64)
+    flange[2, 3] = float(d7)
+    overrides = {_BASE_JOINT_CHILD: _base_matrix(base_offset), _FLANGE: flange}
+    return load_serial_chain(wam7_urdf(), _FLANGE, dtype=dtype, device=device,
+                             overrides=overrides)
+
+
+def wam7_link_points(n_upper_arm: int = 5, n_forearm: int = 5, n_hand: int = 2,
+                     d7: float = WAM7_D7_MANUAL) -> LinkPoints:
+    """Points along the WAM's kinematic skeleton, for link-obstacle clearance.
+
+    Evenly spaced points on the three segments shoulder -> elbow (on
+    ``wam_link3``), elbow -> wrist centre (on ``wam_link4``) and wrist centre ->
+    flange (on ``wam_link7``), end points included once. The segments are the
+    skeleton of the DH model, not the arm's surface: add the link radius to the
+    clearance. ``d7`` must match the chain's (see :func:`wam7`).
+
+    Returns :class:`~torchpromp.kinematics.LinkPoints` with
+    ``n_upper_arm + n_forearm + n_hand + 1`` points: each segment contributes its
+    start and ``n - 1`` interior points, and the flange closes the last one.
+    """
+    for name, n in (("n_upper_arm", n_upper_arm), ("n_forearm", n_forearm), ("n_hand", n_hand)):
+        if not isinstance(n, int) or n < 1:
+            raise ValueError(f"{name} must be an int >= 1, got {n!r}")
+    a3, d3 = WAM7_DH[2][0], WAM7_DH[2][2]
+    a4, d5 = WAM7_DH[3][0], WAM7_DH[4][2]
+    # Elbow = DH frame 3 origin, at (a3, 0, d3) in wam_link3. Wrist centre = DH
+    # frame 5 origin, at (a4, -d5, 0) in wam_link4 (Rx(+pi/2) maps z to -y).
+    # The hand runs from the wrist centre (origin of wam_link7) along its z axis.
+    segments = (
+        ("wam_link3", (0.0, 0.0, 0.0), (a3, 0.0, d3), n_upper_arm, False),
+        ("wam_link4", (0.0, 0.0, 0.0), (a4, -d5, 0.0), n_forearm, False),
+        ("wam_link7", (0.0, 0.0, 0.0), (0.0, 0.0, d7), n_hand, True),
+    )
+    links: list[str] = []
+    offsets: list[Tensor] = []
+    for link, start, end, n, closed in segments:
+        s = torch.arange(n + int(closed), dtype=torch.float64) / n
+        a = torch.tensor(start, dtype=torch.float64)
+        b = torch.tensor(end, dtype=torch.float64)
+        offsets.append(a + s[:, None] * (b - a))
+        links += [link] * s.numel()
+    return LinkPoints(tuple(links), torch.cat(offsets))
+
