@@ -396,7 +396,7 @@ class ContextualProMP(nn.Module):
             loss = -self(y, xi).log_prob(demos, t).mean()
             loss.backward()
             opt.step()
-            losses.append(float(loss))
+            losses.append(float(loss.detach()))
         return losses
 
     def extra_repr(self) -> str:

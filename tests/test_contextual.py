@@ -1,0 +1,259 @@
+"""Contextual ProMPs (Algorithm 3, Eqs. 11-15) against independent oracles."""
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from torch import nn
+
+import torchpromp as tp
+from torchpromp.contextual import ContextualProMP, polynomial_features, synthesize
+
+F64 = torch.float64
+
+
+def _prior(d=2, nf=12, fixed_t=(0.5,)):
+    basis = tp.GaussianBasis(nf)
+    y0, yT = torch.zeros(d, dtype=F64), torch.full((d,), 0.4, dtype=F64)
+    return tp.ProMP.from_endpoints(y0, yT, basis, 1.0, fixed_t=list(fixed_t))
+
+
+def _targets(prior, explore_t, n, scale, seed):
+    g = torch.Generator().manual_seed(seed)
+    t = torch.as_tensor(explore_t, dtype=F64)
+    return prior.mean_trajectory(t) + scale * torch.randn(n, t.numel(), prior.n_dof,
+                                                          generator=g, dtype=F64)
+
+
+def _dense_condition(prior, t, y, lam2):
+    """Oracle: joint conditioning with a dense stacked observation matrix."""
+    phi = prior.basis(torch.as_tensor(t, dtype=F64) / prior.duration)  # (P, Nf)
+    d = prior.n_dof
+    h = torch.cat([torch.kron(torch.eye(d, dtype=F64), p[None]) for p in phi])  # (Pd, n)
+    s0 = prior.cov
+    m0 = h @ s0 @ h.T
+    s_star = torch.block_diag(*[lam2[p] * m0[p * d:(p + 1) * d, p * d:(p + 1) * d]
+                                for p in range(len(phi))])
+    gain = s0 @ h.T @ torch.linalg.inv(m0 + s_star)
+    mean = prior.mean + gain @ (y.reshape(-1) - h @ prior.mean)
+    return mean, s0 - gain @ h @ s0
+
+
+def test_one_point_no_lambda_spread_reproduces_exact_conditioning_for_unseen_contexts():
+    prior = _prior()
+    ctx = ContextualProMP.fit_synthetic(prior, [0.3], degree=1, n_samples=50, sigma_lambda=0.0,
+                                        generator=torch.Generator().manual_seed(0))
+    y = _targets(prior, [0.3], 20, 0.5, seed=1)  # unseen, some far outside the training spread
+    model, exact = ctx(y), ctx.exact(y)
+    assert torch.allclose(model.mean, exact.mean, atol=1e-12)
+    assert torch.allclose(model.cov, exact.cov, atol=1e-12)
+    oracle_mean, oracle_cov = _dense_condition(prior, [0.3], y[3], [0.0])
+    assert torch.allclose(exact.mean[3], oracle_mean, atol=1e-10)
+    assert torch.allclose(exact.cov[3], oracle_cov, atol=1e-10)
+
+
+@pytest.mark.parametrize("combine", ["exact", "product"])
+def test_several_points_with_fixed_xi_and_alpha_one_reproduce_conditioning(combine):
+    prior = _prior()
+    t = [0.25, 0.8]
+    ctx = ContextualProMP.fit_synthetic(prior, t, degree=1, n_samples=100, sigma_lambda=0.0,
+                                        generator=torch.Generator().manual_seed(2),
+                                        combine=combine)
+    y = _targets(prior, t, 10, 0.3, seed=3)
+    model, exact = ctx(y), ctx.exact(y)
+    assert torch.allclose(model.mean, exact.mean, atol=1e-11)
+    assert torch.allclose(model.cov, exact.cov, atol=1e-11)
+
+
+def test_exact_combination_matches_dense_joint_conditioning_with_lambda():
+    prior = _prior()
+    t = [0.25, 0.8]
+    ctx = ContextualProMP(prior, t, degree=1, combine="exact")
+    y = _targets(prior, t, 1, 0.3, seed=4)
+    xi = torch.tensor([[0.9, 0.7]], dtype=F64)
+    got = ctx.exact(y, xi)
+    mean, cov = _dense_condition(prior, t, y[0], 1.0 / xi[0] - 1.0)
+    assert torch.allclose(got.mean[0], mean, atol=1e-10)
+    assert torch.allclose(got.cov[0], cov, atol=1e-10)
+
+
+def test_closed_form_fit_equals_the_papers_least_squares_on_materialised_data():
+    prior = _prior()
+    data = synthesize(prior, [0.25, 0.8], 300, 0.2, torch.Generator().manual_seed(5))
+    ctx = ContextualProMP(prior, [0.25, 0.8], degree=3).fit_closed_form(data)
+    mu_k, sigma_k = data.materialise()
+    s_hat = polynomial_features(data.s, 3)
+    k_w = (torch.linalg.pinv(s_hat) @ (mu_k - prior.mean)).T  # Eq. 12
+    c = prior.cov + k_w @ torch.cov(s_hat.T) @ k_w.T
+    lam = (torch.linalg.pinv(data.xi) @ (sigma_k - c).flatten(1)).reshape(2, *prior.cov.shape)
+    assert torch.allclose(ctx.K_w, k_w, rtol=1e-8, atol=1e-10 * k_w.abs().max().item())
+    assert torch.allclose(ctx.Lambda, lam, atol=1e-8 * lam.abs().max().item())
+
+
+def test_synthetic_samples_match_sequential_product_of_eq9_posteriors():
+    """The factored synthetic ProMPs equal the paper's literal procedure: condition on
+    each point with Eq. 9 / Eq. 6, then combine with Eqs. 7-8."""
+    prior = _prior()
+    t = [0.25, 0.8]
+    data = synthesize(prior, t, 4, 0.3, torch.Generator().manual_seed(6), combine="product")
+    mu_k, sigma_k = data.materialise()
+    y = prior.mean_trajectory(torch.tensor(t, dtype=F64)) + data.s
+    for k in range(4):
+        parts = [
+            _dense_condition(prior, [t[p]], y[k, p], [1.0 / data.xi[k, p] - 1.0])
+            for p in range(2)
+        ]
+        p1 = tp.ProMP(parts[0][0], parts[0][1], prior.basis, validate=False)
+        p2 = tp.ProMP(parts[1][0], parts[1][1], prior.basis, validate=False)
+        both = tp.product(p1, p2)
+        assert torch.allclose(mu_k[k], both.mean, atol=1e-9)
+        assert torch.allclose(sigma_k[k], both.cov, atol=1e-9)
+
+
+def test_streaming_fit_equals_all_at_once_fit():
+    prior = _prior()
+    data = synthesize(prior, [0.25, 0.8], 500, 0.2, torch.Generator().manual_seed(7))
+    whole = ContextualProMP(prior, [0.25, 0.8], 3).fit_closed_form(data, chunk_size=500)
+    chunked = ContextualProMP(prior, [0.25, 0.8], 3).fit_closed_form(data, chunk_size=33)
+    assert torch.allclose(whole.K_w, chunked.K_w, rtol=0, atol=1e-14)
+    assert torch.allclose(whole.Lambda, chunked.Lambda, rtol=0,
+                          atol=1e-10 * whole.Lambda.abs().max().item())
+
+
+def test_autograd_fit_agrees_with_closed_form():
+    prior = _prior()
+    data = synthesize(prior, [0.25, 0.8], 100, 0.2, torch.Generator().manual_seed(8))
+    closed = ContextualProMP(prior, [0.25, 0.8], 2).fit_closed_form(data)
+    grad = ContextualProMP(prior, [0.25, 0.8], 2)
+    losses = grad.fit_autograd(data, steps=30)
+    assert losses[-1] < losses[0]
+    assert torch.allclose(grad.K_w, closed.K_w, atol=1e-3 * closed.K_w.abs().max().item())
+    assert torch.allclose(grad.Lambda, closed.Lambda, atol=1e-3 * closed.Lambda.abs().max().item())
+
+
+def test_gradients_flow_from_trajectory_loss_to_upstream_context_network():
+    prior = _prior()
+    ctx = ContextualProMP.fit_synthetic(prior, [0.3, 0.7], 3, 100, 0.2,
+                                        generator=torch.Generator().manual_seed(9))
+    net = nn.Linear(3, 4, dtype=F64)
+    obs = torch.randn(5, 3, dtype=F64, generator=torch.Generator().manual_seed(10))
+    y = prior.mean_trajectory(ctx.explore_t) + 0.1 * net(obs).reshape(5, 2, 2)
+    t = torch.linspace(0, 1, 30, dtype=F64)
+    p = ctx(y)
+    loss = (p.mean_trajectory(t) - 0.2).square().mean() + p.variance_trajectory(t).mean()
+    loss.backward()
+    assert net.weight.grad is not None and net.weight.grad.abs().sum() > 0
+    assert ctx.K_w.grad is not None and ctx.Lambda.grad is not None
+    # and the gradient is right: finite differences through the whole chain
+    def f(w):
+        y = prior.mean_trajectory(ctx.explore_t) + 0.1 * (obs @ w.T + net.bias).reshape(5, 2, 2)
+        return ctx(y).mean_trajectory(t).square().sum()
+    w = net.weight.detach().clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(f, (w,), atol=1e-6)
+
+
+def test_higher_degree_is_no_worse_on_held_out_contexts_with_fixed_xi():
+    prior = _prior()
+    t = [0.25, 0.8]
+    y = _targets(prior, t, 200, 0.2, seed=11)
+    errs = []
+    for degree in (1, 2, 3):
+        ctx = ContextualProMP.fit_synthetic(prior, t, degree, 500, 0.0,
+                                            generator=torch.Generator().manual_seed(12))
+        errs.append((ctx(y).mean - ctx.exact(y).mean).norm(dim=-1).max().item())
+    assert max(errs) < 1e-9  # linear in s when xi is fixed: every degree is exact
+
+
+def test_psd_repair_is_counted_and_every_covariance_is_psd():
+    prior = _prior()
+    ctx = ContextualProMP.fit_synthetic(prior, [0.25, 0.8], 3, 100, 0.5,
+                                        generator=torch.Generator().manual_seed(13))
+    y = _targets(prior, [0.25, 0.8], 50, 0.3, seed=14)
+    # xi = 1 (hard via-points) is the edge of the trained range [0.8, 1], where the exact
+    # covariance is singular and the linear-in-xi model overshoots past it
+    xi = torch.ones(50, 2, dtype=F64)
+    raw = ctx.cov_of(xi)
+    needs = (torch.linalg.eigvalsh(raw).amin(-1) < -1e-10).sum().item()
+    before = ctx.psd_repairs
+    p = ctx(y, xi)
+    assert needs > 0, "the scenario must actually leave the PSD cone"
+    assert ctx.psd_repairs - before >= needs
+    assert ctx.evaluations >= 50
+    assert torch.linalg.eigvalsh(p.cov).amin() > -1e-10
+
+
+@settings(max_examples=20, deadline=None)
+@given(q=st.integers(1, 4), degree=st.integers(1, 3), n_points=st.integers(1, 3))
+def test_shapes_broadcast_over_query_batches(q, degree, n_points):
+    prior = _prior(nf=8)
+    t = torch.linspace(0.1, 0.9, n_points, dtype=F64)
+    ctx = ContextualProMP.fit_synthetic(prior, t, degree, 20, 0.1,
+                                        generator=torch.Generator().manual_seed(q))
+    y = _targets(prior, t, q, 0.1, seed=0).reshape(q, 1, n_points, 2).expand(q, 3, n_points, 2)
+    p = ctx(y)
+    assert p.batch_shape == (q, 3)
+    assert ctx.K_w.shape == (16, n_points * degree * 2)
+    assert torch.linalg.eigvalsh(p.cov).amin() > -1e-10
+
+
+def test_state_dict_round_trip():
+    prior = _prior()
+    ctx = ContextualProMP.fit_synthetic(prior, [0.3], 2, 50, 0.2,
+                                        generator=torch.Generator().manual_seed(15))
+    other = ContextualProMP(prior, [0.3], 2)
+    other.load_state_dict(ctx.state_dict())
+    y = _targets(prior, [0.3], 3, 0.2, seed=16)
+    assert torch.equal(other(y).mean, ctx(y).mean)
+    assert torch.equal(other(y).cov, ctx(y).cov)
+
+
+def test_float32_works():
+    prior = _prior().to(torch.float32)
+    ctx = ContextualProMP.fit_synthetic(prior, [0.3], 1, 50, 0.0,
+                                        generator=torch.Generator().manual_seed(17))
+    y = _targets(prior.to(F64), [0.3], 4, 0.2, seed=18).float()
+    model, exact = ctx(y), ctx.exact(y)
+    assert model.mean.dtype == torch.float32
+    assert torch.allclose(model.mean, exact.mean, atol=1e-4)
+
+
+def test_fit_demonstrations_reduces_negative_log_likelihood():
+    basis = tp.GaussianBasis(8)
+    prior = tp.ProMP.from_endpoints([0.0], [0.4], basis, 1.0)
+    prior = tp.ProMP(prior.mean, prior.cov, basis, noise_cov=torch.eye(1, dtype=F64) * 1e-4)
+    ctx = ContextualProMP(prior, [0.5], degree=1)
+    t = torch.linspace(0, 1, 25, dtype=F64)
+    y = _targets(prior, [0.5], 16, 0.2, seed=19)
+    demos = ctx.exact(y).sample(t, generator=torch.Generator().manual_seed(20))
+    losses = ctx.fit_demonstrations(y, demos, t, steps=30, lr=1e-2)
+    assert losses[-1] < losses[0]
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"explore_t": [1.5]}, "explore_t"),
+        ({"degree": 0}, "degree"),
+        ({"sigma_lambda": -0.1}, "sigma_lambda"),
+        ({"n_samples": 1}, "n_samples"),
+        ({"combine": "sum"}, "combine"),
+    ],
+)
+def test_bad_arguments_are_named(kwargs, match):
+    args = {"explore_t": [0.3], "degree": 2, "n_samples": 20, "sigma_lambda": 0.1}
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        ContextualProMP.fit_synthetic(_prior(), **args)
+
+
+def test_bad_contexts_are_named():
+    prior = _prior()
+    ctx = ContextualProMP.fit_synthetic(prior, [0.3, 0.6], 1, 20, 0.1)
+    with pytest.raises(ValueError, match="y must have shape"):
+        ctx(torch.zeros(4, 3, 2, dtype=F64))
+    with pytest.raises(ValueError, match="finite"):
+        ctx(torch.full((1, 2, 2), float("nan"), dtype=F64))
+    with pytest.raises(ValueError, match="xi"):
+        ctx(torch.zeros(1, 2, 2, dtype=F64), xi=torch.full((1, 2), 1.5, dtype=F64))
+    with pytest.raises(TypeError, match="dtype"):
+        ctx(torch.zeros(1, 2, 2, dtype=torch.float32))
