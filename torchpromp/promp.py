@@ -185,6 +185,8 @@ class ProMP(nn.Module):
         return observation_rows(self.basis, t, self.duration, observe)
 
     def _obs_dim(self, observe: str, dofs: Tensor | None) -> int:
+        if observe not in OBSERVE:
+            raise ValueError(f"observe must be one of {sorted(OBSERVE)}, got {observe!r}")
         m = self.n_dof if dofs is None else dofs.numel()
         return m * len(OBSERVE[observe])
 
@@ -326,7 +328,9 @@ class ProMP(nn.Module):
         rinv_r = torch.cholesky_solve(resid.mT, chol_y).mT  # (*, T, d)
         # H^T R^-1 H = Sigma_y^-1 kron (Phi^T Phi) in DoF-major order
         sy_inv = torch.cholesky_solve(torch.eye(d, dtype=self.dtype, device=self.device), chol_y)
-        g = torch.kron(sy_inv, phi.mT @ phi)  # (n, n)
+        # (d, d), (Nf, Nf) -> (d, Nf, d, Nf) -> (n, n); not torch.kron, which fails on
+        # the column-major result of cholesky_solve ("view size is not compatible").
+        g = torch.einsum("jk,fg->jfkg", sy_inv, phi.mT @ phi).reshape(self.n_weights, -1)
         lw = self.scale_tril()  # (*B, n, n)
         m = torch.eye(self.n_weights, dtype=self.dtype, device=self.device) + lw.mT @ g @ lw
         chol_m = robust_cholesky(m, "I + L^T H^T R^-1 H L")
@@ -396,6 +400,12 @@ class ProMP(nn.Module):
         except RuntimeError:
             raise ValueError(f"t {tuple(t.shape)} and y {tuple(y.shape)} do not broadcast "
                              "as (*Q, K) and (*Q, K, m)") from None
+        try:
+            torch.broadcast_shapes(self.batch_shape, qk[:-1])
+        except RuntimeError:
+            raise ValueError(f"the query batch {tuple(qk[:-1])} (t {tuple(t.shape)}, "
+                             f"y {tuple(y.shape)}) does not broadcast with the ProMP's "
+                             f"batch_shape {tuple(self.batch_shape)}") from None
         t = t.expand(qk)
         k = qk[-1]
         obs_cov = None
