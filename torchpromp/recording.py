@@ -698,6 +698,10 @@ class Recorder:
                     raise ValueError(f"{name} must have shape (T={n_t}, 3), got "
                                      f"{tuple(x.shape)}")
         w = None if weights is None else _as_tensor(weights, "weights")
+        for name, x in (("obstacles", obs), ("obstacle_radii", radii), ("ee_path", ee),
+                        *zip(("tube mean", "tube std"), tube_t or (), strict=False)):
+            if x is not None and not bool(torch.isfinite(x).all()):
+                raise ValueError(f"{name} must be finite (it contains NaN or inf)")
         info = dict(info or {})
 
         # Timeline: this trajectory starts where the previous one ended plus the gap.
@@ -736,56 +740,60 @@ class Recorder:
         return index
 
     # ------------------------------------------------------------- Foxglove views
-    def _stamp(self, ns: int) -> dict:
-        return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
-
+    # These messages are for looking at, built from string templates (json.dumps of a
+    # few hundred small dicts costs ~0.5 ms a trajectory) with 6 significant digits;
+    # the exact values are in the trajectory record.
     def _poses_message(self, start: int, ee: Tensor) -> bytes:
-        pts = _xyz_list(ee)
-        ident = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
-        return _json_bytes({"timestamp": self._stamp(start), "frame_id": self.frame_id,
-                            "poses": [{"position": p, "orientation": ident} for p in pts]})
+        poses = ",".join(_POSE_TPL % p for p in _rows3(ee))
+        return (f'{{"timestamp":{_stamp(start)},"frame_id":{json.dumps(self.frame_id)},'
+                f'"poses":[{poses}]}}').encode()
 
     def _scene_message(self, start: int, index: int, obs: Tensor | None,
                        radii: Tensor | None, tube: tuple[Tensor, Tensor] | None) -> bytes:
-        stamp = self._stamp(start)
-        ident = {"position": {"x": 0.0, "y": 0.0, "z": 0.0},
-                 "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}
+        stamp = _stamp(start)
+        head = (f'"timestamp":{stamp},"frame_id":{json.dumps(self.frame_id)},'
+                '"lifetime":{"sec":0,"nsec":0},"frame_locked":false,'
+                f'"metadata":[{{"key":"trajectory","value":"{index}"}}],'
+                '"arrows":[],"cubes":[],"cylinders":[],"triangles":[],"texts":[],"models":[]')
         entities = []
-
-        def entity(eid: str, spheres: list, lines: list) -> dict:
-            return {"timestamp": stamp, "frame_id": self.frame_id, "id": eid,
-                    "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": False,
-                    "metadata": [{"key": "trajectory", "value": str(index)}],
-                    "arrows": [], "cubes": [], "spheres": spheres, "cylinders": [],
-                    "lines": lines, "triangles": [], "texts": [], "models": []}
-
         if obs is not None and obs.shape[1] in (2, 3) and obs.shape[0] > 0:
             r = [0.02] * obs.shape[0] if radii is None else radii.to(torch.float64).tolist()
-            red = {"r": 0.85, "g": 0.2, "b": 0.2, "a": 0.8}
-            spheres = [{"pose": {"position": c, "orientation": ident["orientation"]},
-                        "size": {"x": 2 * ri, "y": 2 * ri, "z": 2 * ri}, "color": red}
-                       for c, ri in zip(_xyz_list(obs), r, strict=True)]
-            entities.append(entity("obstacles", spheres, []))
+            spheres = ",".join(_SPHERE_TPL % (*c, 2 * ri, 2 * ri, 2 * ri, *_OBSTACLE_RGBA)
+                               for c, ri in zip(_rows3(obs), r, strict=True))
+            entities.append(f'{{{head},"id":"obstacles","spheres":[{spheres}],"lines":[]}}')
         if tube is not None:
-            mean, std = _xyz_list(tube[0]), _xyz_list(tube[1])
-            blue = {"r": 0.2, "g": 0.4, "b": 0.9, "a": 0.15}
-            spheres = [{"pose": {"position": m, "orientation": ident["orientation"]},
-                        "size": {k: 4.0 * abs(s[k]) for k in "xyz"}, "color": blue}
-                       for m, s in zip(mean, std, strict=True)]
-            line = {"type": 0, "pose": ident, "thickness": 0.005, "scale_invariant": False,
-                    "points": mean, "color": {"r": 0.1, "g": 0.2, "b": 0.8, "a": 1.0},
-                    "colors": [], "indices": []}
-            entities.append(entity("tube", spheres, [line]))
-        return _json_bytes({"deletions": [{"timestamp": stamp, "type": 1, "id": ""}],
-                            "entities": entities})
+            mean = _rows3(tube[0])
+            size = [tuple(4.0 * abs(v) for v in s) for s in _rows3(tube[1])]  # +/- 2 std
+            spheres = ",".join(_SPHERE_TPL % (*m, *sz, *_TUBE_RGBA)
+                               for m, sz in zip(mean, size, strict=True))
+            points = ",".join(_XYZ_TPL % m for m in mean)
+            line = ('{"type":0,"pose":' + _IDENTITY_POSE + ',"thickness":0.005,'
+                    '"scale_invariant":false,"points":[' + points + '],'
+                    '"color":{"r":0.1,"g":0.2,"b":0.8,"a":1},"colors":[],"indices":[]}')
+            entities.append(f'{{{head},"id":"tube","spheres":[{spheres}],"lines":[{line}]}}')
+        return (f'{{"deletions":[{{"timestamp":{stamp},"type":1,"id":""}}],'
+                f'"entities":[{",".join(entities)}]}}').encode()
 
 
-def _xyz_list(x: Tensor) -> list[dict]:
-    """``(N, 2|3)`` -> ``[{"x", "y", "z"}]`` (``z = 0`` for planar points)."""
+_XYZ_TPL = '{"x":%.6g,"y":%.6g,"z":%.6g}'
+_IDENTITY_POSE = '{"position":{"x":0,"y":0,"z":0},"orientation":{"x":0,"y":0,"z":0,"w":1}}'
+_POSE_TPL = '{"position":' + _XYZ_TPL + ',"orientation":{"x":0,"y":0,"z":0,"w":1}}'
+_SPHERE_TPL = ('{"pose":{"position":' + _XYZ_TPL + ',"orientation":{"x":0,"y":0,"z":0,"w":1}},'
+               '"size":' + _XYZ_TPL + ',"color":{"r":%.3g,"g":%.3g,"b":%.3g,"a":%.3g}}')
+_OBSTACLE_RGBA = (0.85, 0.2, 0.2, 0.8)
+_TUBE_RGBA = (0.2, 0.4, 0.9, 0.15)
+
+
+def _stamp(ns: int) -> str:
+    return f'{{"sec":{ns // 1_000_000_000},"nsec":{ns % 1_000_000_000}}}'
+
+
+def _rows3(x: Tensor) -> list[tuple[float, float, float]]:
+    """``(N, 2|3)`` -> N ``(x, y, z)`` tuples (``z = 0`` for planar points)."""
     a = x.to(torch.float64).numpy()
     if a.shape[1] == 2:
         a = np.concatenate([a, np.zeros((a.shape[0], 1))], axis=1)
-    return [{"x": float(p[0]), "y": float(p[1]), "z": float(p[2])} for p in a.tolist()]
+    return [tuple(r) for r in a.tolist()]
 
 
 # ---------------------------------------------------------------------------- reading
@@ -889,10 +897,10 @@ def read_recording(path: str | os.PathLike) -> Recording:
         try:
             reader = make_reader(f, validate_crcs=True)
             summary = reader.get_summary()
-        except _PARSE_ERRORS as e:
+        except _PARSE_ERRORS:
             raise RecordingError(
-                f"{path} has no valid footer/summary ({type(e).__name__}: {e}); it is "
-                "unfinished or truncated: recover it with recover_recording() or "
+                f"{path} has no valid footer and summary: the recording is unfinished or "
+                "truncated; recover it with recover_recording() or "
                 "`torchpromp replay --recover`") from None
         if summary is None or (not summary.chunk_indexes and summary.statistics is None):
             raise RecordingError(f"{path} has no summary section; recover it with "

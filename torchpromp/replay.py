@@ -1,0 +1,118 @@
+"""``torchpromp replay FILE.mcap [--recover [--out FIXED.mcap]] [--plot PNG]``.
+
+Reads a recording back (:func:`torchpromp.recording.read_recording`), prints a summary
+table and optionally plots the joint positions of every trajectory, with the mean
++/- 2 sigma band of each recorded primitive. ``--recover`` reads an unfinished or
+truncated file in file order instead (:func:`torchpromp.recording.recover_recording`)
+and ``--out`` rewrites what it recovered as a valid, indexed file. Errors are one line
+on stderr and exit status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+
+from .recording import Recording, RecordingError, read_recording, recover_recording, summarize
+
+__all__ = ["add_parser", "plot_recording", "run"]
+
+
+def add_parser(subparsers, name: str = "replay") -> argparse.ArgumentParser:
+    p = subparsers.add_parser(name, help="summarise (and plot, or recover) an MCAP recording",
+                              description=__doc__.split("\n\n")[1])
+    p.add_argument("file", type=Path, help="the .mcap recording")
+    p.add_argument("--recover", action="store_true",
+                   help="scan an unfinished/truncated file in file order")
+    p.add_argument("--out", type=Path, default=None,
+                   help="with --recover: rewrite the recovered content as a valid indexed file")
+    p.add_argument("--plot", type=Path, default=None, metavar="PNG",
+                   help="save a plot of the joint positions of all trajectories")
+    p.add_argument("--max-lines", type=int, default=200,
+                   help="plot at most this many trajectories (default 200)")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.out is not None and not args.recover:
+        print("error: --out needs --recover", file=sys.stderr)
+        return 2
+    try:
+        if args.recover:
+            rec = recover_recording(args.file, args.out)
+        else:
+            rec = read_recording(args.file)
+    except (RecordingError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    rows = [("file", str(args.file)), *summarize(rec)]
+    if args.recover and args.out is not None:
+        rows.append(("rewritten to", str(args.out)))
+    width = max(len(k) for k, _ in rows)
+    for k, v in rows:
+        print(f"{k:<{width}}  {v}")
+    if args.plot is not None:
+        if not rec.trajectories:
+            print("error: nothing to plot (no trajectories)", file=sys.stderr)
+            return 2
+        plot_recording(rec, args.plot, max_lines=args.max_lines)
+        print(f"{'plot':<{width}}  {args.plot}")
+    return 0
+
+
+def plot_recording(rec: Recording, path: str | Path, max_lines: int = 200) -> None:
+    """Save a PNG: one panel per DoF, positions of (up to ``max_lines``) trajectories
+    against time, and each primitive's mean +/- 2 sigma band over its duration."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    trajs = rec.trajectories
+    d = max(r.q.shape[1] for r in trajs)
+    cols = min(d, 4)
+    rows = (d + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.8 * rows), squeeze=False,
+                             sharex=True)
+    step = max(1, len(trajs) // max_lines)
+    shown = trajs[::step]
+    bands = []
+    for pid, prim in rec.primitives.items():
+        promp = prim.promp()
+        t = torch.linspace(0.0, float(promp.duration), 200, dtype=promp.dtype)
+        mean = promp.mean_trajectory(t)
+        std = promp.variance_trajectory(t).clamp_min(0).sqrt()
+        bands.append((pid, t, mean, std))
+    for j in range(rows * cols):
+        ax = axes[j // cols][j % cols]
+        if j >= d:
+            ax.axis("off")
+            continue
+        for r in shown:
+            if j < r.q.shape[1]:
+                ax.plot((r.t - r.t[0]).double(), r.q[:, j].double(), lw=0.6, alpha=0.35,
+                        color="tab:blue")
+        for k, (pid, t, mean, std) in enumerate(bands):
+            if j >= mean.shape[-1]:
+                continue
+            color = f"C{(k + 1) % 10}"
+            ax.fill_between(t, mean[:, j] - 2 * std[:, j], mean[:, j] + 2 * std[:, j],
+                            color=color, alpha=0.2, label=f"{pid[:8]} mean ± 2σ")
+            ax.plot(t, mean[:, j], color=color, lw=1.5)
+        ax.set_title(f"DoF {j + 1}", fontsize=9)
+        ax.tick_params(labelsize=7)
+        if j % cols == 0:
+            ax.set_ylabel("q", fontsize=8)
+        if j // cols == rows - 1:
+            ax.set_xlabel("t [s]", fontsize=8)
+    if bands:
+        axes[0][0].legend(fontsize=6, loc="best")
+    status = "complete" if rec.complete else "recovered"
+    fig.suptitle(f"{len(shown)} of {len(trajs)} trajectories ({status}), "
+                 f"{len(rec.primitives)} primitive(s)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
