@@ -9,8 +9,9 @@ operation broadcasts over ``B``.
 
 from __future__ import annotations
 
+import copy
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import torch
 from torch import Tensor, nn
@@ -138,9 +139,29 @@ class ProMP(nn.Module):
         )
 
     def _derived(self, mean: Tensor, base: Tensor, factor: Tensor | None) -> ProMP:
-        """A ProMP sharing this one's basis, duration and noise."""
-        return ProMP(mean, base, self.basis, self.duration, self.noise_cov,
+        """A ProMP with this one's basis (a copy), duration and noise.
+
+        The basis is copied, not shared: ``Module.to`` converts in place, so with a
+        shared basis ``posterior.to(torch.float32)`` would silently round the
+        prior's centres to float32 too.
+        """
+        return ProMP(mean, base, copy.deepcopy(self.basis), self.duration, self.noise_cov,
                      cov_factor=factor, validate=False)
+
+    @classmethod
+    def from_state_dict(cls, state: Mapping[str, Tensor], validate: bool = True) -> ProMP:
+        """Rebuild a ProMP, basis included, from :meth:`state_dict` (whatever its batch
+        shape and whether or not it has a ``cov_factor``). ``load_state_dict`` needs a
+        module of exactly the same shapes; this does not."""
+        missing = {"mean", "cov_base", "duration", "basis.centers", "basis.width"} - set(state)
+        if missing:
+            raise ValueError(f"state is missing {sorted(missing)}")
+        centers = state["basis.centers"]
+        basis = GaussianBasis(centers.numel(), width=float(state["basis.width"]),
+                              centers=centers, dtype=centers.dtype, device=centers.device)
+        return cls(state["mean"], state["cov_base"], basis, state["duration"],
+                   state.get("noise_cov"), cov_factor=state.get("cov_factor"),
+                   validate=validate)
 
     def __getitem__(self, index) -> ProMP:
         """Index the batch: ``p[i]``, ``p[:, 2]`` ... (event dims are untouched)."""
