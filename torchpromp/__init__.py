@@ -6,9 +6,20 @@ further enhanced with obstacle avoidance".
 """
 
 from .basis import GaussianBasis
+from .contextual import ContextualProMP, SyntheticData, synthesize
 from .init import from_endpoints, min_jerk
 from .promp import ProMP, product
 
 __version__ = "0.1.0"
 
-__all__ = ["GaussianBasis", "ProMP", "__version__", "from_endpoints", "min_jerk", "product"]
+__all__ = [
+    "ContextualProMP",
+    "GaussianBasis",
+    "ProMP",
+    "SyntheticData",
+    "__version__",
+    "from_endpoints",
+    "min_jerk",
+    "product",
+    "synthesize",
+]

@@ -284,23 +284,26 @@ class ContextualProMP(nn.Module):
         """Least squares of Eqs. 12 and 14-15 on ``data``; returns ``self``."""
         if chunk_size < 1:
             raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+        # One pass over the samples: the mean coefficients A_k^-1 s^k (Eq. 12) and
+        # the running sums of xi_kp A_k^-1 (Eq. 14, see below).
+        n_p, pd = data.xi.shape[1], data.u.shape[1]
+        coefs = []
+        z = torch.zeros(n_p, pd, pd, dtype=data.u.dtype, device=data.u.device)
+        for rows, chol, coef in data.chunks(chunk_size):
+            coefs.append(coef)
+            # A_k^-1 is the small (Pd x Pd) matrix that Sigma^k needs; it is formed
+            # from the Cholesky factor, once per sample.
+            z += torch.einsum("kp,kab->pab", data.xi[rows], torch.cholesky_inverse(chol))
+        coef = torch.cat(coefs)  # (N, Pd)
         s_hat = polynomial_features(data.s, self.degree)  # (N, F)
-        coef = torch.cat([c for _, _, c in data.chunks(chunk_size)])  # (N, Pd): A_k^-1 s^k
         # Eq. 12: rows (mu^k - mu^0)^T = coef_k^T U^T, so K_w^T = pinv(S_hat) coef U^T.
         x = _lstsq(s_hat, coef)  # (F, Pd)
         k_w = data.u @ x.mT  # (n, F)
         feature_cov = torch.cov(s_hat.mT).reshape(s_hat.shape[1], s_hat.shape[1])
         # Eq. 14: rows vec(Sigma^k - C)^T regressed on xi^k (no intercept), with
         # Sigma^k = c Sigma^0 - U A_k^-1 U^T. Its normal equations need only
-        # sum_k xi_k xi_k^T and sum_k xi_kp A_k^-1, accumulated chunk by chunk.
-        n_p, pd = data.xi.shape[1], data.u.shape[1]
+        # sum_k xi_k xi_k^T and sum_k xi_kp A_k^-1.
         xtx = data.xi.mT @ data.xi  # (P, P)
-        z = torch.zeros(n_p, pd, pd, dtype=coef.dtype, device=coef.device)
-        for rows, chol, _ in data.chunks(chunk_size):
-            # A_k^-1 is the small (Pd x Pd) matrix that Sigma^k needs; it is formed
-            # from the Cholesky factor, once per sample.
-            a_inv = torch.cholesky_inverse(chol)
-            z += torch.einsum("kp,kab->pab", data.xi[rows], a_inv)
         c = self.prior.cov + k_w @ feature_cov @ k_w.mT  # Sigma^0 + K_w Sigma_s K_w^T
         sum_xi = data.xi.sum(0)  # (P,)
         xtr = (sum_xi[:, None, None] * (data.scale * self.prior.cov - c)
