@@ -534,6 +534,7 @@ class Recorder:
             metadata=[("torchpromp.format", fmt), ("torchpromp.run", metadata)],
             schemas=_default_schemas(),
             channels=[(topic, enc, sid, {}) for topic, enc, sid in _CHANNELS])
+        self._file.flush()  # header and metadata reach the OS before any trajectory
         self._primitives: set[str] = set()
         self._pending: list[bytes] = []  # primitive messages waiting for the next chunk
         self._count = 0
@@ -896,8 +897,8 @@ def read_recording(path: str | os.PathLike) -> Recording:
     with open(path, "rb") as f:
         try:
             reader = make_reader(f, validate_crcs=True)
-            summary = reader.get_summary()
-        except _PARSE_ERRORS:
+            summary = reader.get_summary()  # seeking before the start is an OSError
+        except (*_PARSE_ERRORS, OSError):
             raise RecordingError(
                 f"{path} has no valid footer and summary: the recording is unfinished or "
                 "truncated; recover it with recover_recording() or "
@@ -1014,6 +1015,9 @@ def recover_recording(path: str | os.PathLike,
             pass  # the intact prefix is what we keep
     if header is None:
         raise RecordingError(f"{path} is truncated beyond recovery (no MCAP header)")
+    if not complete and "torchpromp.format" not in col.metadata:
+        raise RecordingError(f"{path} is truncated beyond recovery (it ends before the "
+                             "torchpromp metadata)")
     recording = col.recording(path, complete=complete, dropped=pending)
     if compression is False:
         compression = _normalise_compression(recording.format.get("compression"))

@@ -1,0 +1,580 @@
+"""MCAP recording and replay: exactness, MCAP validity, ROS 2 / Foxglove interop, crash
+recovery, clear errors, determinism.
+
+Oracles: the tensors that were written (bit patterns), the ``mcap`` package's own
+readers with CRC validation, ``mcap-ros2-support``'s decoder and its per-message CDR
+serializer, the declared JSON Schemas (checked by a small validator below), chunk
+offsets from the file's own chunk index, and a real subprocess killed with SIGKILL.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+from mcap.reader import NonSeekingReader, make_reader
+from mcap.stream_reader import CRCValidationError
+from mcap_ros2._dynamic import serialize_dynamic
+from mcap_ros2.decoder import DecoderFactory
+
+import torchpromp as tp
+from torchpromp import replay
+from torchpromp.recording import (
+    JOINT_STATE_MSGDEF,
+    TOPIC_EE_PATH,
+    TOPIC_JOINT_STATES,
+    TOPIC_SCENE,
+    Recorder,
+    RecordingError,
+    _JointStateEncoder,
+    iter_joint_states,
+    read_recording,
+    recover_recording,
+)
+
+F64 = torch.float64
+REPO = Path(__file__).resolve().parents[1]
+
+# Deterministic content shared with the SIGKILL child process (exec'd there too).
+MAKE_CODE = textwrap.dedent("""
+    import torch
+
+    def make(i, n_t=20, d=3):
+        g = torch.Generator().manual_seed(1000 + i)
+        t = torch.linspace(0.0, 1.5, n_t, dtype=torch.float64)
+        q = torch.randn(n_t, d, generator=g, dtype=torch.float64)
+        qd = torch.randn(n_t, d, generator=g, dtype=torch.float64)
+        ctx = {"via_y": torch.randn(2, d, generator=g, dtype=torch.float64),
+               "xi": torch.rand(2, generator=g, dtype=torch.float64)}
+        obs = torch.randn(2, 3, generator=g, dtype=torch.float64)
+        radii = torch.rand(2, generator=g, dtype=torch.float64) * 0.1 + 0.05
+        ee = torch.randn(n_t, 3, generator=g, dtype=torch.float64)
+        tube = (ee, torch.rand(n_t, 3, generator=g, dtype=torch.float64) * 0.02)
+        return dict(t=t, q=q, qd=qd, context=ctx, obstacles=obs, obstacle_radii=radii,
+                    ee_path=ee, tube=tube, status="solved" if i % 3 else "infeasible",
+                    info={"shard": i % 2})
+
+    def primitive(d=3, nf=5):
+        import torchpromp as tp
+        g = torch.Generator().manual_seed(7)
+        a = torch.randn(d * nf, d * nf, generator=g, dtype=torch.float64)
+        cov = a @ a.mT / (d * nf) + 0.1 * torch.eye(d * nf, dtype=torch.float64)
+        mean = torch.randn(d * nf, generator=g, dtype=torch.float64)
+        noise = 1e-4 * torch.eye(d, dtype=torch.float64)
+        return tp.ProMP(mean, cov, tp.GaussianBasis(nf), duration=1.5, noise_cov=noise)
+""")
+_ns: dict = {}
+exec(MAKE_CODE, _ns)
+make, make_primitive = _ns["make"], _ns["primitive"]
+
+
+def write(path: Path, n: int, compression: str | None = "zstd", **kw) -> str:
+    with Recorder(path, metadata={"recipe": "[task]\nn = 3\n", "seed": "0"},
+                  compression=compression, **kw) as rec:
+        pid = rec.add_primitive(make_primitive(), name="prior")
+        for i in range(n):
+            assert rec.write_trajectory(**make(i), primitive=pid) == i
+    return pid
+
+
+def bits(x: torch.Tensor) -> torch.Tensor:
+    """Bit pattern of a float tensor (torch.equal would accept -0.0 == 0.0)."""
+    return x.contiguous().view({F64: torch.int64, torch.float32: torch.int32}[x.dtype])
+
+
+def assert_same_bits(a: torch.Tensor, b: torch.Tensor) -> None:
+    assert a.dtype == b.dtype and a.shape == b.shape
+    assert torch.equal(bits(a), bits(b))
+
+
+def assert_matches_source(r, i: int) -> None:
+    src = make(i)
+    assert r.index == i
+    for k in ("t", "q", "qd", "obstacles", "obstacle_radii", "ee_path"):
+        assert_same_bits(getattr(r, k), src[k])
+    for a, b in zip(r.tube, src["tube"], strict=True):
+        assert_same_bits(a, b)
+    assert r.context.keys() == src["context"].keys()
+    for k in src["context"]:
+        assert_same_bits(r.context[k], src["context"][k])
+    assert r.status == src["status"] and r.info == src["info"]
+
+
+@pytest.fixture
+def recording(tmp_path) -> tuple[Path, str]:
+    path = tmp_path / "run.mcap"
+    return path, write(path, 6)
+
+
+# ------------------------------------------------------------------- exactness
+def test_float64_round_trip_is_bit_exact(recording):
+    path, pid = recording
+    rec = read_recording(path)
+    assert rec.complete and len(rec) == 6
+    for i, r in enumerate(rec.trajectories):
+        assert_matches_source(r, i)
+        assert r.primitive == pid
+    p, stored = make_primitive(), rec.primitives[pid]
+    for a, b in ((stored.mean, p.mean), (stored.cov, p.cov), (stored.centers, p.basis.centers),
+                 (stored.width, p.basis.width), (stored.duration, p.duration),
+                 (stored.noise_cov, p.noise_cov)):
+        assert_same_bits(a, b)
+    assert rec.metadata == {"recipe": "[task]\nn = 3\n", "seed": "0"}
+    assert rec.format["torchpromp_version"] == tp.__version__
+
+
+def test_rebuilt_primitive_has_identical_marginals(recording):
+    path, pid = recording
+    p, q = make_primitive(), read_recording(path).primitives[pid].promp()
+    t = torch.linspace(0, 1.5, 7, dtype=F64)
+    for a, b in zip(p.marginals(t), q.marginals(t), strict=True):
+        assert_same_bits(a, b)
+
+
+@given(st.lists(st.floats(allow_nan=False, width=32), min_size=1, max_size=12),
+       st.sampled_from([F64, torch.float32]))
+def test_round_trip_keeps_dtype_and_bits_of_extreme_values(tmp_path_factory, values, dtype):
+    # subnormals, -0.0, huge magnitudes: the bytes go through untouched
+    path = tmp_path_factory.mktemp("x") / "x.mcap"
+    x = torch.tensor(values, dtype=dtype)
+    t = torch.arange(len(values), dtype=F64)
+    q = x.reshape(-1, 1).to(dtype)
+    with Recorder(path, compression=None) as rec:
+        rec.write_trajectory(t, q, -q, context={"x": x, "k": torch.arange(3)}, weights=x)
+    r = read_recording(path).trajectories[0]
+    assert_same_bits(r.q, q)
+    assert_same_bits(r.qd, -q)
+    assert_same_bits(r.weights, x)
+    assert_same_bits(r.context["x"], x)
+    assert torch.equal(r.context["k"], torch.arange(3))
+
+
+def test_same_primitive_is_written_once(tmp_path):
+    path = tmp_path / "p.mcap"
+    p = make_primitive()
+    with Recorder(path) as rec:
+        a = rec.add_primitive(p)
+        assert rec.add_primitive(make_primitive()) == a  # same content, new object
+        b = rec.add_primitive(tp.ProMP(p.mean + 1.0, p.cov, p.basis, 1.5))
+        assert b != a
+        for i in range(4):
+            rec.write_trajectory(**make(i), primitive=a if i % 2 else b)
+    rec = read_recording(path)
+    assert rec.topics["/torchpromp/primitive"] == 2
+    assert set(rec.primitives) == {a, b}
+    assert [r.primitive for r in rec.trajectories] == [b, a, b, a]
+
+
+# ------------------------------------------------------------- MCAP validity
+def test_file_passes_mcap_reader_with_crc_validation(recording):
+    path, _ = recording
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        n = sum(1 for _ in reader.iter_messages(log_time_order=False))
+        summary = reader.get_summary()
+    with open(path, "rb") as f:  # the non-seeking reader also checks the data-section CRC
+        assert sum(1 for _ in NonSeekingReader(f, validate_crcs=True).iter_messages()) == n
+    assert summary.statistics.message_count == n == 1 + 6 * (20 + 3)
+    assert len(summary.chunk_indexes) == 6  # one chunk per trajectory
+    assert all(ci.message_index_offsets for ci in summary.chunk_indexes)
+    assert {c.topic for c in summary.channels.values()} >= {
+        TOPIC_JOINT_STATES, TOPIC_EE_PATH, TOPIC_SCENE}
+    for c in summary.channels.values():  # every channel has a schema
+        assert c.schema_id != 0 and summary.schemas[c.schema_id].data
+    names = {s.name for s in summary.schemas.values()}
+    assert {"sensor_msgs/msg/JointState", "foxglove.PosesInFrame",
+            "foxglove.SceneUpdate"} <= names
+    assert summary.metadata_indexes
+
+
+def test_corrupted_chunk_fails_crc_and_recovery_keeps_the_prefix(tmp_path):
+    # uncompressed, so that the chunk CRC (not the decompressor) is what notices
+    path = tmp_path / "plain.mcap"
+    write(path, 6, compression=None)
+    with open(path, "rb") as f:
+        chunk = make_reader(f).get_summary().chunk_indexes[3]
+    data = bytearray(path.read_bytes())
+    data[chunk.chunk_start_offset + chunk.chunk_length - 10] ^= 0xFF  # inside chunk 3's data
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    with open(bad, "rb") as f, pytest.raises(CRCValidationError):
+        list(make_reader(f, validate_crcs=True).iter_messages())
+    with pytest.raises(RecordingError):
+        read_recording(bad)
+    rec = recover_recording(bad)
+    assert len(rec) == 3
+    for i, r in enumerate(rec.trajectories):
+        assert_matches_source(r, i)
+
+
+# ---------------------------------------------------------- ROS 2 and Foxglove
+def test_joint_states_decode_with_mcap_ros2_decoder(recording):
+    path, _ = recording
+    msgs = list(iter_joint_states(path))
+    assert len(msgs) == 6 * 20
+    rec = read_recording(path)
+    for i, r in enumerate(rec.trajectories):
+        for k in range(20):
+            log_time, js = msgs[20 * i + k]
+            assert js.name == ["joint_1", "joint_2", "joint_3"]
+            assert js.position == r.q[k].tolist() and js.velocity == r.qd[k].tolist()
+            assert list(js.effort) == []
+            assert js.header.stamp.sec * 10**9 + js.header.stamp.nanosec == log_time
+    # through the generic reader API as well, the way ROS tools consume it
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        first = next(reader.iter_decoded_messages(topics=[TOPIC_JOINT_STATES]))
+    assert first.schema.encoding == "ros2msg" and first.channel.message_encoding == "cdr"
+
+
+@given(st.lists(st.text(min_size=0, max_size=9), min_size=1, max_size=8),
+       st.integers(1, 6), st.integers(0, 2**40), st.text(max_size=5))
+def test_joint_state_encoder_matches_mcap_ros2_serializer(names, n_t, t0, frame):
+    enc = _JointStateEncoder(names, frame_id=frame)
+    ref = serialize_dynamic("sensor_msgs/msg/JointState",
+                            JOINT_STATE_MSGDEF)["sensor_msgs/msg/JointState"]
+    rng = np.random.default_rng(len(names) + n_t)
+    q, qd = rng.normal(size=(n_t, len(names))), rng.normal(size=(n_t, len(names)))
+    stamps = t0 + np.arange(n_t, dtype=np.int64) * 999_999_999
+    out = enc.encode(stamps, q, qd)
+    for k in range(n_t):
+        want = ref({"header": {"stamp": {"sec": int(stamps[k] // 10**9),
+                                         "nanosec": int(stamps[k] % 10**9)},
+                               "frame_id": frame},
+                    "name": names, "position": q[k].tolist(), "velocity": qd[k].tolist(),
+                    "effort": []})
+        assert out[k * enc.size:(k + 1) * enc.size] == want
+
+
+def _validate(value, schema: dict, root: dict, where: str = "$") -> None:
+    """A small JSON Schema checker (type, properties, required, items, oneOf/const,
+    enum, $ref) for the subset the recorder declares."""
+    if "$ref" in schema:
+        node = root
+        for part in schema["$ref"].lstrip("#/").split("/"):
+            node = node[part]
+        return _validate(value, node, root, where)
+    if "oneOf" in schema:
+        ok = 0
+        for s in schema["oneOf"]:
+            try:
+                _validate(value, s, root, where)
+                ok += 1
+            except AssertionError:
+                pass
+        assert ok == 1, f"{where}: matches {ok} alternatives of oneOf"
+        return None
+    if "const" in schema:
+        assert value == schema["const"], where
+    if "enum" in schema:
+        assert value in schema["enum"], where
+    types = schema.get("type")
+    if types is not None:
+        types = [types] if isinstance(types, str) else types
+        py = {"object": dict, "array": list, "string": str, "boolean": bool,
+              "null": type(None), "number": (int, float), "integer": int}
+        assert any(isinstance(value, py[t]) and not (t in ("number", "integer")
+                   and isinstance(value, bool)) for t in types), f"{where}: not {types}"
+    if isinstance(value, dict):
+        for k in schema.get("required", []):
+            assert k in value, f"{where}: missing {k!r}"
+        for k, v in value.items():
+            if k in schema.get("properties", {}):
+                _validate(v, schema["properties"][k], root, f"{where}.{k}")
+            elif isinstance(schema.get("additionalProperties"), dict):
+                _validate(v, schema["additionalProperties"], root, f"{where}.{k}")
+    if isinstance(value, list) and "items" in schema:
+        for i, v in enumerate(value):
+            _validate(v, schema["items"], root, f"{where}[{i}]")
+    return None
+
+
+def test_json_messages_match_their_declared_schemas(recording):
+    path, _ = recording
+    seen = set()
+    with open(path, "rb") as f:
+        for schema, channel, msg in make_reader(f).iter_messages():
+            if channel.message_encoding != "json":
+                continue
+            assert schema.encoding == "jsonschema"
+            s = json.loads(schema.data)
+            assert s["title"] == schema.name
+            _validate(json.loads(msg.data), s, s)
+            seen.add(schema.name)
+    assert seen == {"foxglove.PosesInFrame", "foxglove.SceneUpdate", "torchpromp.Primitive",
+                    "torchpromp.Trajectory"}
+
+
+def test_foxglove_views_show_the_recorded_geometry(recording):
+    path, _ = recording
+    views: dict[str, list] = {TOPIC_EE_PATH: [], TOPIC_SCENE: []}
+    with open(path, "rb") as f:
+        for _, channel, msg in make_reader(f).iter_messages(topics=list(views)):
+            views[channel.topic].append(json.loads(msg.data))
+    for i in range(6):
+        src = make(i)
+        path_pts = [[p["position"][k] for k in "xyz"] for p in views[TOPIC_EE_PATH][i]["poses"]]
+        np.testing.assert_allclose(path_pts, src["ee_path"].numpy(), rtol=1e-5, atol=1e-12)
+        ents = {e["id"]: e for e in views[TOPIC_SCENE][i]["entities"]}
+        diam = [s["size"]["x"] for s in ents["obstacles"]["spheres"]]
+        np.testing.assert_allclose(diam, 2 * src["obstacle_radii"].numpy(), rtol=1e-5)
+        size = [[s["size"][k] for k in "xyz"] for s in ents["tube"]["spheres"]]
+        np.testing.assert_allclose(size, 4 * src["tube"][1].numpy(), rtol=1e-5, atol=1e-12)
+        assert views[TOPIC_SCENE][i]["deletions"][0]["type"] == 1  # clear the previous one
+
+
+def test_log_times_follow_trajectory_times_end_to_end(tmp_path):
+    path = tmp_path / "t.mcap"
+    write(path, 3, gap=0.25)
+    rec = read_recording(path)
+    stamps = np.array([lt for lt, _ in iter_joint_states(path)]).reshape(3, 20)
+    start = 0
+    for i, r in enumerate(rec.trajectories):
+        want = start + np.rint((r.t - r.t[0]).numpy() * 1e9).astype(np.int64)
+        np.testing.assert_array_equal(stamps[i], want)
+        assert r.start_ns == start
+        start = int(want[-1]) + 250_000_000
+
+
+# ------------------------------------------------------------- crash safety
+CHILD = """
+import sys, time
+sys.path.insert(0, {repo!r})
+{make_code}
+from torchpromp.recording import Recorder
+rec = Recorder(sys.argv[1], metadata={{"recipe": "[task]\\nn = 3\\n", "seed": "0"}})
+pid = rec.add_primitive(primitive(), name="prior")
+for i in range(100000):
+    rec.write_trajectory(**make(i), primitive=pid)
+    print(i, flush=True)
+    time.sleep(0.002)
+"""
+
+
+def test_sigkill_mid_run_recovers_every_flushed_trajectory(tmp_path):
+    path = tmp_path / "killed.mcap"
+    script = tmp_path / "child.py"
+    script.write_text(CHILD.format(repo=str(REPO), make_code=MAKE_CODE))
+    proc = subprocess.Popen([sys.executable, str(script), str(path)], stdout=subprocess.PIPE,
+                            text=True, env={**os.environ, "PYTHONHASHSEED": "0"})
+    flushed = -1
+    try:
+        while flushed < 8:
+            line = proc.stdout.readline()
+            assert line, "child exited early"
+            flushed = int(line)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL
+    with pytest.raises(RecordingError, match="recover"):
+        read_recording(path)
+    fixed = tmp_path / "fixed.mcap"
+    rec = recover_recording(path, fixed)
+    assert not rec.complete
+    assert len(rec) >= flushed + 1  # every trajectory reported flushed is there
+    for i, r in enumerate(rec.trajectories):
+        assert_matches_source(r, i)
+    again = read_recording(fixed)  # a valid, indexed file with the same content
+    assert again.complete and len(again) == len(rec)
+    for i, r in enumerate(again.trajectories):
+        assert_matches_source(r, i)
+    # ... and exactly what a clean run that stopped there writes
+    clean = tmp_path / "clean.mcap"
+    write(clean, len(rec))
+    assert fixed.read_bytes() == clean.read_bytes()
+
+
+def _chunk_ends(path: Path) -> list[int]:
+    with open(path, "rb") as f:
+        s = make_reader(f).get_summary()
+    return [c.chunk_start_offset + c.chunk_length for c in s.chunk_indexes]
+
+
+@pytest.mark.parametrize("compression", ["zstd", None])
+def test_truncation_is_recovered_or_rejected_clearly(tmp_path, compression):
+    path = tmp_path / "full.mcap"
+    write(path, 5, compression=compression)
+    data = path.read_bytes()
+    ends = _chunk_ends(path)
+    rng = np.random.default_rng(0)
+    cuts = sorted({0, 3, 8, 9, 20, 60, 200, *ends, *(e - 1 for e in ends), len(data) - 1,
+                   len(data) - 9, *rng.integers(0, len(data), 12).tolist()})
+    n_rejected = 0
+    for cut in cuts:
+        cut_path = tmp_path / f"cut{cut}.mcap"
+        cut_path.write_bytes(data[:cut])
+        with pytest.raises(RecordingError):
+            read_recording(cut_path)
+        try:
+            rec = recover_recording(cut_path, tmp_path / f"fix{cut}.mcap")
+        except RecordingError as e:
+            assert "truncated" in str(e) or "not an MCAP" in str(e)
+            assert cut <= ends[0]  # only files cut before the first chunk can be hopeless
+            n_rejected += 1
+            continue
+        # exactly the trajectories whose chunk is wholly inside the file, bit-exact
+        assert len(rec) == sum(e <= cut for e in ends)
+        for i, r in enumerate(rec.trajectories):
+            assert_matches_source(r, i)
+        fixed = read_recording(tmp_path / f"fix{cut}.mcap")
+        assert len(fixed) == len(rec)
+    assert n_rejected >= 3  # cuts inside the magic and header
+
+
+def test_recovering_a_complete_file_returns_it_unchanged(recording, tmp_path):
+    path, _ = recording
+    rec = recover_recording(path, tmp_path / "same.mcap")
+    assert rec.complete and len(rec) == 6
+    assert (tmp_path / "same.mcap").read_bytes() == path.read_bytes()
+
+
+def test_exception_inside_the_recorder_leaves_a_readable_file(tmp_path):
+    path = tmp_path / "exc.mcap"
+    with pytest.raises(ZeroDivisionError), Recorder(path) as rec:
+        for i in range(3):
+            rec.write_trajectory(**make(i))
+        _ = 1 / 0
+    assert len(read_recording(path)) == 3
+
+
+def test_unfinished_file_without_trajectories_is_recovered_empty(tmp_path):
+    path = tmp_path / "open.mcap"
+    rec = Recorder(path, metadata={"seed": "3"})
+    snapshot = path.read_bytes()  # what a kill right after start leaves
+    rec.close()
+    (tmp_path / "snap.mcap").write_bytes(snapshot)
+    got = recover_recording(tmp_path / "snap.mcap")
+    assert len(got) == 0 and got.metadata == {"seed": "3"} and not got.complete
+
+
+# ------------------------------------------------------------- clear errors
+@pytest.mark.parametrize("content", [b"", b"hello, world\n", b"\x89MCAP", bytes(range(256))])
+def test_non_mcap_file_gives_clear_error(tmp_path, content):
+    path = tmp_path / "x.mcap"
+    path.write_bytes(content)
+    with pytest.raises(RecordingError, match="not an MCAP"):
+        read_recording(path)
+    with pytest.raises(RecordingError, match="not an MCAP"):
+        recover_recording(path)
+
+
+def test_mcap_that_is_not_a_recording_gives_clear_error(tmp_path):
+    from mcap.writer import Writer
+
+    path = tmp_path / "other.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        w.finish()
+    with pytest.raises(RecordingError, match="not a torchpromp recording"):
+        read_recording(path)
+
+
+def test_bad_inputs_are_rejected_with_named_arguments(tmp_path):
+    p = make_primitive()
+    with pytest.raises(ValueError, match="compression"):
+        Recorder(tmp_path / "a.mcap", compression="gzip")
+    with pytest.raises(TypeError, match="metadata"):
+        Recorder(tmp_path / "a.mcap", metadata={"seed": 0})
+    src = make(0)
+    with Recorder(tmp_path / "b.mcap") as rec:
+        with pytest.raises(ValueError, match="batch_shape"):
+            rec.add_primitive(p.condition(torch.tensor([[0.5], [0.7]], dtype=F64),
+                                          torch.zeros(2, 1, 3, dtype=F64)))
+        with pytest.raises(TypeError, match="promp"):
+            rec.add_primitive("prior")
+        with pytest.raises(ValueError, match="strictly increasing"):
+            rec.write_trajectory(src["t"].flip(0), src["q"], src["qd"])
+        with pytest.raises(ValueError, match="q must"):
+            rec.write_trajectory(src["t"], src["q"][:-1], src["qd"])
+        with pytest.raises(ValueError, match="same shape"):
+            rec.write_trajectory(src["t"], src["q"], src["qd"][:, :2])
+        with pytest.raises(ValueError, match="unknown"):
+            rec.write_trajectory(src["t"], src["q"], src["qd"], primitive="deadbeef")
+        with pytest.raises(ValueError, match="obstacle_radii"):
+            rec.write_trajectory(src["t"], src["q"], src["qd"], obstacles=src["obstacles"],
+                                 obstacle_radii=torch.ones(5, dtype=F64))
+        with pytest.raises(ValueError, match="ee_path"):
+            rec.write_trajectory(src["t"], src["q"], src["qd"], ee_path=src["ee_path"][:3])
+        with pytest.raises(ValueError, match="finite"):
+            rec.write_trajectory(src["t"], src["q"], src["qd"],
+                                 ee_path=torch.full((20, 3), float("nan"), dtype=F64))
+        rec.write_trajectory(src["t"], src["q"], src["qd"])
+        with pytest.raises(ValueError, match="DoF"):
+            rec.write_trajectory(src["t"], src["q"][:, :2], src["qd"][:, :2])
+    assert len(read_recording(tmp_path / "b.mcap")) == 1  # rejected calls wrote nothing
+
+
+# ---------------------------------------------------------------- determinism
+@pytest.mark.parametrize("compression", ["zstd", "lz4", None])
+def test_same_content_gives_byte_identical_files(tmp_path, compression):
+    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    write(a, 4, compression=compression)
+    write(b, 4, compression=compression)
+    assert a.read_bytes() == b.read_bytes()
+    assert read_recording(a).format["compression"] == (compression or "none")
+
+
+# ---------------------------------------------------------------------- CLI
+def _cli(*argv: str) -> int:
+    parser = argparse.ArgumentParser(prog="torchpromp")
+    replay.add_parser(parser.add_subparsers(dest="command"), "replay")
+    return replay.run(parser.parse_args(["replay", *argv]))
+
+
+def test_replay_prints_summary_and_plots(recording, tmp_path, capsys):
+    path, _ = recording
+    png = tmp_path / "q.png"
+    assert _cli(str(path), "--plot", str(png)) == 0
+    out = capsys.readouterr().out
+    assert "trajectories" in out and " 6\n" in out and "status.infeasible" in out
+    assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_replay_on_truncated_file_exits_cleanly_and_recovers(recording, tmp_path, capsys):
+    path, _ = recording
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[: _chunk_ends(path)[2] + 5])
+    assert _cli(str(cut)) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and "--recover" in err and "Traceback" not in err
+    fixed = tmp_path / "fixed.mcap"
+    assert _cli(str(cut), "--recover", "--out", str(fixed)) == 0
+    assert "no (recovered)" in capsys.readouterr().out
+    assert len(read_recording(fixed)) == 3
+
+
+def test_replay_on_non_mcap_file_exits_with_message(tmp_path, capsys):
+    bad = tmp_path / "notes.mcap"
+    bad.write_text("not a recording")
+    assert _cli(str(bad)) == 2
+    assert "not an MCAP file" in capsys.readouterr().err
+    assert _cli(str(tmp_path / "missing.mcap")) == 2
+    assert _cli(str(bad), "--out", "x.mcap") == 2  # --out without --recover
+
+
+# --------------------------------------------------------------------- CUDA
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_and_float32_tensors_are_recorded_exactly(tmp_path):
+    path = tmp_path / "cuda.mcap"
+    src = make(0)
+    q = src["q"].float().cuda()
+    p = make_primitive().to("cuda")
+    with Recorder(path) as rec:
+        pid = rec.add_primitive(p)
+        rec.write_trajectory(src["t"].cuda(), q, q, primitive=pid, ee_path=src["ee_path"].cuda())
+    r = read_recording(path)
+    assert_same_bits(r.trajectories[0].q, q.cpu())
+    assert_same_bits(r.primitives[pid].mean, p.mean.cpu())
