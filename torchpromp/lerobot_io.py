@@ -101,10 +101,14 @@ class Episode:
 def lerobot_features(n_dof: int, env_dim: int = 0, dof_names: Sequence[str] | None = None,
                      env_names: Sequence[str] | None = None) -> dict[str, dict]:
     """The lerobot feature spec of an exported dataset (shapes are tuples, float32)."""
-    if not isinstance(n_dof, int) or n_dof < 1:
-        raise ValueError(f"n_dof must be a positive int, got {n_dof!r}")
-    if not isinstance(env_dim, int) or env_dim < 0:
-        raise ValueError(f"env_dim must be a non-negative int, got {env_dim!r}")
+    # lerobot 0.4.4 maps shape-(1,) features to scalar columns, and then cannot encode
+    # the (1,) arrays that add_frame requires (TypeError in save_episode): refuse early.
+    if isinstance(n_dof, bool) or not isinstance(n_dof, int) or n_dof < 2:
+        raise ValueError(f"n_dof must be an int >= 2 (lerobot 0.4.4 cannot write the "
+                         f"length-1 action of a 1-DoF primitive), got {n_dof!r}")
+    if isinstance(env_dim, bool) or not isinstance(env_dim, int) or env_dim < 0 or env_dim == 1:
+        raise ValueError(f"env_dim must be 0 or an int >= 2 (lerobot 0.4.4 cannot write "
+                         f"length-1 features; pad with a constant column), got {env_dim!r}")
     names = list(dof_names) if dof_names is not None else [f"q{j}" for j in range(n_dof)]
     if len(names) != n_dof:
         raise ValueError(f"dof_names must have {n_dof} entries, got {len(names)}")
