@@ -455,13 +455,13 @@ def _parse(data: dict) -> Recipe:
     start = _box(_table(data, "start", required=True), "start")
     goal = _box(_table(data, "goal", required=True), "goal")
     d = start.dim
-    if goal.dim != d:
-        raise RecipeError(f"goal: expected {d} values like start, got {goal.dim}")
     expected_d = {"planar2": 2, "wam7": 7 if targets == "joint" else 2}.get(robot)
     if expected_d is not None and d != expected_d:
         what = "7 joint angles" if targets == "joint" else "a point (x, y) in the plane"
         raise RecipeError(f"start: robot {robot!r} with targets {targets!r} takes {what}, "
                           f"got {d} values")
+    if goal.dim != d:
+        raise RecipeError(f"goal: expected {d} values like start, got {goal.dim}")
 
     fixed = tuple(_fixed_point(p, i, d, duration)
                   for i, p in enumerate(_array(data, "fixed_points")))
