@@ -20,7 +20,19 @@ from torch import Tensor
 
 from ._linalg import robust_cholesky
 
-__all__ = ["OBSERVE", "apply_observation", "condition_factors", "observation_rows"]
+__all__ = [
+    "OBSERVE",
+    "apply_observation",
+    "condition_factors",
+    "dense_cov",
+    "marginal_variance",
+    "observation_rows",
+]
+
+# Working-set target for the chunked CPU kernels below: small enough that a
+# chunk's intermediates stay in the last-level cache, large enough that the
+# Python loop over chunks costs nothing next to the arithmetic.
+_CHUNK_BYTES = 4 * 2**20
 
 # What a via-point observes -> the basis derivative orders that form its rows.
 OBSERVE: dict[str, tuple[int, ...]] = {
@@ -138,3 +150,91 @@ def as_index(dofs: Sequence[int] | Tensor | None, n_dof: int, device) -> Tensor 
     if idx.unique().numel() != idx.numel():
         raise ValueError(f"dofs must not repeat, got {idx.tolist()}")
     return idx
+
+
+# ----------------------------------------------------------------- fast paths
+def _needs_grad(*xs: Tensor | None) -> bool:
+    return torch.is_grad_enabled() and any(x is not None and x.requires_grad for x in xs)
+
+
+def _chunk(numel_per_item: int, x: Tensor) -> int:
+    """Batch items per chunk: the whole batch off the CPU, ~``_CHUNK_BYTES`` on it."""
+    if x.device.type != "cpu":
+        return 2**62
+    return max(1, _CHUNK_BYTES // max(1, numel_per_item * x.element_size()))
+
+
+def marginal_variance(base: Tensor, factor: Tensor | None, rows: Tensor, n_dof: int) -> Tensor:
+    """Per-DoF marginal variances ``diag(H_t Sigma H_t^T)`` for ``Sigma = base - V V^T``.
+
+    base ``(*c, n, n)``, factor ``V (*v, n, r)`` or None, rows ``(T, Nf)`` (one basis
+    row per time: positions or velocities) -> ``(*broadcast(c, v), T, d)``.
+
+    Only the DoF-diagonal ``Nf x Nf`` blocks of ``base`` enter, and the downdate is
+    ``sum_r (phi_t . V_j[:, r])^2``: one GEMM per chunk of the batch, so the
+    ``(*v, T, d, r)`` intermediate never exists for the whole batch at once (for
+    10,000 posteriors over 100 steps it would be 400 MB).
+    """
+    nf = rows.shape[-1]
+    # (*c, n, n) -> (*c, d, Nf, d, Nf) -> diagonal DoF blocks (*c, Nf, Nf, d)
+    blocks = base.unflatten(-1, (n_dof, nf)).unflatten(-3, (n_dof, nf))
+    blocks = blocks.diagonal(dim1=-4, dim2=-2)
+    # (T, Nf), (*c, Nf, Nf, d), (T, Nf) -> (*c, T, d)
+    var = torch.einsum("tf,...fgj,tg->...tj", rows, blocks, rows)
+    if factor is None:
+        return var
+    return var - _factor_variance(factor, rows, n_dof, out_like=var)
+
+
+def _factor_variance(factor: Tensor, rows: Tensor, n_dof: int, out_like: Tensor) -> Tensor:
+    """``sum_r (phi_t . V_j[:, r])^2``: factor ``(*v, n, r)``, rows ``(T, Nf)`` ->
+    ``(*v, T, d)``."""
+    *bv, _, r = factor.shape
+    t_len, nf = rows.shape
+    # (*v, n, r) -> (Bv, d, Nf, r) -> (Bv, d, r, Nf): rows of the GEMM below
+    vt = factor.reshape(-1, n_dof, nf, r).transpose(-1, -2)
+    if _needs_grad(factor, rows):
+        # (Bv, d, r, Nf), (Nf, T) -> (Bv, d, r, T) -> (Bv, T, d)
+        return (vt @ rows.mT).square().sum(-2).mT.reshape(*bv, t_len, n_dof)
+    b = vt.shape[0]
+    out = torch.empty(b, t_len, n_dof, dtype=out_like.dtype, device=out_like.device)
+    step = _chunk(n_dof * r * t_len, factor)
+    for s in range(0, b, step):
+        e = min(b, s + step)
+        # (c*d*r, Nf) @ (Nf, T) -> (c, d, r, T); squared in place, summed over r
+        hv = (vt[s:e].reshape(-1, nf) @ rows.mT).view(e - s, n_dof, r, t_len)
+        torch.sum(hv.square_(), -2, out=out[s:e].transpose(-1, -2))
+    return out.view(*bv, t_len, n_dof)
+
+
+def dense_cov(base: Tensor, factor: Tensor | None,
+              batch_shape: torch.Size | tuple[int, ...] = ()) -> Tensor:
+    """Materialise ``Sigma = base - V V^T`` as a symmetric ``(*B, n, n)`` tensor.
+
+    base ``(*c, n, n)``, factor ``(*v, n, r)`` or None; ``B = broadcast(c, v,
+    batch_shape)``. The output is allocated once and filled chunk by chunk
+    (``baddbmm``, then symmetrised while the chunk is in cache): the plain
+    ``symmetrize(base - V @ V.mT)`` makes four passes over ``B n^2`` numbers, and
+    for 10,000 posteriors of 140 weights that is 1.6 GB each.
+    """
+    n = base.shape[-1]
+    if factor is None:
+        shape = torch.broadcast_shapes(base.shape[:-2], tuple(batch_shape))
+        return base.expand(*shape, n, n)
+    shape = torch.broadcast_shapes(base.shape[:-2], factor.shape[:-2], tuple(batch_shape))
+    if _needs_grad(base, factor) or base.shape[:-2] not in ((), shape):
+        cov = base - factor @ factor.mT
+        return (0.5 * (cov + cov.mT)).expand(*shape, n, n)
+    r = factor.shape[-1]
+    v = factor.expand(*shape, n, r).reshape(-1, n, r)
+    base_f = base if base.ndim == 2 else base.reshape(-1, n, n)
+    out = torch.empty(*shape, n, n, dtype=base.dtype, device=base.device)
+    out_f = out.view(-1, n, n)
+    step = _chunk(2 * n * n, base)
+    for s in range(0, out_f.shape[0], step):
+        e = min(out_f.shape[0], s + step)
+        blk = out_f[s:e]
+        b = base_f if base_f.ndim == 2 else base_f[s:e]
+        torch.baddbmm(b, v[s:e], v[s:e].mT, alpha=-1.0, out=blk)
+        blk.add_(blk.mT.contiguous()).mul_(0.5)
+    return out
