@@ -465,18 +465,24 @@ class ProMP(nn.Module):
         ``Sigma`` their sample covariance plus ``cov_reg * I`` (fewer demonstrations
         than weights leave the sample covariance rank-deficient; the regulariser is
         the prior variance of the unseen directions). With ``noise``, ``Sigma_y`` is
-        the covariance of the fit residuals (floored at ``1e-10 I``).
+        the covariance of the fit residuals, divided by their degrees of freedom
+        ``N (T - tr(hat))`` so that it is unbiased (floored at ``1e-10 I``).
         """
         if not isinstance(demos, Tensor) or demos.ndim != 3:
             raise ValueError(f"demos must be a tensor (N, T, d), got "
                              f"{tuple(demos.shape) if isinstance(demos, Tensor) else type(demos)}")
+        if not demos.is_floating_point():
+            raise TypeError(f"demos must be a floating-point tensor, got {demos.dtype}")
         check_finite(demos, "demos")
         t = torch.as_tensor(t, dtype=demos.dtype, device=demos.device)
+        check_finite(t, "t")
         n_demo, n_t, d = demos.shape
         if t.shape != (n_t,):
             raise ValueError(f"t must have shape ({n_t},) to match demos, got {tuple(t.shape)}")
-        if ridge < 0 or cov_reg < 0:
-            raise ValueError("ridge and cov_reg must be non-negative")
+        if not ridge >= 0:
+            raise ValueError(f"ridge must be non-negative, got {ridge}")
+        if not cov_reg >= 0:
+            raise ValueError(f"cov_reg must be non-negative, got {cov_reg}")
         dur = float(t[-1]) if duration is None else float(duration)
         if dur <= 0 or t.min() < 0 or t.max() > dur * (1 + 1e-9):
             raise ValueError(f"t must lie in [0, duration={dur:g}]")
@@ -484,7 +490,8 @@ class ProMP(nn.Module):
         nf = phi.shape[-1]
         gram = phi.mT @ phi + ridge * torch.eye(nf, dtype=phi.dtype, device=phi.device)
         rhs = torch.einsum("tf,ntj->njf", phi, demos)  # (N, d, Nf)
-        w = torch.cholesky_solve(rhs.reshape(-1, nf).mT, torch.linalg.cholesky(gram)).mT
+        chol = torch.linalg.cholesky(gram)
+        w = torch.cholesky_solve(rhs.reshape(-1, nf).mT, chol).mT
         w = w.reshape(n_demo, d * nf)
         mean = w.mean(0)
         centred = w - mean
@@ -494,7 +501,12 @@ class ProMP(nn.Module):
         if noise:
             resid = demos - torch.einsum("njf,tf->ntj", w.reshape(n_demo, d, nf), phi)
             r = resid.reshape(-1, d)
-            noise_cov = symmetrize(r.mT @ r / max(r.shape[0] - 1, 1))
+            # Unbiased: each demonstration's residuals keep T - tr(hat) degrees of
+            # freedom per DoF (tr(hat) = tr(gram^-1 Phi^T Phi) ~ Nf effective weights);
+            # dividing by N T instead underestimates Sigma_y by a factor (T - Nf) / T.
+            hat = torch.cholesky_solve(phi.mT @ phi, chol).diagonal().sum()
+            dof = (n_demo * (n_t - hat)).clamp_min(1.0)
+            noise_cov = symmetrize(r.mT @ r / dof)
             noise_cov = noise_cov + 1e-10 * torch.eye(d, dtype=w.dtype, device=w.device)
         return cls(mean, cov, basis, dur, noise_cov)
 
