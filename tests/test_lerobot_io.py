@@ -122,6 +122,21 @@ def test_interrupted_export_leaves_a_readable_dataset(tmp_path):
     assert ds.num_episodes == 3 and len(ds) == 3 * N_T
 
 
+def test_a_killed_writer_is_detected_and_a_finished_one_counted(tmp_path):
+    import shutil
+
+    t = torch.arange(5, dtype=F64) / 10
+    q = torch.stack([t, -t], -1)
+    w = lio.LeRobotWriter(tmp_path / "ds", 10, 2, repo_id=REPO)
+    w.add_episode(t, q, q)
+    # a copy taken before finalize is what a killed process leaves behind
+    shutil.copytree(tmp_path / "ds", tmp_path / "killed")
+    w.close()
+    assert lio.count_episodes(tmp_path / "ds", REPO) == 1
+    assert lio.count_episodes(tmp_path / "killed", REPO) is None
+    assert lio.count_episodes(tmp_path / "nothing", REPO) is None
+
+
 def test_writer_resume_appends_after_the_saved_episodes(tmp_path):
     t = torch.arange(5, dtype=F64) / 10
     q = torch.stack([t, -t], -1)

@@ -51,6 +51,7 @@ __all__ = [
     "Episode",
     "LeRobotWriter",
     "LinearContextProMP",
+    "count_episodes",
     "export_lerobot",
     "fit_contextual_from_lerobot",
     "fit_promp_from_lerobot",
@@ -183,7 +184,7 @@ class LeRobotWriter:
         self.task = task
         features = lerobot_features(n_dof, env_dim, dof_names, env_names)
         if resume and (self.root / "meta" / "info.json").is_file():
-            self._ds = lerobot_dataset(repo_id, root=self.root, video_backend=_VIDEO_BACKEND)
+            self._ds = _open(self.root, repo_id)
             _check_compatible(self._ds, fps, features)
         else:
             if self.root.exists() and any(self.root.iterdir()):
@@ -338,13 +339,28 @@ def merge_lerobot(shards: Sequence[str | Path], root: str | Path,
     return _open(root, repo_id).meta.total_episodes
 
 
+def count_episodes(root: str | Path, repo_id: str = DEFAULT_REPO_ID) -> int | None:
+    """Episodes of a complete, readable dataset at ``root``; None when there is none
+    or it cannot be read (e.g. a writer killed before ``finalize`` leaves parquet
+    files without footers). Generation can use it to tell finished shards from
+    ones to redo."""
+    try:
+        ds = _open(root, repo_id)
+    except (OSError, ValueError, KeyError):  # missing files; pyarrow.ArrowInvalid
+        return None
+    return ds.meta.total_episodes
+
+
 # --------------------------------------------------------------------- import
 def _open(root: str | Path, repo_id: str, episodes: Sequence[int] | None = None):
     """Open a dataset on disk with lerobot's own class, never touching the Hub."""
     root = Path(root)
+    # lerobot downloads whatever it does not find locally; refuse instead.
     if not (root / "meta" / "info.json").is_file():
-        # lerobot would try to download what is missing; refuse instead.
         raise FileNotFoundError(f"no LeRobot dataset at {root} (meta/info.json is missing)")
+    if not any((root / "data").glob("*/*.parquet")):
+        raise FileNotFoundError(f"the LeRobot dataset at {root} has no episodes (no "
+                                "data/*/*.parquet)")
     lerobot_dataset, _ = _lerobot()
     return lerobot_dataset(repo_id, root=root, episodes=None if episodes is None else
                            list(episodes), video_backend=_VIDEO_BACKEND)
