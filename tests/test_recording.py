@@ -334,6 +334,18 @@ def test_foxglove_views_show_the_recorded_geometry(recording):
         assert views[TOPIC_SCENE][i]["deletions"][0]["type"] == 1  # clear the previous one
 
 
+def test_thinned_joint_states_keep_exact_record_and_last_step(tmp_path):
+    path = tmp_path / "thin.mcap"
+    write(path, 2, joint_states_every=6)
+    rec = read_recording(path)
+    msgs = list(iter_joint_states(path))
+    assert len(msgs) == 2 * 5  # steps 0, 6, 12, 18 and the last (19)
+    for i, r in enumerate(rec.trajectories):
+        assert_matches_source(r, i)
+        for j, k in enumerate([0, 6, 12, 18, 19]):
+            assert msgs[5 * i + j][1].position == r.q[k].tolist()
+
+
 def test_log_times_follow_trajectory_times_end_to_end(tmp_path):
     path = tmp_path / "t.mcap"
     write(path, 3, gap=0.25)
@@ -433,10 +445,17 @@ def test_truncation_is_recovered_or_rejected_clearly(tmp_path, compression):
     assert n_rejected >= 3  # cuts inside the magic and header
 
 
-def test_recovering_a_complete_file_returns_it_unchanged(recording, tmp_path):
-    path, _ = recording
-    rec = recover_recording(path, tmp_path / "same.mcap")
-    assert rec.complete and len(rec) == 6
+def test_recovering_a_complete_file_returns_it_unchanged(tmp_path):
+    path = tmp_path / "full.mcap"
+    p = make_primitive()
+    with Recorder(path) as rec:
+        a = rec.add_primitive(p)
+        for i in range(3):
+            rec.write_trajectory(**make(i), primitive=a)
+        late = rec.add_primitive(tp.ProMP(p.mean * 2, p.cov, p.basis, 1.5))  # after the last
+    got = recover_recording(path, tmp_path / "same.mcap")
+    assert got.complete and len(got) == 3 and got.dropped == 0
+    assert set(got.primitives) == {a, late} == set(read_recording(path).primitives)
     assert (tmp_path / "same.mcap").read_bytes() == path.read_bytes()
 
 
@@ -511,6 +530,8 @@ def test_bad_inputs_are_rejected_with_named_arguments(tmp_path):
         with pytest.raises(ValueError, match="finite"):
             rec.write_trajectory(src["t"], src["q"], src["qd"],
                                  ee_path=torch.full((20, 3), float("nan"), dtype=F64))
+        with pytest.raises(TypeError, match="info"):
+            rec.write_trajectory(src["t"], src["q"], src["qd"], info={"x": torch.ones(2)})
         rec.write_trajectory(src["t"], src["q"], src["qd"])
         with pytest.raises(ValueError, match="DoF"):
             rec.write_trajectory(src["t"], src["q"][:, :2], src["qd"][:, :2])

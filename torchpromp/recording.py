@@ -499,12 +499,17 @@ class Recorder:
     fsync:
         Also ``os.fsync`` after each trajectory (survives power loss, not only a killed
         process; slower).
+    joint_states_every:
+        Publish every k-th time step (and the last) on ``/joint_states``. The exact record
+        always keeps every step; ``k > 1`` only thins the ROS 2 view, which is most of
+        the writing cost (one MCAP message per step).
     """
 
     def __init__(self, path: str | os.PathLike, metadata: Mapping[str, str] | None = None,
                  compression: str | None = "zstd",
                  robot_joint_names: Sequence[str] | None = None,
-                 frame_id: str = "world", gap: float = 0.5, fsync: bool = False) -> None:
+                 frame_id: str = "world", gap: float = 0.5, fsync: bool = False,
+                 joint_states_every: int = 1) -> None:
         if compression not in _COMPRESSION:
             raise ValueError(f"compression must be 'zstd', 'lz4' or None, got {compression!r}")
         metadata = dict(metadata or {})
@@ -513,6 +518,10 @@ class Recorder:
                 raise TypeError(f"metadata must map str to str; got {k!r}: {type(v).__name__}")
         if not (isinstance(gap, int | float) and math.isfinite(gap) and gap >= 0):
             raise ValueError(f"gap must be a non-negative number of seconds, got {gap!r}")
+        if not (isinstance(joint_states_every, int) and joint_states_every >= 1):
+            raise ValueError(f"joint_states_every must be an int >= 1, got "
+                             f"{joint_states_every!r}")
+        self._every = joint_states_every
         if robot_joint_names is not None:
             robot_joint_names = [str(n) for n in robot_joint_names]
             if not robot_joint_names:
@@ -704,6 +713,11 @@ class Recorder:
             if x is not None and not bool(torch.isfinite(x).all()):
                 raise ValueError(f"{name} must be finite (it contains NaN or inf)")
         info = dict(info or {})
+        for k, v in info.items():
+            if not isinstance(k, str) or not (v is None or isinstance(v, str | bool | int)
+                                              or (isinstance(v, float) and math.isfinite(v))):
+                raise TypeError(f"info must map str to str, bool, int, finite float or None; "
+                                f"got {k!r}: {type(v).__name__}")
 
         # Timeline: this trajectory starts where the previous one ended plus the gap.
         start = self._clock_ns
@@ -718,8 +732,11 @@ class Recorder:
             "tube_std": _opt(None if tube_t is None else tube_t[1]),
             "info": info,
         })
-        joints = self._encoder.encode(stamps, q.to(torch.float64).numpy(),
-                                      qd.to(torch.float64).numpy())
+        steps = np.arange(0, n_t, self._every)
+        if steps[-1] != n_t - 1:
+            steps = np.append(steps, n_t - 1)
+        joints = self._encoder.encode(stamps[steps], q.to(torch.float64).numpy()[steps],
+                                      qd.to(torch.float64).numpy()[steps])
         ee_msg = None if ee is None else self._poses_message(start, ee)
         scene_msg = self._scene_message(start, index, obs, radii, tube_t)
 
@@ -729,8 +746,8 @@ class Recorder:
             sink.add(TOPIC_PRIMITIVE, start, data)
         self._pending.clear()
         size = self._encoder.size
-        for k in range(n_t):
-            sink.add(TOPIC_JOINT_STATES, int(stamps[k]), joints[k * size:(k + 1) * size], k)
+        for j, k in enumerate(steps.tolist()):
+            sink.add(TOPIC_JOINT_STATES, int(stamps[k]), joints[j * size:(j + 1) * size], k)
         if ee_msg is not None:
             sink.add(TOPIC_EE_PATH, start, ee_msg, index)
         sink.add(TOPIC_SCENE, start, scene_msg, index)
@@ -997,14 +1014,18 @@ def recover_recording(path: str | os.PathLike,
                                 raise RecordingError(f"message on unknown channel "
                                                      f"{r.channel_id}")
                             group.append((ch.topic, r))
-                    # Commit up to the last trajectory record of the chunk.
-                    last = max((i for i, (tp, _) in enumerate(group)
-                                if tp == TOPIC_TRAJECTORY), default=-1)
-                    for _, m in group[:last + 1]:
+                    # Commit up to the last trajectory record of the chunk (a chunk is
+                    # written whole, so this is all of it, unless a primitive-only chunk
+                    # closed the file: primitives stand alone and are kept too).
+                    keep = 1 + max((i for i, (tp, _) in enumerate(group)
+                                    if tp == TOPIC_TRAJECTORY), default=-1)
+                    if all(tp == TOPIC_PRIMITIVE for tp, _ in group[keep:]):
+                        keep = len(group)
+                    for _, m in group[:keep]:
                         col.message(m)
-                    pending += len(group) - (last + 1)
-                    if last >= 0:
-                        committed.append(group[:last + 1])
+                    pending += len(group) - keep
+                    if keep:
+                        committed.append(group[:keep])
                     col.chunks += 1
                 elif isinstance(rec, Footer):
                     complete = True
