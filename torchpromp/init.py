@@ -14,8 +14,9 @@ __all__ = ["from_endpoints", "min_jerk"]
 def min_jerk(y0, yT, t, duration: float | None = None) -> Tensor:
     """Minimum-jerk path ``y0 + (yT - y0)(10 tau^3 - 15 tau^4 + 6 tau^5)``.
 
-    y0, yT ``(d,)``; t ``(T,)`` with ``tau = t / duration`` (``duration`` defaults
-    to ``t.max()``) -> ``(T, d)``. dtype/device follow ``t`` when it is a tensor.
+    y0, yT ``(d,)``; t ``(T,)`` in ``[0, duration]`` with ``tau = t / duration``
+    (``duration`` defaults to ``t.max()``) -> ``(T, d)``. dtype/device follow ``t``
+    when it is a tensor. (Paper Section III-A, Algorithm 2 step 1.)
     """
     t = torch.as_tensor(t)
     if not t.is_floating_point():
@@ -25,9 +26,18 @@ def min_jerk(y0, yT, t, duration: float | None = None) -> Tensor:
     if y0.shape != yT.shape:
         raise ValueError(f"y0 and yT must have the same shape, got {tuple(y0.shape)} "
                          f"and {tuple(yT.shape)}")
+    if not torch.isfinite(t).all():
+        raise ValueError("t must be finite (it contains NaN or inf)")
+    if not (torch.isfinite(y0).all() and torch.isfinite(yT).all()):
+        raise ValueError("y0 and yT must be finite")
     dur = float(t.max()) if duration is None else float(duration)
-    if dur <= 0:
-        raise ValueError(f"duration must be positive, got {dur}")
+    if not dur > 0 or dur == float("inf"):
+        raise ValueError(f"duration must be positive and finite, got {dur}")
+    tol = 1e-9 * dur
+    if t.numel() and (t.min() < -tol or t.max() > dur + tol):
+        raise ValueError(f"t must lie in [0, duration={dur:g}], got values in "
+                         f"[{t.min().item():g}, {t.max().item():g}]")
+    # clamping only removes the round-off admitted by the tolerance above
     tau = (t / dur).clamp(0.0, 1.0).unsqueeze(-1)
     s = tau**3 * (10.0 - 15.0 * tau + 6.0 * tau**2)
     return y0 + (yT - y0) * s
@@ -75,7 +85,13 @@ def from_endpoints(
     fixed_t = torch.as_tensor(fixed_t, dtype=dtype, device=device).reshape(-1)
     if fixed_y is None:
         fixed_y = min_jerk(y0, yT, fixed_t, duration)
-    fixed_y = torch.as_tensor(fixed_y, dtype=dtype, device=device).reshape(fixed_t.numel(), -1)
+    fixed_y = torch.as_tensor(fixed_y, dtype=dtype, device=device)
+    k, d = fixed_t.numel(), prior.n_dof
+    if fixed_y.shape == (d,) and k == 1:
+        fixed_y = fixed_y.unsqueeze(0)
+    if fixed_y.shape != (k, d):
+        raise ValueError(f"fixed_y must have shape ({k}, {d}) for {k} fixed times and "
+                         f"{d} DoF, got {tuple(fixed_y.shape)}")
     cov = None
     if lam > 0:
         cov = lam**2 * prior.marginals(fixed_t, noise=False)[1]
