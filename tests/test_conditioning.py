@@ -311,6 +311,8 @@ def _t(*v):
         ((_t(0.5).float(), torch.zeros(1, 3, dtype=F64)), {}, TypeError, "t has dtype"),
         ((_t(0.5), torch.zeros(1, 3, dtype=F64, device="meta")), {}, ValueError, "y is on"),
         ((_t(0.5), torch.zeros(1, 3, dtype=F64)), dict(method="joint"), ValueError, "method"),
+        ((_t(0.5), torch.zeros(1, 3, dtype=F64)), dict(include_prior=True), ValueError,
+         "include_prior"),
         ((_t(0.5), torch.zeros(1, 3, dtype=F64)), dict(observe="accel"), ValueError, "observe"),
         ((_t(0.5), torch.zeros(1, 1, dtype=F64)), dict(dofs=[3]), ValueError, "dofs"),
         ((_t(0.5), torch.zeros(1, 2, dtype=F64)), dict(dofs=[1, 1]), ValueError, "dofs"),

@@ -144,6 +144,35 @@ def test_log_prob_of_batched_and_factored_posteriors(gen):
                                        rtol=1e-9, atol=1e-8)
 
 
+def test_log_prob_broadcasts_a_sample_batch(gen):
+    p = _prior(gen, batch=(3,))
+    t = torch.linspace(0, 2, 5, dtype=F64)
+    y = p.sample(t, (4,), generator=gen)  # (S, B, T, d)
+    got = p.log_prob(y, t)
+    assert got.shape == (4, 3)
+    for i in range(3):
+        torch.testing.assert_close(got[:, i], _dense_log_prob(p[i], y[:, i], t), rtol=1e-12,
+                                   atol=1e-9)
+
+
+def test_a_fully_pinned_posterior_can_be_sampled_and_scored(gen):
+    # d * K = n hard constraints: the posterior covariance is pure round-off (with
+    # negative eigenvalues of order -eps), which must not defeat the Cholesky jitter
+    basis = tp.GaussianBasis(3)
+    p = tp.ProMP(torch.randn(6, generator=gen, dtype=F64), random_spd(6, gen), basis,
+                 noise_cov=1e-2 * torch.eye(2, dtype=F64))
+    t_fix = torch.tensor([0.0, 0.5, 1.0], dtype=F64)
+    y_fix = torch.randn(3, 2, generator=gen, dtype=F64)
+    post = p.condition(t_fix, y_fix)
+    w = post.rsample_weights((5,), generator=gen)
+    torch.testing.assert_close(post.trajectory(w, t_fix), y_fix.expand(5, 3, 2), rtol=0,
+                               atol=1e-5)
+    t = torch.linspace(0, 1, 4, dtype=F64)
+    y = post.sample(t, (2,), generator=gen)
+    torch.testing.assert_close(post.log_prob(y, t), _dense_log_prob(post, y, t), rtol=1e-10,
+                               atol=1e-8)
+
+
 def test_log_prob_is_differentiable(gen):
     basis = tp.GaussianBasis(3)
     mu = torch.randn(6, generator=gen, dtype=F64, requires_grad=True)

@@ -55,20 +55,27 @@ def check_psd(a: Tensor, name: str) -> None:
         )
 
 
-def robust_cholesky(a: Tensor, name: str = "covariance", jitter: float | None = None) -> Tensor:
+def robust_cholesky(a: Tensor, name: str = "covariance", jitter: float | None = None,
+                    scale: Tensor | None = None) -> Tensor:
     """Cholesky factor of a PSD matrix ``(*b, n, n)``.
 
     Elements that are only semi-definite (a posterior after hard via-points is
     singular) get a relative diagonal jitter, growing tenfold until the
     factorisation succeeds; the jitter starts at ``jitter`` (default ``~1e3 eps``)
-    times the mean diagonal, so it is far below the scale of the matrix.
+    times ``scale`` (default: the mean diagonal), so it is far below the scale of
+    the matrix. Pass as ``scale`` the magnitude that the round-off in ``a`` is
+    relative to when ``a`` is a difference (a posterior ``Sigma - V V^T`` pinned in
+    every direction is all round-off of the prior's scale, its own diagonal is not).
     """
     a = symmetrize(a)
     chol, info = torch.linalg.cholesky_ex(a)
     if not bool((info > 0).any()):
         return chol
     eps = jitter if jitter is not None else 1e3 * torch.finfo(a.dtype).eps
-    scale = a.diagonal(dim1=-2, dim2=-1).mean(-1).abs().clamp_min(torch.finfo(a.dtype).tiny)
+    if scale is None:
+        scale = a.diagonal(dim1=-2, dim2=-1).mean(-1)
+    scale = torch.as_tensor(scale, dtype=a.dtype, device=a.device)
+    scale = scale.abs().clamp_min(torch.finfo(a.dtype).tiny)
     eye = torch.eye(a.shape[-1], dtype=a.dtype, device=a.device)
     for _ in range(8):
         chol, info = torch.linalg.cholesky_ex(a + (eps * scale)[..., None, None] * eye)

@@ -280,7 +280,11 @@ class ProMP(nn.Module):
     def scale_tril(self) -> Tensor:
         """Cholesky factor ``(*B, n, n)`` of the weight covariance (jittered where
         the covariance is only semi-definite)."""
-        return robust_cholesky(self.cov, "the ProMP weight covariance")
+        # a factored posterior's round-off is relative to its prior's scale
+        scale = None
+        if self.cov_factor is not None:
+            scale = self.cov_base.diagonal(dim1=-2, dim2=-1).mean(-1)
+        return robust_cholesky(self.cov, "the ProMP weight covariance", scale=scale)
 
     def weight_distribution(self) -> MultivariateNormal:
         """The weight distribution ``N(mu, Sigma)`` as a ``torch.distributions`` object."""
@@ -405,6 +409,8 @@ class ProMP(nn.Module):
         """
         if method not in ("exact", "product"):
             raise ValueError(f"method must be 'exact' or 'product', got {method!r}")
+        if include_prior and method != "product":
+            raise ValueError("include_prior=True only applies to method='product'")
         t = self._times(t)
         if t.ndim == 0:
             t = t.reshape(1)
