@@ -910,16 +910,18 @@ class _SCP:
             if accept:
                 u, q, jac, diff, f, merit = u_new, q_n, jac_n, diff_n, f_n, merit_new
                 rho = min(2 * rho, 1e3 * self.trust_radius)
+                small = step <= self.tol * (1 + float(u.norm())) or (
+                    it > 1 and abs(gain) <= self.tol * max(abs(merit), 1e-12))
+                if small and (self.linear or self._feasible(q, f, u)[0]):
+                    status = AvoidStatus.SOLVED
+                    break
             else:
                 rho *= 0.5
-            small = step <= self.tol * (1 + float(u.norm())) or gain <= self.tol * abs(merit)
-            if (accept and small) or rho < 1e-10:
-                status = AvoidStatus.SOLVED
-                break
+                if rho < 1e-10:  # no descent left within any trust region
+                    break
         ok, short = self._feasible(q, f, u)
         if status == AvoidStatus.SOLVED and not ok:
-            # converged with positive slack: no clear point found inside the bound
-            status = AvoidStatus.NOT_CONVERGED if self.linear else AvoidStatus.INFEASIBLE
+            status = AvoidStatus.NOT_CONVERGED
         ok = ok and status in (AvoidStatus.SOLVED, AvoidStatus.NOT_CONVERGED)
         return u, status, ok, it, short
 
