@@ -37,13 +37,13 @@ def ref_phi(z: torch.Tensor, centers: torch.Tensor, width: float) -> torch.Tenso
 
 
 def ref_dphi(z: torch.Tensor, centers: torch.Tensor, width: float) -> torch.Tensor:
-    """``d phi / dz`` of :func:`ref_phi` by autograd, one phase value at a time."""
-    out = []
-    for zi in z.reshape(-1):
-        zi = zi.detach().clone().requires_grad_(True)
-        jac = torch.autograd.functional.jacobian(lambda x: ref_phi(x, centers, width), zi)
-        out.append(jac)
-    return torch.stack(out).reshape(*z.shape, centers.numel())
+    """``d phi / dz`` of :func:`ref_phi` by autograd ``(*z, Nf)``.
+
+    Each ``phi(z_k)`` depends on ``z_k`` alone, so the Jacobian of
+    ``sum_k phi(z_k)`` w.r.t. ``z`` holds every ``d phi(z_k) / d z_k``."""
+    flat = z.detach().reshape(-1)
+    jac = torch.autograd.functional.jacobian(lambda x: ref_phi(x, centers, width).sum(0), flat)
+    return jac.mT.reshape(*z.shape, centers.numel())
 
 
 # ----------------------------------------------------------- dense operators

@@ -42,8 +42,9 @@ def test_marginals_match_dense_computation(gen, observe, dofs):
     mean, cov = p.marginals(t, observe=observe, dofs=dofs)
     sel = list(range(3)) if dofs is None else dofs
     noise = p.noise_cov[sel][:, sel]
+    H_all = dense_H(p.basis, t, 2.0, 3, observe, dofs).reshape(9, -1, 18)
     for k in range(9):
-        H = dense_H(p.basis, t[k:k + 1], 2.0, 3, observe, dofs)
+        H = H_all[k]
         expected = H @ p.cov @ H.mT
         m = len(sel)
         if observe == "position":
