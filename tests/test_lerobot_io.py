@@ -105,6 +105,26 @@ def test_states_actions_and_env_equal_inputs_within_float32_rounding(exported):
     torch.testing.assert_close(item["observation.state"][:2], q[5, 4].float(), rtol=0, atol=0)
 
 
+def test_fast_save_writes_the_same_data_as_lerobots_full_save(tmp_path):
+    import pyarrow.parquet as pq
+
+    t = torch.arange(6, dtype=F64) / 10
+    q = torch.stack([t, t**2], -1)
+    for fast in (True, False):
+        with lio.LeRobotWriter(tmp_path / str(fast), 10, 2, env_dim=2, repo_id=REPO,
+                               fast_save=fast) as w:
+            w.add_episode(t, q, 2 * q, env=[1.0, 2.0])
+            w.add_episode(t, -q, q, env=[3.0, 4.0])
+        assert LeRobotDataset(REPO, root=tmp_path / str(fast)).num_episodes == 2
+    tables = [pq.read_table(tmp_path / str(f) / "data" / "chunk-000" / "file-000.parquet")
+              for f in (True, False)]
+    assert tables[0].num_rows == 12 and tables[0].equals(tables[1])
+    import lerobot.datasets.lerobot_dataset as lds
+    from lerobot.datasets.utils import embed_images
+
+    assert lds.embed_images is embed_images  # restored after every save
+
+
 def test_interrupted_export_leaves_a_readable_dataset(tmp_path):
     """Episodes are written as they arrive, and finalize runs in a finally."""
     promp = _known_promp(seed=3)

@@ -35,6 +35,7 @@ imported only when these functions run.
 from __future__ import annotations
 
 from collections.abc import Iterable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -163,6 +164,14 @@ class LeRobotWriter:
     resume:
         Append to an existing dataset at ``root`` (the one an interrupted run left:
         every episode saved before the interruption is kept; see :meth:`close`).
+    fast_save:
+        lerobot 0.4.4's ``save_episode`` passes every episode through
+        ``embed_images``, a per-row ``datasets.map`` that only does something for
+        image features; these datasets have none, and it costs about 3/4 of the
+        save. With ``fast_save`` it is skipped (lerobot's module-level
+        ``embed_images`` is swapped for the identity during each ``save_episode``;
+        not safe while another thread saves an image dataset). The data written
+        is the same; only the schema's random ``fingerprint`` is gone.
 
     Use as a context manager, or call :meth:`close`: lerobot's ``finalize`` writes
     the parquet footers, without which the files cannot be read.
@@ -171,7 +180,8 @@ class LeRobotWriter:
     def __init__(self, root: str | Path, fps: int, n_dof: int, env_dim: int = 0, *,
                  repo_id: str = DEFAULT_REPO_ID, task: str = "reach",
                  robot_type: str | None = None, dof_names: Sequence[str] | None = None,
-                 env_names: Sequence[str] | None = None, resume: bool = False) -> None:
+                 env_names: Sequence[str] | None = None, resume: bool = False,
+                 fast_save: bool = True) -> None:
         if isinstance(fps, bool) or not isinstance(fps, int) or fps < 1:
             raise ValueError(f"fps must be a positive int, got {fps!r}")
         if not isinstance(task, str) or not task:
@@ -195,6 +205,7 @@ class LeRobotWriter:
             self._ds = lerobot_dataset.create(repo_id, fps, features, root=self.root,
                                               robot_type=robot_type, use_videos=False,
                                               video_backend=_VIDEO_BACKEND)
+        self._fast_save = bool(fast_save)
         self._closed = False
 
     @property
@@ -251,7 +262,7 @@ class LeRobotWriter:
             if self.env_dim:
                 frame[ENV_KEY] = np.array(env[k])
             ds.add_frame(frame)
-        with self._quiet():
+        with self._quiet(), _skip_image_embedding(self._fast_save):
             ds.save_episode()
 
     def close(self) -> None:
@@ -265,6 +276,27 @@ class LeRobotWriter:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+@contextmanager
+def _skip_image_embedding(active: bool):
+    """Within the block, lerobot's ``save_episode`` skips ``embed_images`` (an
+    identity on datasets without image features, and the slowest step of a save)."""
+    if not active:
+        yield
+        return
+    import lerobot.datasets.lerobot_dataset as lds
+
+    original = lds.embed_images
+    lds.embed_images = _identity
+    try:
+        yield
+    finally:
+        lds.embed_images = original
+
+
+def _identity(dataset):
+    return dataset
 
 
 def _check_compatible(ds, fps: int, features: dict) -> None:
@@ -289,7 +321,7 @@ def _episode_fields(ep) -> tuple:
 def export_lerobot(root: str | Path, episodes: Iterable, fps: int, repo_id: str = DEFAULT_REPO_ID,
                    *, task: str = "reach", robot_type: str | None = None,
                    dof_names: Sequence[str] | None = None,
-                   env_names: Sequence[str] | None = None) -> int:
+                   env_names: Sequence[str] | None = None, fast_save: bool = True) -> int:
     """Write trajectories to a new LeRobot dataset at ``root``; returns the episode count.
 
     ``episodes`` is any iterable (a generator streams: each episode is written and
@@ -307,7 +339,8 @@ def export_lerobot(root: str | Path, episodes: Iterable, fps: int, repo_id: str 
     n_dof = int(np.shape(q)[-1])
     env_dim = 0 if env is None else int(np.shape(env)[-1])
     writer = LeRobotWriter(root, fps, n_dof, env_dim, repo_id=repo_id, task=task,
-                           robot_type=robot_type, dof_names=dof_names, env_names=env_names)
+                           robot_type=robot_type, dof_names=dof_names, env_names=env_names,
+                           fast_save=fast_save)
     try:
         writer.add_episode(*_episode_fields(first))
         del first
