@@ -218,6 +218,19 @@ def test_corrupted_chunk_fails_crc_and_recovery_keeps_the_prefix(tmp_path):
         assert_matches_source(r, i)
 
 
+def test_damage_outside_chunks_fails_the_data_section_crc(recording, tmp_path):
+    path, _ = recording
+    data = bytearray(path.read_bytes())
+    at = data.index(b"[task]")  # inside the run metadata record, which no chunk CRC covers
+    data[at] = ord("{")
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    with open(bad, "rb") as f, pytest.raises(CRCValidationError):
+        list(NonSeekingReader(f, validate_crcs=True).iter_messages())
+    with pytest.raises(RecordingError, match="data-section CRC"):
+        read_recording(bad)
+
+
 # ---------------------------------------------------------- ROS 2 and Foxglove
 def test_joint_states_decode_with_mcap_ros2_decoder(recording):
     path, _ = recording

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import base64
 import hashlib
+import io
 import json
 import math
 import os
@@ -44,10 +45,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
+import lz4.frame
 import numpy as np
 import torch
+import zstandard
 from mcap import __version__ as _mcap_version
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
 from mcap.records import Channel as McapChannel
 from mcap.records import Chunk, Footer, Header, Message, Metadata
@@ -859,13 +864,8 @@ def _check_magic(path: Path) -> None:
 
 # Everything a damaged file can make the mcap parser raise (zstd/lz4 errors included).
 _PARSE_ERRORS: tuple[type[BaseException], ...] = (
-    McapError, struct.error, ValueError, EOFError, RuntimeError, MemoryError, OverflowError)
-try:
-    import zstandard
-
-    _PARSE_ERRORS = (*_PARSE_ERRORS, zstandard.ZstdError)
-except ImportError:  # pragma: no cover - mcap needs it for zstd chunks anyway
-    pass
+    McapError, struct.error, ValueError, EOFError, RuntimeError, MemoryError, OverflowError,
+    zstandard.ZstdError)
 
 
 class _Collector:
@@ -880,15 +880,55 @@ class _Collector:
         self.chunks = 0
 
     def message(self, msg: Message) -> None:
-        ch = self.channels.get(msg.channel_id)
+        self.payload(msg.channel_id, msg.data)
+
+    def payload(self, channel_id: int, data: bytes | memoryview) -> None:
+        ch = self.channels.get(channel_id)
         if ch is None:
-            raise RecordingError(f"message on unknown channel {msg.channel_id}")
+            raise RecordingError(f"message on unknown channel {channel_id}")
         self.topics[ch.topic] += 1
         if ch.topic == TOPIC_PRIMITIVE:
-            p = _decode_primitive(msg.data)
+            p = _decode_primitive(bytes(data))
             self.primitives[p.id] = p
         elif ch.topic == TOPIC_TRAJECTORY:
-            self.trajectories.append(_decode_trajectory(msg.data))
+            self.trajectories.append(_decode_trajectory(bytes(data)))
+
+    def chunk(self, chunk: Chunk) -> None:
+        """Read a chunk's records, decoding only torchpromp's own messages: walking the
+        raw records is ~10x faster than parsing every JointState into a Message."""
+        data = _chunk_bytes(chunk)
+        view = memoryview(data)
+        off, end = 0, len(data)
+        head, u16, message = _RECORD_HEAD.unpack_from, _U16.unpack_from, Opcode.MESSAGE
+        counts: Counter[int] = Counter()
+        own = self._own
+        while off < end:
+            opcode, length = head(data, off)
+            off += 9
+            if off + length > end:
+                raise RecordingError("a record overruns its chunk")
+            if opcode == message:
+                # channel_id u16, sequence u32, log_time u64, publish_time u64, data
+                (channel_id,) = u16(data, off)
+                if channel_id in own:
+                    self.payload(channel_id, view[off + 22:off + length])
+                else:
+                    counts[channel_id] += 1
+            elif opcode == Opcode.CHANNEL:
+                ch = McapChannel.read(ReadDataStream(io.BytesIO(data[off:off + length])))
+                self.channels[ch.id] = ch
+                own = self._own
+            off += length
+        for channel_id, n in counts.items():
+            ch = self.channels.get(channel_id)
+            if ch is None:
+                raise RecordingError(f"message on unknown channel {channel_id}")
+            self.topics[ch.topic] += n
+        self.chunks += 1
+
+    @property
+    def _own(self) -> set[int]:
+        return {k for k, c in self.channels.items() if c.topic in _OWN_TOPICS}
 
     def recording(self, path: Path, complete: bool, dropped: int = 0) -> Recording:
         fmt = self.metadata.get("torchpromp.format")
@@ -923,35 +963,62 @@ def read_recording(path: str | os.PathLike) -> Recording:
         if summary is None or (not summary.chunk_indexes and summary.statistics is None):
             raise RecordingError(f"{path} has no summary section; recover it with "
                                  "recover_recording()")
-        _check_summary_crc(f, path)
-        f.seek(0)
         col = _Collector()
         try:
-            for rec in StreamReader(f, validate_crcs=True).records:
-                if isinstance(rec, Metadata):
-                    col.metadata[rec.name] = dict(rec.metadata)
-                elif isinstance(rec, McapChannel):
-                    col.channels[rec.id] = rec
-                elif isinstance(rec, Message):
-                    col.message(rec)
-                elif isinstance(rec, Footer):
-                    break
+            summary_start = _check_summary_crc(f, path)
+            _check_data_crc(f, path, summary_start)
+            col.channels = dict(summary.channels)
+            for m in reader.iter_metadata():
+                col.metadata[m.name] = dict(m.metadata)
+            # Chunks through the chunk index, in file order: the message indexes between
+            # them are not needed here, and parsing them costs more than the chunks.
+            for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+                f.seek(ci.chunk_start_offset)
+                opcode, _ = _RECORD_HEAD.unpack(f.read(9))
+                if opcode != Opcode.CHUNK:
+                    raise RecordingError(f"{path}: the chunk index points at a record "
+                                         f"that is not a chunk (opcode {opcode})")
+                col.chunk(Chunk.read(ReadDataStream(f)))
         except RecordingError:
             raise
         except _PARSE_ERRORS as e:
             raise RecordingError(f"{path} is damaged ({type(e).__name__}: {e}); "
                                  "recover_recording() keeps the intact prefix") from None
-        col.chunks = len(summary.chunk_indexes)
     return col.recording(path, complete=True)
 
 
-def _check_summary_crc(f: IO[bytes], path: Path) -> None:
-    """Validate the footer's summary CRC (the mcap reader does not)."""
+_RECORD_HEAD = struct.Struct("<BQ")
+_OWN_TOPICS = (TOPIC_PRIMITIVE, TOPIC_TRAJECTORY)
+_U16 = struct.Struct("<H")
+
+
+def _chunk_bytes(chunk: Chunk) -> bytes:
+    """The decompressed records of a chunk, checked against the chunk's CRC."""
+    if chunk.compression == "zstd":
+        data = zstandard.decompress(chunk.data, chunk.uncompressed_size)
+    elif chunk.compression == "lz4":
+        data = lz4.frame.decompress(chunk.data)
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        raise RecordingError(f"unsupported chunk compression {chunk.compression!r}")
+    if len(data) != chunk.uncompressed_size or (
+            chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc):
+        raise RecordingError("chunk CRC mismatch: the file is damaged; recover_recording() "
+                             "keeps the intact prefix")
+    return data
+
+
+def _check_summary_crc(f: IO[bytes], path: Path) -> int:
+    """Validate the footer's summary CRC (the seeking mcap reader does not); return the
+    offset where the summary starts (0: no summary)."""
     f.seek(-(8 + 20 + 1 + 8), os.SEEK_END)  # footer record (opcode, length, 20 B) + magic
     raw = f.read(29)
     opcode, length, summary_start, _, crc = struct.unpack("<BQQQI", raw)
-    if opcode != 0x02 or length != 20 or crc == 0 or summary_start == 0:
-        return
+    if opcode != Opcode.FOOTER or length != 20:
+        raise RecordingError(f"{path}: no footer record before the closing magic")
+    if crc == 0 or summary_start == 0:
+        return summary_start
     end = f.seek(0, os.SEEK_END) - 8 - 29
     f.seek(summary_start)
     body = f.read(end - summary_start)
@@ -959,6 +1026,33 @@ def _check_summary_crc(f: IO[bytes], path: Path) -> None:
     if calc != crc:
         raise RecordingError(f"{path}: summary CRC mismatch (expected {crc}, got {calc}); "
                              "the file is damaged; recover_recording() keeps the intact data")
+    return summary_start
+
+
+def _check_data_crc(f: IO[bytes], path: Path, summary_start: int) -> None:
+    """Validate the data-section CRC stored in the DataEnd record (everything from the
+    leading magic up to DataEnd), in 1 MiB blocks."""
+    if summary_start == 0:
+        return
+    data_end = summary_start - 13  # DataEnd: opcode, length 4, crc u32
+    f.seek(data_end)
+    opcode, length, crc = struct.unpack("<BQI", f.read(13))
+    if opcode != Opcode.DATA_END or length != 4:
+        raise RecordingError(f"{path}: no DataEnd record before the summary")
+    if crc == 0:
+        return
+    f.seek(0)
+    calc, left = 0, data_end
+    while left > 0:
+        block = f.read(min(left, 1 << 20))
+        if not block:
+            break
+        calc = zlib.crc32(block, calc)
+        left -= len(block)
+    if calc != crc:
+        raise RecordingError(f"{path}: data-section CRC mismatch (expected {crc}, got "
+                             f"{calc}); the file is damaged; recover_recording() keeps the "
+                             "intact prefix")
 
 
 def recover_recording(path: str | os.PathLike,
