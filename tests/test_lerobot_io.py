@@ -223,6 +223,16 @@ def test_writer_refuses_bad_settings_and_non_empty_root(tmp_path):
         lio.LeRobotWriter(tmp_path / "b", 20, 2)
 
 
+def test_writer_accepts_float32_time_grids_and_numpy(tmp_path):
+    t = torch.arange(161, dtype=torch.float32) / 20  # rounded, but k / fps to float32
+    q = np.stack([np.linspace(0, 1, 161), np.zeros(161)], -1)  # float64 numpy
+    with lio.LeRobotWriter(tmp_path / "ds", 20, 2, repo_id=REPO) as w:
+        w.add_episode(t, q, q)
+    (ts, y), = lio.load_episodes(tmp_path / "ds", REPO, dofs=slice(0, 2))
+    assert torch.equal(ts, (torch.arange(161, dtype=F64) / 20).float().double())
+    torch.testing.assert_close(y, torch.from_numpy(q).float().double(), rtol=0, atol=0)
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_writer_accepts_cuda_float32_tensors(tmp_path):
     t = torch.arange(5, dtype=torch.float32, device="cuda") / 10

@@ -166,7 +166,7 @@ BAD = [
     (PLANAR, "obstacles.metric", [1.0], "obstacles.metric: expected 2 numbers"),
     (PLANAR, "obstacles.metric", [0.0, 0.0], "obstacles.metric: expected 2 numbers >= 0, not"),
     (PLANAR, "obstacles.mahalanobis", 0.0, "obstacles.mahalanobis: expected a number > 0"),
-    (PLANAR, "obstacles.mahalanobis", "off", "obstacles.mahalanobis: expected a finite number"),
+    (PLANAR, "obstacles.mahalanobis", "off", "or 'none', got 'off'"),
     (PLANAR, "obstacles.mode", "magic", "obstacles.mode: expected one of"),
     (PLANAR, "obstacles.radius", [0.04, 0.03], "obstacles.radius: expected a number >= 0 or"),
     (PLANAR, "obstacles.clearance", ..., "obstacles.clearance: required key is missing"),

@@ -218,8 +218,8 @@ class LeRobotWriter:
 
         t ``(T,)`` or None, q ``(T, d)``, qd ``(T, d)``, env ``(e,)`` or ``(T, e)``
         (tensors of any float dtype and device, or arrays). ``t`` is checked against
-        ``k / fps`` (to 1e-6 of a frame) and the frames are stored at exactly
-        ``k / fps``.
+        ``k / fps`` (to ``1e-6 T`` of a frame, which lets float32 grids through) and
+        the frames are stored at exactly ``k / fps``.
         """
         if self._closed:
             raise RuntimeError("the writer is closed")
@@ -236,7 +236,8 @@ class LeRobotWriter:
             if t.shape != (n_t,):
                 raise ValueError(f"t must have shape ({n_t},) to match q, got {t.shape}")
             err = np.abs(t * self.fps - np.arange(n_t)).max()
-            if not err <= 1e-6:
+            # a float32 time grid is off by ~6e-8 k frames; a wrong grid by ~1 frame
+            if not err <= 1e-6 * max(1, n_t):
                 raise ValueError(f"t must be sampled exactly at k / fps = k / {self.fps}; "
                                  f"it is off by up to {err:.3g} frames")
         if self.env_dim:

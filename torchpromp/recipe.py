@@ -404,8 +404,8 @@ _OUTPUT = {"n_trajectories", "shard_size", "seed", "task"}
 def load_recipe(source: str | Path) -> Recipe:
     """Parse and check a recipe from a path (``str`` ending in ``.toml`` or a
     :class:`~pathlib.Path`) or from TOML text. Raises :class:`RecipeError`."""
-    if isinstance(source, Path) or (isinstance(source, str) and source.endswith(".toml")
-                                    and "\n" not in source):
+    if isinstance(source, Path) or (isinstance(source, str) and "\n" not in source and (
+            source.endswith(".toml") or Path(source).is_file())):
         path = Path(source)
         try:
             text = path.read_text(encoding="utf-8")
@@ -621,8 +621,11 @@ def _obstacles(table: dict | None, k: int) -> Obstacles:
     b = table.get("mahalanobis", "none")
     if b == "none":
         maha = None
+    elif not _is_num(b) or not b > 0:
+        raise RecipeError(f"obstacles.mahalanobis: expected a number > 0 (the bound b of "
+                          f"Eq. 16) or 'none', got {b!r}")
     else:
-        maha = _num(table, "mahalanobis", "obstacles", positive=True)
+        maha = float(b)
     mode = _choice(table, "mode", "obstacles", AVOIDANCE_MODES, default="paper")
     return Obstacles(count, centre, radius, clearance, metric, maha, mode)
 
