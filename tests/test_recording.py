@@ -251,6 +251,25 @@ def test_joint_states_decode_with_mcap_ros2_decoder(recording):
     assert first.schema.encoding == "ros2msg" and first.channel.message_encoding == "cdr"
 
 
+def test_robot_description_is_a_ros2_string_at_time_zero(tmp_path):
+    path = tmp_path / "urdf.mcap"
+    from torchpromp.robots.wam import wam7_urdf
+
+    urdf = wam7_urdf()
+    names = [f"wam_j{i}" for i in range(1, 8)]
+    src = make(0, d=7)
+    with Recorder(path, robot_joint_names=names, robot_description=urdf) as rec:
+        rec.write_trajectory(src["t"], src["q"], src["qd"])
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        got = list(reader.iter_decoded_messages(topics=["/robot_description"]))
+    assert len(got) == 1 and got[0].message.log_time == 0
+    assert got[0].decoded_message.data == urdf
+    assert next(iter_joint_states(path))[1].name == names
+    assert len(read_recording(path)) == 1
+    assert len(recover_recording(path)) == 1
+
+
 @given(st.lists(st.text(min_size=0, max_size=9), min_size=1, max_size=8),
        st.integers(1, 6), st.integers(0, 2**40), st.text(max_size=5))
 def test_joint_state_encoder_matches_mcap_ros2_serializer(names, n_t, t0, frame):

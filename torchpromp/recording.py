@@ -70,8 +70,10 @@ __all__ = [
     "Recording",
     "RecordingError",
     "TrajectoryRecord",
+    "iter_joint_states",
     "read_recording",
     "recover_recording",
+    "summarize",
 ]
 
 FORMAT_VERSION = "1"
@@ -80,6 +82,7 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 TOPIC_JOINT_STATES = "/joint_states"
 TOPIC_EE_PATH = "/ee_path"
 TOPIC_SCENE = "/scene"
+TOPIC_ROBOT_DESCRIPTION = "/robot_description"
 TOPIC_PRIMITIVE = "/torchpromp/primitive"
 TOPIC_TRAJECTORY = "/torchpromp/trajectory"
 
@@ -344,6 +347,8 @@ _CHANNELS: list[tuple[str, str, int]] = [  # (topic, message encoding, schema in
     (TOPIC_EE_PATH, "json", 4),
     (TOPIC_SCENE, "json", 5),
 ]
+# Messages that stand alone (not part of a trajectory): kept by recovery without a commit.
+_STANDALONE_TOPICS = (TOPIC_PRIMITIVE, TOPIC_ROBOT_DESCRIPTION)
 
 
 def _default_schemas() -> list[tuple[str, str, bytes]]:
@@ -354,6 +359,7 @@ def _default_schemas() -> list[tuple[str, str, bytes]]:
             ("sensor_msgs/msg/JointState", "ros2msg", JOINT_STATE_MSGDEF.encode()),
             ("foxglove.PosesInFrame", "jsonschema", _json_bytes(_poses_in_frame_schema())),
             ("foxglove.SceneUpdate", "jsonschema", _json_bytes(_scene_update_schema())),
+            ("std_msgs/msg/String", "ros2msg", b"string data"),
         ])
     return _SCHEMAS
 
@@ -453,8 +459,10 @@ class Recording:
     (library/format versions), ``primitives`` by id and ``trajectories`` in order.
 
     ``complete`` is False for a recording recovered from an unfinished file;
-    ``dropped`` counts the messages of an uncommitted trailing trajectory that recovery
-    discarded; ``topics`` counts messages per topic; ``chunks`` counts chunks."""
+    ``dropped`` counts messages recovery discarded because no commit record followed
+    them in their chunk (0 for files this recorder wrote: a chunk reaches the file
+    whole or fails its CRC); ``topics`` counts messages per topic; ``chunks`` counts
+    chunks."""
 
     metadata: dict[str, str]
     format: dict[str, str]
@@ -508,13 +516,16 @@ class Recorder:
         Publish every k-th time step (and the last) on ``/joint_states``. The exact record
         always keeps every step; ``k > 1`` only thins the ROS 2 view, which is most of
         the writing cost (one MCAP message per step).
+    robot_description:
+        URDF text to publish once on ``/robot_description`` (ROS 2 ``std_msgs/msg/String``,
+        log time 0), so that Foxglove's URDF layer (source: topic) needs no other file.
     """
 
     def __init__(self, path: str | os.PathLike, metadata: Mapping[str, str] | None = None,
                  compression: str | None = "zstd",
                  robot_joint_names: Sequence[str] | None = None,
                  frame_id: str = "world", gap: float = 0.5, fsync: bool = False,
-                 joint_states_every: int = 1) -> None:
+                 joint_states_every: int = 1, robot_description: str | None = None) -> None:
         if compression not in _COMPRESSION:
             raise ValueError(f"compression must be 'zstd', 'lz4' or None, got {compression!r}")
         metadata = dict(metadata or {})
@@ -527,6 +538,9 @@ class Recorder:
             raise ValueError(f"joint_states_every must be an int >= 1, got "
                              f"{joint_states_every!r}")
         self._every = joint_states_every
+        if robot_description is not None and not isinstance(robot_description, str):
+            raise TypeError(f"robot_description must be URDF text (str), got "
+                            f"{type(robot_description).__name__}")
         if robot_joint_names is not None:
             robot_joint_names = [str(n) for n in robot_joint_names]
             if not robot_joint_names:
@@ -547,10 +561,17 @@ class Recorder:
             library=f"torchpromp/{fmt['torchpromp_version']} mcap-python/{_mcap_version}",
             metadata=[("torchpromp.format", fmt), ("torchpromp.run", metadata)],
             schemas=_default_schemas(),
-            channels=[(topic, enc, sid, {}) for topic, enc, sid in _CHANNELS])
+            channels=[(topic, enc, sid, {}) for topic, enc, sid in _CHANNELS]
+            + ([(TOPIC_ROBOT_DESCRIPTION, "cdr", 6, {})] if robot_description is not None
+               else []))
         self._file.flush()  # header and metadata reach the OS before any trajectory
         self._primitives: set[str] = set()
-        self._pending: list[bytes] = []  # primitive messages waiting for the next chunk
+        # standalone messages (topic, data) waiting for the next chunk
+        self._pending: list[tuple[str, bytes]] = []
+        if robot_description is not None:
+            raw = robot_description.encode() + b"\0"  # CDR string: u32 length incl. NUL
+            self._pending.append((TOPIC_ROBOT_DESCRIPTION,
+                                  b"\x00\x01\x00\x00" + struct.pack("<I", len(raw)) + raw))
         self._count = 0
         self._clock_ns = 0
         self._closed = False
@@ -569,14 +590,17 @@ class Recorder:
             return
         self._closed = True
         try:
-            if self._pending:  # primitives added after the last trajectory
-                for data in self._pending:
-                    self._sink.add(TOPIC_PRIMITIVE, self._clock_ns, data)
-                self._pending.clear()
+            if self._pending:  # e.g. primitives added after the last trajectory
+                self._write_pending(self._clock_ns)
                 self._sink.commit(self._fsync)
             self._sink.finish()
         finally:
             self._file.close()
+
+    def _write_pending(self, log_time: int) -> None:
+        for topic, data in self._pending:
+            self._sink.add(topic, 0 if topic == TOPIC_ROBOT_DESCRIPTION else log_time, data)
+        self._pending.clear()
 
     @property
     def n_trajectories(self) -> int:
@@ -612,7 +636,7 @@ class Recorder:
         pid = hashlib.sha256(_json_bytes(content)).hexdigest()[:16]
         if pid not in self._primitives:
             self._primitives.add(pid)
-            self._pending.append(_json_bytes({"id": pid, **content}))
+            self._pending.append((TOPIC_PRIMITIVE, _json_bytes({"id": pid, **content})))
         return pid
 
     # --------------------------------------------------------------- trajectories
@@ -747,9 +771,7 @@ class Recorder:
 
         # Every payload is built: from here on nothing can fail half-way through.
         sink = self._sink
-        for data in self._pending:
-            sink.add(TOPIC_PRIMITIVE, start, data)
-        self._pending.clear()
+        self._write_pending(start)
         size = self._encoder.size
         for j, k in enumerate(steps.tolist()):
             sink.add(TOPIC_JOINT_STATES, int(stamps[k]), joints[j * size:(j + 1) * size], k)
@@ -1109,11 +1131,11 @@ def recover_recording(path: str | os.PathLike,
                                                      f"{r.channel_id}")
                             group.append((ch.topic, r))
                     # Commit up to the last trajectory record of the chunk (a chunk is
-                    # written whole, so this is all of it, unless a primitive-only chunk
-                    # closed the file: primitives stand alone and are kept too).
+                    # written whole, so this is all of it, unless a chunk of standalone
+                    # messages (primitives, robot description) closed the file).
                     keep = 1 + max((i for i, (tp, _) in enumerate(group)
                                     if tp == TOPIC_TRAJECTORY), default=-1)
-                    if all(tp == TOPIC_PRIMITIVE for tp, _ in group[keep:]):
+                    if all(tp in _STANDALONE_TOPICS for tp, _ in group[keep:]):
                         keep = len(group)
                     for _, m in group[:keep]:
                         col.message(m)
