@@ -209,6 +209,26 @@ def test_writer_rejects_bad_episodes_naming_the_argument(tmp_path, kwargs, match
     assert LeRobotDataset(REPO, root=tmp_path / "ds").num_episodes == 1
 
 
+def test_a_failure_inside_lerobot_does_not_leak_frames_into_the_next_episode(tmp_path):
+    t = torch.arange(5, dtype=F64) / 10
+    q = torch.stack([t, -t], -1)
+    with lio.LeRobotWriter(tmp_path / "ds", 10, 2, repo_id=REPO) as w:
+        add_frame, calls = w._ds.add_frame, []
+
+        def flaky(frame):
+            calls.append(1)
+            if len(calls) == 3:
+                raise OSError("disk full")
+            add_frame(frame)
+
+        w._ds.add_frame = flaky
+        with pytest.raises(OSError, match="disk full"):
+            w.add_episode(t, q, q)
+        w.add_episode(t, q + 1, q)
+    (_, y), = lio.load_episodes(tmp_path / "ds", REPO, dofs=[0, 1])
+    torch.testing.assert_close(y, (q + 1).float().double(), rtol=0, atol=0)
+
+
 def test_writer_refuses_bad_settings_and_non_empty_root(tmp_path):
     with pytest.raises(ValueError, match="fps"):
         lio.LeRobotWriter(tmp_path / "a", 20.0, 2)

@@ -258,13 +258,18 @@ class LeRobotWriter:
         # The commanded position at frame k is where the robot goes next.
         action = np.concatenate([q[1:], q[-1:]], axis=0)
         ds = self._ds
-        for k in range(n_t):  # lerobot's API takes one frame at a time
-            frame = {STATE_KEY: state[k], ACTION_KEY: action[k], "task": task}
-            if self.env_dim:
-                frame[ENV_KEY] = np.array(env[k])
-            ds.add_frame(frame)
-        with self._quiet(), _skip_image_embedding(self._fast_save):
-            ds.save_episode()
+        try:
+            for k in range(n_t):  # lerobot's API takes one frame at a time
+                frame = {STATE_KEY: state[k], ACTION_KEY: action[k], "task": task}
+                if self.env_dim:
+                    frame[ENV_KEY] = np.array(env[k])
+                ds.add_frame(frame)
+            with self._quiet(), _skip_image_embedding(self._fast_save):
+                ds.save_episode()
+        except BaseException:
+            # never let a half-added episode leak into the next one
+            ds.clear_episode_buffer(delete_images=False)
+            raise
 
     def close(self) -> None:
         """Finalise the dataset (parquet footers); idempotent."""
@@ -425,6 +430,9 @@ def _read(root, repo_id: str, keys: Sequence[str], episodes: Sequence[int] | Non
     order = np.lexsort((fr, ep))
     ep = ep[order]
     cols = {k: _column(table, k)[order] for k in keys}
+    for key, col in cols.items():
+        if not np.issubdtype(col.dtype, np.number):
+            raise TypeError(f"key {key!r} is not a numeric feature (dtype {col.dtype})")
     ts = _column(table, "timestamp")[order, 0].astype(np.float64)
     starts = np.flatnonzero(np.r_[True, ep[1:] != ep[:-1]])
     lengths = np.diff(np.r_[starts, ep.size])
@@ -453,7 +461,8 @@ def load_episodes(root: str | Path, repo_id: str = DEFAULT_REPO_ID, key: str = S
                   dtype: torch.dtype = torch.float64) -> list[tuple[Tensor, Tensor]]:
     """Per-episode ``(t (T_e,), y (T_e, m))`` of feature ``key`` of any LeRobot dataset
     on disk (offline), columns chosen by ``dofs`` (a slice or a list of indices; all
-    by default), times from the stored timestamps, frames in order."""
+    by default), times from the stored timestamps, episodes in index order and
+    frames in order."""
     cols, ts, starts, lengths = _read(root, repo_id, [key], episodes)
     y = _select(cols[key], dofs, key)
     t_all = torch.as_tensor(ts, dtype=dtype)
