@@ -160,6 +160,27 @@ def test_round_trip_keeps_dtype_and_bits_of_extreme_values(tmp_path_factory, val
     assert torch.equal(r.context["k"], torch.arange(3))
 
 
+def test_posterior_distribution_round_trips_through_its_prior(tmp_path):
+    path = tmp_path / "post.mcap"
+    prior = make_primitive()
+    post = prior.condition(torch.tensor([[0.5], [1.0]], dtype=F64),
+                           torch.randn(2, 1, 3, dtype=F64, generator=torch.Generator()
+                                       .manual_seed(3)))  # batch of 2 posteriors
+    assert post.cov_factor is not None
+    with Recorder(path) as rec:
+        pid = rec.add_primitive(prior)
+        for i in range(2):
+            rec.write_trajectory(**make(i), primitive=pid, mean=post.mean[i],
+                                 cov_factor=post.cov_factor[i])
+        rec.write_trajectory(**make(2), primitive=pid)
+    got = read_recording(path)
+    for i in range(2):
+        d = got.distribution(i)
+        assert_same_bits(d.mean, post.mean[i])
+        assert_same_bits(d.cov, post[i].cov)
+    assert_same_bits(got.distribution(2).cov, prior.cov)
+
+
 def test_same_primitive_is_written_once(tmp_path):
     path = tmp_path / "p.mcap"
     p = make_primitive()

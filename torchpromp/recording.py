@@ -224,6 +224,8 @@ def _trajectory_schema() -> dict:
             "q": {"$ref": "#/$defs/tensor", "description": "joint positions (T, d)"},
             "qd": {"$ref": "#/$defs/tensor", "description": "joint velocities (T, d)"},
             "weights": _OPT_TENSOR,
+            "mean": {**_OPT_TENSOR, "description": "weight mean (n,) of its distribution"},
+            "cov_factor": {**_OPT_TENSOR, "description": "V (n, r): cov = primitive cov - V V^T"},
             "context": {"type": "object", "additionalProperties": {"$ref": "#/$defs/tensor"}},
             "obstacles": _OPT_TENSOR, "obstacle_radii": _OPT_TENSOR,
             "ee_path": _OPT_TENSOR, "tube_mean": _OPT_TENSOR, "tube_std": _OPT_TENSOR,
@@ -449,6 +451,8 @@ class TrajectoryRecord:
     ee_path: Tensor | None = None
     tube: tuple[Tensor, Tensor] | None = None
     weights: Tensor | None = None
+    mean: Tensor | None = None
+    cov_factor: Tensor | None = None
     info: dict[str, Any] = field(default_factory=dict)
     start_ns: int = 0
 
@@ -475,6 +479,18 @@ class Recording:
 
     def __len__(self) -> int:
         return len(self.trajectories)
+
+    def distribution(self, i: int) -> ProMP:
+        """The distribution trajectory ``i`` came from: its primitive, with the recorded
+        ``mean`` and ``cov_factor`` when present (``N(mean, Sigma_p - V V^T)``)."""
+        r = self.trajectories[i]
+        if r.primitive is None:
+            raise ValueError(f"trajectory {i} does not reference a primitive")
+        p = self.primitives[r.primitive].promp()
+        if r.mean is None and r.cov_factor is None:
+            return p
+        mean = p.mean if r.mean is None else r.mean
+        return ProMP(mean, p.cov_base, p.basis, p.duration, p.noise_cov, cov_factor=r.cov_factor)
 
     def stacked(self, key: str = "q") -> Tensor:
         """``t``, ``q`` or ``qd`` of all trajectories stacked: ``(N, T)`` / ``(N, T, d)``
@@ -653,6 +669,8 @@ class Recorder:
         ee_path: Tensor | None = None,
         tube: tuple[Tensor, Tensor] | None = None,
         weights: Tensor | None = None,
+        mean: Tensor | None = None,
+        cov_factor: Tensor | None = None,
         info: Mapping[str, Any] | None = None,
     ) -> int:
         """Record one trajectory as one chunk, flushed to the OS; returns its index.
@@ -679,6 +697,13 @@ class Recorder:
             mean line and ``mean +/- 2 std`` ellipsoids.
         weights:
             The trajectory's basis weights ``(n,)``, stored exactly.
+        mean, cov_factor:
+            The distribution the trajectory was drawn from, when it is not the primitive
+            itself but derived from it: weight mean ``(n,)`` and downdate ``V (n, r)``,
+            meaning ``N(mean, Sigma_p - V V^T)`` with ``Sigma_p`` the primitive's
+            covariance (how :meth:`ProMP.condition` returns posteriors; a contextual
+            ProMP with shared ``xi`` has its own ``mean`` and no factor). Needs
+            ``primitive``; see :meth:`Recording.distribution`.
         info:
             Extra JSON-serialisable values (numbers, strings, booleans).
         """
@@ -737,6 +762,15 @@ class Recorder:
                     raise ValueError(f"{name} must have shape (T={n_t}, 3), got "
                                      f"{tuple(x.shape)}")
         w = None if weights is None else _as_tensor(weights, "weights")
+        mu = None if mean is None else _as_tensor(mean, "mean")
+        factor = None if cov_factor is None else _as_tensor(cov_factor, "cov_factor")
+        if (mu is not None or factor is not None) and primitive is None:
+            raise ValueError("mean and cov_factor describe a distribution derived from a "
+                             "primitive: pass primitive= as well")
+        if mu is not None and mu.ndim != 1:
+            raise ValueError(f"mean must have shape (n,), got {tuple(mu.shape)}")
+        if factor is not None and factor.ndim != 2:
+            raise ValueError(f"cov_factor must have shape (n, r), got {tuple(factor.shape)}")
         for name, x in (("obstacles", obs), ("obstacle_radii", radii), ("ee_path", ee),
                         *zip(("tube mean", "tube std"), tube_t or (), strict=False)):
             if x is not None and not bool(torch.isfinite(x).all()):
@@ -755,7 +789,8 @@ class Recorder:
         record = _json_bytes({
             "index": index, "start_ns": start, "primitive": primitive, "status": status,
             "t": _encode_tensor(t), "q": _encode_tensor(q), "qd": _encode_tensor(qd),
-            "weights": _opt(w), "context": {k: _encode_tensor(v) for k, v in ctx.items()},
+            "weights": _opt(w), "mean": _opt(mu), "cov_factor": _opt(factor),
+            "context": {k: _encode_tensor(x) for k, x in ctx.items()},
             "obstacles": _opt(obs), "obstacle_radii": _opt(radii), "ee_path": _opt(ee),
             "tube_mean": _opt(None if tube_t is None else tube_t[0]),
             "tube_std": _opt(None if tube_t is None else tube_t[1]),
@@ -870,7 +905,10 @@ def _decode_trajectory(data: bytes) -> TrajectoryRecord:
             ee_path=_opt_decode(obj["ee_path"], "ee_path"),
             tube=None if tm is None else (_decode_tensor(tm, "tube_mean"),
                                           _decode_tensor(ts, "tube_std")),
-            weights=_opt_decode(obj["weights"], "weights"), info=dict(obj["info"]),
+            weights=_opt_decode(obj["weights"], "weights"),
+            mean=_opt_decode(obj.get("mean"), "mean"),
+            cov_factor=_opt_decode(obj.get("cov_factor"), "cov_factor"),
+            info=dict(obj["info"]),
             start_ns=int(obj["start_ns"]))
     except (KeyError, TypeError, ValueError) as e:
         raise RecordingError(f"malformed trajectory record: {e}") from None
