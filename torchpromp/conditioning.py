@@ -88,12 +88,51 @@ def project_cov(base: Tensor, factor: Tensor | None, rows: Tensor, n_dof: int,
     Returns U ``(*, n, Km)`` and ``H Sigma H^T`` ``(*, Km, Km)``.
     """
     rows_b = rows.unsqueeze(-4)  # broadcast against the matrix row index
-    u = apply_observation(base, rows_b, n_dof, dofs)  # (*, n, Km)
+    if base.ndim == 2:
+        u = _base_ht(base, rows, n_dof, dofs)  # (*q, n, Km), one GEMM
+    else:
+        u = apply_observation(base, rows_b, n_dof, dofs)  # (*, n, Km)
     if factor is not None:
         hv = apply_observation(factor.mT, rows_b, n_dof, dofs)  # (*, r, Km)
         u = u - factor @ hv
-    huh = apply_observation(u.mT, rows_b, n_dof, dofs)  # (*, Km, Km)
+    huh = _h_cols(u, rows, n_dof, dofs)  # (*, Km, Km)
     return u, 0.5 * (huh + huh.mT)
+
+
+def _base_ht(base: Tensor, rows: Tensor, n_dof: int, dofs: Tensor | None) -> Tensor:
+    """``base H^T`` for one (unbatched) ``base (n, n)`` and rows ``(*q, K, R, Nf)`` ->
+    ``(*q, n, K R m)``.
+
+    One GEMM, ``(*q K R, Nf) @ (Nf, n m)``, whose output is already in the
+    ``(*q, n, Km)`` order for single-row observations (``K R = 1``); the layout then
+    serves the triangular solve of :func:`condition_factors` without a copy.
+    """
+    n, nf = base.shape[-1], rows.shape[-1]
+    *q, k, r, _ = rows.shape
+    # base[a, j Nf + f] -> right[f, a, j]: the GEMM's right factor (a small copy)
+    right = base.view(n, n_dof, nf).permute(2, 0, 1)
+    if dofs is not None:
+        right = right.index_select(-1, dofs)
+    m = right.shape[-1]
+    # (*q K R, Nf) @ (Nf, n m) -> (*q, K, R, n, m) -> (*q, n, K, R, m)
+    u = (rows.reshape(-1, nf) @ right.reshape(nf, n * m)).view(*q, k, r, n, m)
+    return u.movedim(-2, -4).reshape(*q, n, k * r * m)
+
+
+def _h_cols(u: Tensor, rows: Tensor, n_dof: int, dofs: Tensor | None) -> Tensor:
+    """``H u`` for a stack of columns ``u (*, n, c)`` -> ``(*, K R m, c)``.
+
+    Batched over ``(*, DoF)``: ``(K R, Nf) @ (Nf, c)`` per DoF block of ``u``, which
+    reads ``u`` in place (a contiguous ``u`` needs no copy).
+    """
+    nf = rows.shape[-1]
+    *q, k, r, _ = rows.shape
+    u4 = u.unflatten(-2, (n_dof, nf))  # (*, d, Nf, c)
+    if dofs is not None:
+        u4 = u4.index_select(-3, dofs)
+    # (*q, 1, K R, Nf) @ (*, m, Nf, c) -> (*, m, K R, c) -> (*, K R, m, c)
+    out = rows.reshape(*q, 1, k * r, nf) @ u4
+    return out.movedim(-3, -2).flatten(-3, -2)
 
 
 def condition_factors(
@@ -117,7 +156,8 @@ def condition_factors(
     ``(*, n, r')`` with ``Sigma' = base - factor factor^T``.
     """
     u, huh = project_cov(base, factor, rows, n_dof, dofs)
-    u = prior_scale * u
+    if prior_scale != 1.0:
+        u = prior_scale * u
     a = prior_scale * huh
     if obs_cov is not None:
         a = a + obs_cov
