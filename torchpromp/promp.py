@@ -139,14 +139,16 @@ class ProMP(nn.Module):
         )
 
     def _derived(self, mean: Tensor, base: Tensor, factor: Tensor | None) -> ProMP:
-        """A ProMP with this one's basis (a copy), duration and noise.
-
-        The basis is copied, not shared: ``Module.to`` converts in place, so with a
-        shared basis ``posterior.to(torch.float32)`` would silently round the
-        prior's centres to float32 too.
-        """
-        return ProMP(mean, base, copy.deepcopy(self.basis), self.duration, self.noise_cov,
+        """A ProMP sharing this one's basis, duration and noise."""
+        return ProMP(mean, base, self.basis, self.duration, self.noise_cov,
                      cov_factor=factor, validate=False)
+
+    def _apply(self, fn, recurse=True):
+        # .to()/.float()/.cuda() convert submodules in place, and derived ProMPs share
+        # their prior's basis: convert a private copy, or posterior.to(torch.float32)
+        # would silently round the prior's centres to float32 too.
+        self.basis = copy.deepcopy(self.basis)
+        return super()._apply(fn, recurse)
 
     @classmethod
     def from_state_dict(cls, state: Mapping[str, Tensor], validate: bool = True) -> ProMP:
@@ -214,7 +216,8 @@ class ProMP(nn.Module):
     # --------------------------------------------------------------- marginals
     def marginals(self, t, observe: str = "position", dofs: Sequence[int] | None = None,
                   noise: bool = True) -> tuple[Tensor, Tensor]:
-        """Per-time trajectory marginals ``N(Phi_t^T mu, Phi_t^T Sigma Phi_t + Sigma_y)``.
+        """Per-time trajectory marginals ``N(Phi_t^T mu, Phi_t^T Sigma Phi_t + Sigma_y)``
+        (paper Eqs. 1-2, the integrand of Eq. 3).
 
         t ``(T,)`` -> mean ``(*B, T, m)``, cov ``(*B, T, m, m)``; ``m = d`` for
         positions or velocities, ``2d`` for ``observe="state"`` (positions first).
