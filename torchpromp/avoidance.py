@@ -90,11 +90,13 @@ class AvoidResult:
     mahalanobis:
         ``(*B,)`` Mahalanobis distance of the solution: paper mode, the largest over
         obstacles of the marginal one at ``t*`` (Eq. 17, square-rooted); trajectory
-        mode ``||u||``, the weight-space one (it bounds every marginal one).
+        mode ``||u||``, the weight-space one (it bounds every marginal one). NaN
+        where infeasible.
     clearance:
         ``(*B,)`` the smallest metric distance to an obstacle minus its clearance
         ``D`` at the solution, over the closest times (paper) or the grid
-        (trajectory); ``>= 0`` up to round-off when feasible.
+        (trajectory); ``>= 0`` up to round-off when feasible. Where infeasible:
+        NaN (paper) or the last SCP iterate's shortfall (trajectory, negative).
     closest_time:
         Paper mode: ``(*B, O)`` times ``t*`` at which each obstacle is handled.
     iterations:
@@ -361,7 +363,9 @@ def _avoid_paper(promp: ProMP, obstacles: Tensor, clearance: Tensor, m: Tensor,
     nan = torch.tensor(float("nan"), dtype=a.dtype, device=a.device)
     weights = torch.where(feasible[..., None], weights, nan)
     obj = torch.where(feasible, obj, nan)
-    return AvoidResult(weights, feasible, status, promp, obj, maha.amax(-1), clear,
+    maha = torch.where(feasible, maha.amax(-1), nan)
+    clear = torch.where(feasible, clear, nan)
+    return AvoidResult(weights, feasible, status, promp, obj, maha, clear,
                        closest_time=t_star, iterations=it_count)
 
 
@@ -800,7 +804,8 @@ def _avoid_trajectory(promp, obstacles, clearance, m, b, t, points_fn, q_min, q_
     weights = torch.where(feasible[:, None], weights, nan).reshape(*batch, n)
     obj = (weights - promp.mean.expand(*batch, n)).square().sum(-1)
     return AvoidResult(weights, feasible.reshape(batch), status.reshape(batch), promp, obj,
-                       u_all.norm(dim=-1).reshape(batch), -short.to(dev).reshape(batch),
+                       torch.where(feasible, u_all.norm(dim=-1), nan).reshape(batch),
+                       -short.to(dev).reshape(batch),
                        iterations=iters.to(dev).reshape(batch))
 
 
