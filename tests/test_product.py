@@ -101,6 +101,26 @@ def test_product_broadcasts_batches_like_the_per_element_loop(gen):
             torch.testing.assert_close(r[i, j].cov, one.cov, **TOL)
 
 
+@given(batch1=st.sampled_from([(), (2,), (3, 1)]), batch2=st.sampled_from([(), (1,), (2,)]),
+       scale=st.sampled_from([1e-6, 1e-2, 1.0, 1e3]), seed=st.integers(0, 2**16))
+def test_property_product_shapes_psd_and_precision_sum(batch1, batch2, scale, seed):
+    gen = torch.Generator().manual_seed(seed)
+    basis = tp.GaussianBasis(3)
+    p1 = tp.ProMP(torch.randn(*batch1, 6, generator=gen, dtype=F64),
+                  random_spd(6, gen, batch=batch1), basis)
+    p2 = tp.ProMP(torch.randn(*batch2, 6, generator=gen, dtype=F64),
+                  random_spd(6, gen, batch=batch2, scale=scale), basis)
+    r = tp.product(p1, p2)
+    assert r.batch_shape == torch.broadcast_shapes(batch1, batch2)
+    assert_psd(r.cov, rtol=1e-12)
+    l1, l2 = torch.linalg.inv(p1.cov), torch.linalg.inv(p2.cov)
+    cov = torch.linalg.inv(l1 + l2)
+    mean = (cov @ (l1 @ p1.mean.unsqueeze(-1) + l2 @ p2.mean.unsqueeze(-1))).squeeze(-1)
+    big = max(1.0, scale)
+    torch.testing.assert_close(r.cov, cov, rtol=1e-9, atol=1e-12 * big)
+    torch.testing.assert_close(r.mean, mean, rtol=1e-9, atol=1e-10 * big)
+
+
 def test_product_of_a_gaussian_with_itself_halves_the_covariance(gen):
     p = _prior(gen)
     # a hard-conditioned posterior: singular covariance, so Sigma_1 + Sigma_2 is singular
