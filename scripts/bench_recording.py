@@ -113,13 +113,17 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=10_000, help="trajectories (default 10,000)")
     ap.add_argument("--quick", action="store_true", help="small smoke run (n = 300)")
     ap.add_argument("--json", type=Path, default=None, help="write the results here")
+    ap.add_argument("--repeat", type=int, default=2,
+                    help="runs per configuration; the fastest is reported (default 2)")
     args = ap.parse_args()
     n = 300 if args.quick else args.n
     torch.set_num_threads(max(1, torch.get_num_threads()))
 
     p = make_primitive()
     t = torch.linspace(0.0, float(p.duration), T_STEPS, dtype=torch.float64)
-    q, qd, gen = generate(p, t, n, seed=0)
+    runs = [generate(p, t, n, seed=0) for _ in range(max(1, args.repeat))]
+    q, qd, _ = runs[0]
+    gen = {k: min(r[2][k] for r in runs) for k in runs[0][2]}
 
     results = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -127,7 +131,9 @@ def main() -> None:
                    for compression in (None, "lz4", "zstd")] + [("full", "zstd", 10)]
         for payload, compression, every in configs:
             path = Path(tmp) / f"{payload}-{compression}-{every}.mcap"
-            secs = record(path, p, t, q, qd, compression, payload, every)
+            # best of --repeat: on a shared machine the minimum is the least noisy
+            secs = min(record(path, p, t, q, qd, compression, payload, every)
+                       for _ in range(max(1, args.repeat)))
             size = path.stat().st_size
             row = {"payload": payload, "compression": compression or "none", "n": n,
                    "joint_states_every": every,
@@ -145,7 +151,8 @@ def main() -> None:
     enc = bench_encoders(q, qd, min(n, 200))
 
     print(f"\nRecording {n} trajectories x {T_STEPS} steps x {N_DOF} DoF "
-          f"(torch {torch.__version__}, {torch.get_num_threads()} threads)")
+          f"(torch {torch.__version__}, {torch.get_num_threads()} threads, "
+          f"best of {max(1, args.repeat)})")
     print(f"generation: ProMP.sample {gen['sample_s']:.3f} s "
           f"({n / gen['sample_s']:,.0f} traj/s); weights -> (q, qd) "
           f"{gen['sample_state_s']:.3f} s ({n / gen['sample_state_s']:,.0f} traj/s)\n")
