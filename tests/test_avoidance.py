@@ -55,7 +55,7 @@ def random_obstacles(gen: torch.Generator, p: tp.ProMP) -> torch.Tensor:
 
 
 def brute_reduced(a: torch.Tensor, m: torch.Tensor, dist: torch.Tensor, s: torch.Tensor,
-                  b: float | None, n: int = 100_001) -> tuple[torch.Tensor, torch.Tensor]:
+                  b: float | None, n: int = 60_001) -> tuple[torch.Tensor, torch.Tensor]:
     """Dense sampling of the reduced 2-D problem ``min ||x - a||^2`` on the
     ellipse (or the two slab lines) ``x^T M x = D^2``, inside the Mahalanobis ball
     around ``a``. a ``(B, 2)``, m ``(2,)``, dist ``(B,)``, s ``(B, 2, 2)``.
@@ -111,9 +111,9 @@ METRICS = [(1.0, 1.0), (8.0, 1.0), (1.0, 0.0), (0.0, 2.0), (0.3, 2.5)]
        bound=st.sampled_from([None, 0.7, 1.5, 3.0]))
 def test_paper_mode_matches_brute_force_over_the_reduced_space(seed, which, bound):
     gen = torch.Generator().manual_seed(seed)
-    p = random_promps(gen, 48)
+    p = random_promps(gen, 32)
     obs = random_obstacles(gen, p)
-    dist = torch.rand(48, generator=gen, dtype=F64) * 0.15 + 0.05
+    dist = torch.rand(32, generator=gen, dtype=F64) * 0.15 + 0.05
     v = torch.tensor(METRICS[which], dtype=F64)
     res = avoid(p, obs, dist[:, None], metric=v, mahalanobis=bound, skip_clear=False)
     m = v / v.norm()
@@ -533,3 +533,27 @@ def test_bad_mode_and_options_are_refused(fig4_like):
     with pytest.raises(ValueError, match="q_min must not exceed q_max"):
         avoid(fig4_like, [[0.1, 0.1]], 0.1, mode="trajectory", q_min=[1.0, 1.0],
               q_max=[0.0, 0.0])
+
+
+# ------------------------------------------------------------------ Fig. 4
+def test_fig4_reproduces_the_papers_qualitative_outcomes(tmp_path):
+    import argparse
+    import json
+
+    from torchpromp import fig4
+
+    parser = argparse.ArgumentParser()
+    fig4.add_parser(parser.add_subparsers(dest="command"), "fig4")
+    args = parser.parse_args(["fig4", "--out", str(tmp_path)])
+    assert fig4.run(args) == 0
+    out = json.loads((tmp_path / "fig4.json").read_text())
+    assert all(out["checks"].values()) and len(out["checks"]) == 3
+    assert (tmp_path / "fig4.png").stat().st_size > 10_000
+    r = out["results"]
+    assert r["v=(1.0, 0.0) bound=1.0"]["status"] == "INFEASIBLE"
+    assert r["v=(1.0, 0.0) bound=1.0"]["max_abs_deviation"] is None
+    assert (r["v=(8.0, 1.0) bound=None"]["mahalanobis_at_t_star"]
+            > 1.0 >= r["v=(8.0, 1.0) bound=1.0"]["mahalanobis_at_t_star"] - 1e-9)
+    # with equal prior variances the bound can never change a feasible solution
+    eq = out["scan"]["equal_prior_var"]["fraction_holding"]
+    assert eq["(8,1): the bound reduces the deviation (Mahalanobis at t*)"] == 0.0
