@@ -200,6 +200,9 @@ def test_flange_jacobian_matches_autograd_and_finite_differences(kin):
         torch.testing.assert_close(jac[3:], omega, atol=1e-8, rtol=0)
         # and pytorch-kinematics' own Jacobian
         torch.testing.assert_close(jac, kin.chain.jacobian(q)[0], atol=1e-14, rtol=0)
+        jac2, pose = kin.jacobian(q, return_pose=True)
+        torch.testing.assert_close(jac2, jac, atol=0, rtol=0)
+        torch.testing.assert_close(pose, kin.flange_pose(q), atol=0, rtol=0)
 
 
 def test_point_jacobians_match_autograd_and_finite_differences(kin):

@@ -11,9 +11,10 @@ import pytest
 import torch
 
 import torchpromp as tp
+from torchpromp.avoidance import AvoidStatus
 from torchpromp.kinematics import Kinematics, LinkPoints
-from torchpromp.robots import wam7, wam7_link_points
-from torchpromp.taskspace import condition_task, task_marginals, task_mean
+from torchpromp.robots import load_serial_chain, wam7, wam7_link_points, wam7_urdf
+from torchpromp.taskspace import avoid_task, condition_task, task_marginals, task_mean
 
 F64 = torch.float64
 Q_START = (0.0, 0.6, 0.0, 1.6, 0.0, 0.9, 0.0)
@@ -218,3 +219,98 @@ def test_bad_inputs_are_clear_errors(kin):
         task_mean(p, wam7(), t)
     with pytest.raises(ValueError, match=r"t must lie in \[0, duration"):
         condition_task(p, kin, torch.tensor([1.5], dtype=F64), torch.zeros(1, 3, dtype=F64))
+
+
+# -------------------------------------------------------------- avoidance
+DURATION = 8.0
+
+
+@pytest.fixture(scope="module")
+def line_promp(kin) -> tp.ProMP:
+    """A joint-space WAM ProMP whose flange follows a straight line in a horizontal
+    plane (9 Cartesian via-points), its end then moved 10 cm sideways."""
+    seed = torch.tensor([0.0, 0.9, 0.0, 1.7, 0.0, 0.55, 0.0], dtype=F64)
+    prior = tp.ProMP.from_endpoints(seed, seed, tp.GaussianBasis(10), prior_var=0.2,
+                                    duration=DURATION)
+    start = torch.tensor([0.35, -0.15, 0.05], dtype=F64)
+    end = torch.tensor([0.70, -0.15, 0.05], dtype=F64)
+    # the start is a joint configuration (exactly fixed), found by task-space
+    # conditioning; then soft points along the line (the end stays variable)
+    t0 = torch.tensor([0.0], dtype=F64)
+    q_start = condition_task(prior, kin, t0, start[None]).promp.mean_trajectory(t0)
+    fixed = prior.condition(t0, q_start)
+    tv = torch.linspace(0, DURATION, 9, dtype=F64)[1:]
+    s = tp.min_jerk(torch.zeros(1, dtype=F64), torch.ones(1, dtype=F64), tv, DURATION)
+    cov = 1e-5 * torch.eye(3, dtype=F64).expand(8, 3, 3)
+    nominal = condition_task(fixed, kin, tv, start + (end - start) * s, cov=cov).promp
+    new_end = end + torch.tensor([0.0, 0.10, 0.0], dtype=F64)
+    return condition_task(nominal, kin, torch.tensor([DURATION], dtype=F64), new_end[None]).promp
+
+
+def _bottles(p: tp.ProMP, kin: Kinematics) -> torch.Tensor:
+    """Two obstacles just beside the mean flange path, at 45 % and 70 % of the motion
+    (far enough from the fixed start and end configurations to be avoidable)."""
+    x = task_mean(p, kin, torch.tensor([0.45, 0.7], dtype=F64) * DURATION)
+    return x + torch.tensor([[0.0, 0.03, 0.0], [0.0, -0.03, 0.0]], dtype=F64)
+
+
+def test_avoid_task_keeps_every_link_point_outside_every_obstacle(kin, line_promp):
+    obs = _bottles(line_promp, kin)
+    pts = wam7_link_points(3, 3, 2)
+    clearance = 0.08
+    t = torch.linspace(0, DURATION, 40, dtype=F64)
+    # the unconstrained mean collides
+    before = kin.points(line_promp.mean_trajectory(t), pts)  # (T, P, 3)
+    assert (before[:, :, None] - obs).norm(dim=-1).min() < 0.5 * clearance
+    res = avoid_task(line_promp, kin, obs, clearance, points=pts, t=t)
+    assert bool(res.feasible) and res.status_names() == ["SOLVED"]
+    q = line_promp.trajectory(res.weights, t)
+    after = kin.points(q, pts)
+    dist = (after[:, :, None] - obs).norm(dim=-1)  # (T, P, O): every point, time, obstacle
+    assert bool((dist >= clearance * (1 - 1e-6)).all())
+    torch.testing.assert_close(res.clearance, (dist - clearance).min(), atol=1e-12, rtol=0)
+    assert bool(((q >= kin.lower) & (q <= kin.upper)).all())
+    # the start configuration is fixed exactly; the end is fixed in task space to
+    # first order (its joint null space may move, which moves it to second order)
+    q0 = line_promp.mean_trajectory(t[[0, -1]])
+    torch.testing.assert_close(q[0], q0[0], atol=1e-9, rtol=0)
+    assert (kin.flange_position(q[-1]) - kin.flange_position(q0[-1])).norm() < 5e-3
+
+
+def test_avoid_task_respects_joint_limits_that_the_free_solution_breaks(kin, line_promp):
+    obs = _bottles(line_promp, kin)
+    t = torch.linspace(0, DURATION, 30, dtype=F64)
+    q1 = line_promp.mean_trajectory(t)[:, 0]
+    lo, hi = float(q1.min()) - 0.01, float(q1.max()) + 0.01
+    urdf = wam7_urdf().replace('lower="-2.6" upper="2.6"', f'lower="{lo!r}" upper="{hi!r}"')
+    tight = Kinematics(load_serial_chain(urdf, "wam_flange"))
+    free = avoid_task(line_promp, tight, obs, 0.08, t=t, joint_limits=False)
+    q_free = line_promp.trajectory(free.weights, t)
+    assert bool(free.feasible) and (q_free[:, 0] > hi).any() | (q_free[:, 0] < lo).any()
+    res = avoid_task(line_promp, tight, obs, 0.08, t=t)
+    assert bool(res.feasible)
+    q = line_promp.trajectory(res.weights, t)
+    assert bool(((q >= tight.lower - 1e-7) & (q <= tight.upper + 1e-7)).all())
+    d = (kin.flange_position(q)[:, None] - obs).norm(dim=-1)
+    assert bool((d >= 0.08 * (1 - 1e-6)).all())
+
+
+def test_avoid_task_leaves_a_clear_trajectory_alone(kin, line_promp):
+    far = torch.tensor([[0.0, -0.8, 0.6]], dtype=F64)
+    res = avoid_task(line_promp, kin, far, 0.05, points=wam7_link_points(2, 2, 1),
+                     t=torch.linspace(0, DURATION, 20, dtype=F64))
+    assert res.status_names() == [AvoidStatus.CLEAR.name] and bool(res.feasible)
+    torch.testing.assert_close(res.weights, line_promp.mean, atol=0, rtol=0)
+    assert res.clearance > 0
+
+
+def test_avoid_task_bad_inputs_are_clear_errors(kin, line_promp):
+    with pytest.raises(ValueError, match=r"obstacles must have shape \(\*B, O, 3\)"):
+        avoid_task(line_promp, kin, torch.zeros(2, 2, dtype=F64), 0.1)
+    with pytest.raises(ValueError, match="clearance must be a scalar"):
+        avoid_task(line_promp, kin, torch.zeros(2, 3, dtype=F64), torch.ones(3, dtype=F64))
+    with pytest.raises(ValueError, match="sets points_fn itself"):
+        avoid_task(line_promp, kin, torch.zeros(2, 3, dtype=F64), 0.1, points_fn=None)
+    with pytest.raises(ValueError, match="unknown link name"):
+        avoid_task(line_promp, kin, torch.zeros(2, 3, dtype=F64), 0.1,
+                   points=LinkPoints.origins("hand"))

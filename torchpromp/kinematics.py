@@ -209,18 +209,25 @@ class Kinematics:
         return self._points(q, points, enforce_limits, jacobian=False)[0]
 
     # -------------------------------------------------------------- Jacobians
-    def jacobian(self, q: Tensor, enforce_limits: bool | None = None) -> Tensor:
+    def jacobian(self, q: Tensor, enforce_limits: bool | None = None,
+                 return_pose: bool = False) -> Tensor | tuple[Tensor, Tensor]:
         """Geometric Jacobian of the end frame in the base frame, ``(*batch, 6, n)``:
-        rows ``[v; omega]`` (linear velocity of the frame origin, angular velocity)."""
+        rows ``[v; omega]`` (linear velocity of the frame origin, angular velocity).
+        With ``return_pose``, also the end-frame pose ``(*batch, 4, 4)`` from the same
+        FK pass."""
         q = self._validate(q, "q", enforce_limits)
         tf = self._transforms(q)
         z, o = self._axes(tf, q)
-        p = tf[self.chain._serial_eef_frame_idx, :, :3, 3]  # (N, 3)
+        pose = tf[self.chain._serial_eef_frame_idx]  # (N, 4, 4)
+        p = pose[:, :3, 3]
         rev = self._revolute.to(q.device)[:, None, None]
         lin = torch.where(rev, torch.cross(z, p - o, dim=-1), z)  # (n, N, 3)
         ang = torch.where(rev, z, torch.zeros_like(z))
         jac = torch.cat([lin, ang], dim=-1).permute(1, 2, 0)  # (N, 6, n)
-        return jac.reshape(*q.shape[:-1], 6, self.n_joints)
+        jac = jac.reshape(*q.shape[:-1], 6, self.n_joints)
+        if return_pose:
+            return jac, pose.reshape(*q.shape[:-1], 4, 4)
+        return jac
 
     def point_jacobians(self, q: Tensor, points: LinkPoints,
                         enforce_limits: bool | None = None) -> tuple[Tensor, Tensor]:

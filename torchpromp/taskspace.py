@@ -11,7 +11,11 @@ Cartesian positions. This module gives
   via-points, Eqs. 4-6 with the observation ``x = f(Phi_t^T w)`` linearised at the
   current posterior mean and iterated to convergence (an iterated extended
   Kalman update, i.e. Gauss-Newton on the posterior mode, as in probabilistic
-  inverse kinematics).
+  inverse kinematics);
+* :func:`avoid_task`: Cartesian obstacle avoidance (Section IV, in task space)
+  through the trajectory mode of :func:`torchpromp.avoidance.avoid`, with the
+  forward kinematics of the flange and of points along the links linearised at
+  every SCP iteration, and the joint limits as position bounds.
 
 Kinematics come from :class:`torchpromp.kinematics.Kinematics`; points default
 to the flange.
@@ -20,12 +24,13 @@ to the flange.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 from torch import Tensor
 
 from ._linalg import check_psd, robust_cholesky
+from .avoidance import AvoidResult, AvoidStatus, avoid
 from .conditioning import (
     apply_observation,
     block_diag_cov,
@@ -36,7 +41,7 @@ from .conditioning import (
 from .kinematics import Kinematics, LinkPoints
 from .promp import ProMP
 
-__all__ = ["TaskConditioning", "condition_task", "task_marginals", "task_mean"]
+__all__ = ["TaskConditioning", "avoid_task", "condition_task", "task_marginals", "task_mean"]
 
 _N_BACKTRACK = 8  # step fractions 1, 1/2, ..., 1/128 tried per Gauss-Newton iteration
 
@@ -274,3 +279,173 @@ def condition_task(
         factor = cat_factors(promp.cov_factor, factor)
     post = promp._derived(mean, promp.cov_base, factor)
     return TaskConditioning(post, error, converged, it)
+
+
+def avoid_task(
+    promp: ProMP,
+    kin: Kinematics,
+    obstacles,
+    clearance,
+    points: LinkPoints | None = None,
+    *,
+    t=None,
+    joint_limits: bool = True,
+    metric=None,
+    mahalanobis: float | None = None,
+    activation: float = 0.0,
+    max_rounds: int = 5,
+    tol: float = 1e-3,
+    trust_radius: float = 50.0,
+    **kwargs,
+) -> AvoidResult:
+    """Keep arm points clear of Cartesian obstacles (paper Section IV in task space).
+
+    A joint-space ProMP's mean is moved to the closest weights (``||w - mu||^2``, or
+    the Mahalanobis objective) for which every point of ``points`` (the flange by
+    default) keeps distance ``>= clearance`` from every obstacle centre at every
+    time of ``t``, with the joints inside their limits. Each solve is the
+    trajectory mode of :func:`torchpromp.avoidance.avoid` with ``points_fn`` the
+    forward kinematics of the points and their Jacobians, linearised at each
+    sequential convex programming iteration.
+
+    Constraint generation keeps the convex subproblems small: only the points and
+    times (padded by one grid step) where the mean comes within ``activation`` of
+    an obstacle's clearance, and the joint limits only if the mean comes within
+    ``activation`` radians of one, are handed to the solver; the solution is then
+    checked on the whole grid with every point and the limits, and whatever it
+    violates is added and solved again (at most ``max_rounds`` solves). The returned
+    ``feasible``/``clearance`` are those of the full check.
+
+    Parameters
+    ----------
+    obstacles: ``(*Bo, O, 3)`` obstacle centres in the chain's base frame.
+    clearance: scalar, ``(O,)`` per obstacle, or ``(P, O)`` per point and obstacle
+        (obstacle radius plus the link's radius at that point).
+    points: :class:`LinkPoints` to keep clear (e.g.
+        :func:`torchpromp.robots.wam7_link_points`, which ends at the flange).
+    t: ``(T,)`` times where the constraints hold (default: 100 over the duration).
+        Between grid points the clearance is not guaranteed: use a grid fine
+        enough for the speed of the motion.
+    joint_limits: keep the joints inside the chain's limits (position bounds).
+    metric: None (default) for Euclidean distance in the base frame's units;
+        otherwise ``v (3,)`` with the paper's ``M = diag(v) / ||v||`` (as in
+        :func:`~torchpromp.avoidance.avoid`; ``clearance`` is then in that metric).
+    mahalanobis: as in :func:`~torchpromp.avoidance.avoid`.
+    activation: distance (and joint-limit margin) within which constraints are
+        passed to the solver from the start (0: only the violated ones, which keeps
+        the subproblems smallest; larger values can save rounds).
+    max_rounds: solves at most; a solution still violating the full check then is
+        reported infeasible.
+    tol: the SCP's convergence tolerance (relative; see
+        :func:`~torchpromp.avoidance.avoid`).
+    trust_radius: the SCP's initial trust region in whitened weight units
+        (``w = mu + L u``). Kinematic corrections of a few centimetres are nearly
+        linear, so a wide first region saves iterations; it shrinks on its own when
+        a step is rejected.
+    kwargs: further trajectory-mode options (``objective``, ``max_iter``,
+        ``solver``, ``margin``).
+
+    Returns an :class:`~torchpromp.avoidance.AvoidResult`; ``clearance`` is the
+    smallest distance minus clearance over the whole grid and all points.
+    """
+    _check_inputs(promp, kin)
+    pts, _ = _points(kin, points)
+    for key in ("points_fn", "mode", "q_min", "q_max"):
+        if key in kwargs:
+            raise ValueError(f"avoid_task sets {key} itself")
+    if not isinstance(max_rounds, int) or max_rounds < 1:
+        raise ValueError(f"max_rounds must be a positive int, got {max_rounds!r}")
+    if not activation >= 0:
+        raise ValueError(f"activation must be non-negative, got {activation!r}")
+    obstacles = promp._tensor(obstacles, "obstacles")
+    if obstacles.ndim < 2 or obstacles.shape[-1] != 3:
+        raise ValueError(f"obstacles must have shape (*B, O, 3) (Cartesian centres), got "
+                         f"{tuple(obstacles.shape)}")
+    n_obs, n_pts = obstacles.shape[-2], len(pts)
+    clearance = promp._tensor(clearance, "clearance")
+    try:
+        dd = clearance.expand(n_pts, n_obs)
+    except RuntimeError:
+        raise ValueError(f"clearance must be a scalar, (O,) = ({n_obs},) or (P, O) = "
+                         f"({n_pts}, {n_obs}), got {tuple(clearance.shape)}") from None
+    if bool((dd <= 0).any()):
+        raise ValueError("clearance must be positive")
+    tt = (torch.linspace(0, 1, 100, dtype=promp.dtype, device=promp.device) * promp.duration
+          if t is None else promp._times(t).reshape(-1))
+    if metric is None:
+        m_diag, scale = None, 3.0**-0.25  # avoid()'s M for v = ones(3) is I / sqrt(3)
+    else:
+        v = promp._tensor(metric, "metric")
+        if v.shape != (3,) or bool((v < 0).any()) or not bool((v > 0).any()):
+            raise ValueError(f"metric must be 3 non-negative weights, not all zero, got {v}")
+        m_diag, scale = v / v.norm(), 1.0
+    lo, hi = kin.lower.to(promp.mean), kin.upper.to(promp.mean)
+
+    def check(q: Tensor) -> tuple[Tensor, Tensor]:
+        """Clearance slack ``(*, T, P)`` (min over obstacles) and limit slack ``(*, T)``
+        of joint trajectories ``q (*, T, d)``."""
+        diff = kin.points(q, pts, enforce_limits=False).unsqueeze(-2) - obstacles.unsqueeze(-3)
+        dist = diff.norm(dim=-1) if m_diag is None \
+            else (diff.square() * m_diag).sum(-1).clamp_min(0).sqrt()  # (*, T, P, O)
+        slack = (dist - dd).amin(-1)
+        lim = torch.minimum(q - lo, hi - q).amin(-1)
+        return slack, lim
+
+    def points_fn(q: Tensor) -> tuple[Tensor, Tensor]:
+        # q (T, d) -> p (T, P', 3), J (T, P', 3, d); limits are constraints, not checks
+        return kin.point_jacobians(q, active_pts, enforce_limits=False)
+
+    slack, lim = check(promp.mean_trajectory(tt))
+    batch_dims = tuple(range(slack.ndim - 2))
+    near = (slack < activation).any(batch_dims) if batch_dims else slack < activation  # (T, P)
+    lim_t = (lim < activation).any(batch_dims) if batch_dims else lim < activation  # (T,)
+    limits_on = joint_limits and bool(lim_t.any())
+    if not bool(near.any()):  # nothing close: let avoid() confirm at the closest pair
+        flat = slack.reshape(-1, *slack.shape[-2:]).amin(0).argmin()
+        near = near.clone().view(-1)
+        near[flat] = True
+        near = near.view(tt.numel(), n_pts)
+    tol_short = 1e-7 * float(dd.max())
+    res = None
+    for _ in range(max_rounds):
+        t_on = near.any(-1) | (lim_t if limits_on else torch.zeros_like(lim_t))
+        t_on = t_on | torch.roll(t_on, 1) | torch.roll(t_on, -1)  # pad by one grid step
+        t_on[0] |= t_on[1]
+        t_on[-1] |= t_on[-2]
+        p_on = near.any(0)
+        active_pts = LinkPoints(tuple(n for n, a in zip(pts.links, p_on.tolist(), strict=True)
+                                      if a), pts.offsets[p_on.cpu()])
+        opts = dict(kwargs)
+        if limits_on:
+            opts.update(q_min=lo, q_max=hi)
+        res = avoid(promp, obstacles, dd[p_on] * scale, metric=metric, mahalanobis=mahalanobis,
+                    mode="trajectory", t=tt[t_on], points_fn=points_fn, tol=tol,
+                    trust_radius=trust_radius, **opts)
+        q = promp.trajectory(torch.nan_to_num(res.weights), tt)
+        slack, lim = check(q)
+        ok = res.feasible.unsqueeze(-1).unsqueeze(-1)
+        bad_pts = (slack < -tol_short) & ok  # (*, T, P)
+        bad_lim = (lim < -1e-7) & ok.squeeze(-1) if joint_limits \
+            else torch.zeros_like(lim, dtype=torch.bool)
+        if batch_dims:
+            bad_pts, bad_lim = bad_pts.any(batch_dims), bad_lim.any(batch_dims)
+        if not bool(bad_pts.any()) and not bool(bad_lim.any()):
+            break
+        near = near | bad_pts
+        if bool(bad_lim.any()):
+            limits_on = True
+            lim_t = lim_t | bad_lim
+    assert res is not None
+    # the full check decides feasibility; infeasible weights are NaN, as in avoid()
+    slack_all = slack.amin((-2, -1))
+    full_ok = slack_all >= -tol_short
+    if joint_limits:
+        full_ok = full_ok & (lim.amin(-1) >= -1e-7)
+    feasible = res.feasible & full_ok
+    # a solution the full check rejects (after max_rounds) has not converged
+    status = torch.where(res.feasible & ~full_ok,
+                         torch.full_like(res.status, int(AvoidStatus.NOT_CONVERGED)), res.status)
+    nan = torch.tensor(float("nan"), dtype=promp.dtype, device=promp.device)
+    return replace(res, feasible=feasible, status=status,
+                   weights=torch.where(feasible.unsqueeze(-1), res.weights, nan),
+                   clearance=torch.where(res.feasible, slack_all, nan))
