@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 from enum import IntEnum
 from functools import lru_cache
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -868,22 +869,43 @@ class _SCP:
         if bool((dd - f).amax() <= 0) and _within(q, self.lo, self.hi):
             return u, AvoidStatus.CLEAR, True, 0, float((dd - f).amax())
         m_lim = 0 if self.lo is None else n_t * d
-        prob, var, par = _subproblem(n, f.numel(), m_lim, self.b is not None, not self.linear)
-        par["wv"].value = wv.cpu().numpy()
-        if self.b is not None:
-            par["b"].value = float(self.b)
-        if m_lim:
-            par["A"].value = amat.reshape(n_t * d, n).cpu().numpy()
-            par["lo"].value = (self.lo - q0).reshape(-1).cpu().numpy()
-            par["hi"].value = (self.hi - q0).reshape(-1).cpu().numpy()
+        loaded: dict[int, tuple] = {}
+
+        def problem(cap: int):
+            """The cached subproblem with ``cap`` clearance rows, loaded with this
+            problem's fixed data."""
+            if cap not in loaded:
+                prob, var, par = _subproblem(n, cap, m_lim, self.b is not None, not self.linear)
+                par["wv"].value = wv.cpu().numpy()
+                if self.b is not None:
+                    par["b"].value = float(self.b)
+                if m_lim:
+                    par["A"].value = amat.reshape(n_t * d, n).cpu().numpy()
+                    par["lo"].value = (self.lo - q0).reshape(-1).cpu().numpy()
+                    par["hi"].value = (self.hi - q0).reshape(-1).cpu().numpy()
+                loaded[cap] = (prob, var, par)
+            return loaded[cap]
+
+        # Clearance rows enter the subproblem only near an obstacle (within twice the
+        # largest clearance); a step that violates a row left out brings it in and is
+        # solved again, so every accepted iterate is checked against all of them.
+        reach = dd * (1 + self.margin) + dd.amax()
+        active = f < reach
         rho = self.trust_radius
         merit = _merit(0.0, dd - f, q, self.lo, self.hi)
         status, it = AvoidStatus.NOT_CONVERGED, 0
         while it < self.max_iter:
             it += 1
             gmat, hvec = self._linearise(u, diff, f, jac, amat)
-            par["G"].value = gmat.cpu().numpy()
-            par["h"].value = hvec.cpu().numpy()
+            rows = active.reshape(-1).nonzero().squeeze(-1)
+            cap = min(_row_bucket(rows.numel()), active.numel())
+            prob, var, par = problem(cap)
+            g_np = np.zeros((cap, n))
+            h_np = -np.ones(cap)  # padding rows: 0 >= -1
+            g_np[:rows.numel()] = gmat[rows].cpu().numpy()
+            h_np[:rows.numel()] = hvec[rows].cpu().numpy()
+            par["G"].value = g_np
+            par["h"].value = h_np
             if not self.linear:
                 par["uk"].value = u.cpu().numpy()
                 par["rho"].value = rho
@@ -905,6 +927,11 @@ class _SCP:
                 break
             u_new = torch.as_tensor(var.value, dtype=q0.dtype, device=q0.device)
             q_n, jac_n, diff_n, f_n = self._eval(u_new, q0, amat, obs)
+            missed = (f_n < dd) & ~active
+            if bool(missed.any()):
+                active |= missed | (f_n < reach)
+                if self.linear:
+                    continue  # same linearisation, more rows
             merit_new = _merit(float((wv * u_new).square().sum()), dd - f_n, q_n,
                                self.lo, self.hi)
             step = float((u_new - u).norm())
@@ -979,6 +1006,12 @@ def _within(q: Tensor, lo: Tensor | None, hi: Tensor | None, tol: float = 0.0) -
     if lo is None:
         return True
     return bool(((q >= lo - tol) & (q <= hi + tol)).all())
+
+
+def _row_bucket(k: int) -> int:
+    """Row capacity of the cached subproblem: a power of two ``>= k`` (at least 16),
+    so that a handful of shapes serve every call."""
+    return max(16, 1 << max(k - 1, 0).bit_length())
 
 
 #: L1 penalty on clearance shortfall (distance units) against the squared weight
