@@ -83,6 +83,20 @@ def test_mean_and_variance_trajectories_agree_with_marginals(gen):
                                    **TOL)
 
 
+def test_a_shared_covariance_gets_the_batch_shape_of_the_means(gen):
+    basis = tp.GaussianBasis(4)
+    cov = random_spd(8, gen)
+    p = tp.ProMP(torch.randn(5, 8, generator=gen, dtype=F64), cov, basis,
+                 noise_cov=1e-2 * torch.eye(2, dtype=F64))
+    t = torch.linspace(0, 1, 3, dtype=F64)
+    mean, mc = p.marginals(t)
+    assert mean.shape == (5, 3, 2) and mc.shape == (5, 3, 2, 2)
+    assert p.variance_trajectory(t).shape == (5, 3, 2)
+    one = tp.ProMP(p.mean[2], cov, basis, noise_cov=p.noise_cov)
+    torch.testing.assert_close(mc[2], one.marginals(t)[1], rtol=0, atol=0)
+    torch.testing.assert_close(p.variance_trajectory(t)[2], one.variance_trajectory(t), **TOL)
+
+
 def test_trajectory_of_weights_matches_dense(gen):
     p = _prior(gen)
     w = torch.randn(4, 5, 18, generator=gen, dtype=F64)

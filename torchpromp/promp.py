@@ -30,6 +30,8 @@ from .conditioning import (
     as_index,
     block_diag_cov,
     condition_factors,
+    dense_cov,
+    marginal_variance,
     observation_rows,
 )
 
@@ -130,13 +132,9 @@ class ProMP(nn.Module):
 
     @property
     def cov(self) -> Tensor:
-        """Dense weight covariance ``(*B, n, n)`` (materialised from the factors)."""
-        if self.cov_factor is None:
-            return self.cov_base.expand(*self.batch_shape, *self.cov_base.shape[-2:])
-        v = self.cov_factor
-        return symmetrize(self.cov_base - v @ v.mT).expand(
-            *self.batch_shape, *self.cov_base.shape[-2:]
-        )
+        """Dense weight covariance ``(*B, n, n)`` (materialised from the factors, in
+        cache-sized chunks: for thousands of posteriors this is memory-bound)."""
+        return dense_cov(self.cov_base, self.cov_factor, self.batch_shape)
 
     def _derived(self, mean: Tensor, base: Tensor, factor: Tensor | None) -> ProMP:
         """A ProMP sharing this one's basis, duration and noise."""
@@ -231,7 +229,8 @@ class ProMP(nn.Module):
         cov = self._marginal_cov(rows, idx, diag=False)
         if noise:
             cov = cov + self._noise_block(observe, idx)
-        return mean, cov
+        # the covariance may be shared by a batch of means: give it the batch shape too
+        return mean, cov.expand(*self.batch_shape, *cov.shape[-3:])
 
     def mean_trajectory(self, t) -> Tensor:
         """Mean positions ``(*B, T, d)`` at times ``t (T,)``."""
@@ -245,12 +244,13 @@ class ProMP(nn.Module):
         Cheaper than :meth:`marginals` for posteriors in factored form: it never
         forms a ``d x d`` block per time step and posterior.
         """
-        t = self._times(t)
-        rows = self._rows(t, "position").unsqueeze(-3)
-        var = self._marginal_cov(rows, None, diag=True)
+        t = self._times(t).reshape(-1)
+        phi = self._rows(t, "position")[..., 0, :]  # (T, Nf)
+        # only the DoF-diagonal blocks of the base enter; the downdate in chunks
+        var = marginal_variance(self.cov_base, self.cov_factor, phi, self.n_dof)
         if noise and self.noise_cov is not None:
             var = var + self.noise_cov.diagonal()
-        return var
+        return var.expand(*self.batch_shape, *var.shape[-2:])
 
     def _marginal_cov(self, rows: Tensor, idx: Tensor | None, diag: bool) -> Tensor:
         """``H_t Sigma H_t^T`` per time for rows ``(T, 1, R, Nf)`` -> ``(*B, T, m, m)``
