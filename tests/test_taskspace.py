@@ -147,14 +147,15 @@ def test_condition_task_batches_queries_and_constrains_only_chosen_dims(kin):
     x0 = task_mean(p, kin, t)[:, :2]
     gen = torch.Generator().manual_seed(3)
     offsets = 0.05 * torch.randn(5, 2, 2, generator=gen, dtype=F64)
-    res = condition_task(p, kin, t, x0 + offsets, dims=(0, 1))
+    res = condition_task(p, kin, t, x0 + offsets, dims=(0, 1), tol=1e-11, max_iter=300)
     assert res.promp.batch_shape == (5,) and res.error.shape == (5, 2)
     assert bool(res.converged.all()) and res.error.max() < 1e-9
     reached = task_mean(res.promp, kin, t)  # (5, 2, 3)
     torch.testing.assert_close(reached[..., :2], x0 + offsets, atol=1e-9, rtol=0)
     # each query equals the same query alone
-    one = condition_task(p, kin, t, x0 + offsets[3], dims=(0, 1))
-    torch.testing.assert_close(one.promp.mean, res.promp.mean[3], atol=1e-10, rtol=0)
+    one = condition_task(p, kin, t, x0 + offsets[3], dims=(0, 1), tol=1e-11, max_iter=300)
+    assert bool(one.converged)
+    torch.testing.assert_close(one.promp.mean, res.promp.mean[3], atol=1e-9, rtol=0)
 
 
 def test_condition_task_on_a_link_point(kin):

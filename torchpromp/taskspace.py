@@ -150,8 +150,8 @@ def condition_task(
     cov=None,
     point: LinkPoints | None = None,
     dims: Sequence[int] | None = None,
-    max_iter: int = 50,
-    tol: float = 1e-9,
+    max_iter: int = 100,
+    tol: float = 1e-6,
 ) -> TaskConditioning:
     """Condition a joint-space ProMP on Cartesian via-points (Eqs. 4-6, linearised).
 
@@ -172,6 +172,9 @@ def condition_task(
     point: a single :class:`LinkPoints` point (default: the flange origin).
     dims: Cartesian components constrained, e.g. ``(0, 1)`` for X and Y only.
     max_iter, tol: iteration limit and the joint-space step (radians) that stops it.
+        Far hard targets converge quickly onto the target and then linearly along
+        the arm's null space (Gauss-Newton ignores the constraint's curvature);
+        ``error`` tells how close the target is reached either way.
     """
     _check_inputs(promp, kin)
     pts, _ = _points(kin, point)
@@ -251,6 +254,9 @@ def condition_task(
                           device=mu0.device)
     w = mu0.expand(q0.shape[:-2] + mu0.shape[-1:])
     res = residual(w)
+    # residuals below this are round-off (or curvature along the constraint): any
+    # step that keeps them there is accepted
+    floor = max(1e-9, 100 * torch.finfo(mu0.dtype).eps)
     converged = torch.zeros(q0.shape[:-2], dtype=torch.bool, device=promp.device)
     it = 0
     for it in range(1, max_iter + 1):  # noqa: B007 (the count is reported)
@@ -258,7 +264,7 @@ def condition_task(
         shape = (-1,) + (1,) * w.ndim
         cand = w + alphas.view(shape) * (w_gn - w)  # (A, *, n)
         res_c = residual(cand)  # (A, *)
-        ok = res_c <= res * (1.0 + 1e-3) + 1e-12
+        ok = res_c <= res * (1.0 + 1e-3) + floor
         # first acceptable fraction, or the smallest one when none is
         pick = torch.where(ok.any(0), ok.int().argmax(0), torch.full_like(res, len(alphas) - 1,
                                                                           dtype=torch.long))
