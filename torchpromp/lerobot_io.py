@@ -16,7 +16,9 @@ feature                        shape            content
 ============================== ================ ======================================
 
 The writer streams: each episode is handed to lerobot as soon as it is added, and
-nothing is kept afterwards, so memory stays flat however many episodes are written.
+no trajectory data is kept afterwards. (lerobot's open parquet writers do keep
+~16-20 KB of metadata per episode until ``finalize``; one writer per shard keeps
+memory flat over any number of shards.)
 Independent shards (separate datasets) are merged with :func:`merge_lerobot`
 (lerobot's ``aggregate_datasets``).
 
