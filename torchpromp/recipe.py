@@ -53,7 +53,7 @@ Schema (see ``datasets/README.md`` for the annotated version)::
     clearance = 0.05                  # required distance = radius + clearance (D)
     metric = [0.0, 1.0]               # v of M = diag(v) / ||v||
     mahalanobis = 2.0 | "none"        # b of Eq. 16, or no bound
-    mode = "paper" | ...              # see AVOIDANCE_MODES
+    mode = "paper" | "trajectory"     # see AVOIDANCE_MODES
 
     [task_space]                      # wam7 with space = "task" only
     plane = "xy"
@@ -115,9 +115,10 @@ __all__ = [
 #: Robots a recipe can name. ``wam7``: the 7-DoF Barrett WAM; ``planar2``: a point in
 #: the plane (the paper's Fig. 4 setting); ``none``: any number of DoF, no kinematics.
 ROBOTS = ("wam7", "planar2", "none")
-#: Avoidance modes: ``paper`` is Eq. 16/18 at the closest time (equality, b as a
-#: ball); ``clearance`` the inequality over the whole trajectory (sequential convex).
-AVOIDANCE_MODES = ("paper", "clearance")
+#: Avoidance modes, as ``torchpromp.avoid`` names them: ``paper`` is Eq. 16/18 at the
+#: closest time (equality, b as a ball); ``trajectory`` keeps the clearance as an
+#: inequality over the whole trajectory (sequential convex programming).
+AVOIDANCE_MODES = ("paper", "trajectory")
 CONTEXTS = ("prior", "box")
 COMBINE = ("product", "exact")
 
