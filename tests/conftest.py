@@ -18,9 +18,18 @@ from hypothesis import HealthCheck, settings
 
 import torchpromp as tp
 
+# Default: few, derandomised examples, so the suite is fast on 2 cores and a CI run
+# is reproducible. HYPOTHESIS_PROFILE=explore searches more, with fresh randomness.
 settings.register_profile(
     "torchpromp",
     max_examples=20,
+    deadline=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.too_slow],
+)
+settings.register_profile(
+    "explore",
+    max_examples=500,
     deadline=None,
     suppress_health_check=[HealthCheck.too_slow],
 )
