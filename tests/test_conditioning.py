@@ -195,6 +195,21 @@ def test_gradcheck_wrt_prior_mean_and_covariance(gen, noisy):
     assert torch.autograd.gradcheck(f, (mu, sigma), fast_mode=True)
 
 
+def test_gradcheck_wrt_via_point_times(gen):
+    # the basis rows are smooth in t, so via-point timing can be optimised too
+    basis, mu, sigma = _small(gen)
+    p = tp.ProMP(mu, sigma, basis)
+    t = torch.tensor([0.3, 0.7], dtype=F64, requires_grad=True)
+    y = torch.randn(2, 2, generator=gen, dtype=F64)
+    c = 1e-2 * torch.eye(2, dtype=F64).expand(2, 2, 2)
+
+    def f(t):
+        post = p.condition(t, y, c)
+        return post.mean, post.cov
+
+    assert torch.autograd.gradcheck(f, (t,))
+
+
 def test_gradients_flow_through_a_factored_posterior(gen):
     basis, mu, sigma = _small(gen)
     y1 = torch.randn(1, 2, generator=gen, dtype=F64, requires_grad=True)
@@ -310,6 +325,9 @@ def _t(*v):
         ((_t(0.5), torch.zeros(1, 3, dtype=torch.float32)), {}, TypeError, "y has dtype"),
         ((_t(0.5).float(), torch.zeros(1, 3, dtype=F64)), {}, TypeError, "t has dtype"),
         ((_t(0.5), torch.zeros(1, 3, dtype=F64, device="meta")), {}, ValueError, "y is on"),
+        ((torch.zeros(0, dtype=F64), torch.zeros(0, 3, dtype=F64)), {}, ValueError, "K = 0"),
+        ((torch.zeros(0, dtype=F64), torch.zeros(0, 3, dtype=F64)), dict(method="product"),
+         ValueError, "K = 0"),
         ((_t(0.5), torch.zeros(1, 3, dtype=F64)), dict(method="joint"), ValueError, "method"),
         ((_t(0.5), torch.zeros(1, 3, dtype=F64)), dict(include_prior=True), ValueError,
          "include_prior"),

@@ -438,6 +438,8 @@ class ProMP(nn.Module):
                              f"batch_shape {tuple(self.batch_shape)}") from None
         t = t.expand(qk)
         k = qk[-1]
+        if k == 0:
+            raise ValueError("t and y hold no via-points (K = 0): condition needs K >= 1")
         obs_cov = None
         if cov is not None:
             cov = self._tensor(cov, "cov")
