@@ -323,6 +323,8 @@ def _t(*v):
         ((_t(0.5), torch.zeros(1, 3, dtype=F64),
           torch.full((1, 3, 3), float("nan"), dtype=F64)), {}, ValueError, "cov must be finite"),
         ((_t(0.5), torch.zeros(1, 3, dtype=torch.float32)), {}, TypeError, "y has dtype"),
+        ((_t(0.5), torch.zeros(1, 3, dtype=F64), torch.eye(3)[None]), {}, TypeError,
+         "cov has dtype"),
         ((_t(0.5).float(), torch.zeros(1, 3, dtype=F64)), {}, TypeError, "t has dtype"),
         ((_t(0.5), torch.zeros(1, 3, dtype=F64, device="meta")), {}, ValueError, "y is on"),
         ((torch.zeros(0, dtype=F64), torch.zeros(0, 3, dtype=F64)), {}, ValueError, "K = 0"),
