@@ -387,9 +387,10 @@ def test_trajectory_mode_is_not_worse_than_a_feasible_perturbation(fig4_like):
     ell = vec[:, keep] * lam[keep].sqrt()
     u_star = torch.linalg.lstsq(ell, res.weights - fig4_like.mean).solution
     gen = torch.Generator().manual_seed(0)
+    dense = torch.cat([t, torch.linspace(0, 1, 601, dtype=F64)])  # covers the solver's checks
     for _ in range(200):
         u = u_star + 0.05 * torch.randn(u_star.shape, generator=gen, dtype=F64)
-        y = fig4_like.trajectory(fig4_like.mean + ell @ u, t)
+        y = fig4_like.trajectory(fig4_like.mean + ell @ u, dense)
         if (y - obs).norm(dim=-1).min() / 2**0.25 >= 0.08 and u.norm() <= 10.0:
             assert float(u.square().sum()) >= float(u_star.square().sum()) - 1e-6
 

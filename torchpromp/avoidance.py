@@ -34,6 +34,7 @@ Two modes behind one function, :func:`avoid`:
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import IntEnum
@@ -176,7 +177,10 @@ def avoid(
         Paper: the grid ``(T,)`` on which the closest time is searched (then refined
         by golden section); default 257 points. Trajectory: the times ``(T,)`` at
         which clearance and bounds are enforced; default 100 points over
-        ``[0, duration]``.
+        ``[0, duration]``. Between them clearance is checked at three more times
+        per interval and enforced there as well wherever it falls short by more
+        than 1% of ``D`` (so a trajectory cannot dodge the grid; smaller dips,
+        like a chord's sagitta, are accepted).
     skip_clear:
         Paper mode: obstacles whose metric distance at ``t*`` already is ``>= D``
         get no equality (Eq. 16 would pull the trajectory towards them); a problem
@@ -788,6 +792,16 @@ def _avoid_trajectory(promp, obstacles, clearance, m, b, t, points_fn, q_min, q_
     wv = torch.where(keep, sq, torch.ones_like(sq)) if objective == "euclidean" \
         else torch.ones_like(sq)
 
+    # Between grid points: 3 more times per interval where clearance is checked, and
+    # enforced too (rows added, problem solved again) where it falls short by more
+    # than 1% of D. Without it a trajectory pinned inside an obstacle (a hard
+    # via-point there) could dodge the grid by oscillating between its points.
+    frac = torch.tensor([0.25, 0.5, 0.75], dtype=promp.dtype, device=promp.device)
+    t_fine = (tt[:-1, None] + (tt[1:] - tt[:-1])[:, None] * frac).reshape(-1)
+    amat_f = torch.einsum("bjfr,tf->btjr", ell.unflatten(1, (promp.n_dof, -1)),
+                          promp.basis(t_fine / promp.duration))
+    y0_f = promp.trajectory(mean, t_fine)
+
     scp = _SCP(points_fn, m, clearance, b, lo_b, hi_b, max_iter, tol, margin, trust_radius,
                solver or cp.CLARABEL)
     u_all = torch.zeros(nb, n, dtype=promp.dtype, device=promp.device)
@@ -795,9 +809,26 @@ def _avoid_trajectory(promp, obstacles, clearance, m, b, t, points_fn, q_min, q_
     feasible = torch.zeros(nb, dtype=torch.bool)
     iters = torch.zeros(nb, dtype=torch.long)
     short = torch.zeros(nb, dtype=promp.dtype)
+    n_t = tt.numel()
     for i in range(nb):  # one conic solve at a time: cvxpy has no batched solve
-        u_all[i], st, feasible[i], iters[i], short[i] = scp.solve(y0[i], amat[i], obs[i], wv[i])
-        status[i] = int(st)
+        extra = torch.zeros(t_fine.numel(), dtype=torch.bool, device=tt.device)
+        total, u = 0, None
+        for _ in range(4):
+            u, st, ok, it, sh = scp.solve(torch.cat([y0[i], y0_f[i][extra]]),
+                                          torch.cat([amat[i], amat_f[i][extra]]), obs[i],
+                                          wv[i], n_t, u)
+            total += it
+            if not ok or t_fine.numel() == 0:
+                break
+            pts, _ = scp.points_fn(y0_f[i] + amat_f[i] @ u)
+            f = _mdist(pts.unsqueeze(-2) - obs[i], m)  # (F, P, O)
+            dip = (f < scp.dd * 0.99).flatten(1).any(-1) & ~extra
+            if not bool(dip.any()):
+                break
+            extra |= dip
+        else:
+            st, ok = AvoidStatus.NOT_CONVERGED, False
+        u_all[i], feasible[i], iters[i], short[i], status[i] = u, ok, total, sh, int(st)
     dev = promp.device
     weights = mean + (ell @ u_all.unsqueeze(-1)).squeeze(-1)
     nan = torch.tensor(float("nan"), dtype=promp.dtype, device=dev)
@@ -824,6 +855,8 @@ class _SCP:
         self.max_iter, self.tol, self.margin = max_iter, tol, margin
         self.trust_radius, self.solver = trust_radius, solver
         self.dd: Tensor | None = None
+        self.n_lim = 0
+        self.pen = _PENALTY
 
     def _eval(self, u: Tensor, q0: Tensor, amat: Tensor, obs: Tensor):
         """Points, Jacobians and metric distances at ``w = mu + L u``."""
@@ -852,23 +885,29 @@ class _SCP:
 
     def _feasible(self, q: Tensor, f: Tensor, u: Tensor) -> tuple[bool, float]:
         short = float((self.dd - f).amax())
-        ok = short <= 1e-7 * float(self.dd.max()) and _within(q, self.lo, self.hi, 1e-7)
+        ok = short <= 1e-7 * float(self.dd.max()) and _within(q[:self.n_lim], self.lo,
+                                                                self.hi, 1e-7)
         if self.b is not None:
             ok = ok and float(u.norm()) <= float(self.b) * (1 + 1e-6)
         return ok, short
 
-    def solve(self, q0: Tensor, amat: Tensor, obs: Tensor, wv: Tensor):
+    def solve(self, q0: Tensor, amat: Tensor, obs: Tensor, wv: Tensor, n_lim: int,
+              u0: Tensor | None = None):
         """q0 ``(T, d)`` mean path, amat ``(T, d, n)`` its map from u, obs ``(O, k)``,
-        wv ``(n,)`` objective weights -> (u, status, feasible, iterations, shortfall)."""
+        wv ``(n,)`` objective weights; the position bounds apply to the first
+        ``n_lim`` times; ``u0`` a warm start (default the mean)
+        -> (u, status, feasible, iterations, shortfall)."""
         import cvxpy as cp
 
-        n_t, d, n = amat.shape
-        u = torch.zeros(n, dtype=q0.dtype, device=q0.device)
+        _, d, n = amat.shape
+        self.n_lim = n_lim
+        u = torch.zeros(n, dtype=q0.dtype, device=q0.device) if u0 is None else u0
         q, jac, diff, f = self._eval(u, q0, amat, obs)
         dd = self.dd
-        if bool((dd - f).amax() <= 0) and _within(q, self.lo, self.hi):
+        clear = bool((dd - f).amax() <= 0) and _within(q[:n_lim], self.lo, self.hi)
+        if clear and u0 is None:
             return u, AvoidStatus.CLEAR, True, 0, float((dd - f).amax())
-        m_lim = 0 if self.lo is None else n_t * d
+        m_lim = 0 if self.lo is None else n_lim * d
         loaded: dict[int, tuple] = {}
 
         def problem(cap: int):
@@ -880,9 +919,9 @@ class _SCP:
                 if self.b is not None:
                     par["b"].value = float(self.b)
                 if m_lim:
-                    par["A"].value = amat.reshape(n_t * d, n).cpu().numpy()
-                    par["lo"].value = (self.lo - q0).reshape(-1).cpu().numpy()
-                    par["hi"].value = (self.hi - q0).reshape(-1).cpu().numpy()
+                    par["A"].value = amat[:n_lim].reshape(n_lim * d, n).cpu().numpy()
+                    par["lo"].value = (self.lo - q0[:n_lim]).reshape(-1).cpu().numpy()
+                    par["hi"].value = (self.hi - q0[:n_lim]).reshape(-1).cpu().numpy()
                 loaded[cap] = (prob, var, par)
             return loaded[cap]
 
@@ -892,7 +931,11 @@ class _SCP:
         reach = dd * (1 + self.margin) + dd.amax()
         active = f < reach
         rho = self.trust_radius
-        merit = _merit(0.0, dd - f, q, self.lo, self.hi)
+        # exact-penalty weight in objective units per unit of distance
+        scale = max(1.0, float((wv * u).square().sum()),
+                    0.0 if self.b is None else float(self.b) ** 2)
+        self.pen = _PENALTY * scale / float(dd.max())
+        merit = self._merit(float((wv * u).square().sum()), dd - f, q[:n_lim])
         status, it = AvoidStatus.NOT_CONVERGED, 0
         while it < self.max_iter:
             it += 1
@@ -909,9 +952,11 @@ class _SCP:
             if not self.linear:
                 par["uk"].value = u.cpu().numpy()
                 par["rho"].value = rho
-                par["pen"].value = _PENALTY
+                par["pen"].value = self.pen
             try:
-                prob.solve(solver=self.solver)
+                with warnings.catch_warnings():  # "inaccurate": we check the answer ourselves
+                    warnings.simplefilter("ignore", UserWarning)
+                    prob.solve(solver=self.solver)
             except cp.error.SolverError:
                 status = AvoidStatus.SOLVER_FAILED
                 break
@@ -932,8 +977,7 @@ class _SCP:
                 active |= missed | (f_n < reach)
                 if self.linear:
                     continue  # same linearisation, more rows
-            merit_new = _merit(float((wv * u_new).square().sum()), dd - f_n, q_n,
-                               self.lo, self.hi)
+            merit_new = self._merit(float((wv * u_new).square().sum()), dd - f_n, q_n[:n_lim])
             step = float((u_new - u).norm())
             gain = merit - merit_new
             # identity map: every iterate keeps the clearance (inner approximation), so
@@ -956,6 +1000,14 @@ class _SCP:
             status = AvoidStatus.NOT_CONVERGED
         ok = ok and status in (AvoidStatus.SOLVED, AvoidStatus.NOT_CONVERGED)
         return u, status, ok, it, short
+
+    def _merit(self, obj: float, short: Tensor, q: Tensor) -> float:
+        """Exact-penalty merit for the trust-region test: objective plus a large
+        multiple of the clearance shortfall and the bound violations."""
+        viol = float(short.clamp_min(0).sum())
+        if self.lo is not None:
+            viol += float((self.lo - q).clamp_min(0).sum() + (q - self.hi).clamp_min(0).sum())
+        return obj + self.pen * viol
 
     def _linearise(self, u, diff, f, jac, amat) -> tuple[Tensor, Tensor]:
         """Tangent half-spaces ``G u >= h`` of ``||p(u) - c||_M >= D (1 + margin)``.
@@ -1014,15 +1066,9 @@ def _row_bucket(k: int) -> int:
     return max(16, 1 << max(k - 1, 0).bit_length())
 
 
-#: L1 penalty on clearance shortfall (distance units) against the squared weight
-#: change; large enough to be exact for the scales of ProMPs (weights ~ positions).
-_PENALTY = 1e4
+#: L1 penalty on clearance shortfall, relative to the objective's scale (the start's
+#: objective, b^2, or 1) per clearance D; large enough to be exact in practice.
+_PENALTY = 1e3
 
 
-def _merit(obj: float, short: Tensor, q: Tensor, lo: Tensor | None, hi: Tensor | None) -> float:
-    """Exact-penalty merit for the trust-region test: objective plus a large multiple
-    of the clearance shortfall and bound violations."""
-    viol = float(short.clamp_min(0).sum())
-    if lo is not None:
-        viol += float((lo - q).clamp_min(0).sum() + (q - hi).clamp_min(0).sum())
-    return obj + _PENALTY * viol
+
