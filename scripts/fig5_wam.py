@@ -122,10 +122,14 @@ def avoid_paper_2d(sc: Scenario) -> AvoidResult:
                  dtype=F64), mode="paper")
 
 
-def avoid_joint_space(sc: Scenario) -> AvoidResult:
-    """Joint-space WAM ProMP, bottles kept clear of the flange and the links."""
+def avoid_joint_space(sc: Scenario, tol: float = 1e-2) -> AvoidResult:
+    """Joint-space WAM ProMP, bottles kept clear of the flange and the links.
+
+    ``tol`` is the SCP's relative convergence tolerance: 1e-2 stops once the
+    objective (the weight change) improves by less than 1 %; the clearance and the
+    joint limits hold either way (the result's full-grid check)."""
     return avoid_task(sc.cond7, sc.kin, sc.obstacles, CLEARANCE, points=wam7_link_points(),
-                      t=sc.t)
+                      t=sc.t, tol=tol)
 
 
 def _band(ax, t, mean, var, color, label, style="-"):

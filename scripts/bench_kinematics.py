@@ -1,0 +1,180 @@
+"""Benchmark: WAM kinematics through torchpromp versus pytorch-kinematics directly,
+and the latency of task-space obstacle avoidance in the Fig. 5 scenario.
+
+1. Forward kinematics + geometric Jacobian of the flange for N random
+   configurations within the joint limits (default 100,000), in one batched call:
+   ``tp.Kinematics(tp.robots.wam7()).jacobian(q, return_pose=True)`` against
+   ``pytorch_kinematics.build_serial_chain_from_urdf(...).to(dtype).jacobian(q,
+   ret_eef_pose=True)`` on the same URDF, in the same process. Also the
+   positions and Jacobians of 13 link points (what link clearance needs), and the
+   accuracy of each against an independent numpy DH product (float64 offsets
+   recomputed by torchpromp; pytorch-kinematics keeps its parser's float32 ones).
+2. Task-space avoidance (``taskspace.avoid_task``) for the Fig. 5 scenario
+   (``scripts/fig5_wam.py``): a joint-space 7-DoF ProMP, two bottles kept clear of
+   the flange and 13 link points at 40 time steps, joint limits on; the first
+   call (cvxpy builds its problems) and the warm calls are reported separately,
+   beside the 2-D paper-mode problem of the same figure.
+
+    python scripts/bench_kinematics.py [--quick] [--json PATH] [--threads N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+
+def _timeit(fn, repeats: int) -> list[float]:
+    out = []
+    for _ in range(repeats):
+        tic = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - tic)
+    return out
+
+
+def dh_flange(q):
+    """Independent oracle: flange pose ``(N, 4, 4)`` by the DH product in numpy."""
+    import numpy as np
+
+    from torchpromp.robots import WAM7_DH
+
+    n = q.shape[0]
+    acc = np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
+    for i, (a, al, d, th0) in enumerate(WAM7_DH):
+        ct, st = np.cos(q[:, i] + th0), np.sin(q[:, i] + th0)
+        ca, sa = np.cos(al), np.sin(al)
+        A = np.zeros((n, 4, 4))
+        A[:, 0] = np.stack([ct, -st * ca, st * sa, a * ct], -1)
+        A[:, 1] = np.stack([st, ct * ca, -ct * sa, a * st], -1)
+        A[:, 2] = [0.0, sa, ca, d]
+        A[:, 3] = [0.0, 0.0, 0.0, 1.0]
+        acc = acc @ A
+    return acc
+
+
+def bench_fk(n: int, repeats: int) -> list[dict]:
+    import pytorch_kinematics as pk
+    import torch
+
+    from torchpromp.kinematics import Kinematics
+    from torchpromp.robots import WAM7_JOINT_LIMITS, wam7, wam7_link_points, wam7_urdf
+
+    lim = torch.tensor(WAM7_JOINT_LIMITS, dtype=torch.float64)
+    gen = torch.Generator().manual_seed(0)
+    q64 = lim[:, 0] + torch.rand(n, 7, generator=gen, dtype=torch.float64) * (lim[:, 1] - lim[:, 0])
+    ref = dh_flange(q64.numpy())
+    pts = wam7_link_points()
+    rows = []
+    for dtype in (torch.float64, torch.float32):
+        q = q64.to(dtype)
+        kin = Kinematics(wam7(dtype=dtype))
+        chain = pk.build_serial_chain_from_urdf(wam7_urdf(), "wam_flange").to(dtype=dtype)
+        traj = q.reshape(n // 100, 100, 7)
+
+        def tp_fn(kin=kin, q=q):
+            return kin.jacobian(q, return_pose=True)
+
+        def pk_fn(chain=chain, q=q):
+            return chain.jacobian(q, ret_eef_pose=True)
+
+        def pts_fn(kin=kin, q=q):
+            return kin.point_jacobians(q, pts)
+
+        def traj_fn(kin=kin, traj=traj):
+            return kin.jacobian(traj, return_pose=True)
+
+        for fn in (tp_fn, pk_fn, pts_fn, traj_fn):  # warm-up
+            fn()
+        _, pose_tp = tp_fn()
+        _, pose_pk = pk_fn()
+        err_tp = float(abs(pose_tp.double().numpy() - ref).max())
+        err_pk = float(abs(pose_pk.double().numpy() - ref).max())
+        t_tp, t_pk = _timeit(tp_fn, repeats), _timeit(pk_fn, repeats)
+        t_pts, t_traj = _timeit(pts_fn, repeats), _timeit(traj_fn, repeats)
+        name = str(dtype).replace("torch.", "")
+        pk_med = statistics.median(t_pk)
+        for label, ts, err in (
+            ("pytorch-kinematics jacobian(ret_eef_pose)", t_pk, err_pk),
+            ("tp Kinematics.jacobian(return_pose)", t_tp, err_tp),
+            (f"tp jacobian on ({n // 100}, 100, 7) trajectories", t_traj, None),
+            (f"tp point_jacobians, {len(pts)} link points", t_pts, None),
+        ):
+            rows.append({"dtype": name, "what": label, "n": n,
+                         "median_ms": 1e3 * statistics.median(ts), "best_ms": 1e3 * min(ts),
+                         "ratio_to_pk": statistics.median(ts) / pk_med,
+                         "max_pose_err_vs_dh": err})
+    return rows
+
+
+def bench_avoid(repeats: int, n_samples: int) -> dict:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import fig5_wam
+
+    sc = fig5_wam.build_scenario(n_samples=n_samples)
+    cold = _timeit(lambda: fig5_wam.avoid_joint_space(sc), 1)[0]
+    out = {"cold_ms": 1e3 * cold, "repeats": repeats, "target_ms": 200.0}
+    for tol in (1e-2, 1e-3):
+        res = fig5_wam.avoid_joint_space(sc, tol=tol)
+        warm = _timeit(lambda tol=tol: fig5_wam.avoid_joint_space(sc, tol=tol), repeats)
+        out[f"tol={tol:g}"] = {
+            "status": res.status_names()[0], "feasible": bool(res.feasible),
+            "scp_iterations": int(res.iterations), "objective": float(res.objective),
+            "median_ms": 1e3 * statistics.median(warm), "min_ms": 1e3 * min(warm),
+            "max_ms": 1e3 * max(warm)}
+    paper = _timeit(lambda: fig5_wam.avoid_paper_2d(sc), repeats)
+    out["paper_2d_median_ms"] = 1e3 * statistics.median(paper)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="small smoke run")
+    parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch and Clarabel (rayon) threads; 0 leaves the defaults")
+    args = parser.parse_args(argv)
+    if args.threads > 0:  # before the first solve creates Clarabel's thread pool
+        os.environ.setdefault("RAYON_NUM_THREADS", str(args.threads))
+    import torch
+
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    n = 10_000 if args.quick else 100_000
+    repeats = 3 if args.quick else 7
+    fk = bench_fk(n, repeats)
+    av = bench_avoid(3 if args.quick else 15, 100 if args.quick else 500)
+
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} torch thread(s), "
+          f"RAYON_NUM_THREADS={os.environ.get('RAYON_NUM_THREADS', 'default')}")
+    print(f"\nFK + Jacobian of the flange, {n} random WAM configurations (one call)")
+    print(f"{'dtype':8} {'what':52} {'median ms':>10} {'best ms':>9} {'/ pk':>6} "
+          f"{'max |pose - DH|':>16}")
+    for r in fk:
+        err = "" if r["max_pose_err_vs_dh"] is None else f"{r['max_pose_err_vs_dh']:.2e}"
+        print(f"{r['dtype']:8} {r['what']:52} {r['median_ms']:10.1f} {r['best_ms']:9.1f} "
+              f"{r['ratio_to_pk']:6.2f} {err:>16}")
+    print(f"\nTask-space avoidance, Fig. 5 scenario: joint-space 7-DoF ProMP, 13 link points, "
+          f"40 steps, joint limits ({av['repeats']} warm runs; target < "
+          f"{av['target_ms']:.0f} ms median)")
+    print(f"{'first call (cvxpy builds the subproblems), tol=0.01':44} {av['cold_ms']:9.1f} ms")
+    for key in ("tol=0.01", "tol=0.001"):
+        r = av[key]
+        print(f"{'warm, SCP ' + key + ', median [min, max]':44} {r['median_ms']:9.1f} ms "
+              f"[{r['min_ms']:.1f}, {r['max_ms']:.1f}]  {r['status']}, "
+              f"{r['scp_iterations']} SCP iterations, ||w - mu||^2 = {r['objective']:.5f}")
+    print(f"{'2-D task-space ProMP, paper mode (Eq. 18)':44} "
+          f"{av['paper_2d_median_ms']:9.1f} ms median")
+    if args.json is not None:
+        args.json.write_text(json.dumps({"fk": fk, "avoid": av, "threads": args.threads,
+                                         "torch": torch.__version__}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
