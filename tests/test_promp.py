@@ -188,6 +188,20 @@ def test_a_fully_pinned_posterior_can_be_sampled_and_scored(gen):
                                atol=1e-8)
 
 
+def test_jitter_for_a_singular_batch_element_leaves_the_others_alone(gen):
+    basis = tp.GaussianBasis(3)
+    p = tp.ProMP(torch.randn(6, generator=gen, dtype=F64), random_spd(6, gen), basis)
+    t = torch.tensor([[0.0, 0.5, 1.0], [0.2, 0.2, 0.2]], dtype=F64)
+    y = torch.randn(2, 3, 2, generator=gen, dtype=F64)
+    cov = torch.stack([torch.zeros(3, 2, 2, dtype=F64),  # pinned: needs jitter
+                       torch.eye(2, dtype=F64).expand(3, 2, 2)])  # comfortably SPD
+    post = p.condition(t, y, cov)
+    batched = post.scale_tril()
+    torch.testing.assert_close(batched[1], torch.linalg.cholesky(post[1].cov), rtol=0,
+                               atol=1e-15)
+    torch.testing.assert_close(batched[0], post[0].scale_tril(), rtol=0, atol=1e-15)
+
+
 def test_log_prob_is_differentiable(gen):
     basis = tp.GaussianBasis(3)
     mu = torch.randn(6, generator=gen, dtype=F64, requires_grad=True)

@@ -60,8 +60,8 @@ def robust_cholesky(a: Tensor, name: str = "covariance", jitter: float | None = 
     """Cholesky factor of a PSD matrix ``(*b, n, n)``.
 
     Elements that are only semi-definite (a posterior after hard via-points is
-    singular) get a relative diagonal jitter, growing tenfold until the
-    factorisation succeeds; the jitter starts at ``jitter`` (default ``~1e3 eps``)
+    singular) get a relative diagonal jitter, growing tenfold until their
+    factorisation succeeds (the others none); the jitter starts at ``jitter`` (default ``~1e3 eps``)
     times ``scale`` (default: the mean diagonal), so it is far below the scale of
     the matrix. Pass as ``scale`` the magnitude that the round-off in ``a`` is
     relative to when ``a`` is a difference (a posterior ``Sigma - V V^T`` pinned in
@@ -77,11 +77,15 @@ def robust_cholesky(a: Tensor, name: str = "covariance", jitter: float | None = 
     scale = torch.as_tensor(scale, dtype=a.dtype, device=a.device)
     scale = scale.abs().clamp_min(torch.finfo(a.dtype).tiny)
     eye = torch.eye(a.shape[-1], dtype=a.dtype, device=a.device)
+    # only the elements that failed get jitter, each its own: a batched factor equals
+    # the per-element one, whatever else is in the batch
+    jit = torch.where(info > 0, eps * scale, torch.zeros_like(scale))
     for _ in range(8):
-        chol, info = torch.linalg.cholesky_ex(a + (eps * scale)[..., None, None] * eye)
-        if not bool((info > 0).any()):
+        chol, info = torch.linalg.cholesky_ex(a + jit[..., None, None] * eye)
+        failed = info > 0
+        if not bool(failed.any()):
             return chol
-        eps *= 10.0
+        jit = torch.where(failed, 10.0 * jit, jit)
     raise ValueError(f"{name} is not positive semi-definite: Cholesky failed even with jitter")
 
 
