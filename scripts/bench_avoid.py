@@ -1,7 +1,7 @@
 """Benchmark obstacle avoidance (torchpromp.avoidance).
 
 1. Paper mode (Eq. 16): N problems (the Fig. 4 ProMP, random obstacles near its
-   mean, metric 8:1, Mahalanobis bound 1) in one vectorised call, against a
+   mean, metric 8:1, Mahalanobis bound 2) in one vectorised call, against a
    generic solver on the same reduced problems one by one in this process:
    scipy SLSQP on ``min ||z - z0||^2`` s.t. the clearance equality and the
    Mahalanobis inequality, started at the mean (a local method: the table also
@@ -76,7 +76,7 @@ def slsqp_reduced(p: tp.ProMP, res, obs: torch.Tensor, metric, b: float, idx) ->
 
 def bench_paper(n: int, n_peer: int, reps: int) -> dict:
     p, obs = paper_problems(n, seed=1)
-    v, b = (8.0, 1.0), 1.0
+    v, b = (8.0, 1.0), 2.0
     avoid(p, obs[:16], 0.15, metric=v, mahalanobis=b, skip_clear=False)  # warm-up
     times = []
     for _ in range(reps):
@@ -121,8 +121,8 @@ def bench_trajectory(name: str, p: tp.ProMP, obs: torch.Tensor, radii, runs: int
     first_s = time.perf_counter() - t0
     cached, fresh, iters = [], [], []
     gen = torch.Generator().manual_seed(0)
-    for _ in range(runs):
-        jitter = 0.01 * torch.randn(obs.shape, generator=gen, dtype=F64)
+    jitters = [0.01 * torch.randn(obs.shape, generator=gen, dtype=F64) for _ in range(runs)]
+    for jitter in jitters:
         t0 = time.perf_counter()
         r = avoid(p, obs + jitter, radii, mode="trajectory", t=t, mahalanobis=b)
         cached.append(time.perf_counter() - t0)
@@ -130,17 +130,19 @@ def bench_trajectory(name: str, p: tp.ProMP, obs: torch.Tensor, radii, runs: int
     cached_fn = avoidance._subproblem
     try:  # the same solves with a fresh cvxpy problem (compiled) per call
         avoidance._subproblem = cached_fn.__wrapped__
-        for _ in range(max(2, runs // 5)):
+        for jitter in jitters[:max(2, runs // 5)]:
             t0 = time.perf_counter()
-            avoid(p, obs, radii, mode="trajectory", t=t, mahalanobis=b)
+            avoid(p, obs + jitter, radii, mode="trajectory", t=t, mahalanobis=b)
             fresh.append(time.perf_counter() - t0)
     finally:
         avoidance._subproblem = cached_fn
+    fresh_ref = statistics.median(cached[:len(fresh)])
     return {"case": name, "n_weights": p.n_weights, "time_steps": 100,
             "obstacles": int(obs.shape[-2]), "status": first.status_names()[0],
             "first_call_s": first_s, "median_s": statistics.median(cached),
             "median_iterations": statistics.median(iters),
-            "median_fresh_problem_s": statistics.median(fresh)}
+            "median_fresh_problem_s": statistics.median(fresh),
+            "median_cached_same_problems_s": fresh_ref}
 
 
 def main() -> None:
@@ -155,7 +157,7 @@ def main() -> None:
     n, n_peer, reps, runs = (1000, 100, 2, 5) if args.quick else (10_000, 1000, 3, 30)
 
     paper = bench_paper(n, n_peer, reps)
-    print(f"\nPaper mode (Eq. 16, Fig. 4 ProMP, v=(8,1), b=1), threads={args.threads}")
+    print(f"\nPaper mode (Eq. 16, Fig. 4 ProMP, v=(8,1), b=2), threads={args.threads}")
     print(f"{'solver':<36}{'problems':>10}{'seconds':>10}{'problems/s':>14}")
     print(f"{'torchpromp (one batched call)':<36}{n:>10}{paper['torchpromp_seconds']:>10.3f}"
           f"{paper['torchpromp_per_s']:>14.0f}")

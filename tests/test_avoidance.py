@@ -373,6 +373,19 @@ def test_trajectory_mode_keeps_clearance_at_every_step(fig4_like):
         assert 0 < float(res.objective) < 1.0
 
 
+def test_trajectory_mode_does_not_dodge_a_coarse_grid(fig4_like):
+    """With only 10 grid times a path could slip through the obstacle between them;
+    the check between grid points brings those times in."""
+    t = torch.linspace(0, 1, 10, dtype=F64)
+    dense = torch.linspace(0, 1, 2001, dtype=F64)
+    ym = fig4_like.mean_trajectory(dense)
+    obs = (ym[700] + torch.tensor([0.01, -0.01], dtype=F64))[None]
+    res = avoid(fig4_like, obs, 0.05, mode="trajectory", t=t)
+    assert int(res.status) == SOLVED, res.status_names()
+    dist = (res.trajectory(dense) - obs).norm(dim=-1) / 2**0.25
+    assert float(dist.min()) >= 0.05 * 0.97
+
+
 def test_trajectory_mode_is_not_worse_than_a_feasible_perturbation(fig4_like):
     """Local optimality sanity check: random feasible points inside the bound are
     never better than the SCP answer by more than the convergence tolerance."""
