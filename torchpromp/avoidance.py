@@ -187,11 +187,13 @@ def avoid(
         where all are clear is returned unchanged with status ``CLEAR``. Set False
         to solve Eq. 16 literally.
     points_fn:
-        Trajectory mode hook for task-space clearance. Called with one joint
-        trajectory ``q (T, d)`` (same dtype/device as the ProMP) it returns the
-        points that must keep clearance, ``p (T, P, k)``, and their Jacobians
-        ``J (T, P, k, d) = dp/dq`` (e.g. forward kinematics of ``P`` link points and
-        their geometric Jacobians). At every SCP iteration the clearance is
+        Trajectory mode hook for task-space clearance. Called with joint positions
+        ``q (T, d)`` of one trajectory (same dtype/device as the ProMP; ``T`` varies:
+        the grid ``t``, the grid plus check times, or the check times between grid
+        points alone) it returns the points that must keep clearance,
+        ``p (T, P, k)``, and their Jacobians ``J (T, P, k, d) = dp/dq`` (e.g.
+        forward kinematics of ``P`` link points and their geometric Jacobians); it
+        must be a pure function of ``q``. At every SCP iteration the clearance is
         linearised through ``J``: ``p(q) ~ p_k + J (q - q_k)``; obstacles then live
         in the ``k``-dimensional point space. Default: identity (``P = 1``,
         ``k = d``), for which every SCP iterate keeps the clearance exactly. For a
