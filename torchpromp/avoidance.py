@@ -13,10 +13,16 @@ Two modes behind one function, :func:`avoid`:
     ``d``-dimensional ``min ||z - z0||^2`` over the ellipsoid (or slab, when the
     metric has zeros) ``(z - y_o)^T M (z - y_o) = D^2`` intersected with the
     Mahalanobis ball. The equality is not convex and has several stationary
-    points; the reduced problem is solved to its global optimum by enumerating
-    all candidates (DESIGN.md section 5), vectorised over thousands of problems.
-    Several obstacles (Eq. 18) are solved by exact block-coordinate descent over
-    the obstacles in the span of their ``Phi_ti``.
+    points; for ``d <= 2`` the reduced problem is solved to its global optimum by
+    enumerating all candidates (the objective's stationary points on the
+    ellipse and the ends of its feasible arcs, roots of quartics; on a slab,
+    closed form), vectorised over thousands of problems. For ``d >= 3`` the
+    unbounded problem is a secular equation (global), the bounded one a
+    bisection on the Lagrange multiplier whose answer is certified globally
+    optimal by weak duality; where a duality gap leaves no certificate the
+    status says so (``NOT_CONVERGED``, feasible). Several obstacles (Eq. 18) are
+    solved by exact block-coordinate descent over the obstacles in the span of
+    their ``Phi_ti`` (each block globally; the whole only blockwise optimal).
 
 ``mode="trajectory"``
     Clearance as an inequality at every time step of a grid, several obstacles
