@@ -51,27 +51,29 @@ def make_primitive() -> tp.ProMP:
 def generate(p: tp.ProMP, t: torch.Tensor, n: int, seed: int):
     """Time both ways of generating n trajectories; return (q, qd, timings)."""
     g = torch.Generator().manual_seed(seed)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     p.sample(t, (n,), generator=g)
-    t_sample = time.perf_counter() - t0
+    t_sample, c_sample = time.perf_counter() - t0, time.process_time() - c0
     g = torch.Generator().manual_seed(seed)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     w = p.rsample_weights((n,), generator=g)
     q = p.trajectory(w, t)
     qd = p.trajectory(w, t, observe="velocity")
-    t_state = time.perf_counter() - t0
-    return q, qd, {"sample_s": t_sample, "sample_state_s": t_state}
+    t_state, c_state = time.perf_counter() - t0, time.process_time() - c0
+    return q, qd, {"sample_s": t_sample, "sample_cpu_s": c_sample,
+                   "sample_state_s": t_state, "sample_state_cpu_s": c_state}
 
 
 def record(path: Path, p: tp.ProMP, t: torch.Tensor, q: torch.Tensor, qd: torch.Tensor,
-           compression: str | None, payload: str, every: int = 1) -> float:
+           compression: str | None, payload: str, every: int = 1) -> tuple[float, float]:
+    """Record; return (wall seconds, CPU seconds of this process)."""
     n = q.shape[0]
     obstacles = torch.tensor([[0.4, 0.1, 0.3], [0.5, -0.2, 0.3]], dtype=torch.float64)
     radii = torch.tensor([0.05, 0.04], dtype=torch.float64)
     std = torch.full((T_STEPS, 3), 0.01, dtype=torch.float64)
     ctx_all = q[:, [T_STEPS // 2, -1]]  # (n, 2, d): via-points as context
     xi = torch.full((2,), 0.98, dtype=torch.float64)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     with Recorder(path, metadata={"recipe": "bench", "seed": "0"},
                   compression=compression, joint_states_every=every) as rec:
         pid = rec.add_primitive(p)
@@ -82,7 +84,7 @@ def record(path: Path, p: tp.ProMP, t: torch.Tensor, q: torch.Tensor, qd: torch.
                 kw = dict(obstacles=obstacles, obstacle_radii=radii, ee_path=ee, tube=(ee, std))
             rec.write_trajectory(t, q[i], qd[i], primitive=pid,
                                  context={"via_y": ctx_all[i], "xi": xi}, **kw)
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, time.process_time() - c0
 
 
 def bench_encoders(q: torch.Tensor, qd: torch.Tensor, n: int) -> dict:
@@ -132,15 +134,17 @@ def main() -> None:
         for payload, compression, every in configs:
             path = Path(tmp) / f"{payload}-{compression}-{every}.mcap"
             # best of --repeat: on a shared machine the minimum is the least noisy
-            secs = min(record(path, p, t, q, qd, compression, payload, every)
-                       for _ in range(max(1, args.repeat)))
+            secs, cpu = min(record(path, p, t, q, qd, compression, payload, every)
+                            for _ in range(max(1, args.repeat)))
             size = path.stat().st_size
             row = {"payload": payload, "compression": compression or "none", "n": n,
                    "joint_states_every": every,
-                   "record_s": secs, "traj_per_s": n / secs, "mb_per_s": size / 1e6 / secs,
-                   "file_mb": size / 1e6, "bytes_per_traj": size / n,
+                   "record_s": secs, "record_cpu_s": cpu, "traj_per_s": n / secs,
+                   "mb_per_s": size / 1e6 / secs, "file_mb": size / 1e6,
+                   "bytes_per_traj": size / n,
                    "record_over_sample": secs / gen["sample_s"],
-                   "record_over_sample_state": secs / gen["sample_state_s"]}
+                   "record_over_sample_state": secs / gen["sample_state_s"],
+                   "cpu_record_over_sample_state": cpu / gen["sample_state_cpu_s"]}
             if payload == "full":
                 t0 = time.perf_counter()
                 back = read_recording(path)
@@ -153,19 +157,22 @@ def main() -> None:
     print(f"\nRecording {n} trajectories x {T_STEPS} steps x {N_DOF} DoF "
           f"(torch {torch.__version__}, {torch.get_num_threads()} threads, "
           f"best of {max(1, args.repeat)})")
-    print(f"generation: ProMP.sample {gen['sample_s']:.3f} s "
-          f"({n / gen['sample_s']:,.0f} traj/s); weights -> (q, qd) "
-          f"{gen['sample_state_s']:.3f} s ({n / gen['sample_state_s']:,.0f} traj/s)\n")
-    hdr = (f"{'payload':8} {'compr.':6} {'JS every':>8} {'record s':>9} {'traj/s':>8} {'MB/s':>7} "
-           f"{'file MB':>8} {'kB/traj':>8} {'read s':>7} {'rec/sample':>11} {'rec/(q,qd)':>11}")
+    print(f"generation: ProMP.sample {gen['sample_s']:.3f} s (CPU {gen['sample_cpu_s']:.3f} s, "
+          f"{n / gen['sample_s']:,.0f} traj/s); weights -> (q, qd) "
+          f"{gen['sample_state_s']:.3f} s (CPU {gen['sample_state_cpu_s']:.3f} s, "
+          f"{n / gen['sample_state_s']:,.0f} traj/s)\n")
+    hdr = (f"{'payload':8} {'compr.':6} {'JS every':>8} {'record s':>9} {'CPU s':>7} "
+           f"{'traj/s':>8} {'MB/s':>7} {'file MB':>8} {'kB/traj':>8} {'read s':>7} "
+           f"{'rec/sample':>11} {'rec/(q,qd)':>11} {'CPU ratio':>10}")
     print(hdr)
     print("-" * len(hdr))
     for r in results:
         read = f"{r['read_s']:7.2f}" if "read_s" in r else f"{'-':>7}"
         print(f"{r['payload']:8} {r['compression']:6} {r['joint_states_every']:8d} "
-              f"{r['record_s']:9.2f} {r['traj_per_s']:8.0f} "
+              f"{r['record_s']:9.2f} {r['record_cpu_s']:7.2f} {r['traj_per_s']:8.0f} "
               f"{r['mb_per_s']:7.2f} {r['file_mb']:8.2f} {r['bytes_per_traj'] / 1e3:8.2f} "
-              f"{read} {r['record_over_sample']:10.0f}x {r['record_over_sample_state']:10.0f}x")
+              f"{read} {r['record_over_sample']:10.1f}x {r['record_over_sample_state']:10.1f}x "
+              f"{r['cpu_record_over_sample_state']:9.1f}x")
     print(f"\nJointState CDR encoding, {enc['trajectories']} trajectories x {T_STEPS} messages:")
     print(f"  numpy (torchpromp)      {enc['numpy_cdr_us_per_traj']:10.1f} us/trajectory")
     print(f"  mcap-ros2-support       {enc['mcap_ros2_us_per_traj']:10.1f} us/trajectory")
