@@ -781,9 +781,11 @@ def _avoid_trajectory(promp, obstacles, clearance, m, b, t, points_fn, q_min, q_
     n_obs, k = obstacles.shape[-2:]
     batch = torch.broadcast_shapes(promp.batch_shape, obstacles.shape[:-2])
     nb = math.prod(batch)
-    mean = promp.mean.expand(*batch, n).reshape(nb, n)
-    cov = promp.cov.expand(*batch, n, n).reshape(nb, n, n)
-    obs = obstacles.expand(*batch, n_obs, k).reshape(nb, n_obs, k)
+    # the conic solver sees numbers, not graphs: trajectory mode is not differentiable
+    mean = promp.mean.detach().expand(*batch, n).reshape(nb, n)
+    cov = promp.cov.detach().expand(*batch, n, n).reshape(nb, n, n)
+    obs = obstacles.detach().expand(*batch, n_obs, k).reshape(nb, n_obs, k)
+    clearance = clearance.detach()
     lo_b, hi_b = _limits(promp, q_min, q_max, tt.numel())
 
     # w = mu + L u with L = U sqrt(lam): directions of zero variance (hard via-points)
@@ -794,8 +796,8 @@ def _avoid_trajectory(promp, obstacles, clearance, m, b, t, points_fn, q_min, q_
     ell = vec * sq.unsqueeze(-2)  # (nb, n, n)
     phi = promp.basis(tt / promp.duration)  # (T, Nf)
     # positions of each column of L: (nb, d, Nf, n), (T, Nf) -> (nb, T, d, n)
-    amat = torch.einsum("bjfr,tf->btjr", ell.unflatten(1, (promp.n_dof, -1)), phi)
-    y0 = promp.trajectory(mean, tt)  # (nb, T, d)
+    amat = torch.einsum("bjfr,tf->btjr", ell.unflatten(1, (promp.n_dof, -1)), phi.detach())
+    y0 = promp.trajectory(mean, tt).detach()  # (nb, T, d)
     # ||w - mu||^2 = ||L u||^2 = sum lam u^2; dropped directions get weight 1 (u = 0)
     wv = torch.where(keep, sq, torch.ones_like(sq)) if objective == "euclidean" \
         else torch.ones_like(sq)
@@ -807,8 +809,8 @@ def _avoid_trajectory(promp, obstacles, clearance, m, b, t, points_fn, q_min, q_
     frac = torch.tensor([0.25, 0.5, 0.75], dtype=promp.dtype, device=promp.device)
     t_fine = (tt[:-1, None] + (tt[1:] - tt[:-1])[:, None] * frac).reshape(-1)
     amat_f = torch.einsum("bjfr,tf->btjr", ell.unflatten(1, (promp.n_dof, -1)),
-                          promp.basis(t_fine / promp.duration))
-    y0_f = promp.trajectory(mean, t_fine)
+                          promp.basis(t_fine / promp.duration).detach())
+    y0_f = promp.trajectory(mean, t_fine).detach()
 
     scp = _SCP(points_fn, m, clearance, b, lo_b, hi_b, max_iter, tol, margin, trust_radius,
                solver or cp.CLARABEL)
