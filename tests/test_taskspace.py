@@ -296,6 +296,21 @@ def test_avoid_task_respects_joint_limits_that_the_free_solution_breaks(kin, lin
     assert bool((d >= 0.08 * (1 - 1e-6)).all())
 
 
+def test_avoid_task_solves_a_batch_of_obstacle_sets(kin, line_promp):
+    obs = _bottles(line_promp, kin)
+    batch = torch.stack([obs, obs + torch.tensor([0.0, 0.01, 0.0], dtype=F64)])  # (2, O, 3)
+    t = torch.linspace(0, DURATION, 20, dtype=F64)
+    res = avoid_task(line_promp, kin, batch, 0.06, t=t)
+    assert res.weights.shape == (2, line_promp.n_weights) and bool(res.feasible.all())
+    x = kin.flange_position(line_promp.trajectory(res.weights, t))  # (2, T, 3)
+    dist = (x[:, :, None] - batch[:, None]).norm(dim=-1)  # (2, T, O)
+    assert bool((dist >= 0.06 * (1 - 1e-6)).all())
+    # the batch shares one (union) active set, so it matches the single problem to the
+    # SCP's tolerance, not to round-off
+    one = avoid_task(line_promp, kin, batch[1], 0.06, t=t)
+    torch.testing.assert_close(one.objective, res.objective[1], atol=0, rtol=1e-3)
+
+
 def test_avoid_task_leaves_a_clear_trajectory_alone(kin, line_promp):
     far = torch.tensor([[0.0, -0.8, 0.6]], dtype=F64)
     res = avoid_task(line_promp, kin, far, 0.05, points=wam7_link_points(2, 2, 1),

@@ -390,7 +390,9 @@ def avoid_task(
     def check(q: Tensor) -> tuple[Tensor, Tensor]:
         """Clearance slack ``(*, T, P)`` (min over obstacles) and limit slack ``(*, T)``
         of joint trajectories ``q (*, T, d)``."""
-        diff = kin.points(q, pts, enforce_limits=False).unsqueeze(-2) - obstacles.unsqueeze(-3)
+        # (*B, T, P, 1, 3) - (*Bo, 1, 1, O, 3) -> (*, T, P, O, 3)
+        diff = (kin.points(q, pts, enforce_limits=False).unsqueeze(-2)
+                - obstacles.unsqueeze(-3).unsqueeze(-3))
         dist = diff.norm(dim=-1) if m_diag is None \
             else (diff.square() * m_diag).sum(-1).clamp_min(0).sqrt()  # (*, T, P, O)
         slack = (dist - dd).amin(-1)
@@ -415,9 +417,10 @@ def avoid_task(
     res = None
     for _ in range(max_rounds):
         t_on = near.any(-1) | (lim_t if limits_on else torch.zeros_like(lim_t))
-        t_on = t_on | torch.roll(t_on, 1) | torch.roll(t_on, -1)  # pad by one grid step
-        t_on[0] |= t_on[1]
-        t_on[-1] |= t_on[-2]
+        pad = t_on.clone()  # pad by one grid step on either side
+        pad[1:] |= t_on[:-1]
+        pad[:-1] |= t_on[1:]
+        t_on = pad
         p_on = near.any(0)
         active_pts = LinkPoints(tuple(n for n, a in zip(pts.links, p_on.tolist(), strict=True)
                                       if a), pts.offsets[p_on.cpu()])
