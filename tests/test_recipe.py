@@ -80,7 +80,7 @@ def test_shipped_wam_recipe_is_the_papers_horizontal_reach():
     # the variable end point is the context, at the end of the movement
     assert r.explore_t == (r.duration,) and r.explore[0].box == r.goal
     assert r.obstacles.count == 2 and r.obstacle_dim == 3
-    assert r.obstacles.metric == (0.0, 1.0, 0.0)  # avoid in Y only
+    assert r.obstacles.metric == (1.0, 1.0, 0.0)  # horizontal distance: cylinders
     lo, hi = r.obstacles.radius
     assert 0.02 <= lo <= hi <= 0.05  # bottle-sized
     assert r.task_space is not None and len(r.task_space.q_home) == 7
