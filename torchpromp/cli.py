@@ -10,6 +10,9 @@ import sys
 # subcommand -> module providing add_parser(subparsers) and run(args) -> int
 _COMMANDS = {
     "demo": "torchpromp.demo",
+    "generate": "torchpromp.generate",
+    "replay": "torchpromp.replay",
+    "fig4": "torchpromp.fig4",
 }
 
 
