@@ -113,9 +113,9 @@ def tp_w2(prior, t_q, y_q):
     return post.mean, post.cov
 
 
-def tp_w2_fast(prior, t_q, y_q):
+def tp_w2_fast(prior, t_q, y_q, out=None):
     post = prior.condition(t_q, y_q)
-    return post.mean, dense_cov(post.cov_base, post.cov_factor, post.batch_shape)
+    return post.mean, dense_cov(post.cov_base, post.cov_factor, post.batch_shape, out=out)
 
 
 # ---------------------------------------------------------- movement_primitives
@@ -188,6 +188,13 @@ def main() -> int:
     rows["W2"].append(_row("torchpromp", q, _timed(lambda: tp_w2(prior, t_q, y_q), rep)[0]))
     rows["W2"].append(_row("torchpromp (dense_cov)", q,
                            _timed(lambda: tp_w2_fast(prior, t_q, y_q), rep)[0]))
+    # The same into one reused output buffer: what a loop that streams batches of
+    # posteriors to disk would do; it skips the page faults of a fresh 1.6 GB.
+    buf = torch.empty(q, prior.n_weights, prior.n_weights, dtype=F64)
+    buf.fill_(0.0)
+    rows["W2"].append(_row("torchpromp (dense_cov, reused out)", q,
+                           _timed(lambda: tp_w2_fast(prior, t_q, y_q, buf), rep)[0]))
+    buf = None  # release the 1.6 GB before the peer runs
 
     peer = peer_prior(prior)
     tq_np, yq_np, tg_np = t_q[:, 0].numpy(), y_q[:, 0].numpy(), t_grid.numpy()
@@ -201,16 +208,16 @@ def main() -> int:
     print(f"bench_conditioning: d={D}, Nf={NF}, float64, CPU, {q} queries, {steps} steps; "
           f"torch {torch.__version__}, {torch.get_num_threads()} threads, "
           f"{os.cpu_count()} CPUs, load average {load0[0]:.1f} -> {load1[0]:.1f}")
-    print(f"{'workload':8s} {'implementation':34s} {'queries':>8s} {'best q/s':>12s} "
+    print(f"{'workload':8s} {'implementation':36s} {'queries':>8s} {'best q/s':>12s} "
           f"{'median q/s':>12s} {'x peer (best)':>14s} {'x peer (median)':>16s}")
     for wl, rs in rows.items():
         peer_row = rs[-1]
         for r in rs:
             r["ratio_best"] = r["qps_best"] / peer_row["qps_best"]
             r["ratio_median"] = r["qps_median"] / peer_row["qps_median"]
-            print(f"{wl:8s} {r['name']:34s} {r['queries']:8d} {r['qps_best']:12.0f} "
+            print(f"{wl:8s} {r['name']:36s} {r['queries']:8d} {r['qps_best']:12.0f} "
                   f"{r['qps_median']:12.0f} {r['ratio_best']:14.1f} {r['ratio_median']:16.1f}")
-    print(f"{'':8s} {'mp_pytorch':34s} {'n/a: no via-point conditioning API':>40s}")
+    print(f"{'':8s} {'mp_pytorch':36s} {'n/a: no via-point conditioning API':>40s}")
     print("agreement with movement_primitives (same basis, first 5 queries, max abs diff): "
           + ", ".join(f"{k} {v:.2e}" for k, v in agree.items()))
 

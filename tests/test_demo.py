@@ -193,6 +193,12 @@ def test_dense_cov_matches_the_plain_expression_and_is_symmetric(gen, monkeypatc
     # broadcasting against a requested batch shape, and the no-factor case
     assert dense_cov(post.cov_base, v[:1], (4, 1)).shape == (4, 1, *want.shape[-2:])
     assert dense_cov(post.cov_base, None, (5,)).shape == (5, *want.shape[-2:])
+    # into a preallocated buffer
+    buf = torch.full_like(got, float("nan"))
+    assert dense_cov(post.cov_base, v, post.batch_shape, out=buf) is buf
+    assert torch.equal(buf, got)
+    with pytest.raises(ValueError, match="out must be"):
+        dense_cov(post.cov_base, v, post.batch_shape, out=buf[:2])
 
 
 def test_fast_paths_are_differentiable(gen):

@@ -197,11 +197,13 @@ def _needs_grad(*xs: Tensor | None) -> bool:
     return torch.is_grad_enabled() and any(x is not None and x.requires_grad for x in xs)
 
 
-def _chunk(numel_per_item: int, x: Tensor) -> int:
-    """Batch items per chunk: the whole batch off the CPU, ~``_CHUNK_BYTES`` on it."""
-    if x.device.type != "cpu":
-        return 2**62
-    return max(1, _CHUNK_BYTES // max(1, numel_per_item * x.element_size()))
+def _chunk(numel_per_item: int, x: Tensor, budget: int | None = None) -> int:
+    """Batch items per chunk: the whole batch off the CPU, ``budget`` bytes
+    (default ``_CHUNK_BYTES``) on it."""
+    budget = _CHUNK_BYTES if budget is None else budget
+    if x.device.type != "cpu":  # no cache to fit; just bound the scratch memory
+        budget = max(budget, 2**28)
+    return max(1, budget // max(1, numel_per_item * x.element_size()))
 
 
 def marginal_variance(base: Tensor, factor: Tensor | None, rows: Tensor, n_dof: int) -> Tensor:
@@ -242,39 +244,54 @@ def _factor_variance(factor: Tensor, rows: Tensor, n_dof: int, out_like: Tensor)
     for s in range(0, b, step):
         e = min(b, s + step)
         # (c*d*r, Nf) @ (Nf, T) -> (c, d, r, T); squared in place, summed over r
+        # (into a contiguous temporary: a reduction written through a transposed
+        # out= view is several times slower)
         hv = (vt[s:e].reshape(-1, nf) @ rows.mT).view(e - s, n_dof, r, t_len)
-        torch.sum(hv.square_(), -2, out=out[s:e].transpose(-1, -2))
+        out[s:e] = hv.square_().sum(-2).mT
     return out.view(*bv, t_len, n_dof)
 
 
 def dense_cov(base: Tensor, factor: Tensor | None,
-              batch_shape: torch.Size | tuple[int, ...] = ()) -> Tensor:
-    """Materialise ``Sigma = base - V V^T`` as a symmetric ``(*B, n, n)`` tensor.
+              batch_shape: torch.Size | tuple[int, ...] = (), *,
+              out: Tensor | None = None) -> Tensor:
+    """Materialise ``Sigma = base - V V^T`` as an exactly symmetric ``(*B, n, n)`` tensor.
 
-    base ``(*c, n, n)``, factor ``(*v, n, r)`` or None; ``B = broadcast(c, v,
-    batch_shape)``. The output is allocated once and filled chunk by chunk
-    (``baddbmm``, then symmetrised while the chunk is in cache): the plain
-    ``symmetrize(base - V @ V.mT)`` makes four passes over ``B n^2`` numbers, and
-    for 10,000 posteriors of 140 weights that is 1.6 GB each.
+    base ``(*c, n, n)`` (symmetric), factor ``(*v, n, r)`` or None; ``B =
+    broadcast(c, v, batch_shape)``. ``out``: an optional preallocated ``(*B, n, n)``
+    tensor to write into (reusing one avoids the page faults of a fresh allocation,
+    which dominate for large batches).
+
+    The output is written once, chunk by chunk: ``X = base/2 - V V^T/2`` by
+    ``baddbmm`` into a cache-sized scratch, then ``X + X^T`` into the output
+    (exactly symmetric; halving is exact). The plain ``symmetrize(base - V @ V.mT)``
+    makes four passes over ``B n^2`` numbers, 1.6 GB each for 10,000 posteriors of
+    140 weights. Under autograd it falls back to that plain expression.
     """
     n = base.shape[-1]
     if factor is None:
         shape = torch.broadcast_shapes(base.shape[:-2], tuple(batch_shape))
-        return base.expand(*shape, n, n)
+        res = base.expand(*shape, n, n)
+        return res if out is None else out.copy_(res)
     shape = torch.broadcast_shapes(base.shape[:-2], factor.shape[:-2], tuple(batch_shape))
+    if out is not None and (out.shape != (*shape, n, n) or not out.is_contiguous()):
+        raise ValueError(f"out must be a contiguous tensor of shape {(*shape, n, n)}, "
+                         f"got {tuple(out.shape)}")
     if _needs_grad(base, factor) or base.shape[:-2] not in ((), shape):
         cov = base - factor @ factor.mT
-        return (0.5 * (cov + cov.mT)).expand(*shape, n, n)
+        res = (0.5 * (cov + cov.mT)).expand(*shape, n, n)
+        return res if out is None else out.copy_(res)
     r = factor.shape[-1]
     v = factor.expand(*shape, n, r).reshape(-1, n, r)
     base_f = base if base.ndim == 2 else base.reshape(-1, n, n)
-    out = torch.empty(*shape, n, n, dtype=base.dtype, device=base.device)
+    if out is None:
+        out = torch.empty(*shape, n, n, dtype=base.dtype, device=base.device)
     out_f = out.view(-1, n, n)
-    step = _chunk(2 * n * n, base)
+    step = max(1, min(out_f.shape[0], _chunk(n * n, base, _CHUNK_BYTES // 2)))
+    scratch = torch.empty(step, n, n, dtype=base.dtype, device=base.device)
     for s in range(0, out_f.shape[0], step):
         e = min(out_f.shape[0], s + step)
-        blk = out_f[s:e]
+        x = scratch[: e - s]
         b = base_f if base_f.ndim == 2 else base_f[s:e]
-        torch.baddbmm(b, v[s:e], v[s:e].mT, alpha=-1.0, out=blk)
-        blk.add_(blk.mT.contiguous()).mul_(0.5)
+        torch.baddbmm(b, v[s:e], v[s:e].mT, beta=0.5, alpha=-0.5, out=x)
+        torch.add(x, x.mT, out=out_f[s:e])
     return out
