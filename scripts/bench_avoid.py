@@ -84,6 +84,9 @@ def bench_paper(n: int, n_peer: int, reps: int) -> dict:
         res = avoid(p, obs, 0.15, metric=v, mahalanobis=b, skip_clear=False)
         times.append(time.perf_counter() - t0)
     ours = min(times)
+    c0 = time.process_time()
+    avoid(p, obs, 0.15, metric=v, mahalanobis=b, skip_clear=False)
+    ours_cpu = time.process_time() - c0
     idx = list(range(n_peer))
     peer = slsqp_reduced(p, res, obs, v, b, idx)
     ours_obj = res.objective[:n_peer].numpy()
@@ -95,6 +98,7 @@ def bench_paper(n: int, n_peer: int, reps: int) -> dict:
     return {
         "problems": n, "peer_problems": n_peer,
         "torchpromp_seconds": ours, "torchpromp_per_s": n / ours,
+        "torchpromp_cpu_seconds": ours_cpu,
         "slsqp_seconds": peer["seconds"], "slsqp_per_s": n_peer / peer["seconds"],
         "ratio": (n / ours) / (n_peer / peer["seconds"]),
         "status_counts": status,
@@ -119,13 +123,14 @@ def bench_trajectory(name: str, p: tp.ProMP, obs: torch.Tensor, radii, runs: int
     t0 = time.perf_counter()
     first = avoid(p, obs, radii, mode="trajectory", t=t, mahalanobis=b)
     first_s = time.perf_counter() - t0
-    cached, fresh, iters = [], [], []
+    cached, cpu, fresh, iters = [], [], [], []
     gen = torch.Generator().manual_seed(0)
     jitters = [0.01 * torch.randn(obs.shape, generator=gen, dtype=F64) for _ in range(runs)]
     for jitter in jitters:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         r = avoid(p, obs + jitter, radii, mode="trajectory", t=t, mahalanobis=b)
         cached.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
         iters.append(int(r.iterations))
     cached_fn = avoidance._subproblem
     try:  # the same solves with a fresh cvxpy problem (compiled) per call
@@ -140,6 +145,7 @@ def bench_trajectory(name: str, p: tp.ProMP, obs: torch.Tensor, radii, runs: int
     return {"case": name, "n_weights": p.n_weights, "time_steps": 100,
             "obstacles": int(obs.shape[-2]), "status": first.status_names()[0],
             "first_call_s": first_s, "median_s": statistics.median(cached),
+            "median_cpu_s": statistics.median(cpu),
             "median_iterations": statistics.median(iters),
             "median_fresh_problem_s": statistics.median(fresh),
             "median_cached_same_problems_s": fresh_ref}
@@ -163,7 +169,8 @@ def main() -> None:
           f"{paper['torchpromp_per_s']:>14.0f}")
     print(f"{'scipy SLSQP, one by one':<36}{n_peer:>10}{paper['slsqp_seconds']:>10.3f}"
           f"{paper['slsqp_per_s']:>14.0f}")
-    print(f"throughput ratio: {paper['ratio']:.0f}x")
+    print(f"throughput ratio: {paper['ratio']:.0f}x  (torchpromp CPU time for the batch: "
+          f"{paper['torchpromp_cpu_seconds']:.3f} s)")
     print(f"status counts: {paper['status_counts']}")
     print(f"SLSQP vs global optimum on the {n_peer} shared problems: worse local optimum "
           f"{paper['slsqp_worse_local_optimum']}, better {paper['slsqp_better']}, "
@@ -184,14 +191,16 @@ def main() -> None:
             bench_trajectory("7-DoF x 20 basis, 2 obstacles", p7, obs7,
                              torch.tensor([0.1, 0.1], dtype=F64), runs, None)]
     print("\nTrajectory mode (SCP, cvxpy + Clarabel, 100 time steps)")
-    print(f"{'case':<34}{'n':>5}{'status':>9}{'iters':>7}{'first':>9}{'median':>9}"
-          f"{'fresh':>9}")
+    print(f"{'case':<32}{'n':>5}{'status':>12}{'iters':>6}{'first':>9}{'median':>9}"
+          f"{'cpu':>9}{'fresh':>9}")
     for r in rows:
-        print(f"{r['case']:<34}{r['n_weights']:>5}{r['status']:>9}{r['median_iterations']:>7}"
-              f"{r['first_call_s'] * 1e3:>7.0f}ms{r['median_s'] * 1e3:>7.1f}ms"
+        print(f"{r['case']:<32}{r['n_weights']:>5}{r['status']:>12}"
+              f"{r['median_iterations']:>6.0f}{r['first_call_s'] * 1e3:>7.0f}ms"
+              f"{r['median_s'] * 1e3:>7.1f}ms{r['median_cpu_s'] * 1e3:>7.1f}ms"
               f"{r['median_fresh_problem_s'] * 1e3:>7.0f}ms")
-    print("first: first call (compiles the DPP problem); median: later calls, cached "
-          "problem; fresh: a new cvxpy problem per call")
+    print("first: first call (compiles the DPP problem); median: wall time of later calls "
+          "(cached problem); cpu: their process CPU time (the machine may be shared); "
+          "fresh: a new cvxpy problem per call")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump({"paper": paper, "trajectory": rows, "threads": args.threads,

@@ -490,6 +490,14 @@ def test_points_fn_hook_keeps_task_space_clearance(fig4_like):
     assert (dist >= radii[:, 0] - 1e-7).all()
 
 
+def test_trajectory_mode_takes_a_promp_that_carries_an_autograd_graph(fig4_like):
+    mean = fig4_like.mean.clone().requires_grad_(True)
+    p = tp.ProMP(mean * 1.0, fig4_like.cov, fig4_like.basis)
+    obs = fig4_like.mean_trajectory(torch.tensor([0.3], dtype=F64)) + 0.01
+    res = avoid(p, obs, 0.05, mode="trajectory")
+    assert int(res.status) == SOLVED and not res.weights.requires_grad
+
+
 def test_points_fn_with_wrong_shapes_is_refused(fig4_like):
     def bad(q):
         return q.unsqueeze(1), torch.zeros(q.shape[0], 1, 2, 3, dtype=q.dtype)

@@ -409,13 +409,14 @@ def _closest_time(promp: ProMP, mean: Tensor, obs: Tensor, t) -> Tensor:
     g = (math.sqrt(5) - 1) / 2
     x1, x2 = hi - g * (hi - lo), lo + g * (hi - lo)
     f1, f2 = f(x1), f(x2)
-    for _ in range(60):
-        left = f1 < f2  # minimum in [lo, x2]
+    for _ in range(45):  # the bracket shrinks by 0.618 per evaluation
+        left = f1 < f2  # the minimum lies in [lo, x2]
         hi = torch.where(left, x2, hi)
         lo = torch.where(left, lo, x1)
-        x1, x2 = (torch.where(left, hi - g * (hi - lo), x2),
-                  torch.where(left, x1, lo + g * (hi - lo)))
-        f1, f2 = f(x1), f(x2)
+        x_new = torch.where(left, hi - g * (hi - lo), lo + g * (hi - lo))
+        f_new = f(x_new)
+        x1, f1, x2, f2 = (torch.where(left, x_new, x2), torch.where(left, f_new, f2),
+                          torch.where(left, x1, x_new), torch.where(left, f1, f_new))
     best = 0.5 * (lo + hi)
     # never worse than the grid point itself
     return torch.where(f(best) <= f(grid[idx]), best, grid[idx])
