@@ -75,8 +75,10 @@ class AvoidStatus(IntEnum):
     #: The numerical solver failed (cvxpy status other than optimal/infeasible,
     #: or a root finder that did not bracket).
     SOLVER_FAILED = 3
-    #: Trajectory mode stopped at ``max_iter`` before converging; ``feasible``
-    #: says whether the last iterate keeps the clearance.
+    #: Not certified: trajectory mode stopped at ``max_iter`` (``feasible`` says
+    #: whether the last iterate keeps the clearance); paper mode, the block descent
+    #: over several obstacles did not settle, or (``d >= 3``) no duality
+    #: certificate of global optimality exists: the weights are feasible.
     NOT_CONVERGED = 4
 
 
@@ -326,6 +328,7 @@ def _avoid_paper(promp: ProMP, obstacles: Tensor, clearance: Tensor, m: Tensor,
     delta = torch.zeros_like(a)  # (*B, O, d)
     ok = torch.ones((*batch, n_obs), dtype=torch.bool, device=a.device)
     failed = torch.zeros_like(ok)
+    uncertified = torch.zeros_like(ok)
     sweeps = 1 if n_obs == 1 else 50
     it_count = torch.zeros(batch, dtype=torch.long, device=a.device)
     for _ in range(sweeps):
@@ -343,7 +346,9 @@ def _avoid_paper(promp: ProMP, obstacles: Tensor, clearance: Tensor, m: Tensor,
             new = torch.where(act[..., None], x - a[..., i, :], c)
             delta = delta.clone()
             delta[..., i, :] = torch.nan_to_num(new)
-            ok[..., i] = ~act | (st == AvoidStatus.SOLVED)
+            # NOT_CONVERGED (d >= 3, no duality certificate): feasible, not certified
+            ok[..., i] = ~act | (st == AvoidStatus.SOLVED) | (st == AvoidStatus.NOT_CONVERGED)
+            uncertified[..., i] = act & (st == AvoidStatus.NOT_CONVERGED)
             failed[..., i] = act & (st == AvoidStatus.SOLVER_FAILED)
         change = (delta - prev).abs().amax((-2, -1))
         it_count = it_count + (change > 0).long()
@@ -370,7 +375,8 @@ def _avoid_paper(promp: ProMP, obstacles: Tensor, clearance: Tensor, m: Tensor,
     status = torch.full(batch, int(AvoidStatus.SOLVED), dtype=torch.long, device=a.device)
     status = torch.where(failed.any(-1), int(AvoidStatus.SOLVER_FAILED), status)
     status = torch.where(~feasible & ~failed.any(-1), int(AvoidStatus.INFEASIBLE), status)
-    status = torch.where(feasible & ~converged, int(AvoidStatus.NOT_CONVERGED), status)
+    status = torch.where(feasible & (~converged | uncertified.any(-1)),
+                         int(AvoidStatus.NOT_CONVERGED), status)
     status = torch.where(~any_active, int(AvoidStatus.CLEAR), status)
     feasible = feasible | ~any_active
     nan = torch.tensor(float("nan"), dtype=a.dtype, device=a.device)
