@@ -373,6 +373,31 @@ def test_trajectory_mode_keeps_clearance_at_every_step(fig4_like):
         assert 0 < float(res.objective) < 1.0
 
 
+@settings(max_examples=8)
+@given(seed=st.integers(0, 2**31 - 1), n_obs=st.integers(1, 3),
+       bound=st.sampled_from([None, 4.0, 15.0]))
+def test_trajectory_mode_status_matches_what_it_returns(fig4_like, seed, n_obs, bound):
+    """Property: SOLVED means clearance at every grid step and within the bound;
+    CLEAR means the mean unchanged; anything infeasible returns NaN weights."""
+    gen = torch.Generator().manual_seed(seed)
+    t = torch.linspace(0, 1, 40, dtype=F64)
+    ym = fig4_like.mean_trajectory(t)
+    idx = torch.randint(5, 35, (n_obs,), generator=gen)
+    obs = ym[idx] + 0.06 * torch.randn(n_obs, 2, generator=gen, dtype=F64)
+    radii = 0.02 + 0.05 * torch.rand(n_obs, generator=gen, dtype=F64)
+    res = avoid(fig4_like, obs, radii, mode="trajectory", t=t, mahalanobis=bound)
+    st_ = int(res.status)
+    if st_ == CLEAR:
+        torch.testing.assert_close(res.weights, fig4_like.mean, rtol=0, atol=0)
+    if bool(res.feasible):
+        dist = (res.trajectory(t)[:, None, :] - obs).norm(dim=-1) / 2**0.25
+        assert (dist >= radii - 1e-9).all()
+        if bound is not None:
+            assert float(res.mahalanobis) <= bound * (1 + 1e-6)
+    else:
+        assert st_ != SOLVED and torch.isnan(res.weights).all()
+
+
 def test_trajectory_mode_does_not_dodge_a_coarse_grid(fig4_like):
     """With only 10 grid times a path could slip through the obstacle between them;
     the check between grid points brings those times in."""
