@@ -8,7 +8,8 @@ DoF, float64, CPU, 10,000 single via-point queries.
 - W2: per query, the full posterior weight mean and covariance (materialised:
   10,000 x 140 x 140 doubles, 1.6 GB).
 
-torchpromp answers all queries with one batched ``condition`` call;
+torchpromp answers all queries with one batched ``condition`` call (then
+``mean_trajectory``/``variance_trajectory``, or ``.mean``/``.cov``);
 ``movement_primitives`` (``ProMP.condition_position`` + ``mean_trajectory`` /
 ``var_trajectory``) is called in a loop, as its API requires, on the same queries
 in the same process. Both use the same basis (centres ``linspace(0, 1, 20)``,
@@ -63,7 +64,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 import torchpromp as tp  # noqa: E402
-from torchpromp.conditioning import dense_cov, marginal_variance  # noqa: E402
+from torchpromp.conditioning import dense_cov  # noqa: E402
 
 D, NF = 7, 20
 F64 = torch.float64
@@ -102,18 +103,12 @@ def tp_w1(prior, t_q, y_q, t_grid):
     return post.mean_trajectory(t_grid), post.variance_trajectory(t_grid)
 
 
-def tp_w1_fast(prior, t_q, y_q, t_grid, phi):
-    post = prior.condition(t_q, y_q)
-    var = marginal_variance(post.cov_base, post.cov_factor, phi, prior.n_dof)
-    return post.mean_trajectory(t_grid), var
-
-
 def tp_w2(prior, t_q, y_q):
     post = prior.condition(t_q, y_q)
     return post.mean, post.cov
 
 
-def tp_w2_fast(prior, t_q, y_q, out=None):
+def tp_w2_reused(prior, t_q, y_q, out):
     post = prior.condition(t_q, y_q)
     return post.mean, dense_cov(post.cov_base, post.cov_factor, post.batch_shape, out=out)
 
@@ -176,24 +171,19 @@ def main() -> int:
     nq_peer = min(q, ARGS.peer_queries)
     nq_peer2 = min(q, 5 * ARGS.peer_queries)
     prior, t_q, y_q, t_grid = build_problem(q, steps)
-    phi = tp.conditioning.observation_rows(prior.basis, t_grid, prior.duration)[:, 0]  # (T, Nf)
     load0 = os.getloadavg()
 
     rows: dict[str, list[dict]] = {"W1": [], "W2": []}
     tp_w1(prior, t_q[:100], y_q[:100], t_grid)  # warm-up (allocator, MKL)
     rows["W1"].append(_row("torchpromp", q, _timed(lambda: tp_w1(prior, t_q, y_q, t_grid),
                                                    rep)[0]))
-    rows["W1"].append(_row("torchpromp (marginal_variance)", q, _timed(
-        lambda: tp_w1_fast(prior, t_q, y_q, t_grid, phi), rep)[0]))
     rows["W2"].append(_row("torchpromp", q, _timed(lambda: tp_w2(prior, t_q, y_q), rep)[0]))
-    rows["W2"].append(_row("torchpromp (dense_cov)", q,
-                           _timed(lambda: tp_w2_fast(prior, t_q, y_q), rep)[0]))
     # The same into one reused output buffer: what a loop that streams batches of
     # posteriors to disk would do; it skips the page faults of a fresh 1.6 GB.
     buf = torch.empty(q, prior.n_weights, prior.n_weights, dtype=F64)
     buf.fill_(0.0)
-    rows["W2"].append(_row("torchpromp (dense_cov, reused out)", q,
-                           _timed(lambda: tp_w2_fast(prior, t_q, y_q, buf), rep)[0]))
+    rows["W2"].append(_row("torchpromp (reused out buffer)", q,
+                           _timed(lambda: tp_w2_reused(prior, t_q, y_q, buf), rep)[0]))
     buf = None  # release the 1.6 GB before the peer runs
 
     peer = peer_prior(prior)
