@@ -6,7 +6,8 @@ Records N trajectories (default 10,000) of 100 steps x 7 DoF with
 - ``joints``: times, positions, velocities, context and the primitive reference
   (the exact record plus 100 ROS 2 JointState messages per trajectory);
 - ``full``: also two obstacles, the end-effector path (PosesInFrame) and the
-  mean +/- 2 sigma tube (SceneUpdate).
+  mean +/- 2 sigma tube (SceneUpdate); once more with ``view_every=10`` (the views
+  show every 10th step, the exact record keeps all of them).
 
 Reported side by side in the same process: the time to generate the same trajectories
 with ``ProMP.sample`` (positions) and with weight samples mapped to positions and
@@ -75,7 +76,7 @@ def record(path: Path, p: tp.ProMP, t: torch.Tensor, q: torch.Tensor, qd: torch.
     xi = torch.full((2,), 0.98, dtype=torch.float64)
     t0, c0 = time.perf_counter(), time.process_time()
     with Recorder(path, metadata={"recipe": "bench", "seed": "0"},
-                  compression=compression, joint_states_every=every) as rec:
+                  compression=compression, view_every=every) as rec:
         pid = rec.add_primitive(p)
         for i in range(n):
             kw = {}
@@ -138,7 +139,7 @@ def main() -> None:
                             for _ in range(max(1, args.repeat)))
             size = path.stat().st_size
             row = {"payload": payload, "compression": compression or "none", "n": n,
-                   "joint_states_every": every,
+                   "view_every": every,
                    "record_s": secs, "record_cpu_s": cpu, "traj_per_s": n / secs,
                    "mb_per_s": size / 1e6 / secs, "file_mb": size / 1e6,
                    "bytes_per_traj": size / n,
@@ -161,14 +162,14 @@ def main() -> None:
           f"{n / gen['sample_s']:,.0f} traj/s); weights -> (q, qd) "
           f"{gen['sample_state_s']:.3f} s (CPU {gen['sample_state_cpu_s']:.3f} s, "
           f"{n / gen['sample_state_s']:,.0f} traj/s)\n")
-    hdr = (f"{'payload':8} {'compr.':6} {'JS every':>8} {'record s':>9} {'CPU s':>7} "
+    hdr = (f"{'payload':8} {'compr.':6} {'view 1/k':>8} {'record s':>9} {'CPU s':>7} "
            f"{'traj/s':>8} {'MB/s':>7} {'file MB':>8} {'kB/traj':>8} {'read s':>7} "
            f"{'rec/sample':>11} {'rec/(q,qd)':>11} {'CPU ratio':>10}")
     print(hdr)
     print("-" * len(hdr))
     for r in results:
         read = f"{r['read_s']:7.2f}" if "read_s" in r else f"{'-':>7}"
-        print(f"{r['payload']:8} {r['compression']:6} {r['joint_states_every']:8d} "
+        print(f"{r['payload']:8} {r['compression']:6} {r['view_every']:8d} "
               f"{r['record_s']:9.2f} {r['record_cpu_s']:7.2f} {r['traj_per_s']:8.0f} "
               f"{r['mb_per_s']:7.2f} {r['file_mb']:8.2f} {r['bytes_per_traj'] / 1e3:8.2f} "
               f"{read} {r['record_over_sample']:10.1f}x {r['record_over_sample_state']:10.1f}x "

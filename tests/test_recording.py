@@ -387,16 +387,25 @@ def test_foxglove_views_show_the_recorded_geometry(recording):
         assert views[TOPIC_SCENE][i]["deletions"][0]["type"] == 1  # clear the previous one
 
 
-def test_thinned_joint_states_keep_exact_record_and_last_step(tmp_path):
+def test_thinned_views_keep_exact_record_and_last_step(tmp_path):
     path = tmp_path / "thin.mcap"
-    write(path, 2, joint_states_every=6)
+    write(path, 2, view_every=6)
     rec = read_recording(path)
     msgs = list(iter_joint_states(path))
-    assert len(msgs) == 2 * 5  # steps 0, 6, 12, 18 and the last (19)
+    shown = [0, 6, 12, 18, 19]  # and the last step
+    assert len(msgs) == 2 * len(shown)
+    with open(path, "rb") as f:
+        views = [json.loads(m.data) for _, _, m in
+                 make_reader(f).iter_messages(topics=[TOPIC_EE_PATH, TOPIC_SCENE])]
     for i, r in enumerate(rec.trajectories):
-        assert_matches_source(r, i)
-        for j, k in enumerate([0, 6, 12, 18, 19]):
+        assert_matches_source(r, i)  # the exact record keeps all 20 steps
+        for j, k in enumerate(shown):
             assert msgs[5 * i + j][1].position == r.q[k].tolist()
+        ee_view, scene = views[2 * i], views[2 * i + 1]
+        np.testing.assert_allclose([[p["position"][c] for c in "xyz"] for p in ee_view["poses"]],
+                                   r.ee_path[shown].numpy(), rtol=1e-5)
+        tube = next(e for e in scene["entities"] if e["id"] == "tube")
+        assert len(tube["spheres"]) == len(tube["lines"][0]["points"]) == len(shown)
 
 
 def test_log_times_follow_trajectory_times_end_to_end(tmp_path):

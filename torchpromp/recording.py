@@ -528,10 +528,11 @@ class Recorder:
     fsync:
         Also ``os.fsync`` after each trajectory (survives power loss, not only a killed
         process; slower).
-    joint_states_every:
-        Publish every k-th time step (and the last) on ``/joint_states``. The exact record
-        always keeps every step; ``k > 1`` only thins the ROS 2 view, which is most of
-        the writing cost (one MCAP message per step).
+    view_every:
+        Show every k-th time step (and the last) in the views: ``/joint_states`` messages,
+        end-effector path poses and tube ellipsoids. The exact record always keeps every
+        step; ``k > 1`` only thins what Foxglove and ROS tools see, which is most of the
+        writing cost (one MCAP message per step, a few hundred JSON objects per tube).
     robot_description:
         URDF text to publish once on ``/robot_description`` (ROS 2 ``std_msgs/msg/String``,
         log time 0), so that Foxglove's URDF layer (source: topic) needs no other file.
@@ -541,7 +542,7 @@ class Recorder:
                  compression: str | None = "zstd",
                  robot_joint_names: Sequence[str] | None = None,
                  frame_id: str = "world", gap: float = 0.5, fsync: bool = False,
-                 joint_states_every: int = 1, robot_description: str | None = None) -> None:
+                 view_every: int = 1, robot_description: str | None = None) -> None:
         if compression not in _COMPRESSION:
             raise ValueError(f"compression must be 'zstd', 'lz4' or None, got {compression!r}")
         metadata = dict(metadata or {})
@@ -550,10 +551,9 @@ class Recorder:
                 raise TypeError(f"metadata must map str to str; got {k!r}: {type(v).__name__}")
         if not (isinstance(gap, int | float) and math.isfinite(gap) and gap >= 0):
             raise ValueError(f"gap must be a non-negative number of seconds, got {gap!r}")
-        if not (isinstance(joint_states_every, int) and joint_states_every >= 1):
-            raise ValueError(f"joint_states_every must be an int >= 1, got "
-                             f"{joint_states_every!r}")
-        self._every = joint_states_every
+        if not (isinstance(view_every, int) and view_every >= 1):
+            raise ValueError(f"view_every must be an int >= 1, got {view_every!r}")
+        self._every = view_every
         if robot_description is not None and not isinstance(robot_description, str):
             raise TypeError(f"robot_description must be URDF text (str), got "
                             f"{type(robot_description).__name__}")
@@ -796,13 +796,15 @@ class Recorder:
             "tube_std": _opt(None if tube_t is None else tube_t[1]),
             "info": info,
         })
-        steps = np.arange(0, n_t, self._every)
+        steps = np.arange(0, n_t, self._every)  # what the views show
         if steps[-1] != n_t - 1:
             steps = np.append(steps, n_t - 1)
         joints = self._encoder.encode(stamps[steps], q.to(torch.float64).numpy()[steps],
                                       qd.to(torch.float64).numpy()[steps])
-        ee_msg = None if ee is None else self._poses_message(start, ee)
-        scene_msg = self._scene_message(start, index, obs, radii, tube_t)
+        sel = torch.from_numpy(steps)
+        ee_msg = None if ee is None else self._poses_message(start, ee[sel])
+        scene_msg = self._scene_message(start, index, obs, radii, None if tube_t is None
+                                        else (tube_t[0][sel], tube_t[1][sel]))
 
         # Every payload is built: from here on nothing can fail half-way through.
         sink = self._sink
