@@ -181,11 +181,31 @@ def _avoid(model: Model, dist: ProMP, obs: Tensor, radii: Tensor, t: Tensor):
             weights.append(res.weights)
             status += res.status_names()
         return torch.stack(weights), status
-    mode = "paper" if o.mode == "paper" else "trajectory"
-    kwargs = {"t": t} if mode == "trajectory" else {}
-    res = avoid(dist, obs, clearance, metric=o.metric, mahalanobis=o.mahalanobis, mode=mode,
-                **kwargs)
-    return res.weights, res.status_names()
+    if o.mode == "paper":  # batched over all problems in one call
+        res = avoid(dist, obs, clearance, metric=o.metric, mahalanobis=o.mahalanobis,
+                    mode="paper")
+        return res.weights, res.status_names()
+    weights, status = [], []
+    for i in range(dist.batch_shape[0]):  # cvxpy solves one problem at a time
+        res = avoid(dist[i], obs[i], clearance[i], metric=o.metric, mahalanobis=o.mahalanobis,
+                    mode="trajectory", t=t)
+        weights.append(res.weights)
+        status += res.status_names()
+    return torch.stack(weights), status
+
+
+@torch.no_grad()
+def clearance_margin(points: Tensor, obs: Tensor, radii: Tensor, recipe: Recipe) -> Tensor:
+    """Smallest ``dist_M(point, obstacle) - (radius + clearance)`` over frames and
+    obstacles, per trajectory: points ``(n, T, k)``, obs ``(n, O, k)`` -> ``(n,)``.
+    ``dist_M`` uses the recipe's metric ``M = diag(v) / ||v||`` (paper Section IV)."""
+    o = recipe.obstacles
+    v = torch.ones(obs.shape[-1], dtype=obs.dtype) if o.metric is None else \
+        torch.tensor(o.metric, dtype=obs.dtype)
+    v = v / v.norm()
+    diff = points[:, :, None, :] - obs[:, None, :, :]  # (n, T, O, k)
+    dist = (diff.square() * v).sum(-1).sqrt()
+    return (dist - (radii + o.clearance)[:, None, :]).amin((1, 2))
 
 
 @torch.no_grad()
@@ -238,6 +258,14 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
         m, c = dist.marginals(t)
         tube = (m, c.diagonal(dim1=-2, dim2=-1).clamp_min(0).sqrt())
     env = torch.cat([targets.flatten(1), obs.flatten(1), radii], dim=1)
+    if recipe.obstacles.count:
+        # every recorded frame is checked, whatever the solver promised (paper mode
+        # holds the clearance at one time only)
+        margin = clearance_margin(ee if model.kin is not None else q, obs, radii, recipe)
+        violated = feasible & (margin < -1e-6)
+        status = ["CLEARANCE_VIOLATED" if v else s for s, v in zip(status, violated.tolist(),
+                                                                   strict=True)]
+        feasible = feasible & ~violated
     lap("kinematics")
 
     shard_dir.mkdir(parents=True, exist_ok=True)

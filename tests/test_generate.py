@@ -1,0 +1,143 @@
+"""The main job end to end: a small planar generation, its MCAP and LeRobot outputs."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from torchpromp.cli import main
+from torchpromp.generate import generate
+from torchpromp.recipe import load_recipe
+from torchpromp.recording import read_recording
+
+DATASETS = Path(__file__).resolve().parents[1] / "datasets"
+
+
+@pytest.fixture(scope="module")
+def recipe():
+    return load_recipe(DATASETS / "planar_2dof.toml").with_overrides(
+        n_trajectories=8, shard_size=4, n_samples=200)
+
+
+@pytest.fixture(scope="module")
+def run(recipe, tmp_path_factory):
+    out = tmp_path_factory.mktemp("gen") / "run"
+    summary = generate(recipe, out, progress=False)
+    return out, summary
+
+
+def test_outputs_exist_and_summary_counts_add_up(run):
+    out, summary = run
+    assert (out / "trajectories.mcap").is_file()
+    assert (out / "plots" / "trajectories.png").is_file()
+    on_disk = json.loads((out / "summary.json").read_text())
+    assert on_disk["n_trajectories"] == 8 == summary["n_trajectories"]
+    assert on_disk["n_feasible"] + on_disk["n_infeasible"] == 8
+    assert sum(on_disk["status"].values()) == 8
+    assert on_disk["lerobot_episodes"] == on_disk["n_feasible"]
+    assert on_disk["seed"] == 0 and "torch" in on_disk["versions"]
+
+
+def test_every_trajectory_keeps_its_clearance_or_is_marked_infeasible(run, recipe):
+    rec = read_recording(run[0] / "trajectories.mcap")
+    o = recipe.obstacles
+    v = torch.tensor(o.metric, dtype=torch.float64)
+    v = v / v.norm()
+    n_feasible = 0
+    for r in rec.trajectories:
+        feasible = r.info["feasible"]
+        if not feasible:
+            assert r.status not in ("solved", "clear")
+            continue
+        n_feasible += 1
+        diff = r.q[:, None, :] - r.obstacles[None]  # (T, O, d), planar: q is the point
+        dist = (diff.square() * v).sum(-1).sqrt()  # metric of Eq. 16
+        assert (dist >= r.obstacle_radii + o.clearance - 1e-6).all(), r.status
+    assert n_feasible > 0
+
+
+def test_lerobot_dataset_loads_offline_and_matches_the_mcap(run, recipe):
+    os.environ["HF_HUB_OFFLINE"] = "1"
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    out, summary = run
+    ds = LeRobotDataset("torchpromp/generated", root=out / "lerobot")
+    assert ds.meta.total_episodes == summary["n_feasible"] > 0
+    assert ds.fps == recipe.fps
+    rec = read_recording(out / "trajectories.mcap")
+    feasible = [r for r in rec.trajectories if r.info["feasible"]]
+    table = ds.hf_dataset.with_format("numpy")
+    ep_index = np.asarray(table["episode_index"])
+    ts = np.asarray(table["timestamp"])
+    frame = np.asarray(table["frame_index"])
+    state = np.stack(table["observation.state"])
+    for e, r in enumerate(feasible):
+        rows = ep_index == e
+        assert rows.sum() == recipe.n_frames
+        np.testing.assert_array_equal(ts[rows], (frame[rows] / recipe.fps).astype(np.float32))
+        q_qd = torch.cat([r.q, r.qd], dim=1).numpy().astype(np.float32)
+        np.testing.assert_array_equal(state[rows], q_qd)
+
+
+def test_promp_fitted_back_from_lerobot_reproduces_the_generating_mean(run, recipe):
+    from torchpromp.lerobot_io import fit_promp_from_lerobot
+
+    out, _ = run
+    rec = read_recording(out / "trajectories.mcap")
+    feasible = [r for r in rec.trajectories if r.info["feasible"]]
+    p = fit_promp_from_lerobot(out / "lerobot", basis=recipe.basis(), key="observation.state",
+                               dofs=slice(0, recipe.n_dof), n_phase=recipe.n_frames)
+    t = torch.linspace(0, float(p.duration), recipe.n_frames, dtype=torch.float64)
+    fitted = p.mean_trajectory(t)
+    empirical = torch.stack([r.q for r in feasible]).mean(0)
+    # the fit is ridge least squares on float32 states: close to the empirical mean
+    assert (fitted - empirical).abs().max() < 5e-3
+
+
+def test_same_seed_gives_byte_identical_mcap(run, tmp_path):
+    """A fresh process (as a user reruns the command) writes the same bytes."""
+    again = tmp_path / "again"
+    code = (
+        "from torchpromp.generate import generate; from torchpromp.recipe import load_recipe; "
+        f"r = load_recipe({str(DATASETS / 'planar_2dof.toml')!r}).with_overrides("
+        "n_trajectories=8, shard_size=4, n_samples=200); "
+        f"generate(r, {str(again)!r}, progress=False, plots=False)"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
+                   env={**os.environ, "HF_HUB_OFFLINE": "1"})
+    assert (again / "trajectories.mcap").read_bytes() == (run[0] / "trajectories.mcap").read_bytes()
+
+
+def test_refuses_non_empty_out_and_resumes_an_interrupted_run(run, recipe, tmp_path):
+    out = tmp_path / "resume"
+    generate(recipe, out, progress=False, plots=False)
+    reference = tmp_path / "reference.mcap"
+    reference.write_bytes((out / "trajectories.mcap").read_bytes())
+    with pytest.raises(FileExistsError, match="--resume"):
+        generate(recipe, out, progress=False, plots=False)
+    # an interrupted run: the last shard never finished, the merge never happened
+    (out / "shards" / "shard_0001" / "done.json").unlink()
+    (out / "trajectories.mcap").unlink()
+    generate(recipe, out, resume=True, progress=False, plots=False)
+    got = read_recording(out / "trajectories.mcap")
+    want = read_recording(reference)
+    assert len(got) == len(want) == 8
+    # shard 0 is reused from disk, shard 1 redone from its own seed; (in one process the
+    # cached convex solver may differ in the last bits, hence allclose, not bytes)
+    for a, b in zip(got.trajectories, want.trajectories, strict=True):
+        assert a.status == b.status
+        assert torch.allclose(a.q, b.q, atol=1e-9)
+
+
+def test_bad_recipe_gets_a_clear_cli_error(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    text = (DATASETS / "planar_2dof.toml").read_text().replace("n_basis = 12", "n_basis = -3")
+    bad.write_text(text)
+    code = main(["generate", str(bad), "--out", str(tmp_path / "o"), "--quiet"])
+    assert code == 2
+    assert "n_basis" in capsys.readouterr().err
