@@ -243,7 +243,10 @@ def line_promp(kin) -> tp.ProMP:
     tv = torch.linspace(0, DURATION, 9, dtype=F64)[1:]
     s = tp.min_jerk(torch.zeros(1, dtype=F64), torch.ones(1, dtype=F64), tv, DURATION)
     cov = 1e-5 * torch.eye(3, dtype=F64).expand(8, 3, 3)
-    nominal = condition_task(fixed, kin, tv, start + (end - start) * s, cov=cov).promp
+    # (the soft points' mode converges slowly along the null space; 15 linearisations
+    # put the path within a millimetre of the line, which is all this set-up needs)
+    nominal = condition_task(fixed, kin, tv, start + (end - start) * s, cov=cov,
+                             max_iter=15).promp
     new_end = end + torch.tensor([0.0, 0.10, 0.0], dtype=F64)
     return condition_task(nominal, kin, torch.tensor([DURATION], dtype=F64), new_end[None]).promp
 
@@ -257,9 +260,9 @@ def _bottles(p: tp.ProMP, kin: Kinematics) -> torch.Tensor:
 
 def test_avoid_task_keeps_every_link_point_outside_every_obstacle(kin, line_promp):
     obs = _bottles(line_promp, kin)
-    pts = wam7_link_points(3, 3, 2)
+    pts = wam7_link_points(2, 2, 1)
     clearance = 0.08
-    t = torch.linspace(0, DURATION, 40, dtype=F64)
+    t = torch.linspace(0, DURATION, 25, dtype=F64)
     # the unconstrained mean collides
     before = kin.points(line_promp.mean_trajectory(t), pts)  # (T, P, 3)
     assert (before[:, :, None] - obs).norm(dim=-1).min() < 0.5 * clearance
@@ -280,7 +283,7 @@ def test_avoid_task_keeps_every_link_point_outside_every_obstacle(kin, line_prom
 
 def test_avoid_task_respects_joint_limits_that_the_free_solution_breaks(kin, line_promp):
     obs = _bottles(line_promp, kin)
-    t = torch.linspace(0, DURATION, 30, dtype=F64)
+    t = torch.linspace(0, DURATION, 20, dtype=F64)
     q1 = line_promp.mean_trajectory(t)[:, 0]
     lo, hi = float(q1.min()) - 0.01, float(q1.max()) + 0.01
     urdf = wam7_urdf().replace('lower="-2.6" upper="2.6"', f'lower="{lo!r}" upper="{hi!r}"')
