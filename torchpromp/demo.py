@@ -22,7 +22,7 @@ from pathlib import Path
 import torch
 
 from .basis import GaussianBasis
-from .conditioning import apply_observation, marginal_variance, observation_rows
+from .conditioning import apply_observation, observation_rows
 from .promp import ProMP
 
 __all__ = ["add_parser", "build_prior", "run"]
@@ -88,8 +88,7 @@ def run(args: argparse.Namespace) -> int:
     tb = time.perf_counter()
     batch = prior.condition(t_batch, y_batch)
     batch_mean = batch.mean_trajectory(t_grid)  # (Q, T, d)
-    rows = observation_rows(prior.basis, t_grid, prior.duration)[:, 0]  # (T, Nf)
-    batch_var = marginal_variance(batch.cov_base, batch.cov_factor, rows, prior.n_dof)
+    batch_var = batch.variance_trajectory(t_grid)  # (Q, T, d), from the low-rank factors
     batch_s = time.perf_counter() - tb
     # each posterior mean at its own via-point time: (Q, n), (Q, 1, 1, Nf) -> (Q, d)
     own_rows = observation_rows(prior.basis, t_batch, prior.duration)
