@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import torchpromp as tp
 from torchpromp.avoidance import AvoidStatus
@@ -113,6 +115,18 @@ def test_condition_task_reaches_a_cartesian_via_point(kin):
     _, c = task_marginals(res.promp, kin, t.reshape(1), noise=False)
     _, c0 = task_marginals(p, kin, t.reshape(1), noise=False)
     assert c.abs().max() < 1e-8 * c0.abs().max()
+
+
+@settings(max_examples=5, deadline=None)
+@given(st.floats(0.1, 0.9), st.lists(st.floats(-0.05, 0.05), min_size=3, max_size=3))
+def test_condition_task_reaches_any_nearby_target_at_any_time(tc, offset):
+    kin = Kinematics(wam7())
+    p = wam_prior()
+    t = torch.tensor([tc], dtype=F64)
+    target = task_mean(p, kin, t) + torch.tensor(offset, dtype=F64)
+    res = condition_task(p, kin, t, target)
+    assert res.error.max() < 1e-8
+    torch.testing.assert_close(task_mean(res.promp, kin, t), target, atol=1e-8, rtol=0)
 
 
 def test_converged_posterior_is_the_exact_conditional_of_its_linearisation(kin):
