@@ -80,12 +80,13 @@ def plot_recording(rec: Recording, path: str | Path, max_lines: int = 200) -> No
     step = max(1, len(trajs) // max_lines)
     shown = trajs[::step]
     bands = []
+    colors = {pid: f"C{(k + 1) % 10}" for k, pid in enumerate(rec.primitives)}
     for pid, prim in rec.primitives.items():
         promp = prim.promp()
         t = torch.linspace(0.0, float(promp.duration), 200, dtype=promp.dtype)
         mean = promp.mean_trajectory(t)
         std = promp.variance_trajectory(t).clamp_min(0).sqrt()
-        bands.append((pid, t, mean, std))
+        bands.append((prim.name or pid[:8], colors[pid], t, mean, std))
     for j in range(rows * cols):
         ax = axes[j // cols][j % cols]
         if j >= d:
@@ -94,14 +95,13 @@ def plot_recording(rec: Recording, path: str | Path, max_lines: int = 200) -> No
         for r in shown:
             if j < r.q.shape[1]:
                 ax.plot((r.t - r.t[0]).double(), r.q[:, j].double(), lw=0.6, alpha=0.35,
-                        color="tab:blue")
-        for k, (pid, t, mean, std) in enumerate(bands):
+                        color=colors.get(r.primitive, "C0"))
+        for label, color, t, mean, std in bands:
             if j >= mean.shape[-1]:
                 continue
-            color = f"C{(k + 1) % 10}"
             ax.fill_between(t, mean[:, j] - 2 * std[:, j], mean[:, j] + 2 * std[:, j],
-                            color=color, alpha=0.2, label=f"{pid[:8]} mean ± 2σ")
-            ax.plot(t, mean[:, j], color=color, lw=1.5)
+                            color=color, alpha=0.2, label=f"{label}: mean ± 2σ")
+            ax.plot(t, mean[:, j], color=color, lw=1.8)
         ax.set_title(f"DoF {j + 1}", fontsize=9)
         ax.tick_params(labelsize=7)
         if j % cols == 0:
