@@ -22,8 +22,9 @@ $(STAMP): pyproject.toml Makefile
 	$(PIP) install --quiet --no-deps lerobot==0.4.4
 	touch $(STAMP)
 
+# The main job on its built-in default: the WAM reach recipe (datasets/wam_reach.toml).
 demo: $(STAMP)
-	$(VENV)/bin/torchpromp demo --out $(OUT)
+	HF_HUB_OFFLINE=1 $(VENV)/bin/torchpromp generate --out $(OUT) --overwrite
 
 test: $(STAMP)
 	HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 MPLBACKEND=Agg $(PY) -m pytest

@@ -167,10 +167,18 @@ def _targets_to_primitive(model: Model, targets: Tensor) -> Tensor:
     return _to_joint(model.kin, model.recipe, model.q_home, targets)
 
 
+# The convex solver enforces clearance on a grid of at most this many intervals,
+# with the required distance inflated by CLEARANCE_SAFETY; every recorded frame is
+# then checked against the true distance (see clearance_margin).
+AVOID_INTERVALS = 40
+CLEARANCE_SAFETY = 1.02
+
+
 def _avoid(model: Model, dist: ProMP, obs: Tensor, radii: Tensor, t: Tensor):
     """Avoid the obstacles for every trajectory: weights ``(n, nw)``, status names."""
     o = model.recipe.obstacles
-    clearance = radii + o.clearance  # (n, O)
+    clearance = CLEARANCE_SAFETY * (radii + o.clearance)  # (n, O)
+    t = t[::max(1, (t.numel() - 1) // AVOID_INTERVALS)]
     if model.kin is not None:
         from .taskspace import avoid_task
 
@@ -451,7 +459,7 @@ def plot_run(mcap_path: Path, recipe: Recipe, out_dir: Path, max_lines: int = 40
     fig, (ax_top, ax_q) = plt.subplots(1, 2, figsize=(13, 5.5))
     for i, r in enumerate(trajs):
         path = r.ee_path if r.ee_path is not None else r.q
-        ok = r.status not in ("infeasible", "solver_failed", "failed")
+        ok = bool(r.info.get("feasible", True))
         color = f"C{i % 10}"
         ax_top.plot(path[:, 0], path[:, 1], color=color, lw=1.2 if ok else 0.8,
                     ls="-" if ok else ":")
