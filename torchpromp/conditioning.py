@@ -225,7 +225,10 @@ def marginal_variance(base: Tensor, factor: Tensor | None, rows: Tensor, n_dof: 
     var = torch.einsum("tf,...fgj,tg->...tj", rows, blocks, rows)
     if factor is None:
         return var
-    return var - _factor_variance(factor, rows, n_dof, out_like=var)
+    red = _factor_variance(factor, rows, n_dof, out_like=var)
+    if red.requires_grad or torch.broadcast_shapes(var.shape, red.shape) != red.shape:
+        return var - red
+    return red.neg_().add_(var)  # in place: saves a (*B, T, d) allocation
 
 
 def _factor_variance(factor: Tensor, rows: Tensor, n_dof: int, out_like: Tensor) -> Tensor:
@@ -240,14 +243,19 @@ def _factor_variance(factor: Tensor, rows: Tensor, n_dof: int, out_like: Tensor)
         return (vt @ rows.mT).square().sum(-2).mT.reshape(*bv, t_len, n_dof)
     b = vt.shape[0]
     out = torch.empty(b, t_len, n_dof, dtype=out_like.dtype, device=out_like.device)
-    step = _chunk(n_dof * r * t_len, factor)
+    step = max(1, min(b, _chunk(n_dof * r * t_len, factor)))
+    # scratch reused by every chunk: fresh per-chunk allocations cost page faults
+    hv_buf = factor.new_empty(step * n_dof * r, t_len)
+    red_buf = factor.new_empty(step, n_dof, t_len)
     for s in range(0, b, step):
         e = min(b, s + step)
-        # (c*d*r, Nf) @ (Nf, T) -> (c, d, r, T); squared in place, summed over r
-        # (into a contiguous temporary: a reduction written through a transposed
-        # out= view is several times slower)
-        hv = (vt[s:e].reshape(-1, nf) @ rows.mT).view(e - s, n_dof, r, t_len)
-        out[s:e] = hv.square_().sum(-2).mT
+        a = vt[s:e].reshape(-1, nf)  # (c d r, Nf), a small copy
+        # (c d r, Nf) @ (Nf, T) -> (c, d, r, T); squared in place, summed over r into a
+        # contiguous scratch (a reduction through a transposed view is several times
+        # slower), then transposed into the output
+        hv = torch.mm(a, rows.mT, out=hv_buf[: a.shape[0]]).view(e - s, n_dof, r, t_len)
+        red = torch.sum(hv.square_(), -2, out=red_buf[: e - s])
+        out[s:e] = red.mT
     return out.view(*bv, t_len, n_dof)
 
 
