@@ -124,14 +124,8 @@ def test_refuses_non_empty_out_and_resumes_an_interrupted_run(run, recipe, tmp_p
     (out / "shards" / "shard_0001" / "done.json").unlink()
     (out / "trajectories.mcap").unlink()
     generate(recipe, out, resume=True, progress=False, plots=False)
-    got = read_recording(out / "trajectories.mcap")
-    want = read_recording(reference)
-    assert len(got) == len(want) == 8
-    # shard 0 is reused from disk, shard 1 redone from its own seed; (in one process the
-    # cached convex solver may differ in the last bits, hence allclose, not bytes)
-    for a, b in zip(got.trajectories, want.trajectories, strict=True):
-        assert a.status == b.status
-        assert torch.allclose(a.q, b.q, atol=1e-9)
+    # shard 0 is reused from disk, shard 1 redone from its own seed
+    assert (out / "trajectories.mcap").read_bytes() == reference.read_bytes()
 
 
 def test_bad_recipe_gets_a_clear_cli_error(tmp_path, capsys):

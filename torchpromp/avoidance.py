@@ -973,7 +973,7 @@ class _SCP:
             try:
                 with warnings.catch_warnings():  # "inaccurate": we check the answer ourselves
                     warnings.simplefilter("ignore", UserWarning)
-                    prob.solve(solver=self.solver)
+                    prob.solve(solver=self.solver, warm_start=False)
             except cp.error.SolverError:
                 status = AvoidStatus.SOLVER_FAILED
                 break
