@@ -19,8 +19,9 @@ conditioning and is reported as not applicable.
 
 The peer's throughput is measured on a subset of the queries (``--peer-queries``)
 because its loop is slow; the timings are per query, so the subset size does not
-bias them. Every workload is repeated (``--repeats``) and the best and median
-are reported: the CPU may be shared with other jobs.
+bias them. The workloads are repeated (``--repeats``) in turn, torchpromp and
+the peer alternating, and the best run and the median of the paired ratios are
+reported: the CPU may be shared with other jobs.
 
     python scripts/bench_conditioning.py [--quick] [--json PATH]
 """
@@ -173,25 +174,31 @@ def main() -> int:
     prior, t_q, y_q, t_grid = build_problem(q, steps)
     load0 = os.getloadavg()
 
-    rows: dict[str, list[dict]] = {"W1": [], "W2": []}
-    tp_w1(prior, t_q[:100], y_q[:100], t_grid)  # warm-up (allocator, MKL)
-    rows["W1"].append(_row("torchpromp", q, _timed(lambda: tp_w1(prior, t_q, y_q, t_grid),
-                                                   rep)[0]))
-    rows["W2"].append(_row("torchpromp", q, _timed(lambda: tp_w2(prior, t_q, y_q), rep)[0]))
-    # The same into one reused output buffer: what a loop that streams batches of
+    peer = peer_prior(prior)
+    tq_np, yq_np, tg_np = t_q[:, 0].numpy(), y_q[:, 0].numpy(), t_grid.numpy()
+    # W2 into one reused output buffer: what a loop that streams batches of
     # posteriors to disk would do; it skips the page faults of a fresh 1.6 GB.
     buf = torch.empty(q, prior.n_weights, prior.n_weights, dtype=F64)
     buf.fill_(0.0)
-    rows["W2"].append(_row("torchpromp (reused out buffer)", q,
-                           _timed(lambda: tp_w2_reused(prior, t_q, y_q, buf), rep)[0]))
-    buf = None  # release the 1.6 GB before the peer runs
-
-    peer = peer_prior(prior)
-    tq_np, yq_np, tg_np = t_q[:, 0].numpy(), y_q[:, 0].numpy(), t_grid.numpy()
-    rows["W1"].append(_row("movement_primitives", nq_peer, _timed(
-        lambda: peer_w1(peer, tq_np[:nq_peer], yq_np[:nq_peer], tg_np), rep)[0]))
-    rows["W2"].append(_row("movement_primitives", nq_peer2, _timed(
-        lambda: peer_w2(peer, tq_np[:nq_peer2], yq_np[:nq_peer2]), rep)[0]))
+    cases = {
+        ("W1", "torchpromp", q): lambda: tp_w1(prior, t_q, y_q, t_grid),
+        ("W1", "movement_primitives", nq_peer):
+            lambda: peer_w1(peer, tq_np[:nq_peer], yq_np[:nq_peer], tg_np),
+        ("W2", "torchpromp", q): lambda: tp_w2(prior, t_q, y_q),
+        ("W2", "torchpromp (reused out buffer)", q): lambda: tp_w2_reused(prior, t_q, y_q, buf),
+        ("W2", "movement_primitives", nq_peer2):
+            lambda: peer_w2(peer, tq_np[:nq_peer2], yq_np[:nq_peer2]),
+    }
+    tp_w1(prior, t_q[:100], y_q[:100], t_grid)  # warm-up (allocator, MKL)
+    times: dict[tuple, list[float]] = {k: [] for k in cases}
+    # Interleaved repeats: each ratio compares runs made under the same CPU load.
+    for _ in range(rep):
+        for k, fn in cases.items():
+            times[k].append(_timed(fn, 1)[0][0])
+    buf = None
+    rows: dict[str, list[dict]] = {"W1": [], "W2": []}
+    for (wl, name, n), ts in times.items():
+        rows[wl].append(_row(name, n, ts))
     agree = agreement(prior, peer, t_q, y_q, t_grid)
     load1 = os.getloadavg()
 
@@ -199,14 +206,17 @@ def main() -> int:
           f"torch {torch.__version__}, {torch.get_num_threads()} threads, "
           f"{os.cpu_count()} CPUs, load average {load0[0]:.1f} -> {load1[0]:.1f}")
     print(f"{'workload':8s} {'implementation':36s} {'queries':>8s} {'best q/s':>12s} "
-          f"{'median q/s':>12s} {'x peer (best)':>14s} {'x peer (median)':>16s}")
+          f"{'median q/s':>12s} {'x peer (best)':>14s} {'x peer (paired median)':>23s}")
     for wl, rs in rows.items():
         peer_row = rs[-1]
         for r in rs:
             r["ratio_best"] = r["qps_best"] / peer_row["qps_best"]
-            r["ratio_median"] = r["qps_median"] / peer_row["qps_median"]
+            # median over repeats of the ratio within each repeat
+            r["ratio_median"] = statistics.median(
+                (r["queries"] / t) / (peer_row["queries"] / tp_)
+                for t, tp_ in zip(r["times_s"], peer_row["times_s"], strict=True))
             print(f"{wl:8s} {r['name']:36s} {r['queries']:8d} {r['qps_best']:12.0f} "
-                  f"{r['qps_median']:12.0f} {r['ratio_best']:14.1f} {r['ratio_median']:16.1f}")
+                  f"{r['qps_median']:12.0f} {r['ratio_best']:14.1f} {r['ratio_median']:23.1f}")
     print(f"{'':8s} {'mp_pytorch':36s} {'n/a: no via-point conditioning API':>40s}")
     print("agreement with movement_primitives (same basis, first 5 queries, max abs diff): "
           + ", ".join(f"{k} {v:.2e}" for k, v in agree.items()))
