@@ -7,7 +7,7 @@ PIP    := $(PY) -m pip
 STAMP  := $(VENV)/.installed
 OUT    ?= runs/demo
 
-.PHONY: setup demo test lint bench clean
+.PHONY: setup demo test lint bench figures clean
 
 setup: $(STAMP)
 
@@ -28,6 +28,12 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 MPLBACKEND=Agg $(PY) -m pytest
+
+bench: $(STAMP)
+	THP_MEM_ALLOC_ENABLE=1 $(PY) scripts/bench_conditioning.py --json runs/bench_conditioning.json
+
+figures: $(STAMP)
+	$(PY) scripts/plot_promp_figures.py --out runs/figures
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
