@@ -132,13 +132,13 @@ def build_model(recipe: Recipe) -> Model:
         raise RecipeError("primitive.space = 'task' for wam7 is not generated yet: use "
                           "space = 'joint' with targets = 'task'")
     if recipe.point_dim != recipe.n_dof:
-        to_joint = _to_joint  # plane points -> joints by IK
-        y0 = to_joint(kin, recipe, q_home, torch.tensor(recipe.start.centre, dtype=F64))
-        yT = to_joint(kin, recipe, q_home, torch.tensor(recipe.goal.centre, dtype=F64))
+        # plane points -> joints by IK
+        y0 = _to_joint(kin, recipe, q_home, torch.tensor(recipe.start.centre, dtype=F64))
+        yT = _to_joint(kin, recipe, q_home, torch.tensor(recipe.goal.centre, dtype=F64))
         if any(p.y is not None for p in recipe.fixed_points):
             pts = torch.tensor([p.y if p.y is not None else recipe.start.centre
                                 for p in recipe.fixed_points], dtype=F64)
-            fixed_y = to_joint(kin, recipe, q_home, pts)
+            fixed_y = _to_joint(kin, recipe, q_home, pts)
     prior = recipe.prior(F64, y0=y0, yT=yT, fixed_y=fixed_y)
     ctx = ContextualProMP.fit_synthetic(
         prior, list(recipe.explore_t), recipe.degree, recipe.n_samples, recipe.sigma_lambda,
@@ -179,27 +179,23 @@ def _avoid(model: Model, dist: ProMP, obs: Tensor, radii: Tensor, t: Tensor):
     o = model.recipe.obstacles
     clearance = CLEARANCE_SAFETY * (radii + o.clearance)  # (n, O)
     t = t[::max(1, (t.numel() - 1) // AVOID_INTERVALS)]
-    if model.kin is not None:
-        from .taskspace import avoid_task
-
-        weights, status = [], []
-        for i in range(dist.batch_shape[0]):  # cvxpy solves one problem at a time
-            res = avoid_task(dist[i], model.kin, obs[i], clearance[i], t=t, metric=o.metric,
-                             mahalanobis=o.mahalanobis)
-            weights.append(res.weights)
-            status += res.status_names()
-        return torch.stack(weights), status
-    if o.mode == "paper":  # batched over all problems in one call
+    if model.kin is None and o.mode == "paper":  # Eq. 16/18, all problems in one call
         res = avoid(dist, obs, clearance, metric=o.metric, mahalanobis=o.mahalanobis,
                     mode="paper")
         return res.weights, res.status_names()
-    weights, status = [], []
-    for i in range(dist.batch_shape[0]):  # cvxpy solves one problem at a time
-        res = avoid(dist[i], obs[i], clearance[i], metric=o.metric, mahalanobis=o.mahalanobis,
-                    mode="trajectory", t=t)
-        weights.append(res.weights)
-        status += res.status_names()
-    return torch.stack(weights), status
+    if model.kin is not None:  # Cartesian clearance of the flange through the kinematics
+        from .taskspace import avoid_task
+
+        def solve(i: int):
+            return avoid_task(dist[i], model.kin, obs[i], clearance[i], t=t, metric=o.metric,
+                              mahalanobis=o.mahalanobis)
+    else:
+        def solve(i: int):
+            return avoid(dist[i], obs[i], clearance[i], metric=o.metric,
+                         mahalanobis=o.mahalanobis, mode="trajectory", t=t)
+    results = [solve(i) for i in range(dist.batch_shape[0])]  # cvxpy: one problem at a time
+    return (torch.stack([r.weights for r in results]),
+            [name for r in results for name in r.status_names()])
 
 
 @torch.no_grad()
