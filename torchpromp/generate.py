@@ -14,9 +14,12 @@ WAM recipe) and writes
 - ``DIR/plots/*.png``.
 
 Shards are independent: shard ``i`` draws everything from its own seed
-(:meth:`Recipe.shard_seeds`), writes ``DIR/shards/shard_iiii/`` and marks itself
-done; the merge step concatenates finished shards in order. An interrupted run
-keeps its finished shards and is continued with ``--resume``.
+(:meth:`Recipe.shard_seeds`), writes its recording ``DIR/shards/shard_iiii/
+trajectories.mcap`` and marks itself done; the merge step concatenates the finished
+shards' recordings in order and streams their solved trajectories into the LeRobot
+dataset (memory bounded by one shard; lerobot's own dataset aggregation holds every
+episode's data in memory). An interrupted run keeps its finished shards and is
+continued with ``--resume``.
 """
 
 from __future__ import annotations
@@ -216,8 +219,6 @@ def clearance_margin(points: Tensor, obs: Tensor, radii: Tensor, recipe: Recipe)
 def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
               progress: tqdm | None = None) -> ShardResult:
     """Generate shard ``index`` (``n`` trajectories from ``seed``) into ``shard_dir``."""
-    from .lerobot_io import LeRobotWriter
-
     recipe = model.recipe
     secs: Counter = Counter()
     clock = time.perf_counter()
@@ -261,7 +262,6 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
         ee = q
         m, c = dist.marginals(t)
         tube = (m, c.diagonal(dim1=-2, dim2=-1).clamp_min(0).sqrt())
-    env = torch.cat([targets.flatten(1), obs.flatten(1), radii], dim=1)
     if recipe.obstacles.count:
         # every recorded frame is checked, whatever the solver promised (paper mode
         # holds the clearance at one time only)
@@ -275,7 +275,6 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
     shard_dir.mkdir(parents=True, exist_ok=True)
     meta = {"recipe": recipe.source, "seed": str(recipe.seed), "shard": str(index),
             "shard_seed": str(seed)}
-    names = model.kin.joint_names if model.kin is not None else None
     mcap_path = shard_dir / "trajectories.mcap"
     with Recorder(mcap_path, meta, **_recorder_options(model)) as rec:
         pid = rec.add_primitive(model.primitive, name=recipe.name)
@@ -292,14 +291,6 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
             if progress is not None:
                 progress.update(1)
     lap("recording")
-    writer = LeRobotWriter(shard_dir / "lerobot", recipe.fps, recipe.n_dof, recipe.env_dim,
-                           task=recipe.task, robot_type=recipe.robot,
-                           dof_names=names, env_names=recipe.env_names())
-    with writer:
-        for i in range(n):
-            if feasible[i]:
-                writer.add_episode(t, q[i], qd[i], env[i])
-    lap("lerobot")
     result = ShardResult(index, n, Counter(s.lower() for s in status), dict(secs),
                          int(feasible.sum()))
     (shard_dir / SHARD_DONE).write_text(json.dumps(
@@ -315,6 +306,30 @@ def _recorder_options(model: Model) -> dict:
     from .robots import wam7_urdf
 
     return {"robot_joint_names": model.kin.joint_names, "robot_description": wam7_urdf()}
+
+
+def export_lerobot_from_shards(paths: list[Path], root: Path, model: Model) -> int:
+    """Stream the solved trajectories of the shard recordings, in order, into one LeRobot
+    dataset at ``root`` (one episode each); memory is bounded by one shard.
+
+    ``observation.environment_state`` is the exploration targets, the obstacle centres
+    and their radii, flattened (``Recipe.env_names``)."""
+    from .lerobot_io import LeRobotWriter
+
+    recipe = model.recipe
+    names = model.kin.joint_names if model.kin is not None else None
+    with LeRobotWriter(root, recipe.fps, recipe.n_dof, recipe.env_dim, task=recipe.task,
+                       robot_type=recipe.robot, dof_names=names,
+                       env_names=recipe.env_names()) as writer:
+        for path in paths:
+            for r in read_recording(path).trajectories:
+                if not r.info.get("feasible", False):
+                    continue
+                parts = [r.context["targets"].reshape(-1)]
+                if r.obstacles is not None:
+                    parts += [r.obstacles.reshape(-1), r.obstacle_radii.reshape(-1)]
+                writer.add_episode(r.t, r.q, r.qd, torch.cat(parts))
+        return writer.num_episodes
 
 
 def _load_done(shard_dir: Path) -> ShardResult | None:
@@ -396,11 +411,11 @@ def generate(recipe: Recipe | str | Path, out: str | Path, n: int | None = None,
             stale.unlink()
     n_mcap = merge_recordings([d / "trajectories.mcap" for d in shard_dirs],
                               out / "trajectories.mcap", meta, **_recorder_options(model))
-    from .lerobot_io import count_episodes, merge_lerobot
-
-    lerobot_shards = [d / "lerobot" for d in shard_dirs if count_episodes(d / "lerobot")]
-    n_episodes = merge_lerobot(lerobot_shards, out / "lerobot") if lerobot_shards else 0
-    merge_s = time.perf_counter() - t_merge
+    t_lerobot = time.perf_counter()
+    n_episodes = export_lerobot_from_shards([d / "trajectories.mcap" for d in shard_dirs],
+                                            out / "lerobot", model)
+    lerobot_s = time.perf_counter() - t_lerobot
+    merge_s = time.perf_counter() - t_merge - lerobot_s
 
     status = sum((r.status for r in results), Counter())
     stages = sum((Counter(r.seconds) for r in results), Counter())
@@ -415,6 +430,7 @@ def generate(recipe: Recipe | str | Path, out: str | Path, n: int | None = None,
         "shards": len(seeds),
         "contextual_psd_repaired": model.info["psd_repaired"],
         "seconds": {"contextual_fit": model.fit_seconds, **dict(stages), "merge": merge_s,
+                    "lerobot": lerobot_s,
                     "total": time.perf_counter() - t_start},
         "versions": _versions(),
         "outputs": {"mcap": "trajectories.mcap", "lerobot": "lerobot", "plots": "plots"},
