@@ -202,6 +202,17 @@ class ProMP(nn.Module):
             )
         return t
 
+    def _via_point_cov(self, cov, qk: torch.Size, m: int) -> Tensor | None:
+        """Validate per-point covariances ``(*Q, K, m, m)`` (None: hard constraints) and
+        return them block-diagonal ``(*Q, K m, K m)`` for via-point shape ``qk = (*Q, K)``."""
+        if cov is None:
+            return None
+        cov = self._tensor(cov, "cov")
+        if cov.ndim < 3 or cov.shape[-2:] != (m, m):
+            raise ValueError(f"cov must have shape (*Q, K, {m}, {m}), got {tuple(cov.shape)}")
+        check_psd(cov, "cov")
+        return block_diag_cov(cov.expand(*torch.broadcast_shapes(qk, cov.shape[:-2]), m, m))
+
     def _rows(self, t: Tensor, observe: str) -> Tensor:
         return observation_rows(self.basis, t, self.duration, observe)
 
@@ -440,14 +451,7 @@ class ProMP(nn.Module):
         k = qk[-1]
         if k == 0:
             raise ValueError("t and y hold no via-points (K = 0): condition needs K >= 1")
-        obs_cov = None
-        if cov is not None:
-            cov = self._tensor(cov, "cov")
-            if cov.ndim < 3 or cov.shape[-2:] != (m, m):
-                raise ValueError(f"cov must have shape (*Q, K, {m}, {m}), got {tuple(cov.shape)}")
-            check_psd(cov, "cov")
-            cov = cov.expand(*torch.broadcast_shapes(qk, cov.shape[:-2]), m, m)
-            obs_cov = block_diag_cov(cov)
+        obs_cov = self._via_point_cov(cov, qk, m)
         rows = self._rows(t, observe)  # (*Q, K, R, Nf)
         scale = 1.0 if method == "exact" else 1.0 / (k + int(include_prior))
         mean, base, factor = condition_factors(

@@ -29,11 +29,10 @@ from dataclasses import dataclass, replace
 import torch
 from torch import Tensor
 
-from ._linalg import check_psd, robust_cholesky
+from ._linalg import robust_cholesky
 from .avoidance import AvoidResult, AvoidStatus, avoid
 from .conditioning import (
     apply_observation,
-    block_diag_cov,
     cat_factors,
     observation_rows,
     project_cov,
@@ -204,13 +203,7 @@ def condition_task(
                          "(*Q, K) and (*Q, K, c)") from None
     t = t.expand(qk)
     k = qk[-1]
-    obs_cov = None
-    if cov is not None:
-        cov = promp._tensor(cov, "cov")
-        if cov.ndim < 3 or cov.shape[-2:] != (c, c):
-            raise ValueError(f"cov must have shape (*Q, K, {c}, {c}), got {tuple(cov.shape)}")
-        check_psd(cov, "cov")
-        obs_cov = block_diag_cov(cov.expand(*torch.broadcast_shapes(qk, cov.shape[:-2]), c, c))
+    obs_cov = promp._via_point_cov(cov, qk, c)
 
     d = promp.n_dof
     rows = observation_rows(promp.basis, t, promp.duration, "position")  # (*Q, K, 1, Nf)
