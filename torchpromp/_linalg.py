@@ -10,6 +10,7 @@ __all__ = [
     "check_finite",
     "check_psd",
     "check_symmetric",
+    "gaussian_kl",
     "psd_repair",
     "robust_cholesky",
     "symmetrize",
@@ -97,13 +98,63 @@ def psd_repair(a: Tensor, floor: float = 0.0) -> tuple[Tensor, Tensor]:
     the others get their negative eigenvalues clipped to ``floor``.
     """
     a = symmetrize(a)
-    tol = _tol(a)[..., None, None] * torch.eye(a.shape[-1], dtype=a.dtype, device=a.device)
-    _, info = torch.linalg.cholesky_ex(a + tol)
+    # relative to the matrix's own scale (not clamped at 1 like _tol): a covariance of
+    # scale 1e-12 with an eigenvalue of -2e-13 needs repair too
+    scale = a.diagonal(dim1=-2, dim2=-1).abs().amax(-1).clamp_min(torch.finfo(a.dtype).tiny)
+    tol = 1e3 * torch.finfo(a.dtype).eps * scale
+    eye = torch.eye(a.shape[-1], dtype=a.dtype, device=a.device)
+    _, info = torch.linalg.cholesky_ex(a + tol[..., None, None] * eye)
     bad = info > 0
     if not bool(bad.any()):
         return a, bad
-    evals, evecs = torch.linalg.eigh(a[bad])
-    fixed = (evecs * evals.clamp_min(floor).unsqueeze(-2)) @ evecs.mT
     out = a.clone()
-    out[bad] = symmetrize(fixed)
+    out[bad] = _PSDProjection.apply(a[bad], floor)
     return out, bad
+
+
+class _PSDProjection(torch.autograd.Function):
+    """``V max(Lambda, floor) V^T`` for symmetric ``a = V Lambda V^T``, with a gradient
+    that stays finite for repeated eigenvalues.
+
+    torch's generic ``eigh`` backward divides by eigenvalue gaps and gives NaN when
+    two eigenvalues coincide (a prior pinned at several via-points has a repeated
+    zero eigenvalue). The projection itself is smooth there; its derivative is the
+    Daleckii-Krein formula ``dF = V (G o V^T dA V) V^T`` with the divided differences
+    ``G_ij = (f(l_i) - f(l_j)) / (l_i - l_j)``, ``f'(l_i)`` where ``l_i = l_j``.
+    """
+
+    @staticmethod
+    def forward(ctx, a: Tensor, floor: float) -> Tensor:
+        evals, evecs = torch.linalg.eigh(a)
+        ctx.save_for_backward(evals, evecs)
+        ctx.floor = floor
+        return symmetrize((evecs * evals.clamp_min(floor).unsqueeze(-2)) @ evecs.mT)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad: Tensor) -> tuple[Tensor, None]:
+        evals, evecs = ctx.saved_tensors
+        f = evals.clamp_min(ctx.floor)
+        df = (evals > ctx.floor).to(evals.dtype)
+        gap = evals.unsqueeze(-1) - evals.unsqueeze(-2)
+        same = gap.abs() <= torch.finfo(evals.dtype).eps * evals.abs().amax(-1, keepdim=True
+                                                                           ).unsqueeze(-1)
+        divided = (f.unsqueeze(-1) - f.unsqueeze(-2)) / torch.where(same, 1.0, gap)
+        g = torch.where(same, 0.5 * (df.unsqueeze(-1) + df.unsqueeze(-2)), divided)
+        inner = evecs.mT @ symmetrize(grad) @ evecs
+        return evecs @ (g * inner) @ evecs.mT, None
+
+
+def gaussian_kl(mean_p: Tensor, chol_p: Tensor, mean_q: Tensor, chol_q: Tensor) -> Tensor:
+    """``KL(N(mean_p, L_p L_p^T) || N(mean_q, L_q L_q^T))`` from Cholesky factors.
+
+    Means ``(*b, k)``, factors ``(*b, k, k)`` (lower) -> ``(*b,)``. Uses triangular
+    solves only: ``tr(S_q^-1 S_p) = ||L_q^-1 L_p||_F^2``.
+    """
+    k = mean_p.shape[-1]
+    a = torch.linalg.solve_triangular(chol_q, chol_p, upper=False)
+    b = torch.linalg.solve_triangular(chol_q, (mean_q - mean_p).unsqueeze(-1),
+                                      upper=False).squeeze(-1)
+    logdet_q = chol_q.diagonal(dim1=-2, dim2=-1).log().sum(-1)
+    logdet_p = chol_p.diagonal(dim1=-2, dim2=-1).log().sum(-1)
+    return 0.5 * (a.square().sum((-2, -1)) + b.square().sum(-1) - k) + logdet_q - logdet_p
