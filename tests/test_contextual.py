@@ -257,3 +257,158 @@ def test_bad_contexts_are_named():
         ctx(torch.zeros(1, 2, 2, dtype=F64), xi=torch.full((1, 2), 1.5, dtype=F64))
     with pytest.raises(TypeError, match="dtype"):
         ctx(torch.zeros(1, 2, 2, dtype=torch.float32))
+
+
+# ------------------------------------------------- intercept (beyond the paper)
+def test_intercept_makes_the_one_point_covariance_exact_for_every_xi():
+    # P = 1: Sigma^k = Sigma^0 - xi G H Sigma^0 is affine in xi, which the paper's
+    # intercept-free Eq. 13 cannot represent once xi varies and the intercept can
+    prior = _prior()
+    y = _targets(prior, [0.3], 40, 0.2, seed=30)
+    xi = 0.7 + 0.3 * torch.rand(40, 1, dtype=F64, generator=torch.Generator().manual_seed(31))
+    errs = {}
+    for intercept in (False, True):
+        ctx = ContextualProMP.fit_synthetic(prior, [0.3], 1, 200, 0.6, intercept=intercept,
+                                            generator=torch.Generator().manual_seed(32))
+        want = ctx.exact(y, xi).cov
+        errs[intercept] = ((ctx.cov_of(xi) - want).abs().amax() / want.abs().amax()).item()
+    assert errs[True] < 1e-10
+    assert errs[False] > 1e-3  # the paper's model is not exact here: the test can tell
+
+
+def test_intercept_removes_the_psd_repairs_of_the_papers_model():
+    prior = _prior()
+    t = [0.25, 0.8]
+    y = _targets(prior, t, 100, 0.3, seed=33)
+    data = synthesize(prior, t, 400, 0.2, torch.Generator().manual_seed(34))
+    xi = synthesize(prior, t, 100, 0.2, torch.Generator().manual_seed(35)).xi
+    repairs = {}
+    for intercept in (False, True):
+        ctx = ContextualProMP(prior, t, 1, intercept=intercept).fit_closed_form(data)
+        ctx(y, xi)
+        repairs[intercept] = ctx.psd_repairs
+    assert repairs[False] > 10 and repairs[True] == 0
+
+
+def test_intercept_with_sigma_lambda_zero_still_reproduces_conditioning():
+    # xi = 1 everywhere: the intercept column and xi are collinear (minimum-norm split)
+    prior = _prior()
+    ctx = ContextualProMP.fit_synthetic(prior, [0.25, 0.8], 1, 100, 0.0, intercept=True,
+                                        generator=torch.Generator().manual_seed(36))
+    y = _targets(prior, [0.25, 0.8], 20, 0.2, seed=37)
+    model, exact = ctx(y), ctx.exact(y)
+    torch.testing.assert_close(model.mean, exact.mean, rtol=0, atol=1e-12)
+    torch.testing.assert_close(model.cov, exact.cov, rtol=0, atol=1e-12)
+
+
+def test_intercept_state_dict_round_trip_and_lsq_autograd_agree_with_closed_form():
+    prior = _prior()
+    data = synthesize(prior, [0.25, 0.8], 100, 0.3, torch.Generator().manual_seed(38))
+    closed = ContextualProMP(prior, [0.25, 0.8], 2, intercept=True).fit_closed_form(data)
+    assert set(closed.state_dict()) >= {"K_w", "Lambda", "Lambda_0", "feature_cov"}
+    assert "Lambda_0" not in ContextualProMP(prior, [0.25, 0.8], 2).state_dict()
+    grad = ContextualProMP(prior, [0.25, 0.8], 2, intercept=True)
+    grad.fit_autograd(data, steps=30)
+    for name in ("K_w", "Lambda", "Lambda_0"):
+        want = getattr(closed, name)
+        assert torch.allclose(getattr(grad, name), want, atol=1e-4 * want.abs().max().item())
+    other = ContextualProMP(prior, [0.25, 0.8], 2, intercept=True)
+    other.load_state_dict(closed.state_dict())
+    xi = data.xi[:5]
+    assert torch.equal(other.cov_of(xi), closed.cov_of(xi))
+
+
+# --------------------------------------------------------------- KL objective
+def test_trajectory_kl_equals_the_dense_trajectory_space_kl():
+    # oracle: both ProMPs as Gaussians over the stacked (T d) trajectory with noise
+    from torch.distributions import MultivariateNormal, kl_divergence
+
+    prior = _prior(nf=6)
+    data = synthesize(prior, [0.3], 8, 0.3, torch.Generator().manual_seed(39))
+    ctx = ContextualProMP(prior, [0.3], 1).fit_closed_form(data)
+    t, noise_std = torch.linspace(0, 1, 9, dtype=F64), 0.05
+    got = ctx.trajectory_kl(data, t, noise_std)
+    phi = prior.basis(t)
+    h = torch.kron(torch.eye(2, dtype=F64), phi)  # (T d, n), DoF-major stacking
+    r = noise_std**2 * torch.eye(h.shape[0], dtype=F64)
+    mean_k, cov_k = data.materialise()
+    y = prior.mean_trajectory(ctx.explore_t) + data.s
+    model = ctx(y, data.xi)
+    want = kl_divergence(MultivariateNormal(mean_k @ h.T, h @ cov_k @ h.T + r),
+                         MultivariateNormal(model.mean @ h.T, h @ model.cov @ h.T + r))
+    torch.testing.assert_close(got, want, rtol=1e-8, atol=1e-10)
+
+
+def test_kl_objective_returns_to_exact_conditioning_from_a_perturbed_start():
+    prior = _prior(nf=8)
+    data = synthesize(prior, [0.3], 60, 0.0, torch.Generator().manual_seed(40))
+    closed = ContextualProMP(prior, [0.3], 1).fit_closed_form(data)
+    held = synthesize(prior, [0.3], 30, 0.0, torch.Generator().manual_seed(42))
+    assert closed.trajectory_kl(held).mean().item() < 1e-9  # the optimum is the closed form
+    ctx = ContextualProMP(prior, [0.3], 1)
+    ctx.load_state_dict(closed.state_dict())
+    with torch.no_grad():
+        ctx.K_w.mul_(1 + 1e-2 * torch.randn(ctx.K_w.shape, dtype=F64,
+                                            generator=torch.Generator().manual_seed(41)))
+    before = ctx.trajectory_kl(held).mean().item()
+    ctx.fit_autograd(data, steps=20, objective="kl")
+    assert before > 0.5 and ctx.trajectory_kl(held).mean().item() < 1e-5
+    assert ((ctx.K_w - closed.K_w).abs().max() / closed.K_w.abs().max()).item() < 5e-3
+
+
+def test_kl_objective_improves_on_the_closed_form_where_the_model_is_approximate():
+    prior = _prior(nf=8)
+    data = synthesize(prior, [0.3], 60, 0.4, torch.Generator().manual_seed(43))
+    ctx = ContextualProMP(prior, [0.3], 1, intercept=True).fit_closed_form(data)
+    start = ctx.trajectory_kl(data).mean().item()
+    losses = ctx.fit_autograd(data, steps=5, objective="kl")
+    assert losses[-1] < 0.9 * start
+    torch.testing.assert_close(torch.tensor(losses[-1], dtype=F64),
+                               ctx.trajectory_kl(data).mean(), rtol=1e-9, atol=0)
+
+
+# ------------------------------------------------------- inputs and devices
+def test_duplicate_exploration_times_and_boolean_degree_are_refused():
+    prior = _prior()
+    with pytest.raises(ValueError, match="distinct"):
+        ContextualProMP.fit_synthetic(prior, [0.3, 0.3], 1, 20, 0.1)
+    with pytest.raises(ValueError, match="degree"):
+        ContextualProMP(prior, [0.3], degree=True)
+    with pytest.raises(ValueError, match="objective"):
+        ContextualProMP(prior, [0.3], 1).fit_autograd(
+            synthesize(prior, [0.3], 10, 0.1), objective="mse")
+
+
+def test_too_few_samples_for_the_features_warn():
+    prior = _prior()
+    data = synthesize(prior, [0.25, 0.8], 10, 0.1, torch.Generator().manual_seed(44))
+    with pytest.warns(UserWarning, match="underdetermined"):
+        ContextualProMP(prior, [0.25, 0.8], 3).fit_closed_form(data)  # 12 features
+
+
+def test_data_for_another_model_is_refused():
+    prior = _prior()
+    data = synthesize(prior, [0.25, 0.8], 20, 0.1, combine="exact")
+    with pytest.raises(ValueError, match="combined"):
+        ContextualProMP(prior, [0.25, 0.8], 1).fit_closed_form(data)
+    with pytest.raises(ValueError, match="exploration times"):
+        ContextualProMP(prior, [0.25, 0.7], 1, combine="exact").fit_closed_form(data)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_fit_and_evaluation_on_cuda_match_cpu():
+    # sigma_lambda = 0 with two points makes the xi design rank-deficient, which CUDA's
+    # least-squares driver cannot take: the fit must still match the CPU's
+    prior = _prior()
+    cuda = tp.ProMP(prior.mean.cuda(), prior.cov.cuda(), tp.GaussianBasis(12, device="cuda"))
+    kw = dict(explore_t=[0.25, 0.8], degree=2, n_samples=50, sigma_lambda=0.0)
+    cpu_ctx = ContextualProMP.fit_synthetic(prior, generator=torch.Generator().manual_seed(45),
+                                            **kw)
+    y = _targets(prior, [0.25, 0.8], 6, 0.2, seed=46)
+    gpu_ctx = ContextualProMP(cuda, [0.25, 0.8], 2)
+    gpu_ctx.load_state_dict({k: v.cuda() for k, v in cpu_ctx.state_dict().items()})
+    fitted = ContextualProMP.fit_synthetic(cuda, **kw)
+    p = fitted(y.cuda())
+    assert p.mean.device.type == "cuda"
+    torch.testing.assert_close(p.mean.cpu(), cpu_ctx(y).mean, rtol=0, atol=1e-9)
+    torch.testing.assert_close(gpu_ctx(y.cuda()).cov.cpu(), cpu_ctx(y).cov, rtol=0, atol=1e-9)

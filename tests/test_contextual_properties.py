@@ -4,7 +4,6 @@ Oracles are independent of the code under test: dense block-diagonal observation
 matrices built from the textbook basis formula, Gaussian conditioning of the dense
 joint Gaussian, the paper's Eqs. 7-8 with explicit solves, numpy least squares on
 materialised synthetic data, and sample statistics of the synthetic contexts.
-Tests marked ``xfail(strict=True)`` document defects of the library as it is.
 """
 
 from __future__ import annotations
@@ -240,13 +239,7 @@ def test_fixed_xi_degree_one_reproduces_conditioning_of_a_correlated_prior(
         assert _close(out.cov[q], cov, 1e-8)
 
 
-@pytest.mark.parametrize("nf", [
-    12,
-    pytest.param(8, marks=pytest.mark.xfail(strict=True, reason=(
-        "fit_autograd's 'lsq' loss depends on K_w through a detached target, so its "
-        "gradient is not the loss's; the strong-Wolfe line search stalls after one step "
-        "(loss 3e-2, K_w off by 10%) where the model is exact"))),
-])
+@pytest.mark.parametrize("nf", [8, 12])
 def test_autograd_fit_reproduces_conditioning_where_the_model_is_exact(nf):
     """One more route to the exact-model oracle: sigma_lambda = 0, degree 1."""
     prior = _prior(nf=nf)
@@ -296,8 +289,6 @@ def test_forward_broadcasts_one_xi_over_a_query_batch(fitted):
     assert torch.allclose(p.cov, full.cov, rtol=0, atol=1e-14)
 
 
-@pytest.mark.xfail(strict=True, reason="forward() does not broadcast the mean over a xi "
-                   "batch: y (P, d) with xi (Q, P) raises a RuntimeError from expand")
 def test_forward_broadcasts_one_context_over_a_xi_batch(fitted):
     prior, ctx = fitted
     y = _targets(prior, T2, (), 0.2, 16)
@@ -308,8 +299,6 @@ def test_forward_broadcasts_one_context_over_a_xi_batch(fitted):
         assert torch.allclose(p.cov[q], ctx(y, xi[q]).cov, rtol=0, atol=1e-14)
 
 
-@pytest.mark.xfail(strict=True, reason="forward() does not broadcast y (*Q1, P, d) against "
-                   "xi (*Q2, P): y (3, 1, P, d) with xi (4, P) raises a RuntimeError")
 def test_forward_broadcasts_context_and_xi_batches_together(fitted):
     prior, ctx = fitted
     y = _targets(prior, T2, (3, 1), 0.2, 17)
@@ -337,9 +326,6 @@ def test_every_output_covariance_is_psd_and_counters_add_up(fitted, seed, xi_lo)
     assert torch.equal(p.mean, ctx(y).mean)
 
 
-@pytest.mark.xfail(strict=True, reason="psd_repair's tolerance is absolute below unit scale "
-                   "(_tol clamps the scale at 1): for a prior of variance 1e-12 a covariance "
-                   "with eigenvalue -0.2 * max is handed out unrepaired and uncounted")
 def test_psd_repair_is_invariant_to_the_scale_of_the_prior():
     counts = []
     for var in (1.0, 1e-12):
@@ -415,8 +401,6 @@ def test_state_dict_round_trip_into_a_module_built_from_another_prior():
     assert torch.allclose(fresh.exact(y, xi).cov, ctx.exact(y, xi).cov, rtol=0, atol=1e-14)
 
 
-@pytest.mark.xfail(strict=True, reason="ContextualProMP aliases the caller's prior tensors "
-                   "and basis: load_state_dict overwrites the ProMP it was built from in place")
 def test_loading_a_state_dict_leaves_the_callers_prior_alone():
     src = ContextualProMP.fit_synthetic(_prior(), T2, 2, 50, 0.2, generator=_gen(27))
     other = _prior(var=3.0, fixed_t=(0.4,))
@@ -517,8 +501,6 @@ def test_bad_queries_raise_naming_the_argument(small, y, xi, exc, match, method)
     assert (ctx.psd_repairs, ctx.evaluations) == (reps, evals)
 
 
-@pytest.mark.xfail(strict=True, reason="y and xi batches that do not broadcast give a bare "
-                   "RuntimeError from expand/broadcast, not a ValueError naming xi")
 @pytest.mark.parametrize("method", ["forward", "exact"])
 def test_non_broadcasting_xi_batch_is_named(small, method):
     prior, ctx = small
@@ -561,8 +543,6 @@ def test_explore_t_at_the_ends_of_the_duration_is_accepted():
     assert torch.allclose(ctx(y).mean, ctx.exact(y).mean, atol=1e-9)
 
 
-@pytest.mark.xfail(strict=True, reason="polynomial_features(s, 0) fails inside torch.stack "
-                   "with a RuntimeError instead of a ValueError naming degree")
 def test_polynomial_features_rejects_degree_zero():
     with pytest.raises(ValueError, match="degree"):
         polynomial_features(torch.zeros(2, 1, 2, dtype=F64), 0)
@@ -575,8 +555,6 @@ def test_polynomial_features_layout():
     assert torch.equal(got, want)
 
 
-@pytest.mark.xfail(strict=True, reason="fit_closed_form accepts synthetic data drawn from "
-                   "another prior (same times and combine) and silently fits a wrong model")
 def test_fit_closed_form_refuses_data_of_another_prior():
     data = synthesize(_prior(var=1.0), T2, 30, 0.1, _gen(40))
     model = ContextualProMP(_prior(var=4.0), T2, 1)

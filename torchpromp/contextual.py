@@ -28,13 +28,16 @@ streams over samples in chunks in ``O(P n^2)`` memory and never forms an
 
 from __future__ import annotations
 
+import copy
+import math
+import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
 
-from ._linalg import check_finite, psd_repair, robust_cholesky, symmetrize
+from ._linalg import check_finite, gaussian_kl, psd_repair, robust_cholesky, symmetrize
 from .conditioning import project_cov
 from .promp import ProMP
 
@@ -120,14 +123,12 @@ def synthesize(
         raise ValueError(f"combine must be 'product' or 'exact', got {combine!r}")
     if not isinstance(n_samples, int) or n_samples < 2:
         raise ValueError(f"n_samples must be an int >= 2, got {n_samples!r}")
-    if not (sigma_lambda >= 0):
-        raise ValueError(f"sigma_lambda must be >= 0, got {sigma_lambda!r}")
+    if not (sigma_lambda >= 0 and math.isfinite(sigma_lambda)):
+        raise ValueError(f"sigma_lambda must be finite and >= 0, got {sigma_lambda!r}")
     if prior.batch_shape != torch.Size([]):
         raise ValueError("prior must be a single ProMP, got batch_shape "
                          f"{tuple(prior.batch_shape)}")
-    t = prior._times(explore_t, "explore_t").reshape(-1)
-    if t.numel() == 0:
-        raise ValueError("explore_t must name at least one exploration time")
+    t = _explore_times(prior, explore_t)
     n_p, d = t.numel(), prior.n_dof
     scale = 1.0 if combine == "exact" else 1.0 / n_p
     rows = prior._rows(t, "position")  # (P, 1, Nf)
@@ -143,9 +144,25 @@ def synthesize(
     return SyntheticData(prior, t, s, xi, scale * u, scale * huh, m0, scale, combine)
 
 
+def _explore_times(prior: ProMP, explore_t) -> Tensor:
+    """Validated exploration times ``(P,)``: within the duration, distinct, at least one."""
+    t = prior._times(explore_t, "explore_t").reshape(-1)
+    if t.numel() == 0:
+        raise ValueError("explore_t must name at least one exploration time")
+    if torch.unique(t).numel() != t.numel():
+        raise ValueError(f"explore_t must be distinct times, got {t.tolist()}")
+    return t
+
+
+def _check_degree(degree) -> None:
+    if isinstance(degree, bool) or not isinstance(degree, int) or degree < 1:
+        raise ValueError(f"degree must be an int >= 1, got {degree!r}")
+
+
 def polynomial_features(s: Tensor, degree: int) -> Tensor:
     """``s_hat``: ``s (*Q, P, d)`` -> ``(*Q, P * degree * d)``, ordered
     ``[s_1, s_1^2, ..., s_1^alpha, s_2, ...]`` (Algorithm 3, lines 4-5)."""
+    _check_degree(degree)
     powers = torch.stack([s**k for k in range(1, degree + 1)], dim=-2)  # (*Q, P, alpha, d)
     return powers.flatten(-3)
 
@@ -163,6 +180,13 @@ class ContextualProMP(nn.Module):
     the model composes with upstream modules that produce the context; the prior,
     the exploration times and ``Sigma_s`` are buffers / submodules.
 
+    ``intercept=True`` (not in the paper) adds a constant term ``Lambda_0 (n, n)``
+    to Eq. 13, ``Sigma^0 + K_w Sigma_s K_w^T + Lambda_0 + sum_p xi_p Lambda_p``, and
+    fits it with the others. The conditioned covariance is affine in xi (exactly so
+    for one exploration point), so the paper's intercept-free model cannot represent
+    it once xi varies; with the intercept it can (see ``scripts/context_accuracy.py``).
+    Without it, ``Lambda_0`` is ``None`` (like ``nn.Linear(bias=False)``).
+
     Every covariance handed out is PSD: where the linear-in-xi model leaves the
     PSD cone it is projected back (negative eigenvalues clipped), and
     :attr:`psd_repairs` / :attr:`evaluations` count how often that happened.
@@ -172,15 +196,19 @@ class ContextualProMP(nn.Module):
     feature_cov: Tensor
 
     def __init__(self, prior: ProMP, explore_t, degree: int = 3, combine: str = "product",
-                 sigma_lambda: float = 0.0) -> None:
+                 sigma_lambda: float = 0.0, intercept: bool = False) -> None:
         super().__init__()
-        if not isinstance(degree, int) or degree < 1:
-            raise ValueError(f"degree must be an int >= 1, got {degree!r}")
+        _check_degree(degree)
         if combine not in ("product", "exact"):
             raise ValueError(f"combine must be 'product' or 'exact', got {combine!r}")
-        t = prior._times(explore_t, "explore_t").reshape(-1)
-        self.prior = ProMP(prior.mean, prior.cov, prior.basis, prior.duration, prior.noise_cov,
-                           validate=False)
+        if prior.batch_shape != torch.Size([]):
+            raise ValueError("prior must be a single ProMP, got batch_shape "
+                             f"{tuple(prior.batch_shape)}")
+        t = _explore_times(prior, explore_t)
+        # the model owns a copy: loading a state_dict must not write into the caller's prior
+        noise = None if prior.noise_cov is None else prior.noise_cov.detach().clone()
+        self.prior = ProMP(prior.mean.detach().clone(), prior.cov.detach().clone(),
+                           copy.deepcopy(prior.basis), prior.duration, noise, validate=False)
         self.degree = degree
         self.combine = combine
         self.sigma_lambda = float(sigma_lambda)
@@ -192,6 +220,12 @@ class ContextualProMP(nn.Module):
         self.K_w = nn.Parameter(torch.zeros(n, f, dtype=prior.dtype, device=prior.device))
         self.Lambda = nn.Parameter(torch.zeros(n_p, n, n, dtype=prior.dtype,
                                                device=prior.device))
+        self.intercept = bool(intercept)
+        if self.intercept:
+            self.Lambda_0 = nn.Parameter(torch.zeros(n, n, dtype=prior.dtype,
+                                                     device=prior.device))
+        else:
+            self.register_parameter("Lambda_0", None)
         self.psd_repairs = 0
         self.evaluations = 0
 
@@ -213,16 +247,24 @@ class ContextualProMP(nn.Module):
                              f"exploration point), got {tuple(y.shape)}")
         return y - self.prior.mean_trajectory(self.explore_t)
 
-    def _xi(self, xi, batch: torch.Size) -> Tensor:
+    def _inputs(self, y, xi) -> tuple[Tensor, Tensor, torch.Size]:
+        """Validated targets ``(*Qy, P, d)``, precision ratios ``(*Qx, P)`` (``(P,)`` ones
+        for None) and their broadcast batch shape ``Q``."""
+        y = self.prior._tensor(y, "y")
+        self.context(y)  # shape check
         if xi is None:
-            return torch.ones(*batch, self.n_points, dtype=self.prior.dtype,
-                              device=self.prior.device)
+            xi = torch.ones(self.n_points, dtype=self.prior.dtype, device=self.prior.device)
         xi = self.prior._tensor(xi, "xi")
         if xi.ndim == 0 or xi.shape[-1] != self.n_points:
             raise ValueError(f"xi must have shape (*Q, {self.n_points}), got {tuple(xi.shape)}")
-        if ((xi <= 0) | (xi > 1)).any():
+        if ((xi < torch.finfo(xi.dtype).tiny) | (xi > 1)).any():
             raise ValueError("xi must lie in (0, 1] (xi = 1 / (1 + lambda^2))")
-        return xi
+        try:
+            batch = torch.broadcast_shapes(y.shape[:-2], xi.shape[:-1])
+        except RuntimeError:
+            raise ValueError(f"xi has batch shape {tuple(xi.shape[:-1])}, which does not "
+                             f"broadcast with y's {tuple(y.shape[:-2])}") from None
+        return y, xi, batch
 
     def mean_of(self, y: Tensor) -> Tensor:
         """``mu(s) = mu^0 + K_w s_hat`` ``(*Q, n)`` (Eq. 11)."""
@@ -230,29 +272,55 @@ class ContextualProMP(nn.Module):
         return self.prior.mean + s_hat @ self.K_w.mT
 
     def cov_of(self, xi: Tensor) -> Tensor:
-        """``Sigma^0 + K_w Sigma_s K_w^T + sum_p xi_p Lambda_p`` ``(*Q, n, n)`` (Eq. 13),
-        before any PSD repair."""
+        """``Sigma^0 + K_w Sigma_s K_w^T (+ Lambda_0) + sum_p xi_p Lambda_p`` ``(*Q, n, n)``
+        (Eq. 13), before any PSD repair."""
         base = self.prior.cov + self.K_w @ self.feature_cov @ self.K_w.mT
-        return symmetrize(base + torch.einsum("...p,pab->...ab", xi, self.Lambda))
+        terms = torch.einsum("...p,pab->...ab", self._cov_design(xi), self._cov_terms())
+        return symmetrize(base + terms)
+
+    def _cov_design(self, xi: Tensor) -> Tensor:
+        """The regressors of the covariance terms: ``xi (*Q, P)``, with a leading column
+        of ones when the model has an intercept -> ``(*Q, P')``."""
+        if not self.intercept:
+            return xi
+        return torch.cat([torch.ones_like(xi[..., :1]), xi], dim=-1)
+
+    def _cov_terms(self) -> Tensor:
+        """``[Lambda_0;] Lambda_1 .. Lambda_P`` stacked ``(P', n, n)``."""
+        if self.Lambda_0 is None:
+            return self.Lambda
+        return torch.cat([self.Lambda_0[None], self.Lambda])
+
+    def _set_cov_terms(self, terms: Tensor) -> None:
+        terms = symmetrize(terms)
+        if self.Lambda_0 is not None:
+            self.Lambda_0.copy_(terms[0])
+            terms = terms[1:]
+        self.Lambda.copy_(terms)
+
+    def _fit_parameters(self) -> list[nn.Parameter]:
+        return [p for p in (self.K_w, self.Lambda, self.Lambda_0) if p is not None]
 
     def forward(self, y: Tensor, xi: Tensor | None = None) -> ProMP:
-        """The contextual ProMP for targets ``y (*Q, P, d)`` at the exploration times and
-        precision ratios ``xi (*Q, P)`` (default 1: hard via-points)."""
+        """The contextual ProMP for targets ``y (*Qy, P, d)`` at the exploration times and
+        precision ratios ``xi (*Qx, P)`` (default 1: hard via-points); its batch shape is
+        ``broadcast(Qy, Qx)``. The covariance depends on ``xi`` only, so it is evaluated
+        (and counted in :attr:`evaluations`) once per ``xi``, not once per context."""
+        y, xi, batch = self._inputs(y, xi)
         mean = self.mean_of(y)
-        xi = self._xi(xi, mean.shape[:-1])
         cov, repaired = psd_repair(self.cov_of(xi))
         self.psd_repairs += int(repaired.sum())
         self.evaluations += int(repaired.numel())
-        return ProMP(mean, cov.expand(*mean.shape[:-1], *cov.shape[-2:]), self.prior.basis,
+        n = mean.shape[-1]
+        return ProMP(mean.expand(*batch, n), cov.expand(*batch, n, n), self.prior.basis,
                      self.prior.duration, self.prior.noise_cov, validate=False)
 
     def exact(self, y: Tensor, xi: Tensor | None = None) -> ProMP:
         """The conditioned ProMP the model approximates: the prior conditioned on ``y``
         at the exploration times with ``S*_p = lambda_p^2 Phi^T Sigma^0 Phi``, combined
         like the training data (``combine``)."""
-        y = self.prior._tensor(y, "y")
-        self.context(y)  # shape check
-        xi = self._xi(xi, y.shape[:-2])
+        y, xi, batch = self._inputs(y, xi)
+        y, xi = y.expand(*batch, *y.shape[-2:]), xi.expand(*batch, xi.shape[-1])
         _, m0 = self.prior.marginals(self.explore_t, noise=False)  # (P, d, d)
         lam2 = (1.0 / xi - 1.0)[..., None, None]
         cov = None if bool((lam2 == 0).all()) else lam2 * m0
@@ -270,10 +338,15 @@ class ContextualProMP(nn.Module):
         generator: torch.Generator | None = None,
         combine: str = "product",
         chunk_size: int = 8192,
+        intercept: bool = False,
     ) -> ContextualProMP:
         """Algorithm 3: synthetic data, then ``K_w`` (Eq. 12) and ``Lambda`` (Eqs. 14-15)
-        in closed form, streaming over ``chunk_size`` samples at a time."""
-        model = cls(prior, explore_t, degree, combine, sigma_lambda)
+        in closed form, streaming over ``chunk_size`` samples at a time.
+
+        ``combine``: how the exploration points' conditionings are combined, the
+        paper's ``"product"`` of independently conditioned ProMPs or ``"exact"``
+        joint conditioning. ``intercept``: see the class docstring."""
+        model = cls(prior, explore_t, degree, combine, sigma_lambda, intercept)
         data = synthesize(model.prior, model.explore_t, n_samples, sigma_lambda, generator,
                           combine)
         model.fit_closed_form(data, chunk_size)
@@ -282,96 +355,183 @@ class ContextualProMP(nn.Module):
     @torch.no_grad()
     def fit_closed_form(self, data: SyntheticData, chunk_size: int = 8192) -> ContextualProMP:
         """Least squares of Eqs. 12 and 14-15 on ``data``; returns ``self``."""
-        if chunk_size < 1:
-            raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+        if not isinstance(chunk_size, int) or chunk_size < 1:
+            raise ValueError(f"chunk_size must be an int >= 1, got {chunk_size!r}")
+        self._check_data(data)
+        n_features = self.K_w.shape[1]
+        if data.n_samples < n_features:
+            warnings.warn(f"{data.n_samples} synthetic samples for {n_features} polynomial "
+                          "features: K_w is underdetermined (the minimum-norm solution is "
+                          "used); use more samples or a lower degree", stacklevel=2)
         # One pass over the samples: the mean coefficients A_k^-1 s^k (Eq. 12) and
-        # the running sums of xi_kp A_k^-1 (Eq. 14, see below).
-        n_p, pd = data.xi.shape[1], data.u.shape[1]
+        # the running sums of x_kp A_k^-1 (Eq. 14, see below), x_k = xi^k (or [1, xi^k]).
+        design = self._cov_design(data.xi)  # (N, P')
+        pd = data.u.shape[1]
         coefs = []
-        z = torch.zeros(n_p, pd, pd, dtype=data.u.dtype, device=data.u.device)
+        z = torch.zeros(design.shape[1], pd, pd, dtype=data.u.dtype, device=data.u.device)
         for rows, chol, coef in data.chunks(chunk_size):
             coefs.append(coef)
             # A_k^-1 is the small (Pd x Pd) matrix that Sigma^k needs; it is formed
             # from the Cholesky factor, once per sample.
-            z += torch.einsum("kp,kab->pab", data.xi[rows], torch.cholesky_inverse(chol))
+            z += torch.einsum("kp,kab->pab", design[rows], torch.cholesky_inverse(chol))
         coef = torch.cat(coefs)  # (N, Pd)
         s_hat = polynomial_features(data.s, self.degree)  # (N, F)
         # Eq. 12: rows (mu^k - mu^0)^T = coef_k^T U^T, so K_w^T = pinv(S_hat) coef U^T.
         x = _lstsq(s_hat, coef)  # (F, Pd)
         k_w = data.u @ x.mT  # (n, F)
         feature_cov = torch.cov(s_hat.mT).reshape(s_hat.shape[1], s_hat.shape[1])
-        # Eq. 14: rows vec(Sigma^k - C)^T regressed on xi^k (no intercept), with
-        # Sigma^k = c Sigma^0 - U A_k^-1 U^T. Its normal equations need only
-        # sum_k xi_k xi_k^T and sum_k xi_kp A_k^-1.
-        xtx = data.xi.mT @ data.xi  # (P, P)
+        # Eq. 14: rows vec(Sigma^k - C)^T regressed on x_k = xi^k (the paper: no
+        # intercept) or [1, xi^k], with Sigma^k = c Sigma^0 - U A_k^-1 U^T. Its normal
+        # equations need only sum_k x_k x_k^T and sum_k x_kp A_k^-1.
+        xtx = design.mT @ design  # (P', P')
         c = self.prior.cov + k_w @ feature_cov @ k_w.mT  # Sigma^0 + K_w Sigma_s K_w^T
-        sum_xi = data.xi.sum(0)  # (P,)
-        xtr = (sum_xi[:, None, None] * (data.scale * self.prior.cov - c)
-               - data.u @ z @ data.u.mT)  # (P, n, n)
+        sum_x = design.sum(0)  # (P',)
+        xtr = (sum_x[:, None, None] * (data.scale * self.prior.cov - c)
+               - data.u @ z @ data.u.mT)  # (P', n, n)
         lam = _lstsq(xtx, xtr.flatten(1)).reshape_as(xtr)
         self.K_w.copy_(k_w)
         self.feature_cov.copy_(feature_cov)
-        self.Lambda.copy_(symmetrize(lam))
+        self._set_cov_terms(lam)
         return self
+
+    def _check_data(self, data: SyntheticData) -> None:
+        """Refuse synthetic data made for another prior, other times or another combine."""
+        if data.s.shape[1:] != (self.n_points, self.n_dof):
+            raise ValueError(f"data has contexts of shape (N, {data.s.shape[1]}, "
+                             f"{data.s.shape[2]}), the model expects (N, {self.n_points}, "
+                             f"{self.n_dof})")
+        if data.combine != self.combine:
+            raise ValueError(f"data was combined with {data.combine!r}, the model uses "
+                             f"{self.combine!r}")
+        if data.s.dtype != self.K_w.dtype or data.s.device != self.K_w.device:
+            raise ValueError(f"data is {data.s.dtype} on {data.s.device}, the model "
+                             f"{self.K_w.dtype} on {self.K_w.device}")
+        if not torch.allclose(data.explore_t, self.explore_t):
+            raise ValueError("data was synthesised at other exploration times than the model's")
+        prior = data.prior
+        if not (torch.allclose(prior.mean, self.prior.mean, rtol=1e-10, atol=0)
+                and torch.allclose(prior.cov, self.prior.cov, rtol=1e-10,
+                                   atol=1e-12 * self.prior.cov.abs().max().item())
+                and torch.allclose(prior.basis.centers, self.prior.basis.centers)):
+            raise ValueError("data was synthesised from another prior than the model's")
 
     def fit_autograd(
         self,
         data: SyntheticData,
         steps: int = 20,
         batch_size: int | None = None,
+        objective: str = "lsq",
+        t=None,
+        noise_std: float = 1e-2,
     ) -> list[float]:
-        """Fit ``K_w`` and ``Lambda`` by gradient on the same least-squares objectives
-        as the closed form, evaluated on materialised synthetic ProMPs.
+        """Fit ``K_w`` and ``Lambda`` (and ``Lambda_0``) by gradient (L-BFGS) to the
+        synthetic conditioned ProMPs ``data``; starts from the current parameters.
 
-        The loss is the mean squared error of the means plus the mean squared
-        Frobenius error of ``Sigma^k - Sigma^0 - K_w Sigma_s K_w^T`` against
-        ``sum_p xi_p Lambda_p`` (``K_w`` detached there, so the optimum is the
-        sequential least-squares solution of Eqs. 12-15). The polynomial features
-        and the nearly collinear ``xi`` make that problem badly conditioned for
-        first-order methods, so the optimiser (L-BFGS) works in whitened
+        ``objective="lsq"``: the closed form's least-squares objectives, the mean
+        squared error of the means plus the mean squared Frobenius error of
+        ``Sigma^k - Sigma^0 - K_w Sigma_s K_w^T`` against the xi terms (``K_w``
+        detached there, so the optimum is the sequential least-squares solution of
+        Eqs. 12-15, :meth:`fit_closed_form`).
+
+        ``objective="kl"``: the mean KL divergence from each synthetic ProMP to the
+        model's, between their joint trajectory distributions on the time grid ``t``
+        (default: 100 steps over the duration) with i.i.d. observation noise
+        ``noise_std`` per DoF (the exact posterior of a hard via-point is singular
+        without it). It is computed in weight space: with ``H`` the stacked basis,
+        that KL equals the weight-space KL with ``E = noise_std^2 (H^T H)^-1`` added
+        to both covariances. The model covariance goes through the PSD repair, whose
+        gradient is defined everywhere. It fits mean and covariance jointly and
+        penalises a covariance that has to be clipped where the exact one is not
+        singular; where the model is exact it has the closed form's optimum. Use it
+        to refine the closed form (start from it): the smaller ``noise_std``, the more
+        the directions pinned by hard via-points weigh and the stiffer the problem,
+        and directions that the repair clips have no gradient.
+
+        The polynomial features and the nearly collinear ``xi`` make either problem
+        badly conditioned for first-order methods, so the optimiser works in whitened
         coordinates: ``K_w = K~ L_s^-1`` with ``L_s L_s^T`` the features' Gram
-        matrix, and likewise for ``Lambda``. Uses the first ``batch_size`` samples
-        (all by default). Returns the losses.
+        matrix, and likewise for the xi terms. Uses the first ``batch_size`` samples
+        (all by default). Returns the loss before each L-BFGS step and the final loss
+        (for ``"lsq"``: the mean stage's, then the covariance stage's).
         """
+        if objective not in ("lsq", "kl"):
+            raise ValueError(f"objective must be 'lsq' or 'kl', got {objective!r}")
+        if not (noise_std > 0 and math.isfinite(noise_std)):
+            raise ValueError(f"noise_std must be finite and > 0, got {noise_std!r}")
+        self._check_data(data)
         rows = slice(None) if batch_size is None else slice(0, batch_size)
         mean_k, cov_k = data.materialise(rows)
         s_hat = polynomial_features(data.s[rows], self.degree)
-        xi = data.xi[rows]
         with torch.no_grad():
             self.feature_cov.copy_(torch.cov(polynomial_features(data.s, self.degree).mT))
         s_white, s_chol = _whiten(s_hat)
-        xi_white, xi_chol = _whiten(xi)
-        dmu = mean_k - self.prior.mean
-        # optimise in whitened coordinates, start from the current parameters
+        x_white, x_chol = _whiten(self._cov_design(data.xi[rows]))
+        # optimise in whitened coordinates, start from the current parameters:
+        # K~ = K_w L_s, and Lambda~_p = sum_q (L_x)_qp Lambda_q
         k_white = nn.Parameter((self.K_w.detach() @ s_chol).clone())
-        lam_white = nn.Parameter(torch.einsum("qp,qab->pab", xi_chol,
-                                              self.Lambda.detach()).clone())
-        opt = torch.optim.LBFGS([k_white, lam_white], max_iter=50,
-                                line_search_fn="strong_wolfe")
-        mu_scale = dmu.square().mean().clamp_min(1e-300)
-        cov_scale = (cov_k - self.prior.cov).square().mean().clamp_min(1e-300)
-        losses: list[float] = []
+        lam_white = nn.Parameter(torch.einsum("qp,qab->pab", x_chol,
+                                              self._cov_terms().detach()).clone())
+        prior_cov, feature_cov = self.prior.cov, self.feature_cov
 
-        def closure() -> Tensor:
-            opt.zero_grad()
-            loss_mu = (s_white @ k_white.mT - dmu).square().mean() / mu_scale
+        if objective == "lsq":
+            # sequential, like Eqs. 12 then 14: the covariance target needs the fitted K_w
+            dmu = mean_k - self.prior.mean
+            mu_scale = dmu.square().mean().clamp_min(1e-300)
+            losses = _minimise([k_white], lambda: (s_white @ k_white.mT - dmu).square().mean()
+                               / mu_scale, steps)
             k_w = _unwhiten(k_white.detach(), s_chol)
-            target = cov_k - self.prior.cov - k_w @ self.feature_cov @ k_w.mT
-            model = torch.einsum("kp,pab->kab", xi_white, lam_white)
-            loss = loss_mu + (model - target).square().mean() / cov_scale
-            loss.backward()
-            return loss
+            target = cov_k - prior_cov - k_w @ feature_cov @ k_w.mT
+            cov_scale = target.square().mean().clamp_min(1e-300)
+            losses += _minimise([lam_white], lambda: (torch.einsum(
+                "kp,pab->kab", x_white, lam_white) - target).square().mean() / cov_scale, steps)
+        else:
+            noise = self._trajectory_noise(t, noise_std)
+            chol_k = robust_cholesky(cov_k + noise, "the synthetic covariances")
 
-        for _ in range(steps):
-            losses.append(float(opt.step(closure).detach()))
-            if len(losses) > 1 and losses[-2] - losses[-1] <= 1e-12 * losses[-2]:
-                break
+            def kl() -> Tensor:
+                mean = self.prior.mean + s_white @ k_white.mT
+                k_w = _unwhiten(k_white, s_chol)
+                cov = (prior_cov + k_w @ feature_cov @ k_w.mT
+                       + torch.einsum("kp,pab->kab", x_white, lam_white))
+                return _model_kl(mean_k, chol_k, mean, cov, noise).mean()
+
+            losses = _minimise([k_white, lam_white], kl, steps)
         with torch.no_grad():
             self.K_w.copy_(_unwhiten(k_white, s_chol))
-            # Lambda_p = sum_q (L_xi^-T)_pq Lambda~_q
-            lam = torch.linalg.solve_triangular(xi_chol.mT, lam_white.flatten(1), upper=True)
-            self.Lambda.copy_(symmetrize(lam.reshape_as(self.Lambda)))
+            # Lambda = L_x^-T Lambda~
+            lam = torch.linalg.solve_triangular(x_chol.mT, lam_white.flatten(1), upper=True)
+            self._set_cov_terms(lam.reshape_as(lam_white))
         return losses
+
+    def trajectory_kl(self, data: SyntheticData, t=None, noise_std: float = 1e-2,
+                      batch_size: int | None = None) -> Tensor:
+        """KL from each synthetic ProMP to the model's ``(N',)``: the objective of
+        ``fit_autograd(objective="kl")``, between joint trajectory distributions on the
+        grid ``t`` with observation noise ``noise_std`` (see there), for the first
+        ``batch_size`` samples (all by default). Counts no PSD repairs."""
+        self._check_data(data)
+        rows = slice(None) if batch_size is None else slice(0, batch_size)
+        mean_k, cov_k = data.materialise(rows)
+        noise = self._trajectory_noise(t, noise_std)
+        chol_k = robust_cholesky(cov_k + noise, "the synthetic covariances")
+        y = self.prior.mean_trajectory(self.explore_t) + data.s[rows]
+        return _model_kl(mean_k, chol_k, self.mean_of(y), self.cov_of(data.xi[rows]), noise)
+
+    def _trajectory_noise(self, t, noise_std: float) -> Tensor:
+        """``noise_std^2 (H^T H)^-1`` ``(n, n)`` for the stacked position basis ``H`` on
+        the grid ``t``: observation noise on the grid, seen from weight space. With
+        DoF-major weights ``H^T H = I_d kron Phi^T Phi``."""
+        if t is None:
+            t = torch.linspace(0, 1, 100, dtype=self.prior.dtype, device=self.prior.device)
+            t = t * self.prior.duration
+        t = self.prior._times(t).reshape(-1)
+        phi = self.prior.basis(t / self.prior.duration)  # (T, Nf)
+        if phi.shape[0] < phi.shape[1]:
+            raise ValueError(f"t must have at least as many steps as basis functions "
+                             f"({phi.shape[1]}), got {phi.shape[0]}")
+        chol = robust_cholesky(phi.mT @ phi, "the basis Gram matrix on t")
+        eye_d = torch.eye(self.n_dof, dtype=phi.dtype, device=phi.device)
+        return noise_std**2 * torch.kron(eye_d, torch.cholesky_inverse(chol).contiguous())
 
     def fit_demonstrations(
         self,
@@ -392,7 +552,7 @@ class ContextualProMP(nn.Module):
         if self.prior.noise_cov is None:
             raise ValueError("fit_demonstrations needs a prior with noise_cov set")
         demos = self.prior._tensor(demos, "demos")
-        opt = torch.optim.Adam([self.K_w, self.Lambda], lr=lr)
+        opt = torch.optim.Adam(self._fit_parameters(), lr=lr)
         losses = []
         for _ in range(steps):
             opt.zero_grad()
@@ -404,7 +564,37 @@ class ContextualProMP(nn.Module):
 
     def extra_repr(self) -> str:
         return (f"n_points={self.n_points}, degree={self.degree}, combine={self.combine!r}, "
-                f"sigma_lambda={self.sigma_lambda:g}")
+                f"sigma_lambda={self.sigma_lambda:g}, intercept={self.intercept}")
+
+
+def _minimise(params: list[nn.Parameter], loss_fn, steps: int) -> list[float]:
+    """L-BFGS (strong Wolfe) on ``loss_fn()``, at most ``steps`` outer steps of up to 50
+    iterations each; stops when a step no longer lowers the loss. Returns the loss
+    before each step and, last, the final loss."""
+    opt = torch.optim.LBFGS(params, max_iter=50, line_search_fn="strong_wolfe")
+
+    def closure() -> Tensor:
+        opt.zero_grad()
+        loss = loss_fn()
+        loss.backward()
+        return loss
+
+    losses: list[float] = []  # opt.step returns the loss before the step
+    for _ in range(steps):
+        losses.append(float(opt.step(closure).detach()))
+        if len(losses) > 1 and losses[-2] - losses[-1] <= 1e-12 * abs(losses[-2]):
+            break
+    with torch.no_grad():
+        losses.append(float(loss_fn()))
+    return losses
+
+
+def _model_kl(mean_k: Tensor, chol_k: Tensor, mean: Tensor, cov: Tensor, noise: Tensor
+              ) -> Tensor:
+    """``KL(N(mean_k, L_k L_k^T) || N(mean, repair(cov) + noise))`` ``(N,)``."""
+    cov, _ = psd_repair(cov)
+    chol = torch.linalg.cholesky(cov + noise)
+    return gaussian_kl(mean_k, chol_k, mean, chol)
 
 
 def _whiten(x: Tensor) -> tuple[Tensor, Tensor]:
@@ -423,8 +613,11 @@ def _lstsq(a: Tensor, b: Tensor) -> Tensor:
     """Minimum-norm least squares ``argmin ||a x - b||`` with column equilibration
     (the polynomial features span orders of magnitude)."""
     check_finite(a, "least-squares matrix")
+    if a.device.type != "cpu":
+        # CUDA's only driver (gels) assumes full rank; the xi design is rank-deficient
+        # whenever sigma_lambda = 0. The systems are small: solve them on the CPU.
+        return _lstsq(a.cpu(), b.cpu()).to(a.device)
     norm = a.norm(dim=0).clamp_min(torch.finfo(a.dtype).tiny)
     a_eq = a / norm
-    driver = "gelsd" if a.device.type == "cpu" else None
-    sol = torch.linalg.lstsq(a_eq, b, rcond=None, driver=driver).solution
+    sol = torch.linalg.lstsq(a_eq, b, rcond=None, driver="gelsd").solution
     return sol / norm[:, None]
