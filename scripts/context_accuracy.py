@@ -14,6 +14,10 @@ conditioned distribution it approximates (``ctx.exact``):
 - PSD repair rate: fraction of held-out covariances the model had to project
   back onto the PSD cone.
 
+Every configuration is fitted twice: the paper's Eq. 13 and the same model with a
+constant term (``intercept=True``, not in the paper). For the Fig. 4 settings at
+N_data = 500 the closed form is also refined by ``fit_autograd(objective="kl")``.
+
 Prints a table, writes JSON (``--json``) and a PNG of the errors against N_data.
 
     python scripts/context_accuracy.py --out runs/context_accuracy
@@ -31,6 +35,7 @@ import torch
 from tqdm import tqdm
 
 import torchpromp as tp
+from torchpromp._linalg import gaussian_kl
 from torchpromp.contextual import ContextualProMP, synthesize
 
 F64 = torch.float64
@@ -52,18 +57,6 @@ def build_prior(cfg: dict) -> tp.ProMP:
     return tp.ProMP.from_endpoints(y0, y_t, basis, prior_var=1.0, fixed_t=cfg["fixed_t"])
 
 
-def gaussian_kl(m0, c0, m1, c1) -> torch.Tensor:
-    """KL(N(m0, c0) || N(m1, c1)) over the last dims: ``(*, k)``, ``(*, k, k)`` -> ``(*,)``."""
-    l1 = torch.linalg.cholesky(c1)
-    l0 = torch.linalg.cholesky(c0)
-    k = m0.shape[-1]
-    a = torch.linalg.solve_triangular(l1, l0, upper=False)
-    b = torch.linalg.solve_triangular(l1, (m1 - m0).unsqueeze(-1), upper=False).squeeze(-1)
-    logdet = 2 * (l1.diagonal(dim1=-2, dim2=-1).log().sum(-1) - l0.diagonal(dim1=-2, dim2=-1)
-                  .log().sum(-1))
-    return 0.5 * (a.square().sum((-2, -1)) + b.square().sum(-1) - k + logdet)
-
-
 def evaluate(ctx: ContextualProMP, held_out, t: torch.Tensor, noise_var: float,
              chunk: int = 250) -> dict[str, float]:
     """Mean-offset error, per-step KL and PSD repair rate on held-out (y, xi)."""
@@ -79,7 +72,8 @@ def evaluate(ctx: ContextualProMP, held_out, t: torch.Tensor, noise_var: float,
         m_exact, c_exact = exact.marginals(t)
         offset = (m_exact - prior_traj).flatten(-2).norm(dim=-1)
         errs.append((m_model - m_exact).flatten(-2).norm(dim=-1) / offset)
-        kls.append(gaussian_kl(m_exact, c_exact + noise, m_model, c_model + noise).mean(-1))
+        kls.append(gaussian_kl(m_exact, torch.linalg.cholesky(c_exact + noise), m_model,
+                               torch.linalg.cholesky(c_model + noise)).mean(-1))
     repairs = ctx.psd_repairs - before[0]
     n_eval = ctx.evaluations - before[1]
     err, kl = torch.cat(errs), torch.cat(kls)
@@ -106,6 +100,7 @@ def main(argv=None) -> int:
     ap.add_argument("--held-out", type=int, default=1000)
     ap.add_argument("--noise-std", type=float, default=1e-3)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--kl-steps", type=int, default=10, help="L-BFGS steps of the KL refinement")
     args = ap.parse_args(argv)
 
     n_data = [50, 500] if args.quick else [50, 500, 5_000, 50_000]
@@ -114,28 +109,39 @@ def main(argv=None) -> int:
     sigmas = [0.0, 0.2]
     t = torch.linspace(0, 1, 100, dtype=F64)
     rows = []
-    grid = [(name, cfg, s, a, n) for name, cfg in settings().items() for s in sigmas
-            for a in degrees for n in n_data]
+    grid = [(name, cfg, s, a, n, icpt) for name, cfg in settings().items() for s in sigmas
+            for a in degrees for n in n_data for icpt in (False, True)]
     priors = {name: build_prior(cfg) for name, cfg in settings().items()}
     held = {
         (name, s): held_out_contexts(priors[name], cfg["explore_t"], n_held, s, 10_000 + args.seed)
         for name, cfg in settings().items() for s in sigmas
     }
-    for name, cfg, sigma, degree, n in tqdm(grid, desc="fits"):
+    for name, cfg, sigma, degree, n, icpt in tqdm(grid, desc="fits"):
         t0 = time.perf_counter()
-        ctx = ContextualProMP.fit_synthetic(priors[name], cfg["explore_t"], degree, n, sigma,
-                                            generator=torch.Generator().manual_seed(args.seed))
+        data = synthesize(priors[name], cfg["explore_t"], n, sigma,
+                          torch.Generator().manual_seed(args.seed))
+        ctx = ContextualProMP(priors[name], cfg["explore_t"], degree, sigma_lambda=sigma,
+                              intercept=icpt).fit_closed_form(data)
         fit_s = time.perf_counter() - t0
         res = evaluate(ctx, held[(name, sigma)], t, args.noise_std**2)
-        rows.append(dict(setting=name, sigma_lambda=sigma, degree=degree, n_data=n,
-                         fit_seconds=fit_s, **res))
+        row = dict(setting=name, sigma_lambda=sigma, degree=degree, n_data=n, intercept=icpt)
+        rows.append(dict(row, fit="closed", fit_seconds=fit_s, **res))
+        if name.startswith("fig4") and sigma > 0 and degree == 1 and n == 500:
+            t0 = time.perf_counter()
+            ctx.fit_autograd(data, steps=args.kl_steps, objective="kl")
+            fit_s += time.perf_counter() - t0
+            res = evaluate(ctx, held[(name, sigma)], t, args.noise_std**2)
+            rows.append(dict(row, fit="closed+kl", fit_seconds=fit_s, **res))
 
-    header = (f"{'setting':<9} {'σλ':>4} {'α':>2} {'N_data':>7} {'rel.err(med)':>12} "
-              f"{'rel.err(p95)':>12} {'KL/step':>10} {'PSD rep.':>8} {'fit s':>6}")
+    header = (f"{'setting':<9} {'σλ':>4} {'α':>2} {'N_data':>7} {'model':<9} {'fit':<9} "
+              f"{'rel.err(med)':>12} {'rel.err(p95)':>12} {'KL/step':>10} {'PSD rep.':>8} "
+              f"{'fit s':>6}")
     print(header)
     print("-" * len(header))
     for r in rows:
+        model = "intercept" if r["intercept"] else "paper"
         print(f"{r['setting']:<9} {r['sigma_lambda']:>4.1f} {r['degree']:>2d} {r['n_data']:>7d} "
+              f"{model:<9} {r['fit']:<9} "
               f"{r['mean_rel_error_median']:>12.3e} {r['mean_rel_error_p95']:>12.3e} "
               f"{r['kl_per_step_mean']:>10.3e} {r['psd_repair_rate']:>8.1%} "
               f"{r['fit_seconds']:>6.2f}")
@@ -155,32 +161,41 @@ def plot(rows, path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullFormatter
 
     names = list(dict.fromkeys(r["setting"] for r in rows))
-    fig, axes = plt.subplots(2, len(names), figsize=(4.2 * len(names), 7), squeeze=False)
+    metrics = (("mean_rel_error_median", "median rel. error of the mean offset", 1e-17),
+               ("kl_per_step_mean", "mean per-step KL(exact || model)", 1e-17),
+               ("psd_repair_rate", "PSD repair rate", None))
+    variants = ((0.0, False, "--", "σλ=0"), (0.2, False, "-", "σλ=0.2, paper"),
+                (0.2, True, ":", "σλ=0.2, intercept"))
+    fig, axes = plt.subplots(len(metrics), len(names), figsize=(4.4 * len(names), 10),
+                             squeeze=False)
     for col, name in enumerate(names):
-        for sigma, style in ((0.0, "--"), (0.2, "-")):
+        for sigma, icpt, style, label in variants:
             for degree, color in zip((1, 2, 3), ("C0", "C1", "C2"), strict=True):
-                sel = [r for r in rows if r["setting"] == name and r["sigma_lambda"] == sigma
+                sel = [r for r in rows if r["setting"] == name and r["fit"] == "closed"
+                       and r["sigma_lambda"] == sigma and r["intercept"] == icpt
                        and r["degree"] == degree]
                 if not sel:
                     continue
                 n = [r["n_data"] for r in sel]
-                axes[0, col].loglog(n, [max(r["mean_rel_error_median"], 1e-17) for r in sel],
-                                    style, color=color, marker="o",
-                                    label=f"α={degree}, σλ={sigma}")
-                axes[1, col].loglog(n, [max(r["kl_per_step_mean"], 1e-17) for r in sel],
-                                    style, color=color, marker="o")
+                for row, (key, _, floor) in enumerate(metrics):
+                    ax = axes[row, col]
+                    vals = [r[key] if floor is None else max(r[key], floor) for r in sel]
+                    (ax.loglog if floor is not None else ax.semilogx)(
+                        n, vals, style, color=color, marker="o",
+                        label=f"α={degree}, {label}")
         axes[0, col].set_title(name)
-        axes[0, col].set_ylabel("median relative error of the mean offset")
-        axes[1, col].set_ylabel("mean per-step KL(exact || model)")
-        axes[1, col].set_xlabel("N_data (synthetic samples)")
-        for ax in axes[:, col]:
-            ax.grid(True, which="both", alpha=0.3)
-    axes[0, 0].legend(fontsize=8)
+        axes[-1, col].set_xlabel("N_data (synthetic samples)")
+        for row, (_, ylabel, _) in enumerate(metrics):
+            axes[row, col].set_ylabel(ylabel)
+            axes[row, col].grid(True, which="both", alpha=0.3)
+            axes[row, col].xaxis.set_minor_formatter(NullFormatter())
+    axes[0, 0].legend(fontsize=7)
     fig.suptitle("Contextual ProMP vs exact conditioning on held-out contexts")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
 
 

@@ -163,6 +163,7 @@ BAD = [
     (PLANAR, "contextual.combine", "sum", "contextual.combine: expected one of"),
     (PLANAR, "contextual.sigma_lambda", -0.1, "contextual.sigma_lambda: expected a number >= 0"),
     (PLANAR, "contextual.degree", 0, "contextual.degree: expected an integer >= 1"),
+    (PLANAR, "contextual.intercept", "yes", "contextual.intercept: expected true or false"),
     (PLANAR, "obstacles.metric", [1.0], "obstacles.metric: expected 2 numbers"),
     (PLANAR, "obstacles.metric", [0.0, 0.0], "obstacles.metric: expected 2 numbers >= 0, not"),
     (PLANAR, "obstacles.mahalanobis", 0.0, "obstacles.mahalanobis: expected a number > 0"),

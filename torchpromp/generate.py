@@ -145,7 +145,8 @@ def build_model(recipe: Recipe) -> Model:
     prior = recipe.prior(F64, y0=y0, yT=yT, fixed_y=fixed_y)
     ctx = ContextualProMP.fit_synthetic(
         prior, list(recipe.explore_t), recipe.degree, recipe.n_samples, recipe.sigma_lambda,
-        generator=torch.Generator().manual_seed(recipe.seed), combine=recipe.combine)
+        generator=torch.Generator().manual_seed(recipe.seed), combine=recipe.combine,
+        intercept=recipe.intercept)
     # Generation conditions on hard via-points (xi = 1): one covariance for all.
     shared = ctx(prior.mean_trajectory(ctx.explore_t).unsqueeze(0))
     primitive = ProMP(prior.mean, shared.cov[0], prior.basis, prior.duration, validate=False)

@@ -44,6 +44,7 @@ Schema (see ``datasets/README.md`` for the annotated version)::
     degree = 3
     n_samples = 500
     combine = "product" | "exact"
+    intercept = false                 # optional; true adds a constant covariance term
 
     [obstacles]                       # optional table; count = 0 means none
     count = 2
@@ -234,6 +235,7 @@ class Recipe:
     degree: int
     n_samples: int
     combine: str
+    intercept: bool
     obstacles: Obstacles
     task_space: TaskSpace | None
     n_trajectories: int
@@ -396,7 +398,7 @@ _PRIMITIVE = {"space", "targets", "duration", "fps", "n_basis", "prior_var", "la
 _BOX = {"value", "low", "high"}
 _FIXED = {"t", "y"}
 _EXPLORE = {"t", "context", "low", "high"}
-_CONTEXTUAL = {"sigma_lambda", "degree", "n_samples", "combine"}
+_CONTEXTUAL = {"sigma_lambda", "degree", "n_samples", "combine", "intercept"}
 _OBSTACLES = {"count", "low", "high", "radius", "clearance", "metric", "mahalanobis", "mode"}
 _TASK_SPACE = {"plane", "height", "q_home", "base_offset"}
 _OUTPUT = {"n_trajectories", "shard_size", "seed", "task"}
@@ -490,6 +492,10 @@ def _parse(data: dict) -> Recipe:
     degree = _int(ctx, "degree", "contextual", low=1)
     n_samples = _int(ctx, "n_samples", "contextual", low=1)
     combine = _choice(ctx, "combine", "contextual", COMBINE, default="product")
+    intercept = _get(ctx, "intercept", "contextual", False)
+    if not isinstance(intercept, bool):
+        raise RecipeError(f"{_where('contextual', 'intercept')}: expected true or false, "
+                          f"got {intercept!r}")
 
     obstacle_dim = 3 if (wam and space == "joint") else d
     obstacles = _obstacles(_table(data, "obstacles"), obstacle_dim)
@@ -516,8 +522,8 @@ def _parse(data: dict) -> Recipe:
         name=name, robot=robot, space=space, targets=targets, duration=duration, fps=fps,
         n_basis=n_basis, prior_var=prior_var, lam=lam, basis_margin=margin, start=start, goal=goal,
         fixed_points=fixed, explore=tuple(explore), sigma_lambda=sigma_lambda, degree=degree,
-        n_samples=n_samples, combine=combine, obstacles=obstacles, task_space=task_space,
-        n_trajectories=n_traj, shard_size=shard_size, seed=seed, task=task,
+        n_samples=n_samples, combine=combine, intercept=intercept, obstacles=obstacles,
+        task_space=task_space, n_trajectories=n_traj, shard_size=shard_size, seed=seed, task=task,
         description=description,
     )
     _check_recipe(recipe)
