@@ -217,16 +217,27 @@ def test_float32_works():
     assert torch.allclose(model.mean, exact.mean, atol=1e-4)
 
 
-def test_fit_demonstrations_reduces_negative_log_likelihood():
+def test_fit_demonstrations_recovers_the_exact_model_by_maximum_likelihood():
+    # demonstrations drawn from exact conditioning (sigma_lambda = 0, one point): the
+    # truth is in the model family, so the fit must reach at least its likelihood and
+    # predict held-out mean trajectories close to it
     basis = tp.GaussianBasis(8)
-    prior = tp.ProMP.from_endpoints([0.0], [0.4], basis, 1.0)
-    prior = tp.ProMP(prior.mean, prior.cov, basis, noise_cov=torch.eye(1, dtype=F64) * 1e-4)
-    ctx = ContextualProMP(prior, [0.5], degree=1)
+    p0 = tp.ProMP.from_endpoints([0.0, 0.0], [0.4, 0.4], basis, 0.01)
+    prior = tp.ProMP(p0.mean, p0.cov, basis, noise_cov=torch.eye(2, dtype=F64) * 1e-4)
+    truth = ContextualProMP.fit_synthetic(prior, [0.5], 1, 100, 0.0,
+                                          generator=torch.Generator().manual_seed(19))
     t = torch.linspace(0, 1, 25, dtype=F64)
-    y = _targets(prior, [0.5], 16, 0.2, seed=19)
-    demos = ctx.exact(y).sample(t, generator=torch.Generator().manual_seed(20))
-    losses = ctx.fit_demonstrations(y, demos, t, steps=30, lr=1e-2)
-    assert losses[-1] < losses[0]
+    y = _targets(prior, [0.5], 300, 0.2, seed=20)
+    demos = truth.exact(y).sample(t, generator=torch.Generator().manual_seed(21))
+    ctx = ContextualProMP(prior, [0.5], degree=1)
+    losses = ctx.fit_demonstrations(y, demos, t, steps=20)
+    assert losses[-1] <= -truth(y).log_prob(demos, t).mean().item() + 1e-9
+    held = _targets(prior, [0.5], 100, 0.2, seed=22)
+    offset = truth.exact(held).mean_trajectory(t) - prior.mean_trajectory(t)
+    err = ctx(held).mean_trajectory(t) - truth.exact(held).mean_trajectory(t)
+    assert (err.norm() / offset.norm()).item() < 0.06
+    with pytest.raises(ValueError, match="same N"):
+        ctx.fit_demonstrations(y[:5], demos[:4], t)
 
 
 @pytest.mark.parametrize(

@@ -466,11 +466,7 @@ class ContextualProMP(nn.Module):
             self.feature_cov.copy_(torch.cov(polynomial_features(data.s, self.degree).mT))
         s_white, s_chol = _whiten(s_hat)
         x_white, x_chol = _whiten(self._cov_design(data.xi[rows]))
-        # optimise in whitened coordinates, start from the current parameters:
-        # K~ = K_w L_s, and Lambda~_p = sum_q (L_x)_qp Lambda_q
-        k_white = nn.Parameter((self.K_w.detach() @ s_chol).clone())
-        lam_white = nn.Parameter(torch.einsum("qp,qab->pab", x_chol,
-                                              self._cov_terms().detach()).clone())
+        k_white, lam_white = self._whitened(s_chol, x_chol)  # from the current parameters
         prior_cov, feature_cov = self.prior.cov, self.feature_cov
 
         if objective == "lsq":
@@ -496,11 +492,7 @@ class ContextualProMP(nn.Module):
                 return _model_kl(mean_k, chol_k, mean, cov, noise).mean()
 
             losses = _minimise([k_white, lam_white], kl, steps)
-        with torch.no_grad():
-            self.K_w.copy_(_unwhiten(k_white, s_chol))
-            # Lambda = L_x^-T Lambda~
-            lam = torch.linalg.solve_triangular(x_chol.mT, lam_white.flatten(1), upper=True)
-            self._set_cov_terms(lam.reshape_as(lam_white))
+        self._set_whitened(k_white, s_chol, lam_white, x_chol)
         return losses
 
     def trajectory_kl(self, data: SyntheticData, t=None, noise_std: float = 1e-2,
@@ -538,29 +530,63 @@ class ContextualProMP(nn.Module):
         y: Tensor,
         demos: Tensor,
         t,
-        steps: int = 200,
-        lr: float = 1e-2,
+        steps: int = 20,
         xi: Tensor | None = None,
     ) -> list[float]:
-        """Fit ``K_w`` and ``Lambda`` to demonstrated pairs by maximum likelihood.
+        """Fit ``K_w`` and ``Lambda`` (and ``Lambda_0``) to demonstrated pairs by maximum
+        likelihood; starts from the current parameters.
 
         ``y (N, P, d)`` are the via-point targets (context) of each demonstration,
-        ``demos (N, T, d)`` the trajectories at times ``t (T,)``. Minimises the mean
-        negative log-likelihood ``-log N(demo | ctx(y, xi))`` (needs the prior's
-        ``noise_cov``) with Adam. Returns the losses.
+        ``demos (N, T, d)`` the trajectories at times ``t (T,)``, ``xi (N, P)`` their
+        precision ratios (default 1). Minimises the mean negative log-likelihood
+        ``-log N(demo | ctx(y, xi))`` (needs the prior's ``noise_cov``) by L-BFGS in the
+        whitened coordinates of :meth:`fit_autograd`; ``Sigma_s`` becomes the
+        covariance of the demonstrations' features. Returns the loss before each step
+        and the final loss.
         """
         if self.prior.noise_cov is None:
             raise ValueError("fit_demonstrations needs a prior with noise_cov set")
         demos = self.prior._tensor(demos, "demos")
-        opt = torch.optim.Adam(self._fit_parameters(), lr=lr)
-        losses = []
-        for _ in range(steps):
-            opt.zero_grad()
-            loss = -self(y, xi).log_prob(demos, t).mean()
-            loss.backward()
-            opt.step()
-            losses.append(float(loss.detach()))
+        y, xi, _ = self._inputs(y, xi)
+        if y.ndim != 3 or demos.ndim != 3 or demos.shape[0] != y.shape[0]:
+            raise ValueError(f"y (N, P, d) and demos (N, T, d) must have the same N, got "
+                             f"{tuple(y.shape)} and {tuple(demos.shape)}")
+        n = y.shape[0]
+        s_hat = polynomial_features(self.context(y), self.degree)
+        with torch.no_grad():
+            self.feature_cov.copy_(torch.cov(s_hat.mT).reshape(self.feature_cov.shape))
+        s_white, s_chol = _whiten(s_hat)
+        x_white, x_chol = _whiten(self._cov_design(xi.expand(n, self.n_points)))
+        k_white, lam_white = self._whitened(s_chol, x_chol)
+        prior = self.prior
+
+        def nll() -> Tensor:
+            k_w = _unwhiten(k_white, s_chol)
+            cov = (prior.cov + k_w @ self.feature_cov @ k_w.mT
+                   + torch.einsum("kp,pab->kab", x_white, lam_white))
+            model = ProMP(prior.mean + s_white @ k_white.mT, psd_repair(cov)[0], prior.basis,
+                          prior.duration, prior.noise_cov, validate=False)
+            return -model.log_prob(demos, t).mean()
+
+        losses = _minimise([k_white, lam_white], nll, steps)
+        self._set_whitened(k_white, s_chol, lam_white, x_chol)
         return losses
+
+    def _whitened(self, s_chol: Tensor, x_chol: Tensor) -> tuple[nn.Parameter, nn.Parameter]:
+        """The current parameters in whitened coordinates: ``K~ = K_w L_s`` and
+        ``Lambda~_p = sum_q (L_x)_qp Lambda_q``."""
+        k_white = nn.Parameter((self.K_w.detach() @ s_chol).clone())
+        lam_white = nn.Parameter(torch.einsum("qp,qab->pab", x_chol,
+                                              self._cov_terms().detach()).clone())
+        return k_white, lam_white
+
+    @torch.no_grad()
+    def _set_whitened(self, k_white: Tensor, s_chol: Tensor, lam_white: Tensor,
+                      x_chol: Tensor) -> None:
+        self.K_w.copy_(_unwhiten(k_white, s_chol))
+        # Lambda = L_x^-T Lambda~
+        lam = torch.linalg.solve_triangular(x_chol.mT, lam_white.flatten(1), upper=True)
+        self._set_cov_terms(lam.reshape_as(lam_white))
 
     def extra_repr(self) -> str:
         return (f"n_points={self.n_points}, degree={self.degree}, combine={self.combine!r}, "
