@@ -28,8 +28,9 @@ import torch
 from scipy.optimize import minimize
 
 import torchpromp as tp
-from torchpromp import avoidance, fig4
-from torchpromp.avoidance import AvoidStatus, avoid
+from torchpromp.avoid import AvoidStatus, avoid
+from torchpromp.avoid import scp as avoidance
+from torchpromp.jobs import fig4
 
 F64 = torch.float64
 

@@ -24,7 +24,7 @@ DEFAULT_RECIPE = Path(__file__).resolve().parents[1] / "datasets" / "wam_reach.t
 
 CHILD = """
 import json, resource, sys
-from torchpromp.generate import generate
+from torchpromp.jobs.generate import generate
 summary = generate(sys.argv[1], sys.argv[2], n=int(sys.argv[3]), progress=False, plots=False)
 summary["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 print(json.dumps(summary))

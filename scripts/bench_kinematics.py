@@ -62,8 +62,8 @@ def bench_fk(n: int, repeats: int) -> list[dict]:
     import pytorch_kinematics as pk
     import torch
 
-    from torchpromp.kinematics import Kinematics
     from torchpromp.robots import WAM7_JOINT_LIMITS, wam7, wam7_link_points, wam7_urdf
+    from torchpromp.robots.kinematics import Kinematics
 
     lim = torch.tensor(WAM7_JOINT_LIMITS, dtype=torch.float64)
     gen = torch.Generator().manual_seed(0)

@@ -32,7 +32,7 @@ import torch
 from mcap_ros2._dynamic import serialize_dynamic
 
 import torchpromp as tp
-from torchpromp.recording import (
+from torchpromp.io import (
     JOINT_STATE_MSGDEF,
     Recorder,
     _JointStateEncoder,

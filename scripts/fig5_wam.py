@@ -33,11 +33,11 @@ from pathlib import Path
 import torch
 
 import torchpromp as tp
-from torchpromp.avoidance import AvoidResult, avoid
+from torchpromp.avoid import AvoidResult, avoid
 from torchpromp.contextual import ContextualProMP
-from torchpromp.kinematics import Kinematics
 from torchpromp.robots import wam7, wam7_link_points
-from torchpromp.taskspace import avoid_task, condition_task, task_marginals
+from torchpromp.robots.kinematics import Kinematics
+from torchpromp.robots.taskspace import avoid_task, condition_task, task_marginals
 
 F64 = torch.float64
 

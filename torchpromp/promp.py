@@ -542,7 +542,7 @@ class ProMP(nn.Module):
     ) -> ProMP:
         """Demonstration-free initialisation (paper Algorithm 2); see
         :func:`torchpromp.init.from_endpoints`."""
-        from .init import from_endpoints
+        from .prior import from_endpoints
 
         return from_endpoints(y0, yT, basis, prior_var, fixed_t, fixed_y, lam, duration,
                               n_fit, dtype, device)

@@ -1,5 +1,8 @@
-"""Robot models shipped with torchpromp (URDFs packaged as data)."""
+"""Robots: the Barrett WAM model (URDF packaged as data), batched kinematics, task-space
+marginals, conditioning and avoidance, and inverse kinematics."""
 
+from .ik import solve_ik
+from .kinematics import Kinematics, LinkPoints
 from .wam import (
     WAM7_D7_LIBBARRETT,
     WAM7_D7_MANUAL,
@@ -18,7 +21,10 @@ __all__ = [
     "WAM7_DH",
     "WAM7_JOINT_LIMITS",
     "WAM_PEDESTAL_HEIGHT",
+    "Kinematics",
+    "LinkPoints",
     "load_serial_chain",
+    "solve_ik",
     "wam7",
     "wam7_link_points",
     "wam7_urdf",

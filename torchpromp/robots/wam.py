@@ -25,7 +25,7 @@ import torch
 from pytorch_kinematics.urdf_parser_py.urdf import URDF
 from torch import Tensor
 
-from ..kinematics import LinkPoints
+from .kinematics import LinkPoints
 
 __all__ = [
     "WAM7_D7_LIBBARRETT",

@@ -9,10 +9,10 @@ import sys
 
 # subcommand -> module providing add_parser(subparsers) and run(args) -> int
 _COMMANDS = {
-    "demo": "torchpromp.demo",
-    "generate": "torchpromp.generate",
-    "replay": "torchpromp.replay",
-    "fig4": "torchpromp.fig4",
+    "demo": "torchpromp.jobs.demo",
+    "generate": "torchpromp.jobs.generate",
+    "replay": "torchpromp.jobs.replay",
+    "fig4": "torchpromp.jobs.fig4",
 }
 
 

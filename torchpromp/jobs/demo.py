@@ -21,9 +21,9 @@ from pathlib import Path
 
 import torch
 
-from .basis import GaussianBasis
-from .conditioning import apply_observation, observation_rows
-from .promp import ProMP
+from ..basis import GaussianBasis
+from ..conditioning import apply_observation, observation_rows
+from ..promp import ProMP
 
 __all__ = ["add_parser", "build_prior", "run"]
 
@@ -68,7 +68,7 @@ def _draw_targets(p: ProMP, t: torch.Tensor, gen: torch.Generator) -> torch.Tens
 
 
 def run(args: argparse.Namespace) -> int:
-    from . import plotting  # matplotlib only when plotting
+    from .. import plotting  # matplotlib only when plotting
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import torch
 
-from .recording import Recording, RecordingError, read_recording, recover_recording, summarize
+from ..io import Recording, RecordingError, read_recording, recover_recording, summarize
 
 __all__ = ["add_parser", "plot_recording", "run"]
 

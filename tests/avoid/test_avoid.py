@@ -13,7 +13,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import torchpromp as tp
-from torchpromp.avoidance import AvoidStatus, _subproblem, avoid
+from torchpromp.avoid import AvoidStatus, avoid
+from torchpromp.avoid.scp import _subproblem
 
 F64 = torch.float64
 SOLVED, CLEAR, INFEASIBLE = (int(AvoidStatus.SOLVED), int(AvoidStatus.CLEAR),
@@ -587,7 +588,7 @@ def test_fig4_reproduces_the_papers_qualitative_outcomes(tmp_path):
     import argparse
     import json
 
-    from torchpromp import fig4
+    from torchpromp.jobs import fig4
 
     parser = argparse.ArgumentParser()
     fig4.add_parser(parser.add_subparsers(dest="command"), "fig4")

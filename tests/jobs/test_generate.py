@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 import torch
 
-from torchpromp.cli import main
-from torchpromp.generate import generate
-from torchpromp.recipe import load_recipe
-from torchpromp.recording import read_recording
+from torchpromp.io import read_recording
+from torchpromp.jobs.cli import main
+from torchpromp.jobs.generate import generate
+from torchpromp.jobs.recipe import load_recipe
 
-DATASETS = Path(__file__).resolve().parents[1] / "datasets"
+DATASETS = Path(__file__).resolve().parents[2] / "datasets"
 
 
 @pytest.fixture(scope="module")
@@ -85,7 +85,7 @@ def test_lerobot_dataset_loads_offline_and_matches_the_mcap(run, recipe):
 
 
 def test_promp_fitted_back_from_lerobot_reproduces_the_generating_mean(run, recipe):
-    from torchpromp.lerobot_io import fit_promp_from_lerobot
+    from torchpromp.io.lerobot import fit_promp_from_lerobot
 
     out, _ = run
     rec = read_recording(out / "trajectories.mcap")
@@ -103,7 +103,8 @@ def test_same_seed_gives_byte_identical_mcap(run, tmp_path):
     """A fresh process (as a user reruns the command) writes the same bytes."""
     again = tmp_path / "again"
     code = (
-        "from torchpromp.generate import generate; from torchpromp.recipe import load_recipe; "
+        "from torchpromp.jobs.generate import generate; "
+        "from torchpromp.jobs.recipe import load_recipe; "
         f"r = load_recipe({str(DATASETS / 'planar_2dof.toml')!r}).with_overrides("
         "n_trajectories=8, shard_size=4, n_samples=200); "
         f"generate(r, {str(again)!r}, progress=False, plots=False)"

@@ -46,9 +46,9 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ._linalg import symmetrize
-from .basis import GaussianBasis
-from .promp import ProMP
+from .._linalg import symmetrize
+from ..basis import GaussianBasis
+from ..promp import ProMP
 
 __all__ = [
     "Episode",

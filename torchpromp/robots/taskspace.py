@@ -29,16 +29,16 @@ from dataclasses import dataclass, replace
 import torch
 from torch import Tensor
 
-from ._linalg import robust_cholesky
-from .avoidance import AvoidResult, AvoidStatus, avoid
-from .conditioning import (
+from .._linalg import robust_cholesky
+from ..avoid import AvoidResult, AvoidStatus, avoid
+from ..conditioning import (
     apply_observation,
     cat_factors,
     observation_rows,
     project_cov,
 )
+from ..promp import ProMP
 from .kinematics import Kinematics, LinkPoints
-from .promp import ProMP
 
 __all__ = ["TaskConditioning", "avoid_task", "condition_task", "task_marginals", "task_mean"]
 

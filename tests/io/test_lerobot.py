@@ -18,7 +18,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 import torchpromp as tp
-from torchpromp import lerobot_io as lio
+from torchpromp.io import lerobot as lio
 
 pytest.importorskip("lerobot")
 from lerobot.datasets.lerobot_dataset import LeRobotDataset

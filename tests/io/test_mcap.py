@@ -29,22 +29,24 @@ from mcap_ros2._dynamic import serialize_dynamic
 from mcap_ros2.decoder import DecoderFactory
 
 import torchpromp as tp
-from torchpromp import replay
-from torchpromp.recording import (
-    JOINT_STATE_MSGDEF,
-    TOPIC_EE_PATH,
-    TOPIC_JOINT_STATES,
-    TOPIC_SCENE,
+from torchpromp.io import (
     Recorder,
     RecordingError,
-    _JointStateEncoder,
     iter_joint_states,
     read_recording,
     recover_recording,
 )
+from torchpromp.io.mcap_writer import _JointStateEncoder
+from torchpromp.io.schemas import (
+    JOINT_STATE_MSGDEF,
+    TOPIC_EE_PATH,
+    TOPIC_JOINT_STATES,
+    TOPIC_SCENE,
+)
+from torchpromp.jobs import replay
 
 F64 = torch.float64
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 # Deterministic content shared with the SIGKILL child process (exec'd there too).
 MAKE_CODE = textwrap.dedent("""
@@ -426,7 +428,7 @@ CHILD = """
 import sys, time
 sys.path.insert(0, {repo!r})
 {make_code}
-from torchpromp.recording import Recorder
+from torchpromp.io import Recorder
 rec = Recorder(sys.argv[1], metadata={{"recipe": "[task]\\nn = 3\\n", "seed": "0"}})
 pid = rec.add_primitive(primitive(), name="prior")
 for i in range(100000):

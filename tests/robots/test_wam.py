@@ -15,7 +15,6 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from torchpromp.kinematics import Kinematics, LinkPoints
 from torchpromp.robots import (
     WAM7_D7_LIBBARRETT,
     WAM7_DH,
@@ -25,6 +24,7 @@ from torchpromp.robots import (
     wam7_link_points,
     wam7_urdf,
 )
+from torchpromp.robots.kinematics import Kinematics, LinkPoints
 
 # The table as printed in Barrett's manual: (a, alpha, d), theta offsets zero.
 DH = np.array([

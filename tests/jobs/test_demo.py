@@ -14,8 +14,8 @@ from conftest import dense_H, random_spd
 
 import torchpromp as tp
 from torchpromp import conditioning, plotting
-from torchpromp.cli import build_parser, main
 from torchpromp.conditioning import dense_cov, marginal_variance, observation_rows
+from torchpromp.jobs.cli import build_parser, main
 
 F64 = torch.float64
 

@@ -42,10 +42,10 @@ from pathlib import Path
 
 import torch
 
-from .avoidance import AvoidResult, AvoidStatus, avoid
-from .basis import GaussianBasis
-from .contextual import ContextualProMP
-from .promp import ProMP
+from ..avoid import AvoidResult, AvoidStatus, avoid
+from ..basis import GaussianBasis
+from ..contextual import ContextualProMP
+from ..promp import ProMP
 
 __all__ = ["add_parser", "reproduce", "run"]
 

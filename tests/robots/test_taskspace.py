@@ -13,10 +13,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import torchpromp as tp
-from torchpromp.avoidance import AvoidStatus
-from torchpromp.kinematics import Kinematics, LinkPoints
+from torchpromp.avoid import AvoidStatus
 from torchpromp.robots import load_serial_chain, wam7, wam7_link_points, wam7_urdf
-from torchpromp.taskspace import avoid_task, condition_task, task_marginals, task_mean
+from torchpromp.robots.kinematics import Kinematics, LinkPoints
+from torchpromp.robots.taskspace import avoid_task, condition_task, task_marginals, task_mean
 
 F64 = torch.float64
 Q_START = (0.0, 0.6, 0.0, 1.6, 0.0, 0.9, 0.0)

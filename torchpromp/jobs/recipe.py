@@ -305,65 +305,9 @@ class Recipe:
 
     def basis(self, dtype: torch.dtype = torch.float64, device=None):
         """The recipe's :class:`GaussianBasis`."""
-        from .basis import GaussianBasis
+        from ..basis import GaussianBasis
 
         return GaussianBasis(self.n_basis, margin=self.basis_margin, dtype=dtype, device=device)
-
-    def prior(self, dtype: torch.dtype = torch.float64, device=None, y0=None, yT=None,
-              fixed_y=None):
-        """The demonstration-free initial ProMP (Algorithm 2): min-jerk mean from the
-        nominal start to the nominal goal (range centres), ``Sigma^0 = prior_var I``,
-        conditioned on the fixed points with precision ``lam``.
-
-        When the points are not in the primitive's space (a joint-space WAM with
-        ``targets = "task"``), pass their joint-space images: ``y0``, ``yT`` ``(d,)``
-        and ``fixed_y`` ``(F, d)`` for the fixed points with explicit ``y`` (rows for
-        ``min_jerk`` points are ignored).
-        """
-        from .init import from_endpoints, min_jerk
-
-        mapped = self.point_dim != self.n_dof
-        if mapped and (y0 is None or yT is None):
-            raise ValueError(f"the recipe's points are in task space ({self.point_dim}-D) "
-                             f"but the primitive has {self.n_dof} DoF: pass y0 and yT in "
-                             "joint space (e.g. by inverse kinematics)")
-        y0 = torch.as_tensor(self.start.centre if y0 is None else y0, dtype=dtype,
-                             device=device)
-        yT = torch.as_tensor(self.goal.centre if yT is None else yT, dtype=dtype,
-                             device=device)
-        fixed_t = [p.t for p in self.fixed_points] or None
-        fixed = None
-        if self.fixed_points:
-            ts = torch.tensor(fixed_t, dtype=dtype, device=device)
-            fixed = min_jerk(y0, yT, ts, self.duration)
-            if mapped and fixed_y is None and any(p.y is not None for p in self.fixed_points):
-                raise ValueError("fixed points with explicit y are in task space: pass "
-                                 "fixed_y in joint space")
-            for i, p in enumerate(self.fixed_points):  # a handful of points
-                if p.y is not None:
-                    fixed[i] = (torch.as_tensor(fixed_y, dtype=dtype, device=device)[i]
-                                if mapped else torch.tensor(p.y, dtype=dtype, device=device))
-        return from_endpoints(y0, yT, self.basis(dtype, device), self.prior_var, fixed_t,
-                              fixed, self.lam, self.duration, dtype=dtype, device=device)
-
-    def sample_targets(self, n: int, prior=None, generator: torch.Generator | None = None,
-                       dtype: torch.dtype = torch.float64, device=None) -> Tensor:
-        """Draw ``n`` target sets at the exploration points ``(n, P, d)``: ``box`` points
-        uniformly, ``prior`` points from ``prior``'s marginal at their time (needs the
-        prior ProMP). Points are drawn in order, one after another."""
-        out = []
-        for p in self.explore:  # P is small (a few points); each draw is batched over n
-            if p.context == "box":
-                out.append(p.box.sample(n, generator, dtype, device))
-            else:
-                if prior is None:
-                    raise ValueError("sample_targets needs the prior for 'prior' contexts")
-                mean, cov = prior.marginals(torch.tensor([p.t], dtype=dtype, device=device),
-                                            noise=False)
-                chol = torch.linalg.cholesky(cov[0])
-                eps = torch.randn(n, self.n_dof, dtype=dtype, device=device, generator=generator)
-                out.append(mean[0] + eps @ chol.mT)
-        return torch.stack(out, dim=1)
 
     def with_overrides(self, n_trajectories: int | None = None, seed: int | None = None,
                        **changes: Any) -> Recipe:

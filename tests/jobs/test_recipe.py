@@ -14,11 +14,12 @@ import torch
 from hypothesis import given
 from hypothesis import strategies as st
 
-from torchpromp.init import min_jerk
-from torchpromp.recipe import Box, Recipe, RecipeError, load_recipe
+from torchpromp.jobs.model import recipe_prior, sample_targets
+from torchpromp.jobs.recipe import Box, Recipe, RecipeError, load_recipe
+from torchpromp.prior import min_jerk
 
 F64 = torch.float64
-DATASETS = Path(__file__).resolve().parent.parent / "datasets"
+DATASETS = Path(__file__).resolve().parents[2] / "datasets"
 WAM = DATASETS / "wam_reach.toml"
 PLANAR = DATASETS / "planar_2dof.toml"
 
@@ -107,7 +108,7 @@ def test_recipe_loads_the_same_from_path_string_and_text():
 
 def test_planar_prior_is_algorithm_2_through_the_fixed_point():
     r = load_recipe(PLANAR)
-    prior = r.prior()
+    prior = recipe_prior(r)
     t = torch.tensor([0.0, 0.5, 1.0], dtype=F64)
     path = min_jerk(r.start.low, r.goal.low, t, r.duration)
     mean, cov = prior.marginals(t, noise=False)
@@ -119,9 +120,9 @@ def test_planar_prior_is_algorithm_2_through_the_fixed_point():
 def test_wam_prior_needs_joint_space_endpoints():
     r = load_recipe(WAM)
     with pytest.raises(ValueError, match="y0 and yT"):
-        r.prior()
+        recipe_prior(r)
     q0 = torch.tensor(r.task_space.q_home, dtype=F64)
-    prior = r.prior(y0=q0, yT=q0 + 0.1)
+    prior = recipe_prior(r, y0=q0, yT=q0 + 0.1)
     assert prior.n_dof == 7 and prior.n_weights == 140
     start = prior.mean_trajectory(torch.zeros(1, dtype=F64))[0]
     torch.testing.assert_close(start, q0, rtol=0, atol=1e-3)
@@ -262,7 +263,7 @@ def test_obstacle_and_target_samples_follow_the_recipe():
     hi = torch.tensor(r.obstacles.centre.high, dtype=F64)
     assert bool(((centres >= lo) & (centres <= hi)).all())
     assert bool(((radii >= r.obstacles.radius[0]) & (radii <= r.obstacles.radius[1])).all())
-    targets = r.sample_targets(500, generator=g)
+    targets = sample_targets(r, 500, generator=g)
     assert targets.shape == (500, 1, 2)
     glo, ghi = torch.tensor(r.goal.low, dtype=F64), torch.tensor(r.goal.high, dtype=F64)
     assert bool(((targets >= glo) & (targets <= ghi)).all())
@@ -271,8 +272,8 @@ def test_obstacle_and_target_samples_follow_the_recipe():
 def test_prior_targets_follow_the_prior_marginal():
     """Algorithm 3's context distribution: N(Phi^T mu0, Phi^T Sigma0 Phi) at t_p."""
     r = load_recipe(PLANAR)
-    prior = r.prior()
-    y = r.sample_targets(20000, prior, torch.Generator().manual_seed(1))
+    prior = recipe_prior(r)
+    y = sample_targets(r, 20000, prior, torch.Generator().manual_seed(1))
     assert y.shape == (20000, 1, 2)
     mean, cov = prior.marginals(torch.tensor(r.explore_t, dtype=F64), noise=False)
     se = (cov[0].diagonal() / y.shape[0]).sqrt()
@@ -281,4 +282,4 @@ def test_prior_targets_follow_the_prior_marginal():
     tol = 5 * float(cov[0].diagonal().max()) * math.sqrt(2 / y.shape[0])
     torch.testing.assert_close(torch.cov(y[:, 0].mT), cov[0], rtol=0, atol=tol)
     with pytest.raises(ValueError, match="needs the prior"):
-        r.sample_targets(3)
+        sample_targets(r, 3)

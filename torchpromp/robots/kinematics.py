@@ -23,7 +23,7 @@ import pytorch_kinematics as pk
 import torch
 from torch import Tensor
 
-from ._linalg import check_finite
+from .._linalg import check_finite
 
 __all__ = ["Kinematics", "LinkPoints"]
 

@@ -1,0 +1,52 @@
+"""Input and output: MCAP recordings of generated trajectories and
+LeRobot datasets.
+
+MCAP (``schemas``, ``mcap_writer``, ``mcap_reader``, ``mcap_recovery``):
+
+One MCAP file per generation run; every trajectory becomes one chunk, with messages on
+
+- ``/joint_states``: ``sensor_msgs/msg/JointState`` (ROS 2 ``ros2msg`` schema, CDR), one
+  message per time step: what Foxglove's URDF layer and ROS tools play;
+- ``/ee_path``: ``foxglove.PosesInFrame`` (JSON Schema), the end-effector path;
+- ``/scene``: ``foxglove.SceneUpdate`` (JSON Schema), obstacles as spheres and the mean
+  +/- 2 sigma tube as a line with ellipsoids;
+- ``/torchpromp/primitive``: ``torchpromp.Primitive`` (JSON Schema), each distinct
+  primitive once (weight mean and covariance, basis, duration, noise), in the chunk of
+  the first trajectory that follows it;
+- ``/torchpromp/trajectory``: ``torchpromp.Trajectory`` (JSON Schema), the exact tensors
+  of the trajectory and its context; written last, so its presence commits the chunk.
+
+Exact tensors are JSON objects ``{"dtype": "float64", "shape": [T, d], "data": <base64>}``
+whose data is the tensor's little-endian bytes, so float64 (and float32) values come
+back bit-identical. Two metadata records describe the run: ``torchpromp.run`` (the
+caller's strings: recipe, seed, ...) and ``torchpromp.format`` (library and format
+versions, compression). Nothing wall-clock enters the file: log times are derived from
+the trajectory index and the trajectory's own times (trajectories are laid end to end on
+one timeline with a fixed gap), so the same content gives a byte-identical file.
+
+Crash safety: each :meth:`Recorder.write_trajectory` ends its chunk and flushes the file,
+so a killed writer loses at most the trajectory in progress. Such a file has no footer;
+:func:`read_recording` refuses it and :func:`recover_recording` scans it in file order,
+keeps every trajectory whose commit record arrived intact (chunk CRCs checked), and can
+rewrite it as a valid, indexed file (byte-identical to what a clean run that stopped
+there would have written).
+LeRobot datasets are in :mod:`torchpromp.io.lerobot` (imported on use: lerobot is an
+optional dependency).
+"""
+
+from .mcap_reader import iter_joint_states, read_recording, summarize
+from .mcap_recovery import recover_recording
+from .mcap_writer import Recorder
+from .schemas import PrimitiveRecord, Recording, RecordingError, TrajectoryRecord
+
+__all__ = [
+    "PrimitiveRecord",
+    "Recorder",
+    "Recording",
+    "RecordingError",
+    "TrajectoryRecord",
+    "iter_joint_states",
+    "read_recording",
+    "recover_recording",
+    "summarize",
+]

@@ -1,0 +1,138 @@
+"""Recovery of an unfinished or truncated recording: the one part that ``mcap``
+cannot do, since its reader needs a footer. Records are scanned in file order with
+``mcap``'s ``StreamReader``; this module decides what is kept and rewrites a valid
+file through the same sink as :class:`~torchpromp.io.mcap_writer.Recorder`.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from mcap.records import Channel as McapChannel
+from mcap.records import Chunk, Footer, Header, Message, Metadata
+from mcap.records import Schema as McapSchema
+from mcap.stream_reader import StreamReader, breakup_chunk
+
+from .mcap_reader import _PARSE_ERRORS, _check_magic, _Collector
+from .mcap_writer import _Sink
+from .schemas import (
+    _CHUNK_COMPRESSION,
+    _STANDALONE_TOPICS,
+    TOPIC_TRAJECTORY,
+    Recording,
+    RecordingError,
+)
+
+
+def recover_recording(path: str | os.PathLike,
+                      out_path: str | os.PathLike | None = None) -> Recording:
+    """Recover an unfinished or truncated recording by scanning it in file order.
+
+    Records are read until the first one that is truncated or fails its CRC. A
+    trajectory counts when its commit record (``/torchpromp/trajectory``, the last
+    message of its chunk) was read intact; messages of an uncommitted trailing
+    trajectory are dropped (counted in ``Recording.dropped``). With ``out_path``, the
+    recovered content is rewritten as a valid, indexed MCAP file (same layout and
+    compression as the original; a killed run rewritten this way equals, byte for byte,
+    the file a clean run that stopped at the same trajectory writes).
+
+    Raises :class:`RecordingError` when the file is not MCAP or is truncated before its
+    torchpromp metadata (nothing to recover).
+    """
+    path = Path(path)
+    _check_magic(path)
+    col = _Collector()
+    header: Header | None = None
+    metadata_order: list[tuple[str, dict[str, str]]] = []
+    schemas: dict[int, McapSchema] = {}
+    channel_order: list[McapChannel] = []
+    committed: list[list[tuple[str, Message]]] = []  # per chunk: (topic, message)
+    compression: str | bool | None = False  # False: not seen yet
+    complete = False
+    pending = 0
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        reader = StreamReader(f, emit_chunks=True, record_size_limit=size)
+        try:
+            for rec in reader.records:
+                if isinstance(rec, Header):
+                    header = rec
+                elif isinstance(rec, Metadata):
+                    col.metadata[rec.name] = dict(rec.metadata)
+                    metadata_order.append((rec.name, dict(rec.metadata)))
+                elif isinstance(rec, Chunk):
+                    inner = breakup_chunk(rec, validate_crc=True)  # raises on damage
+                    if compression is False:
+                        compression = _CHUNK_COMPRESSION.get(rec.compression)
+                    group: list[tuple[str, Message]] = []
+                    for r in inner:
+                        if isinstance(r, McapSchema):
+                            schemas[r.id] = r
+                        elif isinstance(r, McapChannel):
+                            col.channels[r.id] = r
+                            channel_order.append(r)
+                        elif isinstance(r, Message):
+                            ch = col.channels.get(r.channel_id)
+                            if ch is None:
+                                raise RecordingError(f"message on unknown channel "
+                                                     f"{r.channel_id}")
+                            group.append((ch.topic, r))
+                    # Commit up to the last trajectory record of the chunk (a chunk is
+                    # written whole, so this is all of it, unless a chunk of standalone
+                    # messages (primitives, robot description) closed the file).
+                    keep = 1 + max((i for i, (tp, _) in enumerate(group)
+                                    if tp == TOPIC_TRAJECTORY), default=-1)
+                    if all(tp in _STANDALONE_TOPICS for tp, _ in group[keep:]):
+                        keep = len(group)
+                    for _, m in group[:keep]:
+                        col.message(m)
+                    pending += len(group) - keep
+                    if keep:
+                        committed.append(group[:keep])
+                    col.chunks += 1
+                elif isinstance(rec, Footer):
+                    complete = True
+                    break
+        except RecordingError:
+            raise
+        except _PARSE_ERRORS:
+            pass  # the intact prefix is what we keep
+    if header is None:
+        raise RecordingError(f"{path} is truncated beyond recovery (no MCAP header)")
+    if not complete and "torchpromp.format" not in col.metadata:
+        raise RecordingError(f"{path} is truncated beyond recovery (it ends before the "
+                             "torchpromp metadata)")
+    recording = col.recording(path, complete=complete, dropped=pending)
+    if compression is False:
+        compression = _normalise_compression(recording.format.get("compression"))
+    if out_path is not None:
+        _rewrite(Path(out_path), header, metadata_order, schemas, channel_order, committed,
+                 compression)
+    return recording
+
+
+def _normalise_compression(name: str | None) -> str | None:
+    return None if name in (None, "", "none") else name
+
+
+def _rewrite(out: Path, header: Header, metadata: list[tuple[str, dict[str, str]]],
+             schemas: dict[int, McapSchema], channels: list[McapChannel],
+             groups: list[list[tuple[str, Message]]], compression: str | None) -> None:
+    """Write the recovered content as a valid indexed file: one chunk per group."""
+    if not groups:  # nothing committed: a valid file with the run metadata only
+        channels, schemas = [], {}
+    ordered = [schemas[k] for k in sorted(schemas)]
+    if [s.id for s in ordered] != list(range(1, len(ordered) + 1)):
+        raise RecordingError("cannot rewrite: schema ids are not 1..n")
+    with open(out, "wb") as f:
+        sink = _Sink(f, compression, header.library, metadata,
+                     [(s.name, s.encoding, s.data) for s in ordered],
+                     [(c.topic, c.message_encoding, c.schema_id, dict(c.metadata))
+                      for c in channels])
+        for group in groups:
+            for topic, m in group:
+                sink.writer.add_message(sink.channel_ids[topic], m.log_time, m.data,
+                                        m.publish_time, m.sequence)
+            sink.commit()
+        sink.finish()
