@@ -1,4 +1,4 @@
-"""Benchmark obstacle avoidance (torchpromp.avoidance).
+"""Benchmark obstacle avoidance (torchpromp.avoid).
 
 1. Paper mode (Eq. 16): N problems (the Fig. 4 ProMP, random obstacles near its
    mean, metric 8:1, Mahalanobis bound 2) in one vectorised call, against a

@@ -1,7 +1,7 @@
 """Benchmark MCAP recording against trajectory generation.
 
 Records N trajectories (default 10,000) of 100 steps x 7 DoF with
-``torchpromp.recording.Recorder``, with and without compression, for two payloads:
+``torchpromp.io.Recorder``, with and without compression, for two payloads:
 
 - ``joints``: times, positions, velocities, context and the primitive reference
   (the exact record plus 100 ROS 2 JointState messages per trajectory);

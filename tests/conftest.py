@@ -129,6 +129,20 @@ def smooth_prior_cov(basis: tp.GaussianBasis, n_dof: int, gen: torch.Generator,
     return random_spd(n_dof * basis.n_basis, gen, dtype)
 
 
+def random_promp(gen: torch.Generator, d: int = 3, nf: int = 6, duration: float = 2.0,
+                 batch=(), noise: bool | float = False, dtype=F64,
+                 margin: float = 0.05) -> tp.ProMP:
+    """A random ProMP: ``d`` DoF, ``nf`` bases, a random SPD weight covariance per batch
+    element, and observation noise (random SPD scaled by ``noise``; 1e-2 for True)."""
+    basis = tp.GaussianBasis(nf, margin=margin)
+    n = d * nf
+    mean = torch.randn(*batch, n, generator=gen, dtype=F64).to(dtype)
+    cov = random_spd(n, gen, dtype, batch=batch)
+    scale = 1e-2 if noise is True else float(noise)
+    noise_cov = random_spd(d, gen, dtype, scale=scale) if noise else None
+    return tp.ProMP(mean, cov, basis, duration=duration, noise_cov=noise_cov)
+
+
 @pytest.fixture
 def gen() -> torch.Generator:
     return torch.Generator().manual_seed(1234)

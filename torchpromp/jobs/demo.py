@@ -28,7 +28,7 @@ from ..promp import ProMP
 __all__ = ["add_parser", "build_prior", "run"]
 
 F64 = torch.float64
-# Start and goal postures (rad), inside the WAM's joint limits (DESIGN.md section 6).
+# Start and goal postures (rad), inside the WAM's joint limits.
 WAM_START = (0.0, -1.0, 0.0, 2.0, 0.0, 0.5, 0.0)
 WAM_GOAL = (0.8, 0.4, -0.5, 1.2, 0.6, -0.3, 1.0)
 DURATION = 2.0  # s

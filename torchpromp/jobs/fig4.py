@@ -1,7 +1,7 @@
 """``torchpromp fig4 --out DIR``: the paper's Figure 4 (obstacle avoidance, Eq. 16)
 reproduced, as ``DIR/fig4.png`` and ``DIR/fig4.json``.
 
-Setting (paper Section IV, DESIGN.md section 5): 2 DoF, 12 basis functions,
+Setting (paper Section IV): 2 DoF, 12 basis functions,
 ``y0 = 0``, ``yT = 0.4`` per DoF, one fixed point at ``t = 0.5`` (Algorithm 2),
 a contextual model fitted on 500 synthetic samples with ``sigma_lambda = 0.2``
 and ``alpha = 3`` (Algorithm 3), conditioned to a new point at the exploration

@@ -1,9 +1,9 @@
 """``torchpromp replay FILE.mcap [--recover [--out FIXED.mcap]] [--plot PNG]``.
 
-Reads a recording back (:func:`torchpromp.recording.read_recording`), prints a summary
+Reads a recording back (:func:`torchpromp.io.read_recording`), prints a summary
 table and optionally plots the joint positions of every trajectory, with the mean
 +/- 2 sigma band of each recorded primitive. ``--recover`` reads an unfinished or
-truncated file in file order instead (:func:`torchpromp.recording.recover_recording`)
+truncated file in file order instead (:func:`torchpromp.io.recover_recording`)
 and ``--out`` rewrites what it recovered as a valid, indexed file. Errors are one line
 on stderr and exit status 2, never a traceback.
 """

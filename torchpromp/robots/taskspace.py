@@ -13,11 +13,11 @@ Cartesian positions. This module gives
   Kalman update, i.e. Gauss-Newton on the posterior mode, as in probabilistic
   inverse kinematics);
 * :func:`avoid_task`: Cartesian obstacle avoidance (Section IV, in task space)
-  through the trajectory mode of :func:`torchpromp.avoidance.avoid`, with the
+  through the trajectory mode of :func:`torchpromp.avoid.avoid`, with the
   forward kinematics of the flange and of points along the links linearised at
   every SCP iteration, and the joint limits as position bounds.
 
-Kinematics come from :class:`torchpromp.kinematics.Kinematics`; points default
+Kinematics come from :class:`torchpromp.robots.kinematics.Kinematics`; points default
 to the flange.
 """
 
@@ -303,7 +303,7 @@ def avoid_task(
     the Mahalanobis objective) for which every point of ``points`` (the flange by
     default) keeps distance ``>= clearance`` from every obstacle centre at every
     time of ``t``, with the joints inside their limits. Each solve is the
-    trajectory mode of :func:`torchpromp.avoidance.avoid` with ``points_fn`` the
+    trajectory mode of :func:`torchpromp.avoid.avoid` with ``points_fn`` the
     forward kinematics of the points and their Jacobians, linearised at each
     sequential convex programming iteration.
 
@@ -328,15 +328,15 @@ def avoid_task(
     joint_limits: keep the joints inside the chain's limits (position bounds).
     metric: None (default) for Euclidean distance in the base frame's units;
         otherwise ``v (3,)`` with the paper's ``M = diag(v) / ||v||`` (as in
-        :func:`~torchpromp.avoidance.avoid`; ``clearance`` is then in that metric).
-    mahalanobis: as in :func:`~torchpromp.avoidance.avoid`.
+        :func:`~torchpromp.avoid.avoid`; ``clearance`` is then in that metric).
+    mahalanobis: as in :func:`~torchpromp.avoid.avoid`.
     activation: distance (and joint-limit margin) within which constraints are
         passed to the solver from the start (0: only the violated ones, which keeps
         the subproblems smallest; larger values can save rounds).
     max_rounds: solves at most; a solution still violating the full check then is
         reported infeasible.
     tol: the SCP's convergence tolerance (relative; see
-        :func:`~torchpromp.avoidance.avoid`).
+        :func:`~torchpromp.avoid.avoid`).
     trust_radius: the SCP's initial trust region in whitened weight units
         (``w = mu + L u``). Kinematic corrections of a few centimetres are nearly
         linear, so a wide first region saves iterations; it shrinks on its own when

@@ -226,7 +226,7 @@ def wam7_link_points(n_upper_arm: int = 5, n_forearm: int = 5, n_hand: int = 2,
     skeleton of the DH model, not the arm's surface: add the link radius to the
     clearance. ``d7`` must match the chain's (see :func:`wam7`).
 
-    Returns :class:`~torchpromp.kinematics.LinkPoints` with
+    Returns :class:`~torchpromp.robots.kinematics.LinkPoints` with
     ``n_upper_arm + n_forearm + n_hand + 1`` points: each segment contributes its
     start and ``n - 1`` interior points, and the flange closes the last one.
     """
