@@ -40,7 +40,7 @@ from torch import Tensor
 from ._linalg import symmetrize
 from .contextual import ContextualProMP, _lstsq, polynomial_features
 
-__all__ = ["ContextualREPS", "REPSStep", "reps_weights", "weighted_update"]
+__all__ = ["ContextualREPS", "REPSStep", "reps_weights", "set_covariance", "weighted_update"]
 
 
 @dataclass
@@ -168,14 +168,31 @@ def weighted_update(model: ContextualProMP, y: Tensor, w: Tensor, weights: Tenso
         old_origin = prior.mean_trajectory(model.explore_t)
         prior.mean.copy_(coef[0])
         model.K_w.copy_(coef[1:].mT)
-        delta = cov - model.cov_of(xi)  # Eq. 13 at xi with the new K_w
-        terms = model._cov_terms().clone()
-        if model.intercept:
-            terms[0] += delta
-        else:
-            terms += delta / xi.sum()
-        model._set_cov_terms(terms)
+        set_covariance(model, cov, xi)  # Eq. 13 at xi with the new K_w
         return prior.mean_trajectory(model.explore_t) - old_origin
+
+
+@torch.no_grad()
+def set_covariance(model: ContextualProMP, cov: Tensor, xi: Tensor | None = None) -> None:
+    """Make Eq. 13 at ``xi (P,)`` (default ones) equal ``cov (n, n)``, in place, by
+    shifting the xi terms (``Lambda_0`` with an intercept, else every ``Lambda_p`` by
+    ``Delta / sum_p xi_p``); e.g. ``set_covariance(m, 0.05 * m.cov_of(xi), xi)`` sets
+    the exploration magnitude of policy search."""
+    prior = model.prior
+    if xi is None:
+        xi = torch.ones(model.n_points, dtype=prior.dtype, device=prior.device)
+    xi = prior._tensor(xi, "xi")
+    cov = prior._tensor(cov, "cov")
+    if cov.shape != (prior.n_weights,) * 2 or xi.shape != (model.n_points,):
+        raise ValueError(f"cov must be ({prior.n_weights}, {prior.n_weights}) and xi "
+                         f"({model.n_points},), got {tuple(cov.shape)} and {tuple(xi.shape)}")
+    delta = symmetrize(cov) - model.cov_of(xi)
+    terms = model._cov_terms().clone()
+    if model.intercept:
+        terms[0] += delta
+    else:
+        terms += delta / xi.sum()
+    model._set_cov_terms(terms)
 
 
 class ContextualREPS:
