@@ -19,6 +19,9 @@ convex avoidance (``tp.avoid``, trajectory mode) per context.
 
     python scripts/policy_search_planar.py --out runs/policy_search
     python scripts/policy_search_planar.py --quick
+
+It also draws 10^4 rollouts of the controller for the recipe's prior over its band
+(``controller_rollouts.png``).
 """
 
 from __future__ import annotations
@@ -184,6 +187,34 @@ def main() -> None:
     xi = torch.ones(start.n_points, dtype=F64)
     set_covariance(start, args.explore * start.cov_of(xi), xi)
     plot(out, curves_t, task, prior, start, models[0], y[:8], gen)
+    plot_controller(out, prior, 1.0 / recipe.fps)
+
+
+def plot_controller(out, prior, dt):
+    """10^4 controller rollouts of the recipe's prior over its +-2 std band."""
+    import matplotlib.pyplot as plt
+
+    ctl = FeedbackController(prior, dt)
+    x = ctl.rollout(10_000, torch.Generator().manual_seed(0)).states
+    t = ctl.t
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for j, (ax, name) in enumerate(zip(axes, ("position x", "velocity x"), strict=True)):
+        i = 0 if j == 0 else 2
+        m, sd = ctl.mean[:, i], ctl.cov[:, i, i].sqrt()
+        ax.fill_between(t, m - 2 * sd, m + 2 * sd, color="C0", alpha=0.25,
+                        label="ProMP +-2 std")
+        ax.plot(t, m, color="C0", lw=2, label="ProMP mean")
+        ax.plot(t, x[:30, :, i].T, color="k", lw=0.4, alpha=0.5)
+        ax.plot(t, x[..., i].mean(0), "C1--", label="rollout mean (10^4)")
+        ax.plot(t, x[..., i].mean(0) + 2 * x[..., i].std(0), "C1:", label="rollout +-2 std")
+        ax.plot(t, x[..., i].mean(0) - 2 * x[..., i].std(0), "C1:")
+        ax.set(xlabel="t", title=name)
+    axes[0].legend(fontsize=8)
+    fig.suptitle("ProMP feedback controller on a double integrator (dt = "
+                 f"{dt:g}): 30 of 10^4 rollouts over the ProMP band")
+    fig.tight_layout()
+    fig.savefig(out / "controller_rollouts.png", dpi=120)
+    print(f"wrote {out / 'controller_rollouts.png'}")
 
 
 def plot(out, curves, task, prior, ctx0, model, y, gen):
