@@ -33,12 +33,12 @@ import time
 from pathlib import Path
 
 import torch
+from torchpromp.recipe import load_recipe
 
 import torchpromp as tp
 from torchpromp.contextual import ContextualProMP
 from torchpromp.control import FeedbackController
 from torchpromp.policy_search import ContextualREPS, set_covariance
-from torchpromp.recipe import load_recipe
 
 F64 = torch.float64
 ROOT = Path(__file__).resolve().parents[1]

@@ -7,7 +7,8 @@ further enhanced with obstacle avoidance".
 The package is layered; each layer imports only the ones above it:
 
 - the maths: ``basis``, ``promp``, ``conditioning``, ``prior``, ``contextual``
-  (and ``_linalg``), imported here;
+  (and ``_linalg``), and on top of them ``control`` (the ProMP feedback controller) and
+  ``policy_search`` (contextual REPS), imported here;
 - ``avoid``: obstacle avoidance (paper mode and trajectory mode), imported here;
 - ``robots``: the Barrett WAM, kinematics, task space, inverse kinematics
   (loads pytorch-kinematics: imported on first use of ``tp.robots``);
@@ -20,9 +21,12 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
+from . import control, policy_search
 from .avoid import AvoidResult, AvoidStatus, avoid
 from .basis import GaussianBasis
 from .contextual import ContextualProMP, SyntheticData, synthesize
+from .control import FeedbackController
+from .policy_search import ContextualREPS
 from .prior import from_endpoints, min_jerk
 from .promp import ProMP, product
 
@@ -38,15 +42,19 @@ __all__ = [
     "AvoidResult",
     "AvoidStatus",
     "ContextualProMP",
+    "ContextualREPS",
+    "FeedbackController",
     "GaussianBasis",
     "ProMP",
     "SyntheticData",
     "__version__",
     "avoid",
+    "control",
     "from_endpoints",
     "io",
     "jobs",
     "min_jerk",
+    "policy_search",
     "product",
     "robots",
     "synthesize",
