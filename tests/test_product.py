@@ -367,7 +367,7 @@ def test_product_rejects_incompatible_promps(gen):
     meta = tp.ProMP(p2.mean.to("meta"), p2.cov.to("meta"), tp.GaussianBasis(4), validate=False)
     with pytest.raises(ValueError, match="meta"):
         tp.product(p1, meta)
-    with pytest.raises(TypeError, match="two ProMPs"):
+    with pytest.raises(TypeError, match="must be ProMPs"):
         tp.product(p1, (p2.mean, p2.cov))
 
 

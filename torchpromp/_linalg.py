@@ -6,15 +6,89 @@ import torch
 from torch import Tensor
 
 __all__ = [
+    "as_tensor_like",
     "batch_mv",
     "check_finite",
     "check_psd",
     "check_symmetric",
     "gaussian_kl",
+    "get_validate_args",
     "psd_repair",
     "robust_cholesky",
+    "set_validate_args",
     "symmetrize",
 ]
+
+# ------------------------------------------------------------------ validation
+# Checks of the data (finite, PSD, times within the duration) are Python control flow
+# on tensor values: they block torch.func.vmap and break torch.compile graphs. Like
+# torch.distributions' validate_args, they can be switched off globally (this flag)
+# or per object (ProMP(validate_args=...)); shape checks always run.
+_VALIDATE_ARGS = True
+
+
+def get_validate_args() -> bool:
+    """The global default of value checks (see :class:`set_validate_args`)."""
+    return _VALIDATE_ARGS
+
+
+class set_validate_args:  # a class: also a context manager, like torch.set_grad_enabled
+    """Switch the value checks of every entry point on or off, globally or in a block.
+
+    ``tp.set_validate_args(False)`` switches them off until switched on again;
+    ``with tp.set_validate_args(False): ...`` only inside the block (the previous
+    setting is restored on exit). With the checks off, nothing inspects tensor
+    values in Python: ``torch.func.vmap`` and ``torch.compile(fullgraph=True)`` work,
+    and invalid inputs (NaN, times outside the duration, non-PSD covariances) give
+    garbage instead of an error. A ProMP's own ``validate_args`` overrides this.
+    """
+
+    def __init__(self, value: bool) -> None:
+        global _VALIDATE_ARGS
+        if not isinstance(value, bool):
+            raise TypeError(f"value must be a bool, got {type(value).__name__}")
+        self.prev = _VALIDATE_ARGS
+        _VALIDATE_ARGS = value
+
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, *exc) -> None:
+        global _VALIDATE_ARGS
+        _VALIDATE_ARGS = self.prev
+
+
+def _resolve(validate: bool | None) -> bool:
+    return _VALIDATE_ARGS if validate is None else validate
+
+
+def as_tensor_like(x, ref: Tensor, name: str, validate: bool | None = None) -> Tensor:
+    """Convert an input to the dtype and device of ``ref``, following torch's promotion.
+
+    Python numbers, lists, integer and bool tensors are converted; a floating tensor
+    (or NumPy array) of lower precision is promoted losslessly (float32 into a float64
+    model). A lossy conversion (float64 into a float32 model, or complex) is refused
+    with a TypeError: convert the model (``.double()``) or the input (``.float()``)
+    explicitly. A tensor on another device is refused (a ValueError), as torch does.
+    With validation on (``validate``, default: :func:`get_validate_args`) the values
+    must be finite.
+    """
+    if not isinstance(x, Tensor):
+        if hasattr(x, "dtype") and hasattr(x, "shape"):  # NumPy arrays keep their dtype
+            x = torch.as_tensor(x, device=ref.device)
+        else:  # Python numbers and nested lists are "weak": they take ref's dtype
+            x = torch.as_tensor(x, dtype=ref.dtype, device=ref.device)
+    if x.device != ref.device:
+        raise ValueError(f"{name} is on {x.device} but the model is on {ref.device}")
+    if x.dtype != ref.dtype:
+        if x.is_complex() or (x.is_floating_point()
+                              and torch.promote_types(x.dtype, ref.dtype) != ref.dtype):
+            raise TypeError(f"{name} has dtype {x.dtype}, which does not convert losslessly to "
+                            f"the model's {ref.dtype}: convert one of them explicitly")
+        x = x.to(ref.dtype)
+    if _resolve(validate):
+        check_finite(x, name)
+    return x
 
 
 def symmetrize(a: Tensor) -> Tensor:
@@ -28,6 +102,7 @@ def batch_mv(a: Tensor, v: Tensor) -> Tensor:
 
 
 def check_finite(x: Tensor, name: str) -> None:
+    """Raise a ValueError naming ``name`` unless every value of ``x`` is finite."""
     if not torch.isfinite(x).all():
         raise ValueError(f"{name} must be finite (it contains NaN or inf)")
 
@@ -57,7 +132,7 @@ def check_psd(a: Tensor, name: str) -> None:
 
 
 def robust_cholesky(a: Tensor, name: str = "covariance", jitter: float | None = None,
-                    scale: Tensor | None = None) -> Tensor:
+                    scale: Tensor | None = None, validate: bool | None = None) -> Tensor:
     """Cholesky factor of a PSD matrix ``(*b, n, n)``.
 
     Elements that are only semi-definite (a posterior after hard via-points is
@@ -67,10 +142,16 @@ def robust_cholesky(a: Tensor, name: str = "covariance", jitter: float | None = 
     the matrix. Pass as ``scale`` the magnitude that the round-off in ``a`` is
     relative to when ``a`` is a difference (a posterior ``Sigma - V V^T`` pinned in
     every direction is all round-off of the prior's scale, its own diagonal is not).
+
+    With validation off (``validate``, default :func:`get_validate_args`) it runs
+    without data-dependent control flow (for ``vmap``/``torch.compile``): one
+    factorisation and one retry at the first jitter level for the elements that
+    failed; elements that fail both are NaN instead of an error.
     """
     a = symmetrize(a)
     chol, info = torch.linalg.cholesky_ex(a)
-    if not bool((info > 0).any()):
+    checked = _resolve(validate)
+    if checked and not bool((info > 0).any()):
         return chol
     eps = jitter if jitter is not None else 1e3 * torch.finfo(a.dtype).eps
     if scale is None:
@@ -81,6 +162,10 @@ def robust_cholesky(a: Tensor, name: str = "covariance", jitter: float | None = 
     # only the elements that failed get jitter, each its own: a batched factor equals
     # the per-element one, whatever else is in the batch
     jit = torch.where(info > 0, eps * scale, torch.zeros_like(scale))
+    if not checked:
+        retry, info2 = torch.linalg.cholesky_ex(a + jit[..., None, None] * eye)
+        out = torch.where((info > 0)[..., None, None], retry, chol)
+        return torch.where((info2 > 0)[..., None, None], torch.nan, out)
     for _ in range(8):
         chol, info = torch.linalg.cholesky_ex(a + jit[..., None, None] * eye)
         failed = info > 0

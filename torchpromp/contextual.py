@@ -39,6 +39,7 @@ from torch import Tensor, nn
 
 from ._linalg import check_finite, gaussian_kl, psd_repair, robust_cholesky, symmetrize
 from .conditioning import project_cov
+from .divergence import kl_divergence, trajectory_whitener, whiten_gaussian
 from .promp import ProMP
 
 __all__ = ["ContextualProMP", "SyntheticData", "synthesize"]
@@ -298,9 +299,6 @@ class ContextualProMP(nn.Module):
             terms = terms[1:]
         self.Lambda.copy_(terms)
 
-    def _fit_parameters(self) -> list[nn.Parameter]:
-        return [p for p in (self.K_w, self.Lambda, self.Lambda_0) if p is not None]
-
     def forward(self, y: Tensor, xi: Tensor | None = None) -> ProMP:
         """The contextual ProMP for targets ``y (*Qy, P, d)`` at the exploration times and
         precision ratios ``xi (*Qx, P)`` (default 1: hard via-points); its batch shape is
@@ -324,6 +322,10 @@ class ContextualProMP(nn.Module):
         _, m0 = self.prior.marginals(self.explore_t, noise=False)  # (P, d, d)
         lam2 = (1.0 / xi - 1.0)[..., None, None]
         cov = None if bool((lam2 == 0).all()) else lam2 * m0
+        if not batch:  # one query of P points, spelled (1, P) / (1, P, d): unambiguous
+            cov = None if cov is None else cov[None]
+            return self.prior.condition(self.explore_t[None], y[None], cov,
+                                        method=self.combine)[0]
         return self.prior.condition(self.explore_t, y, cov, method=self.combine)
 
     # -------------------------------------------------------------- fitting
@@ -481,15 +483,19 @@ class ContextualProMP(nn.Module):
             losses += _minimise([lam_white], lambda: (torch.einsum(
                 "kp,pab->kab", x_white, lam_white) - target).square().mean() / cov_scale, steps)
         else:
-            noise = self._trajectory_noise(t, noise_std)
-            chol_k = robust_cholesky(cov_k + noise, "the synthetic covariances")
+            # the trajectory-space KL of kl_divergence, with the synthetic side whitened
+            # and factorised once
+            chol_r, chol_phi = self._whitener(t, noise_std)
+            wmean_k, wcov_k = whiten_gaussian(mean_k, cov_k, chol_r, chol_phi)
+            chol_k = robust_cholesky(wcov_k, "the synthetic covariances")
 
             def kl() -> Tensor:
                 mean = self.prior.mean + s_white @ k_white.mT
                 k_w = _unwhiten(k_white, s_chol)
                 cov = (prior_cov + k_w @ feature_cov @ k_w.mT
                        + torch.einsum("kp,pab->kab", x_white, lam_white))
-                return _model_kl(mean_k, chol_k, mean, cov, noise).mean()
+                wmean, wcov = whiten_gaussian(mean, psd_repair(cov)[0], chol_r, chol_phi)
+                return gaussian_kl(wmean_k, chol_k, wmean, torch.linalg.cholesky(wcov)).mean()
 
             losses = _minimise([k_white, lam_white], kl, steps)
         self._set_whitened(k_white, s_chol, lam_white, x_chol)
@@ -498,32 +504,33 @@ class ContextualProMP(nn.Module):
     def trajectory_kl(self, data: SyntheticData, t=None, noise_std: float = 1e-2,
                       batch_size: int | None = None) -> Tensor:
         """KL from each synthetic ProMP to the model's ``(N',)``: the objective of
-        ``fit_autograd(objective="kl")``, between joint trajectory distributions on the
-        grid ``t`` with observation noise ``noise_std`` (see there), for the first
+        ``fit_autograd(objective="kl")``, :func:`torchpromp.kl_divergence` between
+        joint trajectory distributions on the grid ``t`` (default: 100 steps over the
+        duration) with observation noise ``noise_std`` per DoF, for the first
         ``batch_size`` samples (all by default). Counts no PSD repairs."""
         self._check_data(data)
+        if not (noise_std > 0 and math.isfinite(noise_std)):
+            raise ValueError(f"noise_std must be finite and > 0, got {noise_std!r}")
         rows = slice(None) if batch_size is None else slice(0, batch_size)
         mean_k, cov_k = data.materialise(rows)
-        noise = self._trajectory_noise(t, noise_std)
-        chol_k = robust_cholesky(cov_k + noise, "the synthetic covariances")
         y = self.prior.mean_trajectory(self.explore_t) + data.s[rows]
-        return _model_kl(mean_k, chol_k, self.mean_of(y), self.cov_of(data.xi[rows]), noise)
+        prior = self.prior
+        synthetic = ProMP(mean_k, cov_k, prior.basis, prior.duration, validate=False)
+        model = ProMP(self.mean_of(y), psd_repair(self.cov_of(data.xi[rows]))[0], prior.basis,
+                      prior.duration, validate=False)
+        return kl_divergence(synthetic, model, self._grid(t), noise=noise_std**2)
 
-    def _trajectory_noise(self, t, noise_std: float) -> Tensor:
-        """``noise_std^2 (H^T H)^-1`` ``(n, n)`` for the stacked position basis ``H`` on
-        the grid ``t``: observation noise on the grid, seen from weight space. With
-        DoF-major weights ``H^T H = I_d kron Phi^T Phi``."""
+    def _grid(self, t) -> Tensor:
+        """The KL's time grid: ``t``, or 100 steps over the duration."""
         if t is None:
             t = torch.linspace(0, 1, 100, dtype=self.prior.dtype, device=self.prior.device)
             t = t * self.prior.duration
-        t = self.prior._times(t).reshape(-1)
-        phi = self.prior.basis(t / self.prior.duration)  # (T, Nf)
-        if phi.shape[0] < phi.shape[1]:
-            raise ValueError(f"t must have at least as many steps as basis functions "
-                             f"({phi.shape[1]}), got {phi.shape[0]}")
-        chol = robust_cholesky(phi.mT @ phi, "the basis Gram matrix on t")
-        eye_d = torch.eye(self.n_dof, dtype=phi.dtype, device=phi.device)
-        return noise_std**2 * torch.kron(eye_d, torch.cholesky_inverse(chol).contiguous())
+        return t
+
+    def _whitener(self, t, noise_std: float) -> tuple[Tensor, Tensor]:
+        """The trajectory-space whitening of :func:`torchpromp.kl_divergence` for noise
+        ``noise_std^2 I`` on the grid ``t``."""
+        return trajectory_whitener(self.prior, None, self._grid(t), noise_std**2)
 
     def fit_demonstrations(
         self,
@@ -613,14 +620,6 @@ def _minimise(params: list[nn.Parameter], loss_fn, steps: int) -> list[float]:
     with torch.no_grad():
         losses.append(float(loss_fn()))
     return losses
-
-
-def _model_kl(mean_k: Tensor, chol_k: Tensor, mean: Tensor, cov: Tensor, noise: Tensor
-              ) -> Tensor:
-    """``KL(N(mean_k, L_k L_k^T) || N(mean, repair(cov) + noise))`` ``(N,)``."""
-    cov, _ = psd_repair(cov)
-    chol = torch.linalg.cholesky(cov + noise)
-    return gaussian_kl(mean_k, chol_k, mean, chol)
 
 
 def _whiten(x: Tensor) -> tuple[Tensor, Tensor]:

@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import functools
+import warnings
+
 import torch
 from torch import Tensor
 
+from ._linalg import as_tensor_like
 from .basis import GaussianBasis
 from .promp import ProMP
 
@@ -55,6 +59,7 @@ def from_endpoints(
     n_fit: int = 200,
     dtype: torch.dtype = torch.float64,
     device: torch.device | str | None = None,
+    noise_cov=None,
 ) -> ProMP:
     """Algorithm 2: a ProMP from a start, a goal and fixed interest points.
 
@@ -66,6 +71,10 @@ def from_endpoints(
        Eqs. 7-8 in a chain that starts from the initial ProMP itself, as printed.
        That product is computed exactly as
        ``condition(..., method="product", include_prior=True)``.
+
+    ``noise_cov``: the observation noise ``Sigma_y`` of the result, a ``(d, d)``
+    covariance or a number (``noise_cov * I``); needed by ``log_prob``. It plays no
+    part in Algorithm 2.
 
     Returns a ProMP with a dense covariance, ready to be a prior.
     """
@@ -80,8 +89,9 @@ def from_endpoints(
     # zero, so the regulariser is exactly Sigma^0 = prior_var * I.
     prior = ProMP.fit(t_fit, path.unsqueeze(0), basis, duration=duration, ridge=1e-10,
                       cov_reg=prior_var, noise=False)
+    noise = _noise(noise_cov, prior.n_dof, t_fit)
     if fixed_t is None:
-        return prior
+        return ProMP(prior.mean, prior.cov, basis, duration, noise)
     fixed_t = torch.as_tensor(fixed_t, dtype=dtype, device=device).reshape(-1)
     if fixed_y is None:
         fixed_y = min_jerk(y0, yT, fixed_t, duration)
@@ -95,5 +105,33 @@ def from_endpoints(
     cov = None
     if lam > 0:
         cov = lam**2 * prior.marginals(fixed_t, noise=False)[1]
-    post = prior.condition(fixed_t, fixed_y, cov, method="product", include_prior=True)
-    return ProMP(post.mean, post.cov, basis, duration, validate=False)
+    # one query of k points, spelled (1, k) / (1, k, d): unambiguous
+    post = prior.condition(fixed_t[None], fixed_y[None], None if cov is None else cov[None],
+                           method="product", include_prior=True)
+    return ProMP(post.mean[0], post.cov[0], basis, duration, noise, validate=False)
+
+
+def _noise(noise_cov, d: int, ref: Tensor) -> Tensor | None:
+    """``noise_cov`` as a ``(d, d)`` tensor (a number ``s`` -> ``s I``), or None."""
+    if noise_cov is None:
+        return None
+    noise = as_tensor_like(noise_cov, ref, "noise_cov")
+    if noise.ndim == 0:
+        noise = noise * torch.eye(d, dtype=ref.dtype, device=ref.device)
+    if noise.shape != (d, d):
+        raise ValueError(f"noise_cov must be a number or have shape ({d}, {d}), "
+                         f"got {tuple(noise.shape)}")
+    return noise
+
+
+@functools.wraps(from_endpoints)
+def _deprecated_from_endpoints(*args, **kwargs) -> ProMP:
+    warnings.warn("ProMP.from_endpoints is deprecated: use torchpromp.from_endpoints",
+                  DeprecationWarning, stacklevel=2)
+    return from_endpoints(*args, **kwargs)
+
+
+# Temporary alias for the call sites that still spell ProMP.from_endpoints; attached
+# here, not in promp.py, so that promp.py does not import this module (no cycle).
+# Remove it once they use torchpromp.from_endpoints.
+ProMP.from_endpoints = staticmethod(_deprecated_from_endpoints)

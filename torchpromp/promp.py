@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import math
+import warnings
 from collections.abc import Mapping, Sequence
 
 import torch
@@ -18,6 +19,8 @@ from torch import Tensor, nn
 from torch.distributions import MultivariateNormal
 
 from ._linalg import (
+    _resolve,
+    as_tensor_like,
     check_finite,
     check_psd,
     robust_cholesky,
@@ -35,7 +38,7 @@ from .conditioning import (
     observation_rows,
 )
 
-__all__ = ["ProMP", "product"]
+__all__ = ["ProMP", "ViaPointShapeWarning", "product"]
 
 _ShapeLike = torch.Size | Sequence[int] | int
 
@@ -61,11 +64,23 @@ class ProMP(nn.Module):
         ``cov - V V^T``. Conditioning returns posteriors in this form, so that many
         posteriors of one prior share its dense ``cov``; :attr:`cov` materialises.
     validate:
-        Check shapes, finiteness and PSD-ness of the inputs (skip only for inputs
-        that are known to be valid).
+        Check shapes, finiteness and PSD-ness of the constructor's inputs (default:
+        ``validate_args``; pass False only for inputs known to be valid).
+    validate_args:
+        Check the values of every method's inputs (finite, times within the
+        duration, PSD covariances). None (default) follows the global
+        :class:`torchpromp.set_validate_args`; False makes the methods free of
+        data-dependent Python control flow (``torch.func.vmap``, ``torch.compile``).
+        ProMPs derived from this one (posteriors, ``p[i]``) inherit it.
 
-    Buffers (``state_dict``): ``mean``, ``cov_base``, ``cov_factor`` (when present),
+    Inputs of a lower floating precision than ``mean`` (and integers, Python numbers)
+    are converted to ``mean``'s dtype; a lossy conversion is refused
+    (:func:`torchpromp._linalg.as_tensor_like`).
+
+    State (``state_dict``): ``mean``, ``cov_base``, ``cov_factor`` (when present),
     ``noise_cov`` (when present), ``duration`` and the basis' ``centers``/``width``.
+    Those given as ``nn.Parameter`` are registered as parameters (so
+    ``promp.parameters()`` can be optimised), the others as buffers.
     """
 
     mean: Tensor
@@ -83,24 +98,36 @@ class ProMP(nn.Module):
         noise_cov: Tensor | None = None,
         *,
         cov_factor: Tensor | None = None,
-        validate: bool = True,
+        validate: bool | None = None,
+        validate_args: bool | None = None,
     ) -> None:
         super().__init__()
         if not isinstance(basis, GaussianBasis):
             raise TypeError(f"basis must be a GaussianBasis, got {type(basis).__name__}")
-        if not isinstance(mean, Tensor) or not isinstance(cov, Tensor):
-            raise TypeError("mean and cov must be torch tensors")
+        if not isinstance(mean, Tensor):
+            raise TypeError(f"mean must be a torch tensor, got {type(mean).__name__}")
         if not mean.is_floating_point():
             raise TypeError(f"mean must be a floating-point tensor, got {mean.dtype}")
-        duration = torch.as_tensor(duration, dtype=mean.dtype, device=mean.device)
-        if validate:
+        self.validate_args = validate_args
+        check = _resolve(validate_args if validate is None else validate)
+        # lower-precision covariances (a float32 torch.eye as noise) promote losslessly
+        cov = _param_like(cov, mean, "cov")
+        noise_cov = None if noise_cov is None else _param_like(noise_cov, mean, "noise_cov")
+        if cov_factor is not None:
+            cov_factor = _param_like(cov_factor, mean, "cov_factor")
+        duration = as_tensor_like(duration, mean, "duration", validate=False)
+        if check:
             _validate_params(mean, cov, basis, duration, noise_cov, cov_factor)
         self.basis = basis
-        self.register_buffer("mean", mean)
-        self.register_buffer("cov_base", cov)
-        self.register_buffer("cov_factor", cov_factor)
-        self.register_buffer("noise_cov", noise_cov)
-        self.register_buffer("duration", duration)
+        # nn.Parameters stay parameters (promp.parameters() feeds an optimiser); the
+        # rest are buffers, so .to() and state_dict() carry them either way
+        for name, x in (("mean", mean), ("cov_base", cov), ("cov_factor", cov_factor),
+                        ("noise_cov", noise_cov), ("duration", duration)):
+            if isinstance(x, nn.Parameter):
+                self.register_parameter(name, x)
+            else:
+                self.register_buffer(name, x)
+        self._chol_cache: tuple | None = None
 
     # ------------------------------------------------------------------ shapes
     @property
@@ -136,16 +163,22 @@ class ProMP(nn.Module):
         cache-sized chunks: for thousands of posteriors this is memory-bound)."""
         return dense_cov(self.cov_base, self.cov_factor, self.batch_shape)
 
+    @property
+    def _checks(self) -> bool:
+        """Whether value checks run (this ProMP's ``validate_args``, else the global)."""
+        return _resolve(self.validate_args)
+
     def _derived(self, mean: Tensor, base: Tensor, factor: Tensor | None) -> ProMP:
-        """A ProMP sharing this one's basis, duration and noise."""
+        """A ProMP sharing this one's basis, duration, noise and validation setting."""
         return ProMP(mean, base, self.basis, self.duration, self.noise_cov,
-                     cov_factor=factor, validate=False)
+                     cov_factor=factor, validate=False, validate_args=self.validate_args)
 
     def _apply(self, fn, recurse=True):
         # .to()/.float()/.cuda() convert submodules in place, and derived ProMPs share
         # their prior's basis: convert a private copy, or posterior.to(torch.float32)
         # would silently round the prior's centres to float32 too.
         self.basis = copy.deepcopy(self.basis)
+        self._chol_cache = None
         return super()._apply(fn, recurse)
 
     @classmethod
@@ -166,6 +199,9 @@ class ProMP(nn.Module):
     def __getitem__(self, index) -> ProMP:
         """Index the batch: ``p[i]``, ``p[:, 2]`` ... (event dims are untouched)."""
         b = self.batch_shape
+        if len(b) == 0:
+            raise IndexError("an unbatched ProMP (batch_shape ()) cannot be indexed; "
+                             "index the batch of a batched ProMP, or its mean/cov")
         mean = self.mean.expand(*b, self.n_weights)[index]
         base = self.cov_base.expand(*b, *self.cov_base.shape[-2:])[index]
         factor = self.cov_factor
@@ -179,20 +215,14 @@ class ProMP(nn.Module):
 
     # ------------------------------------------------------------------ inputs
     def _tensor(self, x, name: str) -> Tensor:
-        """Convert an input to this ProMP's dtype/device, refusing silent mismatches."""
-        if isinstance(x, Tensor):
-            if x.device != self.device:
-                raise ValueError(f"{name} is on {x.device} but the ProMP is on {self.device}")
-            if x.is_floating_point() and x.dtype != self.dtype:
-                raise TypeError(f"{name} has dtype {x.dtype} but the ProMP has {self.dtype}")
-            x = x.to(self.dtype)
-        else:
-            x = torch.as_tensor(x, dtype=self.dtype, device=self.device)
-        check_finite(x, name)
-        return x
+        """An input in this ProMP's dtype/device (lossless promotion, see
+        :func:`~torchpromp._linalg.as_tensor_like`), checked finite when validating."""
+        return as_tensor_like(x, self.mean, name, validate=self._checks)
 
     def _times(self, t, name: str = "t") -> Tensor:
         t = self._tensor(t, name)
+        if not self._checks:
+            return t
         dur = self.duration.item()
         tol = 1e-9 * max(dur, 1.0)
         if t.numel() and (t.min() < -tol or t.max() > dur + tol):
@@ -208,10 +238,17 @@ class ProMP(nn.Module):
         if cov is None:
             return None
         cov = self._tensor(cov, "cov")
-        if cov.ndim < 3 or cov.shape[-2:] != (m, m):
-            raise ValueError(f"cov must have shape (*Q, K, {m}, {m}), got {tuple(cov.shape)}")
-        check_psd(cov, "cov")
-        return block_diag_cov(cov.expand(*torch.broadcast_shapes(qk, cov.shape[:-2]), m, m))
+        if cov.ndim < 3 or cov.shape[-2:] != (m, m) or cov.shape[-3] not in (1, qk[-1]):
+            raise ValueError(f"cov must have shape (*Q, K={qk[-1]}, {m}, {m}), "
+                             f"got {tuple(cov.shape)}")
+        if self._checks:
+            check_psd(cov, "cov")
+        try:
+            shape = torch.broadcast_shapes(qk, cov.shape[:-2])
+        except RuntimeError:
+            raise ValueError(f"cov {tuple(cov.shape)} does not broadcast with the via-points' "
+                             f"(*Q, K) = {tuple(qk)} (plus ({m}, {m}))") from None
+        return block_diag_cov(cov.expand(*shape, m, m))
 
     def _rows(self, t: Tensor, observe: str) -> Tensor:
         return observation_rows(self.basis, t, self.duration, observe)
@@ -293,12 +330,41 @@ class ProMP(nn.Module):
     # ----------------------------------------------------------------- weights
     def scale_tril(self) -> Tensor:
         """Cholesky factor ``(*B, n, n)`` of the weight covariance (jittered where
-        the covariance is only semi-definite)."""
+        the covariance is only semi-definite).
+
+        Computed once and kept, like ``MultivariateNormal.scale_tril``: the cache is
+        keyed on the covariance tensors themselves and their in-place version
+        counters, so replacing them, ``load_state_dict``, ``.to()`` or an optimiser step
+        recompute it. A factor that carries an autograd graph is never kept (it would
+        hold a stale graph), nor one computed under ``vmap``/``torch.compile``.
+        """
+        key = self._chol_key()
+        cached = self._chol_cache
+        if key is not None and cached is not None and _same_key(cached[0], key):
+            return cached[1]
         # a factored posterior's round-off is relative to its prior's scale
         scale = None
         if self.cov_factor is not None:
             scale = self.cov_base.diagonal(dim1=-2, dim2=-1).mean(-1)
-        return robust_cholesky(self.cov, "the ProMP weight covariance", scale=scale)
+        chol = robust_cholesky(self.cov, "the ProMP weight covariance", scale=scale,
+                               validate=self._checks)
+        if key is not None and not chol.requires_grad:
+            self._chol_cache = (key, chol)
+        return chol
+
+    def _chol_key(self) -> tuple | None:
+        """What the cached factor depends on: the covariance tensors (by identity) and
+        their version counters; None where nothing may be cached."""
+        if torch.compiler.is_compiling():
+            return None
+        tensors = (self.cov_base, self.cov_factor)
+        if torch.is_grad_enabled() and any(x is not None and x.requires_grad for x in tensors):
+            return None
+        try:
+            return tuple((x, x._version, x.data_ptr()) if x is not None else None
+                         for x in tensors)
+        except RuntimeError:  # functorch-wrapped tensors (vmap) have no storage
+            return None
 
     def weight_distribution(self) -> MultivariateNormal:
         """The weight distribution ``N(mu, Sigma)`` as a ``torch.distributions`` object."""
@@ -320,7 +386,7 @@ class ProMP(nn.Module):
         w = self.rsample_weights(sample_shape, generator)
         y = self.trajectory(w, t)
         if self.noise_cov is not None:
-            chol = robust_cholesky(self.noise_cov, "noise_cov")
+            chol = robust_cholesky(self.noise_cov, "noise_cov", validate=self._checks)
             eps = torch.randn(y.shape, dtype=self.dtype, device=self.device, generator=generator)
             y = y + eps @ chol.mT
         return y
@@ -343,44 +409,66 @@ class ProMP(nn.Module):
         return apply_observation(weights.unsqueeze(-2), rows, self.n_dof)
 
     # ---------------------------------------------------------- log-likelihood
-    def log_prob(self, y, t) -> Tensor:
-        """Log-density of whole trajectories ``y (*B, T, d)`` observed at ``t (T,)``.
+    def log_prob(self, y, t, observe: str = "position", noise=None) -> Tensor:
+        """Log-density of whole trajectories ``y (*B, T, m)`` observed at ``t (T,)``.
 
-        The trajectory is jointly Gaussian, ``N(H mu, H Sigma H^T + I_T kron Sigma_y)``
+        The trajectory is jointly Gaussian, ``N(H mu, H Sigma H^T + I_T kron R)``
         (Eq. 3 without the independence-across-time shortcut). It is evaluated in
         weight space through the matrix determinant lemma and Woodbury's identity,
-        so the cost is ``O(n^3)`` instead of ``O((T d)^3)``, and singular weight
-        covariances are fine. Needs ``noise_cov`` (otherwise the density of a long
-        trajectory does not exist).
+        so the cost is ``O(n^3)`` instead of ``O((T m)^3)``, and singular weight
+        covariances are fine.
+
+        ``observe``: ``"position"`` (``m = d``), ``"velocity"`` (``m = d``) or
+        ``"state"`` (``m = 2d``, positions then velocities), as in :meth:`marginals`.
+        ``noise``: the per-step observation noise ``R (m, m)``; default ``noise_cov``
+        for positions. Velocities and states need it given (the ProMP's ``noise_cov``
+        is a position noise, and without noise the density of a long trajectory does
+        not exist).
         """
-        if self.noise_cov is None:
-            raise ValueError("log_prob needs an observation noise: set noise_cov")
+        if observe not in OBSERVE:
+            raise ValueError(f"observe must be one of {sorted(OBSERVE)}, got {observe!r}")
+        m = self.n_dof * len(OBSERVE[observe])
+        if noise is None:
+            if observe != "position":
+                raise ValueError(f"log_prob(observe={observe!r}) needs noise: the ({m}, {m}) "
+                                 "covariance of the observation noise per step")
+            if self.noise_cov is None:
+                raise ValueError("log_prob needs an observation noise: set noise_cov (e.g. "
+                                 "from_endpoints(..., noise_cov=...)) or pass noise")
+            noise = self.noise_cov
+        noise = self._tensor(noise, "noise")
+        if noise.shape != (m, m):
+            raise ValueError(f"noise must have shape ({m}, {m}), got {tuple(noise.shape)}")
         t = self._times(t)
         y = self._tensor(y, "y")
-        T, d = t.shape[-1], self.n_dof
-        if y.ndim < 2 or y.shape[-2:] != (T, d):
-            raise ValueError(f"y must have shape (*B, {T}, {d}), got {tuple(y.shape)}")
-        phi = self._rows(t, "position")[..., 0, :]  # (T, Nf)
-        resid = y - self.mean_trajectory(t)  # (*, T, d)
-        chol_y = robust_cholesky(self.noise_cov, "noise_cov")
-        # R^-1 r per time step, R = Sigma_y
-        rinv_r = torch.cholesky_solve(resid.mT, chol_y).mT  # (*, T, d)
-        # H^T R^-1 H = Sigma_y^-1 kron (Phi^T Phi) in DoF-major order
-        sy_inv = torch.cholesky_solve(torch.eye(d, dtype=self.dtype, device=self.device), chol_y)
-        # (d, d), (Nf, Nf) -> (d, Nf, d, Nf) -> (n, n); not torch.kron, which fails on
-        # the column-major result of cholesky_solve ("view size is not compatible").
-        g = torch.einsum("jk,fg->jfkg", sy_inv, phi.mT @ phi).reshape(self.n_weights, -1)
+        T, d, r = t.shape[-1], self.n_dof, len(OBSERVE[observe])
+        if t.ndim != 1:
+            raise ValueError(f"t must have shape (T,), got {tuple(t.shape)}")
+        if y.ndim < 2 or y.shape[-2:] != (T, m):
+            raise ValueError(f"y must have shape (*B, {T}, {m}) for t ({T},) and "
+                             f"observe={observe!r}, got {tuple(y.shape)}")
+        rows = self._rows(t, observe)  # (T, R, Nf)
+        resid = y - apply_observation(self.mean.unsqueeze(-2), rows.unsqueeze(-3), d)
+        chol_y = robust_cholesky(noise, "noise", validate=self._checks)
+        # R^-1 r per time step
+        rinv_r = torch.cholesky_solve(resid.mT, chol_y).mT  # (*, T, m)
+        r_inv = torch.cholesky_solve(torch.eye(m, dtype=self.dtype, device=self.device), chol_y)
+        # H^T (I_T kron R^-1) H in DoF-major order, with R^-1 indexed (row kind, DoF):
+        # (R, d, R, d), (T, R, Nf), (T, R, Nf) -> (d, Nf, d, Nf) -> (n, n)
+        g = torch.einsum("rjsk,trf,tsg->jfkg", r_inv.reshape(r, d, r, d), rows, rows)
+        g = g.reshape(self.n_weights, self.n_weights)
         lw = self.scale_tril()  # (*B, n, n)
-        m = torch.eye(self.n_weights, dtype=self.dtype, device=self.device) + lw.mT @ g @ lw
-        chol_m = robust_cholesky(m, "I + L^T H^T R^-1 H L")
-        # H^T R^-1 r: (*, T, d), (T, Nf) -> (*, d, Nf) -> (*, n)
-        ht_r = torch.einsum("...tj,tf->...jf", rinv_r, phi).flatten(-2)
-        b = (lw.mT @ ht_r.unsqueeze(-1))
-        c = torch.linalg.solve_triangular(chol_m, b, upper=False).squeeze(-1)
+        eye = torch.eye(self.n_weights, dtype=self.dtype, device=self.device)
+        chol_m = robust_cholesky(eye + lw.mT @ g @ lw, "I + L^T H^T R^-1 H L",
+                                 validate=self._checks)
+        # H^T R^-1 r: (*, T, R, d), (T, R, Nf) -> (*, d, Nf) -> (*, n)
+        ht_r = torch.einsum("...trj,trf->...jf", rinv_r.unflatten(-1, (r, d)), rows).flatten(-2)
+        c = torch.linalg.solve_triangular(chol_m, lw.mT @ ht_r.unsqueeze(-1),
+                                          upper=False).squeeze(-1)
         quad = (resid * rinv_r).sum((-2, -1)) - c.square().sum(-1)
         logdet = (T * 2.0 * chol_y.diagonal().log().sum()
                   + 2.0 * chol_m.diagonal(dim1=-2, dim2=-1).log().sum(-1))
-        return -0.5 * (T * d * math.log(2 * math.pi) + logdet + quad)
+        return -0.5 * (T * m * math.log(2 * math.pi) + logdet + quad)
 
     # ------------------------------------------------------------ conditioning
     def condition(
@@ -399,6 +487,11 @@ class ProMP(nn.Module):
         ----------
         t:
             Via-point times ``(*Q, K)`` (a 0-dim or ``(K,)`` tensor for one query).
+            A ``(K,)`` t with a ``(K, m)`` y is one query of K via-points; since
+            that reads like K queries of one point each, it warns
+            (:class:`ViaPointShapeWarning`): spell it ``t (1, K)``, ``y (1, K, m)``
+            (a batch of one) or silence the warning; K queries of one point are
+            ``t (K, 1)``, ``y (K, 1, m)``.
         y:
             Targets ``(*Q, K, m)``: positions, velocities or states (positions then
             velocities) of the DoF in ``dofs`` (all by default).
@@ -436,6 +529,12 @@ class ProMP(nn.Module):
         if y.ndim < 2 or y.shape[-1] != m:
             raise ValueError(f"y must have shape (*Q, K, {m}) for observe={observe!r}, "
                              f"got {tuple(y.shape)}")
+        if t.shape[-1] != y.shape[-2]:
+            raise ValueError(f"t and y must hold the same number of via-points K: t "
+                             f"{tuple(t.shape)} has K = {t.shape[-1]} (its last dim), y "
+                             f"{tuple(y.shape)} has K = {y.shape[-2]} (its second-to-last)")
+        if t.ndim == 1 and y.ndim == 2 and t.shape[0] > 1:
+            _warn_ambiguous(t.shape[0], m)
         try:
             qk = torch.broadcast_shapes(t.shape, y.shape[:-1])
         except RuntimeError:
@@ -465,7 +564,7 @@ class ProMP(nn.Module):
     def fit(
         cls,
         t,
-        demos: Tensor,
+        demos: Tensor | Sequence[Tensor],
         basis: GaussianBasis,
         duration: float | None = None,
         ridge: float = 1e-6,
@@ -474,78 +573,121 @@ class ProMP(nn.Module):
     ) -> ProMP:
         """Fit from demonstrations (paper Section II-A).
 
-        ``demos (N, T, d)`` sampled at ``t (T,)`` (``duration`` defaults to
-        ``t[-1]``). Per demonstration, ridge least squares
-        ``w_k = argmin ||Y_k - Phi w||^2 + ridge ||w||^2``; ``mu`` is their mean and
+        Either ``demos (N, T, d)`` all sampled at ``t (T,)`` (``duration`` defaults to
+        ``t[-1]``, phase ``t / duration``), or demonstrations of different lengths and
+        sampling: lists ``t = [t_i (T_i,)]``, ``demos = [y_i (T_i, d)]``, each on its
+        own phase ``t_i / t_i[-1]`` (time normalisation; ``duration`` defaults to the
+        mean of the ``t_i[-1]``).
+
+        Per demonstration, ridge least squares
+        ``w_k = argmin ||Y_k - Phi_k w||^2 + ridge ||w||^2`` (all demonstrations in one
+        batched solve, shorter ones padded with zero rows); ``mu`` is their mean and
         ``Sigma`` their sample covariance plus ``cov_reg * I`` (fewer demonstrations
         than weights leave the sample covariance rank-deficient; the regulariser is
         the prior variance of the unseen directions). With ``noise``, ``Sigma_y`` is
-        the covariance of the fit residuals, divided by their degrees of freedom
-        ``N (T - tr(hat))`` so that it is unbiased (floored at ``1e-10 I``).
+        the covariance of the fit residuals divided by their degrees of freedom
+        ``sum_k (T_k - tr(hat_k))``, so that it is unbiased (floored at ``1e-10 I``).
+        The dtype is that of the demonstrations (promoted across a list).
         """
-        if not isinstance(demos, Tensor) or demos.ndim != 3:
-            raise ValueError(f"demos must be a tensor (N, T, d), got "
-                             f"{tuple(demos.shape) if isinstance(demos, Tensor) else type(demos)}")
-        if not demos.is_floating_point():
-            raise TypeError(f"demos must be a floating-point tensor, got {demos.dtype}")
-        check_finite(demos, "demos")
-        t = torch.as_tensor(t, dtype=demos.dtype, device=demos.device)
-        check_finite(t, "t")
-        n_demo, n_t, d = demos.shape
-        if t.shape != (n_t,):
-            raise ValueError(f"t must have shape ({n_t},) to match demos, got {tuple(t.shape)}")
         if not ridge >= 0:
             raise ValueError(f"ridge must be non-negative, got {ridge}")
         if not cov_reg >= 0:
             raise ValueError(f"cov_reg must be non-negative, got {cov_reg}")
-        dur = float(t[-1]) if duration is None else float(duration)
-        if dur <= 0 or t.min() < 0 or t.max() > dur * (1 + 1e-9):
-            raise ValueError(f"t must lie in [0, duration={dur:g}]")
-        phi = basis(t / dur)  # (T, Nf)
+        if isinstance(demos, Sequence) and not isinstance(demos, Tensor):
+            phase, demos, mask, dur = _ragged_demos(t, demos, duration)
+        else:
+            phase, demos, dur = _stacked_demos(t, demos, duration)
+            mask = None
+        phi = basis(phase).to(demos.dtype)  # (N | 1, T, Nf)
+        if mask is not None:
+            phi = phi * mask.unsqueeze(-1)  # padded steps: zero rows, no weight
+        n_demo, n_t, d = demos.shape
         nf = phi.shape[-1]
-        gram = phi.mT @ phi + ridge * torch.eye(nf, dtype=phi.dtype, device=phi.device)
-        rhs = torch.einsum("tf,ntj->njf", phi, demos)  # (N, d, Nf)
-        chol = torch.linalg.cholesky(gram)
-        w = torch.cholesky_solve(rhs.reshape(-1, nf).mT, chol).mT
-        w = w.reshape(n_demo, d * nf)
-        mean = w.mean(0)
-        centred = w - mean
+        eye_f = torch.eye(nf, dtype=phi.dtype, device=phi.device)
+        gram = phi.mT @ phi  # (N | 1, Nf, Nf)
+        chol = torch.linalg.cholesky(gram + ridge * eye_f)
+        rhs = phi.mT @ demos  # (N, Nf, d)
+        w = torch.cholesky_solve(rhs, chol)  # (N, Nf, d)
+        w_flat = w.mT.reshape(n_demo, d * nf)  # DoF-major
+        mean = w_flat.mean(0)
+        centred = w_flat - mean
         cov = centred.mT @ centred / max(n_demo - 1, 1)
         cov = symmetrize(cov) + cov_reg * torch.eye(d * nf, dtype=w.dtype, device=w.device)
         noise_cov = None
         if noise:
-            resid = demos - torch.einsum("njf,tf->ntj", w.reshape(n_demo, d, nf), phi)
-            r = resid.reshape(-1, d)
-            # Unbiased: each demonstration's residuals keep T - tr(hat) degrees of
-            # freedom per DoF (tr(hat) = tr(gram^-1 Phi^T Phi) ~ Nf effective weights);
-            # dividing by N T instead underestimates Sigma_y by a factor (T - Nf) / T.
-            hat = torch.cholesky_solve(phi.mT @ phi, chol).diagonal().sum()
-            dof = (n_demo * (n_t - hat)).clamp_min(1.0)
-            noise_cov = symmetrize(r.mT @ r / dof)
+            resid = (demos - phi @ w).reshape(-1, d)  # padded rows are exactly zero
+            # Unbiased: each demonstration's residuals keep T_k - tr(hat_k) degrees of
+            # freedom per DoF (tr(hat_k) = tr(gram_k^-1 Phi_k^T Phi_k) ~ Nf effective
+            # weights); dividing by sum T_k instead underestimates Sigma_y by a factor
+            # (T - Nf) / T.
+            hat = torch.cholesky_solve(gram, chol).diagonal(dim1=-2, dim2=-1).sum(-1)
+            lengths = (torch.full((n_demo,), n_t, dtype=w.dtype, device=w.device)
+                       if mask is None else mask.sum(-1))
+            dof = (lengths - hat).sum().clamp_min(1.0)
+            noise_cov = symmetrize(resid.mT @ resid / dof)
             noise_cov = noise_cov + 1e-10 * torch.eye(d, dtype=w.dtype, device=w.device)
         return cls(mean, cov, basis, dur, noise_cov)
 
-    @classmethod
-    def from_endpoints(
-        cls,
-        y0,
-        yT,
-        basis: GaussianBasis,
-        prior_var: float,
-        fixed_t=None,
-        fixed_y=None,
-        lam: float = 1e-2,
-        duration: float = 1.0,
-        n_fit: int = 200,
-        dtype: torch.dtype = torch.float64,
-        device: torch.device | str | None = None,
-    ) -> ProMP:
-        """Demonstration-free initialisation (paper Algorithm 2); see
-        :func:`torchpromp.init.from_endpoints`."""
-        from .init import from_endpoints
 
-        return from_endpoints(y0, yT, basis, prior_var, fixed_t, fixed_y, lam, duration,
-                              n_fit, dtype, device)
+def _stacked_demos(t, demos, duration) -> tuple[Tensor, Tensor, float]:
+    """Phase ``(1, T)``, demos ``(N, T, d)`` and the duration for one shared time grid."""
+    if not isinstance(demos, Tensor) or demos.ndim != 3:
+        raise ValueError(f"demos must be a tensor (N, T, d) or a list of (T_i, d) tensors, got "
+                         f"{tuple(demos.shape) if isinstance(demos, Tensor) else type(demos)}")
+    if not demos.is_floating_point():
+        raise TypeError(f"demos must be a floating-point tensor, got {demos.dtype}")
+    check_finite(demos, "demos")
+    t = as_tensor_like(t, demos, "t", validate=True)
+    n_t = demos.shape[1]
+    if t.shape != (n_t,):
+        raise ValueError(f"t must have shape ({n_t},) to match demos, got {tuple(t.shape)}")
+    dur = float(t[-1]) if duration is None else float(duration)
+    if dur <= 0 or t.min() < 0 or t.max() > dur * (1 + 1e-9):
+        raise ValueError(f"t must lie in [0, duration={dur:g}]")
+    return (t / dur).unsqueeze(0), demos, dur
+
+
+def _ragged_demos(t, demos, duration) -> tuple[Tensor, Tensor, Tensor, float]:
+    """Demonstrations of different lengths -> phases ``(N, T)``, demos ``(N, T, d)`` and a
+    mask ``(N, T)`` (all padded to the longest ``T``), and the duration."""
+    n = len(demos)
+    if n == 0:
+        raise ValueError("demos must hold at least one demonstration")
+    if isinstance(t, Tensor) or not isinstance(t, Sequence) or len(t) != n:
+        raise ValueError(f"with a list of {n} demonstrations, t must be a list of {n} time "
+                         f"vectors t_i (T_i,), got {type(t).__name__}")
+    if not all(isinstance(y, Tensor) for y in demos):
+        raise TypeError("demos must be a list of tensors (T_i, d)")
+    dtype = demos[0].dtype
+    for y in demos:
+        dtype = torch.promote_types(dtype, y.dtype)
+    if not dtype.is_floating_point:
+        raise TypeError(f"demos must be floating-point tensors, got {dtype}")
+    ref = demos[0].to(dtype)
+    ys = [as_tensor_like(y, ref, f"demos[{i}]", validate=True) for i, y in enumerate(demos)]
+    ts = [as_tensor_like(ti, ref, f"t[{i}]", validate=True) for i, ti in enumerate(t)]
+    d = ys[0].shape[-1] if ys[0].ndim == 2 else None
+    ends = []
+    for i, (ti, yi) in enumerate(zip(ts, ys, strict=True)):
+        if yi.ndim != 2 or yi.shape[-1] != d or ti.shape != (yi.shape[0],) or yi.shape[0] < 2:
+            raise ValueError(f"demos[{i}] must have shape (T_{i}, d={d}) with T_{i} >= 2 and "
+                             f"t[{i}] shape (T_{i},), got {tuple(yi.shape)} and "
+                             f"{tuple(ti.shape)}")
+        if not (ti[-1] > 0 and ti.min() >= 0 and ti.max() <= ti[-1]):
+            raise ValueError(f"t[{i}] must lie in [0, t[{i}][-1]] with t[{i}][-1] > 0")
+        ends.append(ti[-1])
+    lengths = torch.tensor([yi.shape[0] for yi in ys], device=ref.device)
+    t_max = int(lengths.max())
+    # (N, T): pad the phases with 1 (any valid phase: masked out) and the demos with 0
+    phase = torch.stack([torch.nn.functional.pad(ti / ti[-1], (0, t_max - ti.numel()),
+                                                 value=1.0) for ti in ts])
+    y_pad = torch.stack([torch.nn.functional.pad(yi, (0, 0, 0, t_max - yi.shape[0]))
+                         for yi in ys])
+    mask = (torch.arange(t_max, device=ref.device) < lengths[:, None]).to(dtype)
+    dur = float(torch.stack(ends).mean()) if duration is None else float(duration)
+    if not (dur > 0 and math.isfinite(dur)):
+        raise ValueError(f"duration must be positive and finite, got {dur}")
+    return phase, y_pad, mask, dur
 
 
 def product(p1: ProMP, p2: ProMP) -> ProMP:
@@ -559,21 +701,7 @@ def product(p1: ProMP, p2: ProMP) -> ProMP:
     ``(mu_1 + mu_2)/2 + (Sigma_1 - Sigma_2) S^-1 (mu_2 - mu_1)/2``, which keeps
     directions in which both factors are certain. Batch shapes broadcast.
     """
-    if not isinstance(p1, ProMP) or not isinstance(p2, ProMP):
-        raise TypeError("product needs two ProMPs (p1, p2)")
-    if p1.dtype != p2.dtype:
-        raise TypeError(f"p1 has dtype {p1.dtype} but p2 has {p2.dtype}")
-    if p1.device != p2.device:
-        raise ValueError(f"p1 is on {p1.device} but p2 is on {p2.device}")
-    if p1.n_weights != p2.n_weights or p1.n_basis != p2.n_basis:
-        raise ValueError(f"p1 and p2 need the same basis size and DoF count, got "
-                         f"{p1.n_dof}x{p1.n_basis} and {p2.n_dof}x{p2.n_basis}")
-    # Weights of different bases or durations are different coordinates: their
-    # product would be meaningless.
-    b1, b2 = p1.basis, p2.basis
-    if not (torch.equal(b1.centers, b2.centers.to(b1.centers)) and torch.equal(
-            b1.width, b2.width.to(b1.width)) and torch.equal(p1.duration, p2.duration)):
-        raise ValueError("p1 and p2 must share the basis (centres, width) and duration")
+    _check_same_space(p1, p2, ("p1", "p2"))
     s1, s2 = p1.cov, p2.cov
     chol = robust_cholesky(s1 + s2, "Sigma_1 + Sigma_2")
     x1 = torch.linalg.solve_triangular(chol, s1, upper=False)
@@ -588,6 +716,53 @@ def product(p1: ProMP, p2: ProMP) -> ProMP:
     mean = 0.5 * (p1.mean + p2.mean) + 0.5 * ((x1 - x2).mT @ z).squeeze(-1)
     cov = symmetrize(x1.mT @ x2)
     return p1._derived(mean, cov, None)
+
+
+def _check_same_space(p1: ProMP, p2: ProMP, names: tuple[str, str]) -> None:
+    """Refuse two ProMPs whose weights are not the same coordinates."""
+    a, b = names
+    if not isinstance(p1, ProMP) or not isinstance(p2, ProMP):
+        raise TypeError(f"{a} and {b} must be ProMPs")
+    if p1.dtype != p2.dtype:
+        raise TypeError(f"{a} has dtype {p1.dtype} but {b} has {p2.dtype}")
+    if p1.device != p2.device:
+        raise ValueError(f"{a} is on {p1.device} but {b} is on {p2.device}")
+    if p1.n_weights != p2.n_weights or p1.n_basis != p2.n_basis:
+        raise ValueError(f"{a} and {b} need the same basis size and DoF count, got "
+                         f"{p1.n_dof}x{p1.n_basis} and {p2.n_dof}x{p2.n_basis}")
+    # Weights of different bases or durations are different coordinates: combining
+    # them would be meaningless.
+    b1, b2 = p1.basis, p2.basis
+    if not (torch.equal(b1.centers, b2.centers.to(b1.centers)) and torch.equal(
+            b1.width, b2.width.to(b1.width)) and torch.equal(p1.duration, p2.duration)):
+        raise ValueError(f"{a} and {b} must share the basis (centres, width) and duration")
+
+
+class ViaPointShapeWarning(UserWarning):
+    """``condition`` got a 1-D ``t`` with a 2-D ``y``: one query of K via-points (the
+    documented reading) or K queries of one point each (a common mistake)."""
+
+
+def _warn_ambiguous(k: int, m: int) -> None:
+    warnings.warn(
+        f"condition(t ({k},), y ({k}, {m})) is read as ONE query with K = {k} via-points "
+        f"(t (*Q, K), y (*Q, K, m)). For {k} queries of one via-point each pass t ({k}, 1) "
+        f"and y ({k}, 1, {m}); for one query without this warning pass t (1, {k}) and "
+        f"y (1, {k}, {m}) (or filter torchpromp.ViaPointShapeWarning).",
+        ViaPointShapeWarning, stacklevel=3)
+
+
+def _same_key(a: tuple, b: tuple) -> bool:
+    return all((x is None and y is None) or (x is not None and y is not None and x[0] is y[0]
+                                             and x[1:] == y[1:]) for x, y in zip(a, b, strict=True))
+
+
+def _param_like(x, mean: Tensor, name: str) -> Tensor:
+    """A constructor input in ``mean``'s dtype/device; an ``nn.Parameter`` of that dtype
+    stays the same object (so it is registered as a parameter)."""
+    if isinstance(x, nn.Parameter) and x.dtype == mean.dtype and x.device == mean.device:
+        return x
+    return as_tensor_like(x, mean, name, validate=False)
 
 
 def _size(shape: _ShapeLike) -> torch.Size:
