@@ -266,8 +266,23 @@ def test_bad_contexts_are_named():
         ctx(torch.full((1, 2, 2), float("nan"), dtype=F64))
     with pytest.raises(ValueError, match="xi"):
         ctx(torch.zeros(1, 2, 2, dtype=F64), xi=torch.full((1, 2), 1.5, dtype=F64))
-    with pytest.raises(TypeError, match="dtype"):
-        ctx(torch.zeros(1, 2, 2, dtype=torch.float32))
+    with pytest.raises(TypeError, match="y has dtype torch.complex128"):
+        ctx(torch.zeros(1, 2, 2, dtype=torch.complex128))
+    with pytest.raises(TypeError, match="y has dtype torch.float64"):
+        ctx.float()(torch.zeros(1, 2, 2, dtype=F64))
+
+
+def test_float32_and_integer_contexts_are_promoted_to_the_model_dtype():
+    ctx = ContextualProMP.fit_synthetic(_prior(), [0.3, 0.6], 1, 20, 0.1,
+                                        generator=torch.Generator().manual_seed(5))
+    y = torch.randn(3, 2, 2, dtype=F64, generator=torch.Generator().manual_seed(6))
+    y32, xi = y.float(), torch.tensor([1, 1])
+    out = ctx(y32, xi)
+    ref = ctx(y32.double(), xi.double())
+    assert out.dtype == F64
+    torch.testing.assert_close(out.mean, ref.mean, rtol=0, atol=0)
+    torch.testing.assert_close(out.cov, ref.cov, rtol=0, atol=0)
+    torch.testing.assert_close(ctx.exact(y32).mean, ctx.exact(y32.double()).mean, rtol=0, atol=0)
 
 
 # ------------------------------------------------- intercept (beyond the paper)

@@ -480,7 +480,7 @@ NAN, INF = float("nan"), float("inf")
     (torch.zeros(1, 2, 3, dtype=F64), None, ValueError, "y must have shape"),
     (torch.tensor([[[0.0, NAN], [0.0, 0.0]]], dtype=F64), None, ValueError, "y must be finite"),
     (torch.tensor([[[0.0, 0.0], [INF, 0.0]]], dtype=F64), None, ValueError, "y must be finite"),
-    (torch.zeros(1, 2, 2, dtype=torch.float32), None, TypeError, "y has dtype"),
+    (torch.zeros(1, 2, 2, dtype=torch.complex128), None, TypeError, "y has dtype"),
     (torch.zeros(1, 2, 2, dtype=F64), torch.tensor([[1.0, NAN]], dtype=F64), ValueError, "xi"),
     (torch.zeros(1, 2, 2, dtype=F64), torch.tensor([[1.0, INF]], dtype=F64), ValueError, "xi"),
     (torch.zeros(1, 2, 2, dtype=F64), torch.tensor([[1.0, 0.0]], dtype=F64), ValueError, "xi"),
@@ -489,7 +489,7 @@ NAN, INF = float("nan"), float("inf")
      ValueError, "xi"),
     (torch.zeros(1, 2, 2, dtype=F64), torch.ones(1, 3, dtype=F64), ValueError, "xi must have"),
     (torch.zeros(1, 2, 2, dtype=F64), torch.tensor(1.0, dtype=F64), ValueError, "xi must have"),
-    (torch.zeros(1, 2, 2, dtype=F64), torch.ones(1, 2, dtype=torch.float32), TypeError, "xi"),
+    (torch.zeros(1, 2, 2, dtype=F64), torch.ones(1, 2, dtype=torch.complex64), TypeError, "xi"),
 ])
 @pytest.mark.parametrize("method", ["forward", "exact"])
 def test_bad_queries_raise_naming_the_argument(small, y, xi, exc, match, method):
