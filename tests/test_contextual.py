@@ -15,7 +15,7 @@ F64 = torch.float64
 def _prior(d=2, nf=12, fixed_t=(0.5,)):
     basis = tp.GaussianBasis(nf)
     y0, yT = torch.zeros(d, dtype=F64), torch.full((d,), 0.4, dtype=F64)
-    return tp.ProMP.from_endpoints(y0, yT, basis, 1.0, fixed_t=list(fixed_t))
+    return tp.from_endpoints(y0, yT, basis, 1.0, fixed_t=list(fixed_t))
 
 
 def _targets(prior, explore_t, n, scale, seed):
@@ -222,7 +222,7 @@ def test_fit_demonstrations_recovers_the_exact_model_by_maximum_likelihood():
     # truth is in the model family, so the fit must reach at least its likelihood and
     # predict held-out mean trajectories close to it
     basis = tp.GaussianBasis(8)
-    p0 = tp.ProMP.from_endpoints([0.0, 0.0], [0.4, 0.4], basis, 0.01)
+    p0 = tp.from_endpoints([0.0, 0.0], [0.4, 0.4], basis, 0.01)
     prior = tp.ProMP(p0.mean, p0.cov, basis, noise_cov=torch.eye(2, dtype=F64) * 1e-4)
     truth = ContextualProMP.fit_synthetic(prior, [0.5], 1, 100, 0.0,
                                           generator=torch.Generator().manual_seed(19))
@@ -266,9 +266,9 @@ def test_bad_contexts_are_named():
         ctx(torch.full((1, 2, 2), float("nan"), dtype=F64))
     with pytest.raises(ValueError, match="xi"):
         ctx(torch.zeros(1, 2, 2, dtype=F64), xi=torch.full((1, 2), 1.5, dtype=F64))
-    with pytest.raises(TypeError, match="y has dtype torch.complex128"):
+    with pytest.raises(TypeError, match=r"y has dtype torch\.complex128"):
         ctx(torch.zeros(1, 2, 2, dtype=torch.complex128))
-    with pytest.raises(TypeError, match="y has dtype torch.float64"):
+    with pytest.raises(TypeError, match=r"y has dtype torch\.float64"):
         ctx.float()(torch.zeros(1, 2, 2, dtype=F64))
 
 

@@ -30,7 +30,7 @@ T2 = [0.25, 0.8]
 def _prior(d=2, nf=8, var=1.0, fixed_t=(0.5,)):
     basis = tp.GaussianBasis(nf)
     y0, yT = torch.zeros(d, dtype=F64), torch.full((d,), 0.4, dtype=F64)
-    return tp.ProMP.from_endpoints(y0, yT, basis, var, fixed_t=list(fixed_t))
+    return tp.from_endpoints(y0, yT, basis, var, fixed_t=list(fixed_t))
 
 
 def _random_prior(d, nf, seed, duration=1.0):

@@ -84,7 +84,7 @@ YT = torch.tensor([0.4, -0.3], dtype=F64)
 
 def test_without_fixed_points_the_mean_fits_min_jerk_and_cov_is_prior_var():
     basis = _basis()
-    p = tp.ProMP.from_endpoints(Y0, YT, basis, prior_var=0.7, duration=2.0)
+    p = tp.from_endpoints(Y0, YT, basis, prior_var=0.7, duration=2.0)
     assert p.n_dof == 2 and float(p.duration) == 2.0
     torch.testing.assert_close(p.cov, 0.7 * torch.eye(24, dtype=F64), rtol=0, atol=0)
     # oracle: least squares of the min-jerk path on the same 200-point grid
@@ -114,9 +114,9 @@ def test_fixed_points_follow_algorithm_2(lam):
     basis = _basis()
     fixed_t = torch.tensor([0.4, 1.0, 1.6], dtype=F64)
     fixed_y = torch.tensor([[0.3, 0.0], [-0.1, 0.4], [0.2, 0.2]], dtype=F64)
-    p = tp.ProMP.from_endpoints(Y0, YT, basis, prior_var=0.5, fixed_t=fixed_t,
+    p = tp.from_endpoints(Y0, YT, basis, prior_var=0.5, fixed_t=fixed_t,
                                 fixed_y=fixed_y, lam=lam, duration=2.0)
-    prior = tp.ProMP.from_endpoints(Y0, YT, basis, prior_var=0.5, duration=2.0)
+    prior = tp.from_endpoints(Y0, YT, basis, prior_var=0.5, duration=2.0)
     mean, cov = _algorithm2_oracle(prior, fixed_t, fixed_y, lam)
     torch.testing.assert_close(p.mean, mean, rtol=0, atol=1e-10)
     torch.testing.assert_close(p.cov, cov, rtol=0, atol=1e-10)
@@ -130,8 +130,8 @@ def test_one_fixed_point_is_passed_within_the_lambda_implied_tolerance():
     basis, lam = _basis(), 0.05
     t_p = torch.tensor([0.8], dtype=F64)
     y_p = torch.tensor([[0.5, -0.4]], dtype=F64)
-    p = tp.ProMP.from_endpoints(Y0, YT, basis, prior_var=1.0, fixed_t=t_p, fixed_y=y_p, lam=lam)
-    prior = tp.ProMP.from_endpoints(Y0, YT, basis, prior_var=1.0)
+    p = tp.from_endpoints(Y0, YT, basis, prior_var=1.0, fixed_t=t_p, fixed_y=y_p, lam=lam)
+    prior = tp.from_endpoints(Y0, YT, basis, prior_var=1.0)
     offset = y_p - prior.mean_trajectory(t_p)
     miss = y_p - p.mean_trajectory(t_p)
     torch.testing.assert_close(miss, 2 * lam**2 / (1 + 2 * lam**2) * offset, rtol=1e-9,
@@ -142,9 +142,9 @@ def test_several_fixed_points_are_passed_closely():
     basis, lam = _basis(), 1e-2
     fixed_t = torch.tensor([0.0, 0.3, 0.7, 1.0], dtype=F64)
     fixed_y = torch.tensor([[0.0, 0.2], [0.5, 0.5], [-0.2, 0.1], [0.4, -0.3]], dtype=F64)
-    p = tp.ProMP.from_endpoints(Y0, YT, basis, prior_var=1.0, fixed_t=fixed_t, fixed_y=fixed_y,
+    p = tp.from_endpoints(Y0, YT, basis, prior_var=1.0, fixed_t=fixed_t, fixed_y=fixed_y,
                                 lam=lam)
-    prior = tp.ProMP.from_endpoints(Y0, YT, basis, prior_var=1.0)
+    prior = tp.from_endpoints(Y0, YT, basis, prior_var=1.0)
     offset = (fixed_y - prior.mean_trajectory(fixed_t)).abs().max()
     miss = (fixed_y - p.mean_trajectory(fixed_t)).abs()
     k = fixed_t.numel()
@@ -167,18 +167,16 @@ def test_lambda_zero_gives_hard_fixed_points():
 def test_default_fixed_targets_lie_on_the_min_jerk_path():
     basis = _basis()
     fixed_t = torch.tensor([0.5], dtype=F64)
-    p = tp.ProMP.from_endpoints(Y0, YT, basis, prior_var=1.0, fixed_t=fixed_t)
-    q = tp.ProMP.from_endpoints(Y0, YT, basis, prior_var=1.0, fixed_t=fixed_t,
+    p = tp.from_endpoints(Y0, YT, basis, prior_var=1.0, fixed_t=fixed_t)
+    q = tp.from_endpoints(Y0, YT, basis, prior_var=1.0, fixed_t=fixed_t,
                                 fixed_y=tp.min_jerk(Y0, YT, fixed_t, 1.0))
     torch.testing.assert_close(p.mean, q.mean, rtol=0, atol=0)
     torch.testing.assert_close(p.cov, q.cov, rtol=0, atol=0)
 
 
-def test_classmethod_and_function_agree_and_float32_works():
+def test_float32_works():
     basis = _basis()
-    a = tp.ProMP.from_endpoints(Y0, YT, basis, 0.3, fixed_t=[0.5], lam=0.1)
-    b = tp.from_endpoints(Y0, YT, basis, 0.3, fixed_t=[0.5], lam=0.1)
-    torch.testing.assert_close(a.mean, b.mean, rtol=0, atol=0)
+    a = tp.from_endpoints(Y0, YT, basis, 0.3, fixed_t=[0.5], lam=0.1)
     c = tp.from_endpoints(Y0, YT, tp.GaussianBasis(12, margin=0.1, dtype=torch.float32), 0.3,
                           fixed_t=[0.5], lam=0.1, dtype=torch.float32)
     assert c.dtype == torch.float32

@@ -25,8 +25,9 @@ def min_jerk(y0, yT, t, duration: float | None = None) -> Tensor:
     t = torch.as_tensor(t)
     if not t.is_floating_point():
         t = t.to(torch.get_default_dtype())
-    y0 = torch.as_tensor(y0, dtype=t.dtype, device=t.device).reshape(-1)
-    yT = torch.as_tensor(yT, dtype=t.dtype, device=t.device).reshape(-1)
+    # dtype/device follow t; lower-precision y0/yT promote, lossy ones are refused
+    y0 = as_tensor_like(y0, t, "y0", validate=False).reshape(-1)
+    yT = as_tensor_like(yT, t, "yT", validate=False).reshape(-1)
     if y0.shape != yT.shape:
         raise ValueError(f"y0 and yT must have the same shape, got {tuple(y0.shape)} "
                          f"and {tuple(yT.shape)}")
@@ -84,6 +85,8 @@ def from_endpoints(
         raise ValueError(f"lam must be non-negative, got {lam}")
     basis = basis.to(device=device)
     t_fit = torch.linspace(0.0, duration, n_fit, dtype=dtype, device=device)
+    y0 = torch.as_tensor(y0, dtype=dtype, device=device)
+    yT = torch.as_tensor(yT, dtype=dtype, device=device)
     path = min_jerk(y0, yT, t_fit, duration)
     # One "demonstration": its weights are the mean, and its sample covariance is
     # zero, so the regulariser is exactly Sigma^0 = prior_var * I.
@@ -92,6 +95,7 @@ def from_endpoints(
     noise = _noise(noise_cov, prior.n_dof, t_fit)
     if fixed_t is None:
         return ProMP(prior.mean, prior.cov, basis, duration, noise)
+    # dtype is an explicit request: inputs are converted to it
     fixed_t = torch.as_tensor(fixed_t, dtype=dtype, device=device).reshape(-1)
     if fixed_y is None:
         fixed_y = min_jerk(y0, yT, fixed_t, duration)
