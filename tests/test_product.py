@@ -11,6 +11,10 @@ from hypothesis import strategies as st
 
 import torchpromp as tp
 
+# these tests use the documented one-query form t (K,), y (K, m) on purpose; the
+# warning it raises is tested in test_torch_conventions.py
+pytestmark = pytest.mark.filterwarnings("ignore::torchpromp.promp.ViaPointShapeWarning")
+
 F64 = torch.float64
 TOL = dict(rtol=0, atol=1e-10)
 EPS = torch.finfo(F64).eps
