@@ -257,7 +257,11 @@ def test_condition_on_an_empty_batch_returns_an_empty_result(gen):
 def test_indexing_an_unbatched_promp_raises_index_error(gen):
     with pytest.raises(IndexError, match="unbatched"):
         _prior(gen)[5]
+    with pytest.raises(IndexError, match="unbatched"):
+        _prior(gen)[:, None]
     assert _prior(gen, batch=(3,))[1].batch_shape == ()
+    p = _prior(gen)
+    assert p[None].batch_shape == (1,) and torch.equal(p[None].mean[0], p.mean)
 
 
 # ------------------------------------------ 6. log_prob of velocities and states

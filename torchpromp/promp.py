@@ -197,11 +197,14 @@ class ProMP(nn.Module):
                    validate=validate)
 
     def __getitem__(self, index) -> ProMP:
-        """Index the batch: ``p[i]``, ``p[:, 2]`` ... (event dims are untouched)."""
+        """Index the batch: ``p[i]``, ``p[:, 2]``, ``p[None]`` ... (event dims are
+        untouched). An unbatched ProMP only takes ``None``/``...`` (new batch dims)."""
         b = self.batch_shape
-        if len(b) == 0:
-            raise IndexError("an unbatched ProMP (batch_shape ()) cannot be indexed; "
-                             "index the batch of a batched ProMP, or its mean/cov")
+        parts = index if isinstance(index, tuple) else (index,)
+        if len(b) == 0 and not all(i is None or i is Ellipsis for i in parts):
+            raise IndexError(f"an unbatched ProMP (batch_shape ()) cannot be indexed with "
+                             f"{index!r}: it has no batch dimension (index its mean/cov, "
+                             "or add one with p[None])")
         mean = self.mean.expand(*b, self.n_weights)[index]
         base = self.cov_base.expand(*b, *self.cov_base.shape[-2:])[index]
         factor = self.cov_factor
