@@ -7,11 +7,14 @@ from __future__ import annotations
 import ast
 import copy
 import inspect
+import itertools
 import warnings
 
 import pytest
 import torch
 from conftest import dense_H, random_spd
+from hypothesis import given
+from hypothesis import strategies as st
 from torch.distributions import MultivariateNormal
 
 import torchpromp as tp
@@ -215,6 +218,26 @@ def test_kl_divergence_is_stable_for_hard_conditioned_contextual_promps():
     # nearly equal ProMPs: nearly 0 both ways (the weight-space KL gave 3.67 and 100.6)
     near = tp.ProMP(exact.mean + 1e-9, exact.cov, basis, exact.duration)
     assert tp_kl(near, exact).item() < 1e-6 and tp_kl(exact, near).item() < 1e-6
+
+
+@given(bp=st.lists(st.integers(1, 3), max_size=2), keep=st.lists(st.booleans(), min_size=2,
+                                                                  max_size=2),
+       drop=st.integers(0, 2), seed=st.integers(0, 2**16))
+def test_kl_divergence_broadcasts_like_per_element_calls(bp, keep, drop, seed):
+    gen = torch.Generator().manual_seed(seed)
+    # q's batch: p's with some dims set to 1 and some leading dims dropped (broadcastable)
+    bq = [b if k else 1 for b, k in zip(bp, keep, strict=False)][drop:]
+    p, q = _prior(gen, batch=tuple(bp)), _prior(gen, batch=tuple(bq))
+    t = torch.linspace(0, 2, 6, dtype=F64)
+    got = tp_kl(p, q, t, 1e-2)
+    shape = torch.broadcast_shapes(p.batch_shape, q.batch_shape)
+    assert got.shape == shape
+    pm, qm = p.mean.expand(*shape, 10), q.mean.expand(*shape, 10)
+    pc, qc = p.cov.expand(*shape, 10, 10), q.cov.expand(*shape, 10, 10)
+    for i in itertools.product(*(range(n) for n in shape)):
+        one = tp_kl(tp.ProMP(pm[i], pc[i], p.basis, p.duration),
+                    tp.ProMP(qm[i], qc[i], q.basis, q.duration), t, 1e-2)
+        torch.testing.assert_close(got[i], one, rtol=1e-10, atol=1e-12)
 
 
 def test_kl_divergence_is_differentiable(gen):

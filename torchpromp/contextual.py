@@ -258,7 +258,7 @@ class ContextualProMP(nn.Module):
         xi = self.prior._tensor(xi, "xi")
         if xi.ndim == 0 or xi.shape[-1] != self.n_points:
             raise ValueError(f"xi must have shape (*Q, {self.n_points}), got {tuple(xi.shape)}")
-        if ((xi < torch.finfo(xi.dtype).tiny) | (xi > 1)).any():
+        if self.prior._checks and ((xi < torch.finfo(xi.dtype).tiny) | (xi > 1)).any():
             raise ValueError("xi must lie in (0, 1] (xi = 1 / (1 + lambda^2))")
         try:
             batch = torch.broadcast_shapes(y.shape[:-2], xi.shape[:-1])
