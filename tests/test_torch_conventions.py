@@ -80,6 +80,12 @@ def test_as_tensor_like_follows_torch_promotion():
     assert as_tensor_like(1, ref, "x").dtype == F64
     assert as_tensor_like(torch.tensor([1], dtype=torch.int32), ref, "x").dtype == F64
     assert as_tensor_like(torch.tensor([1.5], dtype=torch.bfloat16), ref, "x").dtype == F64
+    # a 0-dim float64 tensor converts into float32 like a Python number (torch's rule)
+    f32 = torch.zeros(3)
+    assert (f32 + torch.tensor(0.5, dtype=F64)).dtype == torch.float32
+    assert as_tensor_like(torch.tensor(0.5, dtype=F64), f32, "x").dtype == torch.float32
+    with pytest.raises(TypeError, match="does not convert losslessly"):
+        as_tensor_like(torch.tensor([0.5], dtype=F64), f32, "x")
     half = torch.zeros(1, dtype=torch.float16)
     with pytest.raises(TypeError, match=r"x has dtype torch\.bfloat16"):
         as_tensor_like(torch.zeros(1, dtype=torch.bfloat16), half, "x")

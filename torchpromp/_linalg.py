@@ -65,11 +65,12 @@ def _resolve(validate: bool | None) -> bool:
 def as_tensor_like(x, ref: Tensor, name: str, validate: bool | None = None) -> Tensor:
     """Convert an input to the dtype and device of ``ref``, following torch's promotion.
 
-    Python numbers, lists, integer and bool tensors are converted; a floating tensor
-    (or NumPy array) of lower precision is promoted losslessly (float32 into a float64
-    model). A lossy conversion (float64 into a float32 model, or complex) is refused
-    with a TypeError: convert the model (``.double()``) or the input (``.float()``)
-    explicitly. A tensor on another device is refused (a ValueError), as torch does.
+    Python numbers, lists, integer and bool tensors and 0-dim float tensors are
+    converted (torch does not let them raise the dtype either); a floating tensor (or
+    NumPy array) of lower precision is promoted losslessly (float32 into a float64
+    model). A lossy conversion (a float64 tensor into a float32 model, or complex) is
+    refused with a TypeError: convert the model (``.double()``) or the input
+    (``.float()``) explicitly. A tensor on another device is refused (a ValueError), as torch does.
     With validation on (``validate``, default: :func:`get_validate_args`) the values
     must be finite.
     """
@@ -81,7 +82,9 @@ def as_tensor_like(x, ref: Tensor, name: str, validate: bool | None = None) -> T
     if x.device != ref.device:
         raise ValueError(f"{name} is on {x.device} but the model is on {ref.device}")
     if x.dtype != ref.dtype:
-        if x.is_complex() or (x.is_floating_point()
+        # torch's rule: a 0-dim float tensor does not raise the dtype of a dimensioned
+        # one (it converts like a Python number); a dimensioned one must be lossless
+        if x.is_complex() or (x.is_floating_point() and x.ndim > 0
                               and torch.promote_types(x.dtype, ref.dtype) != ref.dtype):
             raise TypeError(f"{name} has dtype {x.dtype}, which does not convert losslessly to "
                             f"the model's {ref.dtype}: convert one of them explicitly")

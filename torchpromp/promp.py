@@ -109,6 +109,8 @@ class ProMP(nn.Module):
             raise TypeError(f"mean must be a torch tensor, got {type(mean).__name__}")
         if not mean.is_floating_point():
             raise TypeError(f"mean must be a floating-point tensor, got {mean.dtype}")
+        if validate_args is not None and not isinstance(validate_args, bool):
+            raise TypeError(f"validate_args must be None or a bool, got {validate_args!r}")
         self.validate_args = validate_args
         check = _resolve(validate_args if validate is None else validate)
         # lower-precision covariances (a float32 torch.eye as noise) promote losslessly
