@@ -88,7 +88,7 @@ def build_problem(n_queries: int, n_steps: int, seed: int = 0):
     basis = tp.GaussianBasis(NF, width=h, centers=torch.linspace(0.0, 1.0, NF, dtype=F64))
     y0 = torch.tensor([0.0, -1.2, 0.0, 1.8, 0.0, 0.6, 0.0], dtype=F64)
     y_goal = torch.tensor([0.9, 0.3, -0.4, 1.1, 0.5, -0.2, 0.8], dtype=F64)
-    prior = tp.ProMP.from_endpoints(y0, y_goal, basis, prior_var=0.05, fixed_t=[0.0, 1.0])
+    prior = tp.from_endpoints(y0, y_goal, basis, prior_var=0.05, fixed_t=[0.0, 1.0])
     gen = torch.Generator().manual_seed(seed)
     t_q = 0.05 + 0.9 * torch.rand(n_queries, 1, generator=gen, dtype=F64)  # (Q, 1)
     mean, cov = prior.marginals(t_q[:, 0], noise=False)  # (Q, d), (Q, d, d)

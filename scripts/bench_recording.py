@@ -46,7 +46,7 @@ def make_primitive() -> tp.ProMP:
     basis = tp.GaussianBasis(N_BASIS)
     y0 = torch.zeros(N_DOF, dtype=torch.float64)
     yT = torch.linspace(0.3, 0.9, N_DOF, dtype=torch.float64)
-    return tp.ProMP.from_endpoints(y0, yT, basis, prior_var=0.05)
+    return tp.from_endpoints(y0, yT, basis, prior_var=0.05)
 
 
 def generate(p: tp.ProMP, t: torch.Tensor, n: int, seed: int):

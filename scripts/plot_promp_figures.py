@@ -67,7 +67,7 @@ def fig2(out: Path, gen: torch.Generator) -> dict:
 def fig3(out: Path, gen: torch.Generator) -> dict:
     """Three via-points: independent conditionings, their product, exact joint."""
     t = torch.linspace(0.0, 1.0, 200, dtype=F64)
-    prior = tp.ProMP.from_endpoints([0.0], [1.0], tp.GaussianBasis(15), prior_var=0.02)
+    prior = tp.from_endpoints([0.0], [1.0], tp.GaussianBasis(15), prior_var=0.02)
     t_via = torch.tensor([0.2, 0.5, 0.8], dtype=F64)
     m, c = prior.marginals(t_via, noise=False)
     # up, down, up: 1.5 to 2 prior standard deviations away from the mean

@@ -22,13 +22,15 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 from . import control, policy_search
+from ._linalg import get_validate_args, set_validate_args
 from .avoid import AvoidResult, AvoidStatus, avoid
 from .basis import GaussianBasis
 from .contextual import ContextualProMP, SyntheticData, synthesize
 from .control import FeedbackController
+from .divergence import kl_divergence
 from .policy_search import ContextualREPS
 from .prior import from_endpoints, min_jerk
-from .promp import ProMP, product
+from .promp import ProMP, ViaPointShapeWarning, product
 
 if TYPE_CHECKING:
     from . import io, jobs, robots
@@ -47,16 +49,20 @@ __all__ = [
     "GaussianBasis",
     "ProMP",
     "SyntheticData",
+    "ViaPointShapeWarning",
     "__version__",
     "avoid",
     "control",
     "from_endpoints",
+    "get_validate_args",
     "io",
     "jobs",
+    "kl_divergence",
     "min_jerk",
     "policy_search",
     "product",
     "robots",
+    "set_validate_args",
     "synthesize",
 ]
 

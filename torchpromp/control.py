@@ -53,7 +53,14 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from ._linalg import batch_mv, check_psd, psd_repair, robust_cholesky, symmetrize
+from ._linalg import (
+    as_tensor_like,
+    batch_mv,
+    check_psd,
+    psd_repair,
+    robust_cholesky,
+    symmetrize,
+)
 from .conditioning import apply_observation, observation_rows
 from .promp import ProMP
 
@@ -297,9 +304,7 @@ class FeedbackController:
                               generator=generator)
             x = mean0 + batch_mv(robust_cholesky(cov0, "the initial state covariance"), eps)
         else:
-            if x0.dtype != dtype or x0.device != device:
-                raise TypeError(f"x0 is {x0.dtype} on {x0.device}, the controller is "
-                                f"{dtype} on {device}")
+            x0 = as_tensor_like(x0, mean0, "x0")
             if x0.ndim < 1 or x0.shape[-1] != s:
                 raise ValueError(f"x0 must have shape (*S, *B, {s}), got {tuple(x0.shape)}")
             x = x0

@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from ._linalg import as_tensor_like
 from .basis import GaussianBasis
 from .promp import ProMP
 
@@ -21,8 +22,9 @@ def min_jerk(y0, yT, t, duration: float | None = None) -> Tensor:
     t = torch.as_tensor(t)
     if not t.is_floating_point():
         t = t.to(torch.get_default_dtype())
-    y0 = torch.as_tensor(y0, dtype=t.dtype, device=t.device).reshape(-1)
-    yT = torch.as_tensor(yT, dtype=t.dtype, device=t.device).reshape(-1)
+    # dtype/device follow t; lower-precision y0/yT promote, lossy ones are refused
+    y0 = as_tensor_like(y0, t, "y0", validate=False).reshape(-1)
+    yT = as_tensor_like(yT, t, "yT", validate=False).reshape(-1)
     if y0.shape != yT.shape:
         raise ValueError(f"y0 and yT must have the same shape, got {tuple(y0.shape)} "
                          f"and {tuple(yT.shape)}")
@@ -55,6 +57,7 @@ def from_endpoints(
     n_fit: int = 200,
     dtype: torch.dtype = torch.float64,
     device: torch.device | str | None = None,
+    noise_cov=None,
 ) -> ProMP:
     """Algorithm 2: a ProMP from a start, a goal and fixed interest points.
 
@@ -67,6 +70,10 @@ def from_endpoints(
        That product is computed exactly as
        ``condition(..., method="product", include_prior=True)``.
 
+    ``noise_cov``: the observation noise ``Sigma_y`` of the result, a ``(d, d)``
+    covariance or a number (``noise_cov * I``); needed by ``log_prob``. It plays no
+    part in Algorithm 2.
+
     Returns a ProMP with a dense covariance, ready to be a prior.
     """
     if not prior_var > 0:
@@ -75,13 +82,17 @@ def from_endpoints(
         raise ValueError(f"lam must be non-negative, got {lam}")
     basis = basis.to(device=device)
     t_fit = torch.linspace(0.0, duration, n_fit, dtype=dtype, device=device)
+    y0 = torch.as_tensor(y0, dtype=dtype, device=device)
+    yT = torch.as_tensor(yT, dtype=dtype, device=device)
     path = min_jerk(y0, yT, t_fit, duration)
     # One "demonstration": its weights are the mean, and its sample covariance is
     # zero, so the regulariser is exactly Sigma^0 = prior_var * I.
     prior = ProMP.fit(t_fit, path.unsqueeze(0), basis, duration=duration, ridge=1e-10,
                       cov_reg=prior_var, noise=False)
+    noise = _noise(noise_cov, prior.n_dof, t_fit)
     if fixed_t is None:
-        return prior
+        return ProMP(prior.mean, prior.cov, basis, duration, noise)
+    # dtype is an explicit request: inputs are converted to it
     fixed_t = torch.as_tensor(fixed_t, dtype=dtype, device=device).reshape(-1)
     if fixed_y is None:
         fixed_y = min_jerk(y0, yT, fixed_t, duration)
@@ -95,5 +106,20 @@ def from_endpoints(
     cov = None
     if lam > 0:
         cov = lam**2 * prior.marginals(fixed_t, noise=False)[1]
-    post = prior.condition(fixed_t, fixed_y, cov, method="product", include_prior=True)
-    return ProMP(post.mean, post.cov, basis, duration, validate=False)
+    # one query of k points, spelled (1, k) / (1, k, d): unambiguous
+    post = prior.condition(fixed_t[None], fixed_y[None], None if cov is None else cov[None],
+                           method="product", include_prior=True)
+    return ProMP(post.mean[0], post.cov[0], basis, duration, noise, validate=False)
+
+
+def _noise(noise_cov, d: int, ref: Tensor) -> Tensor | None:
+    """``noise_cov`` as a ``(d, d)`` tensor (a number ``s`` -> ``s I``), or None."""
+    if noise_cov is None:
+        return None
+    noise = as_tensor_like(noise_cov, ref, "noise_cov")
+    if noise.ndim == 0:
+        noise = noise * torch.eye(d, dtype=ref.dtype, device=ref.device)
+    if noise.shape != (d, d):
+        raise ValueError(f"noise_cov must be a number or have shape ({d}, {d}), "
+                         f"got {tuple(noise.shape)}")
+    return noise

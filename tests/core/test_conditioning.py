@@ -10,6 +10,10 @@ from hypothesis import strategies as st
 
 import torchpromp as tp
 
+# these tests use the documented one-query form t (K,), y (K, m) on purpose; the
+# warning it raises is tested in test_torch_conventions.py
+pytestmark = pytest.mark.filterwarnings("ignore::torchpromp.promp.ViaPointShapeWarning")
+
 F64 = torch.float64
 TOL = dict(rtol=0, atol=1e-10)
 
@@ -307,7 +311,14 @@ def _t(*v):
     "args,kwargs,exc,match",
     [
         ((_t(0.5), torch.zeros(1, 2, dtype=F64)), {}, ValueError, "y must have shape"),
-        ((_t(0.5, 1.0), torch.zeros(3, 3, dtype=F64)), {}, ValueError, "broadcast"),
+        ((_t(0.5, 1.0), torch.zeros(3, 3, dtype=F64)), {}, ValueError,
+         r"same number of via-points K: t \(2,\) has K = 2"),
+        ((_t(0.5, 1.0)[None], torch.zeros(1, 3, 3, dtype=F64)), {}, ValueError,
+         "same number of via-points"),
+        ((_t(0.5, 1.0), torch.zeros(2, 3, dtype=F64), torch.eye(3, dtype=F64).expand(3, 3, 3)),
+         {}, ValueError, r"cov must have shape \(\*Q, K=2, 3, 3\)"),
+        ((_t(0.5, 1.0).expand(3, 2), torch.zeros(3, 2, 3, dtype=F64),
+          torch.eye(3, dtype=F64).expand(4, 2, 3, 3)), {}, ValueError, "cov .* does not broadcast"),
         ((_t(-0.1), torch.zeros(1, 3, dtype=F64)), {}, ValueError, "t must lie in"),
         ((_t(1.6), torch.zeros(1, 3, dtype=F64)), {}, ValueError, "t must lie in"),
         ((_t(float("nan")), torch.zeros(1, 3, dtype=F64)), {}, ValueError, "t must be finite"),
@@ -322,10 +333,11 @@ def _t(*v):
          ValueError, "cov must be positive semi-definite"),
         ((_t(0.5), torch.zeros(1, 3, dtype=F64),
           torch.full((1, 3, 3), float("nan"), dtype=F64)), {}, ValueError, "cov must be finite"),
-        ((_t(0.5), torch.zeros(1, 3, dtype=torch.float32)), {}, TypeError, "y has dtype"),
-        ((_t(0.5), torch.zeros(1, 3, dtype=F64), torch.eye(3)[None]), {}, TypeError,
-         "cov has dtype"),
-        ((_t(0.5).float(), torch.zeros(1, 3, dtype=F64)), {}, TypeError, "t has dtype"),
+        ((_t(0.5), torch.zeros(1, 3, dtype=torch.complex128)), {}, TypeError, "y has dtype"),
+        ((_t(0.5), torch.zeros(1, 3, dtype=F64), torch.eye(3, dtype=torch.complex64)[None]), {},
+         TypeError, "cov has dtype"),
+        ((_t(0.5).to(torch.complex128), torch.zeros(1, 3, dtype=F64)), {}, TypeError,
+         "t has dtype"),
         ((_t(0.5), torch.zeros(1, 3, dtype=F64, device="meta")), {}, ValueError, "y is on"),
         ((torch.zeros(0, dtype=F64), torch.zeros(0, 3, dtype=F64)), {}, ValueError, "K = 0"),
         ((torch.zeros(0, dtype=F64), torch.zeros(0, 3, dtype=F64)), dict(method="product"),

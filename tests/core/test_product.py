@@ -11,6 +11,10 @@ from hypothesis import strategies as st
 
 import torchpromp as tp
 
+# these tests use the documented one-query form t (K,), y (K, m) on purpose; the
+# warning it raises is tested in test_torch_conventions.py
+pytestmark = pytest.mark.filterwarnings("ignore::torchpromp.promp.ViaPointShapeWarning")
+
 F64 = torch.float64
 TOL = dict(rtol=0, atol=1e-10)
 EPS = torch.finfo(F64).eps
@@ -367,7 +371,7 @@ def test_product_rejects_incompatible_promps(gen):
     meta = tp.ProMP(p2.mean.to("meta"), p2.cov.to("meta"), tp.GaussianBasis(4), validate=False)
     with pytest.raises(ValueError, match="meta"):
         tp.product(p1, meta)
-    with pytest.raises(TypeError, match="two ProMPs"):
+    with pytest.raises(TypeError, match="must be ProMPs"):
         tp.product(p1, (p2.mean, p2.cov))
 
 

@@ -23,6 +23,7 @@ import torch
 
 from ..basis import GaussianBasis
 from ..conditioning import apply_observation, observation_rows
+from ..prior import from_endpoints
 from ..promp import ProMP
 
 __all__ = ["add_parser", "build_prior", "run"]
@@ -54,7 +55,7 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> argparse.Ar
 def build_prior() -> ProMP:
     """The demonstration-free 7-DoF WAM prior (Algorithm 2), start and goal fixed."""
     basis = GaussianBasis(N_BASIS, dtype=F64)
-    return ProMP.from_endpoints(torch.tensor(WAM_START, dtype=F64),
+    return from_endpoints(torch.tensor(WAM_START, dtype=F64),
                                 torch.tensor(WAM_GOAL, dtype=F64), basis,
                                 prior_var=PRIOR_VAR, fixed_t=[0.0, DURATION], lam=LAM,
                                 duration=DURATION)
@@ -78,8 +79,9 @@ def run(args: argparse.Namespace) -> int:
     prior = build_prior()
     t_via = torch.tensor(VIA_T, dtype=F64)
     y_via = _draw_targets(prior, t_via, gen)  # (K, d)
-    exact = prior.condition(t_via, y_via)  # hard via-points, joint (Eqs. 4-6)
-    product = prior.condition(t_via, y_via, method="product")  # Eqs. 7-8
+    # one query of K via-points, spelled (1, K): hard via-points, joint (Eqs. 4-6)
+    exact = prior.condition(t_via[None], y_via[None])[0]
+    product = prior.condition(t_via[None], y_via[None], method="product")[0]  # Eqs. 7-8
 
     # Many queries at once: one random via-point each, one call.
     t_batch = DURATION * (0.05 + 0.9 * torch.rand(N_BATCH, 1, generator=gen, dtype=F64))
