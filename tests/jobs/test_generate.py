@@ -119,7 +119,7 @@ def test_refuses_non_empty_out_and_resumes_an_interrupted_run(run, recipe, tmp_p
     generate(recipe, out, progress=False, plots=False)
     reference = tmp_path / "reference.mcap"
     reference.write_bytes((out / "trajectories.mcap").read_bytes())
-    with pytest.raises(FileExistsError, match="--resume"):
+    with pytest.raises(FileExistsError, match="resume=True"):
         generate(recipe, out, progress=False, plots=False)
     # an interrupted run: the last shard never finished, the merge never happened
     (out / "shards" / "shard_0001" / "done.json").unlink()

@@ -25,43 +25,135 @@ continued with ``--resume``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import os
 import shutil
 import sys
 import time
 from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
 
 from tqdm import tqdm
 
 from .export import export_lerobot_from_shards, merge_recordings
 from .model import build_model
+from .outdir import (
+    API_NAMES,
+    CLI_NAMES,
+    MANIFEST,
+    Names,
+    OutDirError,
+    RunFolder,
+    atomic_write_text,
+    check_out,
+    completed_shards,
+    remove_path,
+)
 from .plots import plot_run
 from .recipe import Recipe, RecipeError, load_recipe
 from .shard import ShardResult, _load_done, _recorder_options, run_shard
 
-__all__ = ["generate"]
+__all__ = ["JobInterrupted", "generate"]
 
 DEFAULT_RECIPE = Path(__file__).resolve().parents[2] / "datasets" / "wam_reach.toml"
 
 
 # ------------------------------------------------------------------------ the job
+class JobInterrupted(KeyboardInterrupt):
+    """Ctrl-C during a run; the message says in which stage and how to continue."""
+
+    def __init__(self, message: str, stage: str, out: Path, resumable: bool) -> None:
+        super().__init__(message)
+        self.stage, self.out, self.resumable = stage, out, resumable
+
+
+@dataclass
+class _Stage:
+    name: str = "building the model"
+
+
 def generate(recipe: Recipe | str | Path, out: str | Path, n: int | None = None,
              seed: int | None = None, overwrite: bool = False, resume: bool = False,
              progress: bool = True, plots: bool = True) -> dict:
-    """Run a recipe into ``out``; returns the summary (also written to summary.json)."""
+    """Run a recipe into the folder ``out``; returns the summary (also written to
+    ``out/summary.json``).
+
+    ``recipe`` is a :class:`Recipe`, a path or TOML text; ``n`` and ``seed`` override
+    the recipe's ``output.n_trajectories`` and ``output.seed``. ``out`` must be new or
+    empty, unless ``overwrite`` (replace the torchpromp run it holds: only that run's
+    files are removed) or ``resume`` (continue the interrupted run it holds, which must
+    have the same recipe content, seed, count and shard size). When no trajectory is
+    solved, no LeRobot dataset is written (``summary["outputs"]["lerobot"]`` is None).
+
+    Raises :class:`RecipeError` for a recipe whose model cannot be built (nothing is
+    written), :class:`~torchpromp.jobs.outdir.OutDirError` for a folder that cannot be
+    used as asked (``FileExistsError``, ``BlockingIOError`` for a folder another run
+    holds, ``ValueError`` for a resume mismatch), ``OSError`` from the file system (the
+    stage is in its notes; the run can be resumed once fixed), and
+    :class:`JobInterrupted` (a ``KeyboardInterrupt``) on Ctrl-C.
+    """
+    return _run_job(recipe, out, n, seed, overwrite, resume, progress, plots, API_NAMES)
+
+
+def _run_job(recipe, out, n, seed, overwrite: bool, resume: bool, progress: bool,
+             plots: bool, names: Names) -> dict:
+    """:func:`generate`, with messages naming the arguments as ``names`` spells them."""
+    t_start = time.perf_counter()
     if not isinstance(recipe, Recipe):
         recipe = load_recipe(recipe)
     recipe = recipe.with_overrides(n_trajectories=n, seed=seed)
     out = Path(out)
-    if out.exists() and any(out.iterdir()) and not resume:
-        if not overwrite:
-            raise FileExistsError(f"{out} is not empty: pass --overwrite to replace it or "
-                                  "--resume to continue an interrupted run")
-        shutil.rmtree(out)
-    out.mkdir(parents=True, exist_ok=True)
-    t_start = time.perf_counter()
-    model = build_model(recipe)
+    # refusals that need no model come first, and nothing is written before the model
+    # is built: a recipe it cannot be built from leaves no folder behind
+    held = check_out(out, recipe, overwrite, resume, names)
+    if resume and held is not None:  # the output keeps the recipe text it started with
+        recipe = dataclasses.replace(recipe, source=held.get("recipe_source", recipe.source))
+    stage = _Stage()
+    folder = None
+    try:
+        model = _prepare(recipe)
+        with RunFolder(out, recipe, overwrite, resume, names) as folder:
+            summary = _generate(model, out, progress, plots, stage, t_start)
+            folder.finish()
+        return summary
+    except KeyboardInterrupt:
+        resumable = folder is not None and out.is_dir() and (out / MANIFEST).is_file()
+        k = completed_shards(out) if resumable else 0
+        msg = f"interrupted while {stage.name}"
+        if resumable:
+            msg += (f": {k} of {recipe.n_shards} shards are complete in {out}; continue "
+                    f"with {names.resume}")
+        else:
+            msg += "; nothing was written"
+        raise JobInterrupted(msg, stage.name, out, resumable) from None
+    except OSError as exc:
+        if folder is not None:
+            exc.add_note(f"while {stage.name} in {out}")
+        raise
+
+
+def _prepare(recipe: Recipe):
+    """The model, built before anything is written; a recipe the model cannot be built
+    from is a :class:`RecipeError` (its limits belong in the recipe's validation: this
+    keeps what slips through to one line)."""
+    try:
+        model = build_model(recipe)
+    except RecipeError:
+        raise
+    except (ValueError, RuntimeError, MemoryError, OverflowError) as exc:
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:300]
+        raise RecipeError(f"recipe {recipe.name!r}: the model cannot be built: {first}") \
+            from exc
+    return model
+
+
+def _generate(model, out: Path, progress: bool, plots: bool, stage: _Stage,
+              t_start: float) -> dict:
+    """The run proper, in a folder :class:`RunFolder` holds."""
+    recipe = model.recipe
+    stage.name = "generating the shards"
     seeds, sizes = recipe.shard_seeds(), recipe.shard_sizes()
     shards_dir = out / "shards"
     results: list[ShardResult] = []
@@ -80,37 +172,42 @@ def generate(recipe: Recipe | str | Path, out: str | Path, n: int | None = None,
             results.append(run_shard(model, i, k, s, shard_dir, bar))
     except KeyboardInterrupt:
         bar.close()
-        print(f"\ninterrupted: {len(results)} of {len(seeds)} shards are complete in "
-              f"{shards_dir}; continue with: torchpromp generate RECIPE --out {out} --resume",
-              file=sys.stderr)
         raise
     bar.close()
 
+    stage.name = "merging the shards"
     t_merge = time.perf_counter()
-    shard_dirs = [shards_dir / f"shard_{i:04d}" for i in range(len(seeds))]
+    shard_paths = [shards_dir / f"shard_{i:04d}" / "trajectories.mcap"
+                   for i in range(len(seeds))]
     meta = {"recipe": recipe.source, "seed": str(recipe.seed), "name": recipe.name,
             "shards": str(len(seeds))}
-    for stale in (out / "trajectories.mcap", out / "lerobot"):
-        if stale.is_dir():
-            shutil.rmtree(stale)
-        elif stale.exists():
-            stale.unlink()
-    n_mcap = merge_recordings([d / "trajectories.mcap" for d in shard_dirs],
-                              out / "trajectories.mcap", meta, **_recorder_options(model))
+    mcap, lerobot = out / "trajectories.mcap", out / "lerobot"
+    partial_mcap, partial_lerobot = out / "trajectories.mcap.partial", out / "lerobot.partial"
+    for stale in (out / "summary.json", mcap, partial_mcap, lerobot, partial_lerobot):
+        remove_path(stale)
+    # outputs are written under a .partial name and renamed when complete: a folder
+    # never holds a half-written trajectories.mcap or lerobot/
+    n_mcap = merge_recordings(shard_paths, partial_mcap, meta, **_recorder_options(model))
+    os.replace(partial_mcap, mcap)
+    n_feasible = sum(r.feasible for r in results)
     t_lerobot = time.perf_counter()
-    n_episodes = export_lerobot_from_shards([d / "trajectories.mcap" for d in shard_dirs],
-                                            out / "lerobot", model)
+    n_episodes = 0
+    if n_feasible:  # a dataset without episodes cannot be loaded: write none
+        stage.name = "exporting the LeRobot dataset"
+        n_episodes = export_lerobot_from_shards(shard_paths, partial_lerobot, model)
+        os.replace(partial_lerobot, lerobot)
     lerobot_s = time.perf_counter() - t_lerobot
     merge_s = time.perf_counter() - t_merge - lerobot_s
 
+    stage.name = "writing the summary"
     status = sum((r.status for r in results), Counter())
     stages = sum((Counter(r.seconds) for r in results), Counter())
     summary = {
         "recipe": recipe.name,
         "seed": recipe.seed,
         "n_trajectories": n_mcap,
-        "n_feasible": sum(r.feasible for r in results),
-        "n_infeasible": n_mcap - sum(r.feasible for r in results),
+        "n_feasible": n_feasible,
+        "n_infeasible": n_mcap - n_feasible,
         "lerobot_episodes": n_episodes,
         "status": dict(sorted(status.items())),
         "shards": len(seeds),
@@ -119,11 +216,13 @@ def generate(recipe: Recipe | str | Path, out: str | Path, n: int | None = None,
                     "lerobot": lerobot_s,
                     "total": time.perf_counter() - t_start},
         "versions": _versions(),
-        "outputs": {"mcap": "trajectories.mcap", "lerobot": "lerobot", "plots": "plots"},
+        "outputs": {"mcap": "trajectories.mcap", "lerobot": "lerobot" if n_episodes else None,
+                    "plots": "plots" if plots else None},
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
     if plots:
-        plot_run(out / "trajectories.mcap", recipe, out / "plots")
+        stage.name = "plotting"
+        plot_run(mcap, recipe, out / "plots")
     return summary
 
 
@@ -140,30 +239,84 @@ def _versions() -> dict[str, str]:
 
 
 # --------------------------------------------------------------------------- CLI
+DESCRIPTION = """\
+Generate a dataset of contextual, obstacle-avoiding trajectories from a recipe.
+
+The job builds the recipe's demonstration-free ProMP, fits the contextual model,
+then, shard by shard, samples contexts and obstacles, avoids the obstacles and
+records every trajectory. It writes into --out:
+  trajectories.mcap   every trajectory with its context, obstacles and status
+  lerobot/            a LeRobot dataset, one episode per solved trajectory
+  summary.json        counts, unsolved cases, timings, versions, seed
+  plots/              a picture of the run
+  shards/             the finished shards (kept, so an interrupted run can resume)
+  torchpromp-run.json what this run is and what it writes (--overwrite removes
+                      only those files; other files in --out are never touched)"""
+
+EXIT_CODES = """\
+exit status:
+  0    done
+  2    bad input or environment (recipe, arguments, --out, disk): one line on stderr
+  3    finished, but no trajectory was solved: trajectories.mcap and summary.json
+       are written, no LeRobot dataset
+  130  interrupted (Ctrl-C); continue with --resume"""
+
+
 def add_parser(sub, name: str) -> None:
     p = sub.add_parser(name, help="generate a trajectory dataset from a recipe",
-                       description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+                       description=DESCRIPTION, epilog=EXIT_CODES,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("recipe", nargs="?", default=str(DEFAULT_RECIPE),
                    help="recipe TOML (default: the WAM reach recipe)")
-    p.add_argument("--out", required=True, type=Path, help="output directory")
+    p.add_argument("--out", required=True, type=Path, help="output folder")
     p.add_argument("--n", type=int, default=None, help="number of trajectories")
     p.add_argument("--seed", type=int, default=None, help="seed (overrides the recipe)")
-    p.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
-    p.add_argument("--resume", action="store_true", help="continue an interrupted run")
-    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the torchpromp run in --out (only its own files)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the interrupted run in --out (same recipe, seed, --n)")
+    p.add_argument("--no-plots", action="store_true", help="do not write plots/")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _error(message: str) -> int:
+    print(f"torchpromp generate: error: {message}", file=sys.stderr)
+    return 2
 
 
 def run(args) -> int:
     try:
-        summary = generate(args.recipe, args.out, args.n, args.seed, args.overwrite,
-                           args.resume, progress=not args.quiet, plots=not args.no_plots)
-    except (RecipeError, FileExistsError, FileNotFoundError) as exc:
-        print(f"torchpromp generate: error: {exc}", file=sys.stderr)
-        return 2
-    s = summary
+        s = _run_job(args.recipe, args.out, args.n, args.seed, args.overwrite, args.resume,
+                     progress=not args.quiet, plots=not args.no_plots, names=CLI_NAMES)
+    except (RecipeError, OutDirError) as exc:
+        return _error(str(exc))
+    except JobInterrupted as exc:
+        again = f": torchpromp generate {args.recipe} --out {args.out} --resume" \
+            if exc.resumable else ""
+        print(f"\ntorchpromp generate: {exc}{again}", file=sys.stderr)
+        return 130
+    except OSError as exc:
+        return _error(_describe_os_error(exc, args))
     print(f"{s['n_trajectories']} trajectories ({s['n_infeasible']} infeasible), "
           f"{s['lerobot_episodes']} LeRobot episodes, {s['seconds']['total']:.1f} s")
-    print(f"  {args.out / 'trajectories.mcap'}\n  {args.out / 'lerobot'}\n"
-          f"  {args.out / 'summary.json'}\n  {args.out / 'plots'}")
+    outputs = [args.out / "trajectories.mcap", args.out / "summary.json"]
+    outputs += [args.out / v for k, v in s["outputs"].items() if v and k != "mcap"]
+    print("".join(f"  {p}\n" for p in outputs), end="")
+    if not s["lerobot_episodes"]:
+        print(f"torchpromp generate: no trajectory was solved ({s['n_infeasible']} of "
+              f"{s['n_trajectories']} unsolved, see {args.out / 'summary.json'}): no LeRobot "
+              "dataset was written", file=sys.stderr)
+        return 3
     return 0
+
+
+def _describe_os_error(exc: OSError, args) -> str:
+    """One line: the path, the cause, the stage and what to do."""
+    if exc.strerror is None:  # our own messages (NotADirectoryError of --out)
+        return str(exc)
+    path = exc.filename or args.out
+    stage = next((n for n in getattr(exc, "__notes__", ()) if n.startswith("while ")), "")
+    line = f"{path}: {exc.strerror}"
+    if stage:
+        line += f" ({stage}); once fixed, continue with --resume"
+    return line

@@ -1,9 +1,9 @@
 """``torchpromp replay FILE.mcap [--recover [--out FIXED.mcap]] [--plot PNG]``.
 
-Reads a recording back (:func:`torchpromp.recording.read_recording`), prints a summary
+Reads a recording back (:func:`torchpromp.io.read_recording`), prints a summary
 table and optionally plots the joint positions of every trajectory, with the mean
 +/- 2 sigma band of each recorded primitive. ``--recover`` reads an unfinished or
-truncated file in file order instead (:func:`torchpromp.recording.recover_recording`)
+truncated file in file order instead (:func:`torchpromp.io.recover_recording`)
 and ``--out`` rewrites what it recovered as a valid, indexed file. Errors are one line
 on stderr and exit status 2, never a traceback.
 """
@@ -17,13 +17,38 @@ from pathlib import Path
 import torch
 
 from ..io import Recording, RecordingError, read_recording, recover_recording, summarize
+from .outdir import existing_ancestor
 
 __all__ = ["add_parser", "plot_recording", "run"]
 
 
+DESCRIPTION = """\
+Read an MCAP recording back, print a summary table and optionally plot the joint
+positions of every trajectory with the mean +/- 2 sigma band of each recorded
+primitive. --recover reads an unfinished or truncated file in file order instead
+(keeping every trajectory that was complete) and --out rewrites what it recovered
+as a valid, indexed file.
+
+exit status: 0 done; 2 the file cannot be read or an output cannot be written
+(one line on stderr)."""
+
+_MAGIC = b"\x89MCAP0\r\n"
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return value
+
+
 def add_parser(subparsers, name: str = "replay") -> argparse.ArgumentParser:
     p = subparsers.add_parser(name, help="summarise (and plot, or recover) an MCAP recording",
-                              description=__doc__.split("\n\n")[1])
+                              description=DESCRIPTION,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("file", type=Path, help="the .mcap recording")
     p.add_argument("--recover", action="store_true",
                    help="scan an unfinished/truncated file in file order")
@@ -31,23 +56,45 @@ def add_parser(subparsers, name: str = "replay") -> argparse.ArgumentParser:
                    help="with --recover: rewrite the recovered content as a valid indexed file")
     p.add_argument("--plot", type=Path, default=None, metavar="PNG",
                    help="save a plot of the joint positions of all trajectories")
-    p.add_argument("--max-lines", type=int, default=200,
+    p.add_argument("--max-lines", type=_positive, default=200,
                    help="plot at most this many trajectories (default 200)")
     return p
 
 
+def _error(message: str) -> int:
+    print(f"torchpromp replay: error: {message}", file=sys.stderr)
+    return 2
+
+
+def _os_error(e: OSError) -> str:
+    return f"{e.filename}: {e.strerror}" if e.filename and e.strerror else str(e)
+
+
+def _ends_finished(path: Path) -> bool:
+    """The file ends with the closing MCAP magic: whatever is wrong, it is not cut."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(-len(_MAGIC), 2)
+            return f.read() == _MAGIC
+    except OSError:
+        return False
+
+
 def run(args: argparse.Namespace) -> int:
     if args.out is not None and not args.recover:
-        print("error: --out needs --recover", file=sys.stderr)
-        return 2
+        return _error("--out needs --recover")
     try:
         if args.recover:
             rec = recover_recording(args.file, args.out)
         else:
             rec = read_recording(args.file)
-    except (RecordingError, OSError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    except RecordingError as e:
+        if args.recover and "truncated" in str(e) and _ends_finished(args.file):
+            return _error(f"{args.file} cannot be recovered: it is damaged near its start "
+                          "(it ends with a complete footer, so it is not truncated)")
+        return _error(str(e))
+    except OSError as e:
+        return _error(_os_error(e))
     rows = [("file", str(args.file)), *summarize(rec)]
     if args.recover and args.out is not None:
         rows.append(("rewritten to", str(args.out)))
@@ -56,9 +103,15 @@ def run(args: argparse.Namespace) -> int:
         print(f"{k:<{width}}  {v}")
     if args.plot is not None:
         if not rec.trajectories:
-            print("error: nothing to plot (no trajectories)", file=sys.stderr)
-            return 2
-        plot_recording(rec, args.plot, max_lines=args.max_lines)
+            return _error("nothing to plot (no trajectories)")
+        base = existing_ancestor(args.plot.parent)
+        if not base.is_dir():
+            return _error(f"cannot write the plot {args.plot}: {base} is a file, not a folder")
+        try:
+            args.plot.parent.mkdir(parents=True, exist_ok=True)
+            plot_recording(rec, args.plot, max_lines=args.max_lines)
+        except OSError as e:  # e.g. a parent of --plot is a file
+            return _error(f"cannot write the plot {args.plot}: {_os_error(e)}")
         print(f"{'plot':<{width}}  {args.plot}")
     return 0
 
@@ -77,6 +130,8 @@ def plot_recording(rec: Recording, path: str | Path, max_lines: int = 200) -> No
     rows = (d + cols - 1) // cols
     fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.8 * rows), squeeze=False,
                              sharex=True)
+    if isinstance(max_lines, bool) or not isinstance(max_lines, int) or max_lines < 1:
+        raise ValueError(f"max_lines must be an int >= 1, got {max_lines!r}")
     step = max(1, len(trajs) // max_lines)
     shown = trajs[::step]
     bands = []

@@ -17,6 +17,7 @@ from ..avoid import avoid
 from ..io import Recorder
 from ..promp import ProMP
 from .model import F64, Model, _targets_to_primitive, sample_targets
+from .outdir import atomic_write_text, read_json
 from .recipe import Recipe
 
 SHARD_DONE = "done.json"
@@ -154,7 +155,7 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
     lap("recording")
     result = ShardResult(index, n, Counter(s.lower() for s in status), dict(secs),
                          int(feasible.sum()))
-    (shard_dir / SHARD_DONE).write_text(json.dumps(
+    atomic_write_text(shard_dir / SHARD_DONE, json.dumps(
         {"index": index, "n": n, "seed": seed, "feasible": result.feasible,
          "status": dict(result.status), "seconds": result.seconds}, indent=1))
     return result
@@ -170,9 +171,14 @@ def _recorder_options(model: Model) -> dict:
 
 
 def _load_done(shard_dir: Path) -> ShardResult | None:
-    done = shard_dir / SHARD_DONE
-    if not done.is_file():
+    """The finished shard in ``shard_dir``; None (redo it) when its marker is missing or
+    damaged, or its recording is gone."""
+    d = read_json(shard_dir / SHARD_DONE)
+    if d is None or not (shard_dir / "trajectories.mcap").is_file():
         return None
-    d = json.loads(done.read_text())
-    return ShardResult(d["index"], d["n"], Counter(d["status"]), d["seconds"], d["feasible"])
+    try:
+        return ShardResult(int(d["index"]), int(d["n"]), Counter(d["status"]),
+                           dict(d["seconds"]), int(d["feasible"]))
+    except (KeyError, TypeError, ValueError):
+        return None
 
