@@ -38,7 +38,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from .export import export_lerobot_from_shards, merge_recordings
-from .model import build_model
+from .model import Model, build_model
 from .outdir import (
     API_NAMES,
     CLI_NAMES,
@@ -113,9 +113,9 @@ def _run_job(recipe, out, n, seed, overwrite: bool, resume: bool, progress: bool
     stage = _Stage()
     folder = None
     try:
-        model = _prepare(recipe)
+        model, seeds, sizes = _prepare(recipe)
         with RunFolder(out, recipe, overwrite, resume, names) as folder:
-            summary = _generate(model, out, progress, plots, stage, t_start)
+            summary = _generate(model, seeds, sizes, out, progress, plots, stage, t_start)
             folder.finish()
         return summary
     except KeyboardInterrupt:
@@ -134,27 +134,34 @@ def _run_job(recipe, out, n, seed, overwrite: bool, resume: bool, progress: bool
         raise
 
 
-def _prepare(recipe: Recipe):
-    """The model, built before anything is written; a recipe the model cannot be built
-    from is a :class:`RecipeError` (its limits belong in the recipe's validation: this
-    keeps what slips through to one line)."""
+def _prepare(recipe: Recipe) -> tuple[Model, list[int], list[int]]:
+    """The model and the shards' seeds and sizes, before anything is written. A recipe
+    they cannot be made from is a :class:`RecipeError`. (The model's limits belong in
+    the recipe's validation; this keeps whatever slips through to one line.)"""
     try:
         model = build_model(recipe)
     except RecipeError:
         raise
     except (ValueError, RuntimeError, MemoryError, OverflowError) as exc:
-        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:300]
-        raise RecipeError(f"recipe {recipe.name!r}: the model cannot be built: {first}") \
-            from exc
-    return model
+        raise RecipeError(f"recipe {recipe.name!r}: the model cannot be built: "
+                          f"{_first_line(exc)}") from exc
+    try:
+        return model, recipe.shard_seeds(), recipe.shard_sizes()
+    except (TypeError, RuntimeError, MemoryError, OverflowError) as exc:
+        raise RecipeError(f"output.n_trajectories: {recipe.n_trajectories} trajectories in "
+                          f"{recipe.n_shards} shards cannot be planned: "
+                          f"{_first_line(exc)}") from exc
 
 
-def _generate(model, out: Path, progress: bool, plots: bool, stage: _Stage,
-              t_start: float) -> dict:
+def _first_line(exc: BaseException) -> str:
+    return (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
+
+
+def _generate(model: Model, seeds: list[int], sizes: list[int], out: Path, progress: bool,
+              plots: bool, stage: _Stage, t_start: float) -> dict:
     """The run proper, in a folder :class:`RunFolder` holds."""
     recipe = model.recipe
     stage.name = "generating the shards"
-    seeds, sizes = recipe.shard_seeds(), recipe.shard_sizes()
     shards_dir = out / "shards"
     results: list[ShardResult] = []
     bar = tqdm(total=recipe.n_trajectories, desc="trajectories", unit="traj",

@@ -1,0 +1,561 @@
+"""Faults injected into ``torchpromp generate`` and ``replay`` as a user meets them:
+overwrite and resume of the wrong folder, concurrent runs, torn markers, disk full,
+permission denied, bad paths, nothing solved, bad recipes, Ctrl-C and SIGKILL at every
+stage, damaged recordings. The CLI's promise is checked where the CLI is the subject:
+exit 0 done, 2 bad input or environment (one line on stderr, no traceback), 3 nothing
+solved, 130 interrupted.
+
+Disk full and permission errors are injected in-process (OSError(ENOSPC) / EACCES at
+the write layer): the tests run as root here, and root ignores file permissions."""
+
+import errno
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from torchpromp.io import Recorder, RecordingError, read_recording, recover_recording
+from torchpromp.jobs import generate as gen_mod
+from torchpromp.jobs import outdir
+from torchpromp.jobs.cli import main
+from torchpromp.jobs.generate import JobInterrupted, generate
+from torchpromp.jobs.outdir import (
+    LOCK,
+    MANIFEST,
+    OutDirBusy,
+    OutDirNotEmpty,
+    ResumeMismatch,
+    atomic_write_text,
+)
+from torchpromp.jobs.recipe import RecipeError
+
+ROOT = Path(__file__).resolve().parents[2]
+DATASETS = ROOT / "datasets"
+ENV = {**os.environ, "PYTHONPATH": str(ROOT), "HF_HUB_OFFLINE": "1", "MPLBACKEND": "Agg",
+       "OMP_NUM_THREADS": "1"}
+
+
+def _tiny(text: str) -> str:
+    """The planar recipe, 4 trajectories in 2 shards and a small contextual fit."""
+    for a, b in (("n_samples = 500", "n_samples = 50"), ("n_trajectories = 200",
+                 "n_trajectories = 4"), ("shard_size = 100", "shard_size = 2")):
+        assert a in text
+        text = text.replace(a, b)
+    return text
+
+
+@pytest.fixture(scope="module")
+def recipe_file(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("recipe") / "tiny.toml"
+    path.write_text(_tiny((DATASETS / "planar_2dof.toml").read_text()))
+    return path
+
+
+@pytest.fixture(scope="module")
+def reference(recipe_file, tmp_path_factory) -> Path:
+    """A finished run: what every resumed or overwritten run must reproduce."""
+    out = tmp_path_factory.mktemp("ref") / "run"
+    generate(recipe_file, out, progress=False, plots=False)
+    return out
+
+
+def _copy(reference: Path, dst: Path) -> Path:
+    shutil.copytree(reference, dst)
+    return dst
+
+
+def _same_outputs(out: Path, reference: Path) -> None:
+    assert (out / "trajectories.mcap").read_bytes() == \
+        (reference / "trajectories.mcap").read_bytes()
+    for name in ("data/chunk-000/file-000.parquet", "meta/info.json"):
+        assert (out / "lerobot" / name).read_bytes() == \
+            (reference / "lerobot" / name).read_bytes()
+    assert json.loads((out / MANIFEST).read_text())["state"] == "finished"
+    assert not (out / LOCK).exists()
+    assert not list(out.glob("*.partial"))
+
+
+def _cli(capfd, *argv) -> tuple[int, list[str]]:
+    """Run the CLI in-process: exit code, non-empty stderr lines (fd level)."""
+    code = main([str(a) for a in argv])
+    err = capfd.readouterr().err
+    return code, [line for line in err.splitlines() if line.strip()]
+
+
+def _cli_subprocess(*argv, cwd=None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "torchpromp.jobs.cli", *map(str, argv)],
+                          capture_output=True, text=True, env=ENV, cwd=cwd, timeout=300)
+
+
+def _one_line(stderr: str) -> str:
+    lines = [line for line in stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, stderr
+    assert "Traceback" not in stderr
+    return lines[0]
+
+
+# ------------------------------------------------------------ 1. overwrite
+def test_overwrite_removes_only_what_the_run_wrote(reference, recipe_file, tmp_path):
+    out = _copy(reference, tmp_path / "run")
+    (out / "notes.txt").write_text("mine")
+    (out / "plots").mkdir()
+    (out / "plots" / "mine.png").write_bytes(b"png")
+    (out / "shards" / "shard_0001" / "done.json").unlink()  # an unfinished run
+    generate(recipe_file, out, overwrite=True, progress=False, plots=False)
+    assert (out / "notes.txt").read_text() == "mine"
+    assert (out / "plots" / "mine.png").read_bytes() == b"png"
+    _same_outputs(out, reference)
+
+
+def test_overwrite_refuses_a_folder_that_is_not_a_torchpromp_output(recipe_file, tmp_path):
+    """``--out .`` in a user's folder: one line naming it, exit 2, nothing deleted."""
+    (tmp_path / "thesis.tex").write_text("years of work")
+    r = _cli_subprocess("generate", recipe_file, "--out", ".", "--overwrite", "--quiet",
+                        cwd=tmp_path)
+    assert r.returncode == 2
+    line = _one_line(r.stderr)
+    assert "--out ." in line and "not a torchpromp output" in line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["thesis.tex"]
+    with pytest.raises(OutDirNotEmpty, match="not a torchpromp output"):
+        generate(recipe_file, tmp_path, overwrite=True, progress=False)
+
+
+def test_messages_name_python_arguments_from_python_and_flags_from_the_cli(
+        reference, recipe_file, capfd):
+    with pytest.raises(FileExistsError, match=r"overwrite=True .*resume=True"):
+        generate(recipe_file, reference, progress=False)
+    code, err = _cli(capfd, "generate", recipe_file, "--out", reference, "--quiet")
+    assert code == 2 and len(err) == 1
+    assert "--overwrite" in err[0] and "--resume" in err[0] and "=True" not in err[0]
+
+
+# --------------------------------------------------------------- 2. resume
+@pytest.mark.parametrize(("change", "message"), [
+    ({"seed": 5}, "seed=0, not 5"),
+    ({"n": 3}, "n=4, not 3"),
+    ({"shard_size": 4}, "shard_size=2, not 4"),
+    ({"prior_var": 0.3}, "recipe differs (prior_var: 0.2 then, 0.3 now)"),
+])
+def test_resume_refuses_a_run_with_other_settings(reference, recipe_file, change, message):
+    from torchpromp.jobs.recipe import load_recipe
+
+    n, seed = change.pop("n", None), change.pop("seed", None)
+    recipe = load_recipe(recipe_file).with_overrides(**change)
+    before = sorted(p.name for p in reference.rglob("*"))
+    with pytest.raises(ResumeMismatch) as info:
+        generate(recipe, reference, n=n, seed=seed, resume=True, progress=False)
+    assert message in str(info.value) and "\n" not in str(info.value)
+    assert sorted(p.name for p in reference.rglob("*")) == before
+
+
+def test_resume_mismatch_from_the_cli_is_one_line_naming_the_flag(reference, recipe_file,
+                                                                  capfd):
+    code, err = _cli(capfd, "generate", recipe_file, "--out", reference, "--resume",
+                     "--seed", "5", "--quiet")
+    assert code == 2 and len(err) == 1 and "--seed 0, not 5" in err[0]
+
+
+# ----------------------------------------------------------------- 3. lock
+_HOLD = textwrap.dedent("""
+    import sys, time
+    from pathlib import Path
+    from torchpromp.jobs.outdir import _locked, API_NAMES
+    with _locked(Path(sys.argv[1]), API_NAMES):
+        print("locked", flush=True)
+        time.sleep(120)
+""")
+
+
+def test_a_folder_in_use_is_refused_naming_the_pid_and_a_stale_lock_is_taken_over(
+        reference, recipe_file, tmp_path):
+    out = _copy(reference, tmp_path / "run")
+    holder = subprocess.Popen([sys.executable, "-c", _HOLD, str(out)], env=ENV,
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        with pytest.raises(OutDirBusy, match=f"in use by another torchpromp run \\(PID "
+                                             f"{holder.pid}\\)"):
+            generate(recipe_file, out, resume=True, progress=False, plots=False)
+        with pytest.raises(OutDirBusy):
+            generate(recipe_file, out, overwrite=True, progress=False, plots=False)
+    finally:
+        holder.kill()
+        holder.wait()
+    # the killed holder's lock file is still there, with its dead PID
+    assert (out / LOCK).read_text().split() == [str(holder.pid)]
+    generate(recipe_file, out, resume=True, progress=False, plots=False)
+    _same_outputs(out, reference)
+
+
+# ------------------------------------------------------ 4. atomic markers
+def test_atomic_write_leaves_the_old_file_when_the_write_fails(tmp_path, monkeypatch):
+    path = tmp_path / "done.json"
+    atomic_write_text(path, '{"old": 1}')
+
+    def full(*args):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(outdir.os, "replace", full)
+    with pytest.raises(OSError, match="No space"):
+        atomic_write_text(path, '{"new": 2}')
+    assert path.read_text() == '{"old": 1}'
+    assert [p.name for p in tmp_path.iterdir()] == ["done.json"]  # no temporary left
+
+
+@pytest.mark.parametrize("damage", ["torn", "empty", "not_json_object", "no_recording"])
+def test_a_damaged_done_marker_means_the_shard_is_redone(reference, recipe_file, tmp_path,
+                                                         damage):
+    out = _copy(reference, tmp_path / "run")
+    shard = out / "shards" / "shard_0001"
+    done = shard / "done.json"
+    if damage == "torn":
+        done.write_bytes(done.read_bytes()[: len(done.read_bytes()) // 2])
+    elif damage == "empty":
+        done.write_bytes(b"")
+    elif damage == "not_json_object":
+        done.write_text("[1, 2]")
+    else:
+        (shard / "trajectories.mcap").unlink()
+    generate(recipe_file, out, resume=True, progress=False, plots=False)
+    _same_outputs(out, reference)
+    assert json.loads(done.read_text())["index"] == 1
+
+
+# ---------------------------------------------- 5. disk full, permissions, paths
+def _fail_on_call(monkeypatch, owner, name: str, k: int, exc: OSError) -> None:
+    """Make ``owner.name`` raise ``exc`` on its ``k``-th call (1-based)."""
+    orig = getattr(owner, name)
+    calls = [0]
+
+    def wrapper(*args, **kwargs):
+        calls[0] += 1
+        if calls[0] == k:
+            raise exc
+        return orig(*args, **kwargs)
+
+    monkeypatch.setattr(owner, name, wrapper)
+
+
+def test_disk_full_in_a_shard_is_one_line_and_resume_completes(
+        reference, recipe_file, tmp_path, capfd, monkeypatch):
+    out = tmp_path / "run"
+    with monkeypatch.context() as m:
+        _fail_on_call(m, Recorder, "write_trajectory", 3,
+                      OSError(errno.ENOSPC, "No space left on device"))
+        code, err = _cli(capfd, "generate", recipe_file, "--out", out, "--quiet",
+                         "--no-plots")
+    assert code == 2 and len(err) == 1, err
+    assert str(out) in err[0] and "No space left on device" in err[0]
+    assert "generating the shards" in err[0] and "--resume" in err[0]
+    assert not (out / "lerobot").exists()
+    # space freed: resume completes to the same bytes
+    code, err = _cli(capfd, "generate", recipe_file, "--out", out, "--quiet", "--no-plots",
+                     "--resume")
+    assert code == 0, err
+    _same_outputs(out, reference)
+
+
+def test_disk_full_in_the_lerobot_export_leaves_no_half_written_dataset(
+        reference, recipe_file, tmp_path, capfd, monkeypatch):
+    from torchpromp.io.lerobot import LeRobotWriter
+
+    out = _copy(reference, tmp_path / "run")
+    (out / "trajectories.mcap").unlink()
+    shutil.rmtree(out / "lerobot")
+    with monkeypatch.context() as m:
+        _fail_on_call(m, LeRobotWriter, "add_episode", 2,
+                      OSError(errno.ENOSPC, "No space left on device"))
+        code, err = _cli(capfd, "generate", recipe_file, "--out", out, "--quiet",
+                         "--no-plots", "--resume")
+    assert code == 2 and len(err) == 1, err
+    assert "No space left on device" in err[0] and "LeRobot" in err[0]
+    assert not (out / "lerobot").exists()  # only lerobot.partial, which resume redoes
+    code, err = _cli(capfd, "generate", recipe_file, "--out", out, "--quiet", "--no-plots",
+                     "--resume")
+    assert code == 0, err
+    _same_outputs(out, reference)
+
+
+def test_permission_denied_names_the_path(reference, recipe_file, tmp_path, capfd,
+                                          monkeypatch):
+    out = _copy(reference, tmp_path / "run")
+    target = out / "trajectories.mcap.partial"
+
+    def denied(*args, **kwargs):
+        raise PermissionError(errno.EACCES, "Permission denied", str(target))
+
+    monkeypatch.setattr(gen_mod, "merge_recordings", denied)
+    code, err = _cli(capfd, "generate", recipe_file, "--out", out, "--quiet", "--resume")
+    assert code == 2 and len(err) == 1
+    assert err[0].startswith(f"torchpromp generate: error: {target}: Permission denied")
+
+
+def test_out_under_a_regular_file_is_one_line(recipe_file, tmp_path, capfd):
+    (tmp_path / "afile").write_text("x")
+    code, err = _cli(capfd, "generate", recipe_file, "--out", tmp_path / "afile" / "run",
+                     "--quiet")
+    assert code == 2 and len(err) == 1
+    assert f"{tmp_path / 'afile'} is a file" in err[0]
+    assert (tmp_path / "afile").read_text() == "x"
+
+
+# ---------------------------------------------------------- 6. nothing solved
+def test_nothing_solved_exits_3_and_writes_no_lerobot_folder(recipe_file, tmp_path, capfd):
+    text = recipe_file.read_text().replace("clearance = 0.15", "clearance = 5.0")
+    bad = tmp_path / "unsolvable.toml"
+    bad.write_text(text)
+    out = tmp_path / "run"
+    code, err = _cli(capfd, "generate", bad, "--out", out, "--quiet", "--no-plots")
+    assert code == 3 and len(err) == 1 and "no trajectory was solved" in err[0]
+    assert not (out / "lerobot").exists() and not (out / "lerobot.partial").exists()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["n_feasible"] == 0 and summary["outputs"]["lerobot"] is None
+    assert len(read_recording(out / "trajectories.mcap")) == 4  # the MCAP keeps them all
+
+
+# --------------------------------------------------------- 7. model errors
+_BUILD_ERRORS = {
+    "n_samples_1": ("planar_2dof.toml", "n_samples = 500", "n_samples = 1", "n_samples"),
+    "prior_var_tiny": ("planar_2dof.toml", "prior_var = 0.2", "prior_var = 1e-300",
+                       "prior_var"),
+    "prior_var_huge": ("planar_2dof.toml", "prior_var = 0.2", "prior_var = 1e300",
+                       "prior_var"),
+    "unreachable_goal": ("wam_reach.toml", "low = [0.65, -0.10]\nhigh = [0.75, 0.10]",
+                         "low = [3.0, -0.10]\nhigh = [3.1, 0.10]", "goal"),
+}
+
+
+def _broken(tmp_path: Path, case: str) -> Path:
+    name, a, b, _ = _BUILD_ERRORS[case]
+    text = (DATASETS / name).read_text()
+    assert a in text
+    path = tmp_path / f"{case}.toml"
+    path.write_text(text.replace(a, b))
+    return path
+
+
+@pytest.mark.parametrize("case", sorted(_BUILD_ERRORS))
+def test_a_recipe_the_model_cannot_be_built_from_is_one_line_and_writes_nothing(
+        tmp_path, capfd, case):
+    out = tmp_path / "run"
+    code, err = _cli(capfd, "generate", _broken(tmp_path, case), "--out", out, "--quiet")
+    assert code == 2
+    assert len(err) == 1 or case == "prior_var_tiny", err  # MKL prints its own line
+    assert err[-1].startswith("torchpromp generate: error:")
+    if case == "unreachable_goal":  # needs the robot's kinematics: checked before writing
+        assert "[3.05, 0.0] is not reachable" in err[-1]
+    assert not out.exists()
+
+
+# The model's limits belong in the recipe's validation (one place for the validator and
+# the model's limits): these XPASS, and their marks go, once it has them.
+_RECIPE_LIMIT = pytest.mark.xfail(strict=True, reason="the recipe's validation does not "
+                                  "know this model limit yet")
+
+
+@pytest.mark.parametrize("case", [pytest.param(c, marks=_RECIPE_LIMIT) for c in
+                                  ("n_samples_1", "prior_var_huge", "prior_var_tiny")])
+def test_a_model_limit_is_refused_when_the_recipe_is_read_naming_the_key(tmp_path, case):
+    from torchpromp.jobs.recipe import load_recipe
+
+    with pytest.raises(RecipeError, match=_BUILD_ERRORS[case][3]):
+        load_recipe(_broken(tmp_path, case))
+
+
+@pytest.mark.parametrize("n", [pytest.param(10**20, marks=_RECIPE_LIMIT)])
+def test_an_absurd_n_is_refused_by_the_recipe(recipe_file, n):
+    from torchpromp.jobs.recipe import load_recipe
+
+    with pytest.raises(RecipeError, match="n_trajectories"):
+        load_recipe(recipe_file).with_overrides(n_trajectories=n)
+
+
+def test_an_absurd_n_is_refused_in_one_line(recipe_file, tmp_path, capfd):
+    out = tmp_path / "run"
+    code, err = _cli(capfd, "generate", recipe_file, "--out", out, "--n", 10**20, "--quiet")
+    assert code == 2 and len(err) == 1 and not out.exists()
+
+
+# --------------------------------------------------------------- 8. Ctrl-C
+def _interrupt(*args, **kwargs):
+    raise KeyboardInterrupt
+
+
+@pytest.mark.parametrize("stage", ["building the model", "generating the shards",
+                                   "merging the shards", "exporting the LeRobot dataset",
+                                   "plotting"])
+def test_ctrl_c_is_one_line_with_the_resume_hint_in_every_stage(
+        reference, recipe_file, tmp_path, capfd, monkeypatch, stage):
+    from torchpromp.io.lerobot import LeRobotWriter
+
+    out = tmp_path / "run"
+    if stage != "generating the shards":  # start from finished shards: faster
+        _copy(reference, out)
+        (out / "trajectories.mcap").unlink()
+    target = {"building the model": (gen_mod, "build_model"),
+              "generating the shards": (Recorder, "write_trajectory"),
+              "merging the shards": (gen_mod, "merge_recordings"),
+              "exporting the LeRobot dataset": (LeRobotWriter, "add_episode"),
+              "plotting": (gen_mod, "plot_run")}[stage]
+    monkeypatch.setattr(*target, _interrupt)
+    code, err = _cli(capfd, "generate", recipe_file, "--out", out, "--quiet", "--resume")
+    assert code == 130 and len(err) == 1, err
+    assert f"interrupted while {stage}" in err[0]
+    if stage != "building the model":
+        assert err[0].endswith(f"--out {out} --resume")
+    with pytest.raises(JobInterrupted, match=f"while {stage}.*resume=True"
+                       if stage != "building the model" else "nothing was written"):
+        generate(recipe_file, out, resume=True, progress=False)
+
+
+def test_a_real_sigint_during_the_lerobot_export_is_one_line_and_resumes(
+        reference, recipe_file, tmp_path):
+    out = _copy(reference, tmp_path / "run")
+    (out / "trajectories.mcap").unlink()
+    shutil.rmtree(out / "lerobot")
+    code = textwrap.dedent(f"""
+        import os, signal, sys
+        from torchpromp.io.lerobot import LeRobotWriter
+        from torchpromp.jobs.cli import main
+        orig = LeRobotWriter.add_episode
+        def add(self, *a, **k):
+            os.kill(os.getpid(), signal.SIGINT)
+            return orig(self, *a, **k)
+        LeRobotWriter.add_episode = add
+        sys.exit(main(["generate", {str(recipe_file)!r}, "--out", {str(out)!r}, "--quiet",
+                       "--no-plots", "--resume"]))
+    """)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=ENV,
+                       timeout=300)
+    assert r.returncode == 130
+    assert "exporting the LeRobot dataset" in _one_line(r.stderr)
+    generate(recipe_file, out, resume=True, progress=False, plots=False)
+    _same_outputs(out, reference)
+
+
+# ---------------------------------------------- kill/resume (holds today: kept)
+_KILL = textwrap.dedent("""
+    import os, signal, sys
+    from torchpromp.io import Recorder
+    from torchpromp.io.lerobot import LeRobotWriter
+    from torchpromp.jobs import generate as g, outdir, shard
+    stage, k = sys.argv[3], int(sys.argv[4])
+    owner, name = {"record": (Recorder, "write_trajectory"),
+                   "marker": (outdir.os, "replace"),
+                   "lerobot": (LeRobotWriter, "add_episode"),
+                   "summary": (g, "atomic_write_text")}[stage]
+    orig, calls = getattr(owner, name), [0]
+    def killer(*a, **kw):
+        calls[0] += 1
+        if calls[0] == k:
+            os.kill(os.getpid(), signal.SIGKILL)
+        return orig(*a, **kw)
+    setattr(owner, name, killer)
+    g.generate(sys.argv[1], sys.argv[2], progress=False, plots=False)
+""")
+
+
+# (stage, k): kill at the k-th call. record 1-4: the shards' trajectories, 5-8: the
+# merge; marker 1: the manifest, 2: shard 0's done.json; lerobot 3: mid-export.
+_KILLS = [("record", 3), ("marker", 2), ("record", 6), ("lerobot", 3), ("summary", 1),
+          ("marker", 1), ("record", 1)]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("stage", "k"), _KILLS if os.environ.get("TORCHPROMP_SLOW")
+                         else _KILLS[:1])
+def test_sigkill_at_any_stage_resumes_to_identical_output(reference, recipe_file, tmp_path,
+                                                          stage, k):
+    """SIGKILL at an injected point, then ``--resume``: byte-identical outputs. The
+    default suite kills in the middle of a shard; TORCHPROMP_SLOW=1 runs the whole
+    sweep (about 10 s a point here)."""
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-c", _KILL, str(recipe_file), str(out), stage,
+                        str(k)], capture_output=True, text=True, env=ENV, timeout=300)
+    assert r.returncode == -signal.SIGKILL, r.stderr
+    generate(recipe_file, out, resume=True, progress=False, plots=False)
+    _same_outputs(out, reference)
+
+
+# ----------------------------------------------- damaged recordings (hold today: kept)
+def test_damaged_shard_recordings_never_give_wrong_data(reference, tmp_path):
+    """Cuts and one-byte flips of a real recording: reading either refuses with a
+    RecordingError or returns the source's trajectories; recovery returns a prefix of
+    them (every trajectory complete before the damage, for a cut)."""
+    import random
+
+    src_path = reference / "trajectories.mcap"
+    data = src_path.read_bytes()
+    source = read_recording(src_path).trajectories
+    rng = random.Random(0)
+    cuts = sorted({0, 5, 8, 30, len(data) // 4, len(data) // 2, len(data) - 30,
+                   len(data) - 1, *rng.sample(range(len(data)), 8)})
+    flips = sorted(rng.sample(range(len(data)), 16))
+    damaged = [(f"cut{c}", data[:c]) for c in cuts]
+    for p in flips:
+        b = bytearray(data)
+        b[p] ^= 0xFF
+        damaged.append((f"flip{p}", bytes(b)))
+
+    def same(a, b) -> bool:
+        return a.q.numpy().tobytes() == b.q.numpy().tobytes() and a.info == b.info
+
+    for name, blob in damaged:
+        path = tmp_path / f"{name}.mcap"
+        path.write_bytes(blob)
+        try:
+            rec = read_recording(path)
+            assert len(rec) == len(source) and all(map(same, rec.trajectories, source))
+        except RecordingError:
+            pass
+        try:
+            rec = recover_recording(path)
+        except RecordingError:
+            continue
+        assert len(rec) <= len(source)
+        assert all(map(same, rec.trajectories, source[: len(rec)])), name
+
+
+# --------------------------------------------------------------- 9. replay
+@pytest.fixture(scope="module")
+def a_recording(reference) -> Path:
+    return reference / "trajectories.mcap"
+
+
+def test_replay_plot_under_a_regular_file_is_one_line(a_recording, tmp_path, capfd):
+    (tmp_path / "afile").write_text("x")
+    code, err = _cli(capfd, "replay", a_recording, "--plot", tmp_path / "afile" / "p.png")
+    assert code == 2 and len(err) == 1 and "is a file" in err[0]
+
+
+def test_replay_plot_into_a_new_folder_works(a_recording, tmp_path, capfd):
+    code, _ = _cli(capfd, "replay", a_recording, "--plot", tmp_path / "new" / "p.png",
+                   "--max-lines", 1)
+    assert code == 0 and (tmp_path / "new" / "p.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_replay_max_lines_zero_is_a_one_line_usage_error(a_recording, tmp_path, capfd):
+    with pytest.raises(SystemExit) as info:
+        main(["replay", str(a_recording), "--max-lines", "0", "--plot", str(tmp_path / "p.png")])
+    assert info.value.code == 2
+    err = capfd.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "--max-lines" in err
+    assert not (tmp_path / "p.png").exists()
+
+
+def test_replay_recover_says_damaged_not_truncated_for_a_header_flip(a_recording, tmp_path,
+                                                                     capfd):
+    data = bytearray(a_recording.read_bytes())
+    data[20] ^= 0xFF  # inside the header record
+    bad = tmp_path / "flip.mcap"
+    bad.write_bytes(bytes(data))
+    for extra in ((), ("--recover",)):
+        code, err = _cli(capfd, "replay", bad, *extra)
+        assert code == 2 and len(err) == 1
+        assert "damaged" in err[0] and "truncated" not in err[0].split("not truncated")[0]
