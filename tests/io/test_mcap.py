@@ -634,7 +634,8 @@ def test_replay_on_truncated_file_exits_cleanly_and_recovers(recording, tmp_path
     cut.write_bytes(path.read_bytes()[: _chunk_ends(path)[2] + 5])
     assert _cli(str(cut)) == 2
     err = capsys.readouterr().err
-    assert err.startswith("error:") and "--recover" in err and "Traceback" not in err
+    assert err.startswith("torchpromp replay: error:") and "--recover" in err
+    assert "Traceback" not in err
     fixed = tmp_path / "fixed.mcap"
     assert _cli(str(cut), "--recover", "--out", str(fixed)) == 0
     assert "no (recovered)" in capsys.readouterr().out

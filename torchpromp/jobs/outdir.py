@@ -337,6 +337,9 @@ class RunFolder:
             self._lock.__enter__()
             old = check_out(self.out, self.recipe, self.overwrite, self.resume, self.names,
                             locked=True)
+            for tmp in self.out.glob(".*.tmp"):  # left by a run killed mid-write
+                if tmp.name.startswith((f".{MANIFEST}.", ".summary.json.")):
+                    tmp.unlink()
             if old is not None and self.overwrite:
                 for entry in old.get("writes", RUN_ENTRIES):
                     if entry in RUN_ENTRIES:  # never a path a damaged manifest names
