@@ -305,6 +305,18 @@ def test_out_under_a_regular_file_is_one_line(recipe_file, tmp_path, capfd):
     assert (tmp_path / "afile").read_text() == "x"
 
 
+def test_a_finished_shard_damaged_since_is_one_line_naming_it(reference, recipe_file,
+                                                               tmp_path, capfd):
+    out = _copy(reference, tmp_path / "run")
+    rec = out / "shards" / "shard_0001" / "trajectories.mcap"
+    data = bytearray(rec.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    rec.write_bytes(bytes(data))
+    code, err = _cli(capfd, "generate", recipe_file, "--out", out, "--quiet", "--resume")
+    assert code == 2 and len(err) == 1
+    assert "shard_0001" in err[0] and "damaged" in err[0] and "--resume" in err[0]
+
+
 # ---------------------------------------------------------- 6. nothing solved
 def test_nothing_solved_exits_3_and_writes_no_lerobot_folder(recipe_file, tmp_path, capfd):
     text = recipe_file.read_text().replace("clearance = 0.15", "clearance = 5.0")
@@ -406,12 +418,17 @@ def test_ctrl_c_is_one_line_with_the_resume_hint_in_every_stage(
     monkeypatch.setattr(*target, _interrupt)
     code, err = _cli(capfd, "generate", recipe_file, "--out", out, "--quiet", "--resume")
     assert code == 130 and len(err) == 1, err
-    assert f"interrupted while {stage}" in err[0]
-    if stage != "building the model":
-        assert err[0].endswith(f"--out {out} --resume")
-    with pytest.raises(JobInterrupted, match=f"while {stage}.*resume=True"
-                       if stage != "building the model" else "nothing was written"):
+    assert f"interrupted while {stage}" in err[0] and err[0].endswith(f"--out {out} --resume")
+    with pytest.raises(JobInterrupted, match=f"while {stage}.*resume=True"):
         generate(recipe_file, out, resume=True, progress=False)
+
+
+def test_ctrl_c_before_anything_is_written_says_so(recipe_file, tmp_path, capfd, monkeypatch):
+    monkeypatch.setattr(gen_mod, "build_model", _interrupt)
+    out = tmp_path / "run"
+    code, err = _cli(capfd, "generate", recipe_file, "--out", out, "--quiet")
+    assert code == 130 and len(err) == 1 and "nothing was written" in err[0]
+    assert not out.exists()
 
 
 def test_a_real_sigint_during_the_lerobot_export_is_one_line_and_resumes(

@@ -20,6 +20,11 @@ shards' recordings in order and streams their solved trajectories into the LeRob
 dataset (memory bounded by one shard; lerobot's own dataset aggregation holds every
 episode's data in memory). An interrupted run keeps its finished shards and is
 continued with ``--resume``.
+
+The folder is claimed, locked and written as :mod:`torchpromp.jobs.outdir` describes
+(a manifest of what the run writes, a lock naming its PID, atomic markers); the merged
+recording and the LeRobot dataset are written under ``.partial`` names and renamed
+when complete, and no LeRobot dataset is written when no trajectory was solved.
 """
 
 from __future__ import annotations
@@ -37,6 +42,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from ..io import RecordingError
 from .export import export_lerobot_from_shards, merge_recordings
 from .model import Model, build_model
 from .outdir import (
@@ -111,25 +117,25 @@ def _run_job(recipe, out, n, seed, overwrite: bool, resume: bool, progress: bool
     if resume and held is not None:  # the output keeps the recipe text it started with
         recipe = dataclasses.replace(recipe, source=held.get("recipe_source", recipe.source))
     stage = _Stage()
-    folder = None
+    ours = resume  # the folder's manifest describes this run
     try:
         model, seeds, sizes = _prepare(recipe)
         with RunFolder(out, recipe, overwrite, resume, names) as folder:
+            ours = True
             summary = _generate(model, seeds, sizes, out, progress, plots, stage, t_start)
             folder.finish()
         return summary
     except KeyboardInterrupt:
-        resumable = folder is not None and out.is_dir() and (out / MANIFEST).is_file()
-        k = completed_shards(out) if resumable else 0
+        resumable = ours and (out / MANIFEST).is_file()
         msg = f"interrupted while {stage.name}"
         if resumable:
-            msg += (f": {k} of {recipe.n_shards} shards are complete in {out}; continue "
-                    f"with {names.resume}")
+            msg += (f": {completed_shards(out)} of {recipe.n_shards} shards are complete in "
+                    f"{out}; continue with {names.resume}")
         else:
             msg += "; nothing was written"
         raise JobInterrupted(msg, stage.name, out, resumable) from None
     except OSError as exc:
-        if folder is not None:
+        if ours and (out / MANIFEST).is_file():
             exc.add_note(f"while {stage.name} in {out}")
         raise
 
@@ -297,6 +303,8 @@ def run(args) -> int:
                      progress=not args.quiet, plots=not args.no_plots, names=CLI_NAMES)
     except (RecipeError, OutDirError) as exc:
         return _error(str(exc))
+    except RecordingError as exc:  # a finished shard's recording damaged since
+        return _error(f"{exc}; remove that shard's folder and continue with --resume")
     except JobInterrupted as exc:
         again = f": torchpromp generate {args.recipe} --out {args.out} --resume" \
             if exc.resumable else ""

@@ -28,6 +28,7 @@ import contextlib
 import json
 import os
 import shutil
+import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -218,14 +219,14 @@ def check_out(out: Path, recipe: Recipe, overwrite: bool, resume: bool,
     base = existing_ancestor(out)
     if not base.is_dir():
         where = "" if base == out else f" ({base} is a file)"
-        raise NotADirectoryError(f"{names.out} {out}: not a folder{where}")
+        raise NotADirectoryError(f"{names.value('out', str(out))}: not a folder{where}")
     if base != out or not _entries(out):
         return None
     manifest = read_json(out / MANIFEST)
     if manifest is None or manifest.get("format") != FORMAT:
         why = "its torchpromp-run.json is damaged" if (out / MANIFEST).exists() else \
             f"it has no {MANIFEST}"
-        raise OutDirNotEmpty(f"{names.out} {out} is not empty and is not a torchpromp "
+        raise OutDirNotEmpty(f"{names.value('out', str(out))} is not empty and is not a torchpromp "
                              f"output folder ({why}); nothing in it was changed: choose a "
                              "new or empty folder")
     if not locked:
@@ -237,7 +238,7 @@ def check_out(out: Path, recipe: Recipe, overwrite: bool, resume: bool,
                                  f"settings, or {names.overwrite} to start again)")
     elif not overwrite:
         state = "a finished" if manifest.get("state") == "finished" else "an unfinished"
-        raise OutDirNotEmpty(f"{names.out} {out} holds {state} torchpromp run "
+        raise OutDirNotEmpty(f"{names.value('out', str(out))} holds {state} torchpromp run "
                              f"({manifest.get('recipe_name')!r}, seed "
                              f"{manifest.get('seed')}, n = {manifest.get('n_trajectories')}): "
                              f"pass {names.overwrite} to replace it or {names.resume} to "
@@ -255,7 +256,7 @@ def _holder(out: Path) -> str:
 
 
 def _busy(out: Path, names: Names) -> OutDirBusy:
-    return OutDirBusy(f"{names.out} {out} is in use by {_holder(out)}: wait for it to "
+    return OutDirBusy(f"{names.value('out', str(out))} is in use by {_holder(out)}: wait for it to "
                       "finish or stop it")
 
 
@@ -347,12 +348,12 @@ class RunFolder:
                 with contextlib.suppress(OSError):
                     (self.out / "plots").rmdir()  # only if nothing else is in it
             if old is not None and self.resume:
-                self.manifest = old
+                self.manifest = {**old, "state": "running"}
             else:
                 self.manifest = _manifest(self.recipe, "running")
-                atomic_write_text(self.out / MANIFEST, json.dumps(self.manifest, indent=1))
+            atomic_write_text(self.out / MANIFEST, json.dumps(self.manifest, indent=1))
         except BaseException:
-            self.__exit__(None, None, None)
+            self.__exit__(*sys.exc_info())
             raise
         return self
 
