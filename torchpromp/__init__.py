@@ -34,11 +34,20 @@ from .promp import ProMP, ViaPointShapeWarning, product
 
 if TYPE_CHECKING:
     from . import io, jobs, robots
+    from .jobs.generate import generate
+    from .jobs.recipe import Recipe, RecipeError, load_recipe
 
 __version__ = "0.1.0"
 
 # Wings whose import loads a heavy dependency, loaded on first attribute access.
 _LAZY_MODULES = ("robots", "io", "jobs", "plotting")
+# The main job from Python: name -> module, loaded on first access.
+_LAZY_NAMES = {
+    "generate": "torchpromp.jobs.generate",
+    "load_recipe": "torchpromp.jobs.recipe",
+    "Recipe": "torchpromp.jobs.recipe",
+    "RecipeError": "torchpromp.jobs.recipe",
+}
 
 __all__ = [
     "AvoidResult",
@@ -48,16 +57,20 @@ __all__ = [
     "FeedbackController",
     "GaussianBasis",
     "ProMP",
+    "Recipe",
+    "RecipeError",
     "SyntheticData",
     "ViaPointShapeWarning",
     "__version__",
     "avoid",
     "control",
     "from_endpoints",
+    "generate",
     "get_validate_args",
     "io",
     "jobs",
     "kl_divergence",
+    "load_recipe",
     "min_jerk",
     "policy_search",
     "product",
@@ -70,8 +83,10 @@ __all__ = [
 def __getattr__(name: str) -> Any:
     if name in _LAZY_MODULES:
         return importlib.import_module(f".{name}", __name__)
+    if name in _LAZY_NAMES:
+        return getattr(importlib.import_module(_LAZY_NAMES[name]), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_LAZY_MODULES))
+    return sorted(set(globals()) | set(_LAZY_MODULES) | set(_LAZY_NAMES))
