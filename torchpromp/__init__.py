@@ -25,12 +25,13 @@ from . import control, policy_search
 from ._linalg import get_validate_args, set_validate_args
 from .avoid import AvoidResult, AvoidStatus, avoid
 from .basis import GaussianBasis
+from .blending import product
 from .contextual import ContextualProMP, SyntheticData, synthesize
 from .control import FeedbackController
 from .divergence import kl_divergence
 from .policy_search import ContextualREPS
 from .prior import from_endpoints, min_jerk
-from .promp import ProMP, ViaPointShapeWarning, product
+from .promp import ProMP, ViaPointShapeWarning
 
 if TYPE_CHECKING:
     from . import io, jobs, robots

@@ -246,3 +246,22 @@ def gaussian_kl(mean_p: Tensor, chol_p: Tensor, mean_q: Tensor, chol_q: Tensor) 
     logdet_q = chol_q.diagonal(dim1=-2, dim2=-1).log().sum(-1)
     logdet_p = chol_p.diagonal(dim1=-2, dim2=-1).log().sum(-1)
     return 0.5 * (a.square().sum((-2, -1)) + b.square().sum(-1) - k) + logdet_q - logdet_p
+
+
+def version_key(tensors: tuple[Tensor | None, ...]) -> tuple | None:
+    """What a factor cached from ``tensors`` depends on: the tensors (by identity) and
+    their in-place version counters; None where nothing may be cached (under
+    ``torch.compile``, ``vmap``, or when a tensor carries a graph)."""
+    if torch.compiler.is_compiling():
+        return None
+    if torch.is_grad_enabled() and any(x is not None and x.requires_grad for x in tensors):
+        return None
+    try:
+        return tuple((x, x._version, x.data_ptr()) if x is not None else None for x in tensors)
+    except RuntimeError:  # functorch-wrapped tensors (vmap) have no storage
+        return None
+
+
+def same_version_key(a: tuple, b: tuple) -> bool:
+    return all((x is None and y is None) or (x is not None and y is not None and x[0] is y[0]
+                                             and x[1:] == y[1:]) for x, y in zip(a, b, strict=True))

@@ -23,7 +23,8 @@ import torch
 from torch import Tensor
 
 from ._linalg import _resolve, as_tensor_like, gaussian_kl, robust_cholesky
-from .promp import ProMP, _check_same_space
+from .blending import _check_same_space
+from .promp import ProMP
 
 __all__ = ["kl_divergence"]
 

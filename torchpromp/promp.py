@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import copy
 import math
-import warnings
 from collections.abc import Mapping, Sequence
 
 import torch
@@ -21,11 +20,13 @@ from torch.distributions import MultivariateNormal
 from ._linalg import (
     _resolve,
     as_tensor_like,
-    check_finite,
     check_psd,
     robust_cholesky,
+    same_version_key,
     symmetrize,
+    version_key,
 )
+from ._validation import ViaPointShapeWarning, _param_like, _validate_params, _warn_ambiguous
 from .basis import GaussianBasis
 from .conditioning import (
     OBSERVE,
@@ -39,7 +40,7 @@ from .conditioning import (
 )
 from .estimation import fit_weights
 
-__all__ = ["ProMP", "ViaPointShapeWarning", "product"]
+__all__ = ["ProMP", "ViaPointShapeWarning"]
 
 _ShapeLike = torch.Size | Sequence[int] | int
 
@@ -344,9 +345,9 @@ class ProMP(nn.Module):
         recompute it. A factor that carries an autograd graph is never kept (it would
         hold a stale graph), nor one computed under ``vmap``/``torch.compile``.
         """
-        key = self._chol_key()
+        key = version_key((self.cov_base, self.cov_factor))
         cached = self._chol_cache
-        if key is not None and cached is not None and _same_key(cached[0], key):
+        if key is not None and cached is not None and same_version_key(cached[0], key):
             return cached[1]
         # a factored posterior's round-off is relative to its prior's scale
         scale = None
@@ -357,20 +358,6 @@ class ProMP(nn.Module):
         if key is not None and not chol.requires_grad:
             self._chol_cache = (key, chol)
         return chol
-
-    def _chol_key(self) -> tuple | None:
-        """What the cached factor depends on: the covariance tensors (by identity) and
-        their version counters; None where nothing may be cached."""
-        if torch.compiler.is_compiling():
-            return None
-        tensors = (self.cov_base, self.cov_factor)
-        if torch.is_grad_enabled() and any(x is not None and x.requires_grad for x in tensors):
-            return None
-        try:
-            return tuple((x, x._version, x.data_ptr()) if x is not None else None
-                         for x in tensors)
-        except RuntimeError:  # functorch-wrapped tensors (vmap) have no storage
-            return None
 
     def weight_distribution(self) -> MultivariateNormal:
         """The weight distribution ``N(mu, Sigma)`` as a ``torch.distributions`` object."""
@@ -600,117 +587,7 @@ class ProMP(nn.Module):
         return cls(mean, cov, basis, dur, noise_cov)
 
 
-def product(p1: ProMP, p2: ProMP) -> ProMP:
-    """Product of two ProMPs over the same basis (paper Eqs. 7-8).
-
-    ``mu = Sigma_2 S^-1 mu_1 + Sigma_1 S^-1 mu_2``, ``Sigma = Sigma_1 S^-1 Sigma_2``
-    with ``S = Sigma_1 + Sigma_2``, evaluated as ``X_i = L^-1 Sigma_i`` from the
-    Cholesky factor of ``S`` (jittered where ``S`` is singular): no inverse, and
-    finite when both covariances are nearly singular (tight via-points). The mean
-    is computed in the equivalent form
-    ``(mu_1 + mu_2)/2 + (Sigma_1 - Sigma_2) S^-1 (mu_2 - mu_1)/2``, which keeps
-    directions in which both factors are certain. Batch shapes broadcast.
-    """
-    _check_same_space(p1, p2, ("p1", "p2"))
-    s1, s2 = p1.cov, p2.cov
-    chol = robust_cholesky(s1 + s2, "Sigma_1 + Sigma_2")
-    x1 = torch.linalg.solve_triangular(chol, s1, upper=False)
-    x2 = torch.linalg.solve_triangular(chol, s2, upper=False)
-    # Eq. 7 rewritten with Sigma_2 S^-1 = I - Sigma_1 S^-1 (and symmetrised):
-    # mu = (mu_1 + mu_2)/2 + (Sigma_1 - Sigma_2) S^-1 (mu_2 - mu_1) / 2. As printed,
-    # Eq. 7 multiplies both means by a covariance, so where S is singular (both
-    # factors certain in a shared direction, e.g. one hard posterior with itself)
-    # the jittered solve would zero the mean there; this form keeps it.
-    diff = (p2.mean - p1.mean).unsqueeze(-1).expand(*chol.shape[:-1], 1)
-    z = torch.linalg.solve_triangular(chol, diff, upper=False)
-    mean = 0.5 * (p1.mean + p2.mean) + 0.5 * ((x1 - x2).mT @ z).squeeze(-1)
-    cov = symmetrize(x1.mT @ x2)
-    return p1._derived(mean, cov, None)
-
-
-def _check_same_space(p1: ProMP, p2: ProMP, names: tuple[str, str]) -> None:
-    """Refuse two ProMPs whose weights are not the same coordinates."""
-    a, b = names
-    if not isinstance(p1, ProMP) or not isinstance(p2, ProMP):
-        raise TypeError(f"{a} and {b} must be ProMPs")
-    if p1.dtype != p2.dtype:
-        raise TypeError(f"{a} has dtype {p1.dtype} but {b} has {p2.dtype}")
-    if p1.device != p2.device:
-        raise ValueError(f"{a} is on {p1.device} but {b} is on {p2.device}")
-    if p1.n_weights != p2.n_weights or p1.n_basis != p2.n_basis:
-        raise ValueError(f"{a} and {b} need the same basis size and DoF count, got "
-                         f"{p1.n_dof}x{p1.n_basis} and {p2.n_dof}x{p2.n_basis}")
-    # Weights of different bases or durations are different coordinates: combining
-    # them would be meaningless.
-    b1, b2 = p1.basis, p2.basis
-    if not (torch.equal(b1.centers, b2.centers.to(b1.centers)) and torch.equal(
-            b1.width, b2.width.to(b1.width)) and torch.equal(p1.duration, p2.duration)):
-        raise ValueError(f"{a} and {b} must share the basis (centres, width) and duration")
-
-
-class ViaPointShapeWarning(UserWarning):
-    """``condition`` got a 1-D ``t`` with a 2-D ``y``: one query of K via-points (the
-    documented reading) or K queries of one point each (a common mistake)."""
-
-
-def _warn_ambiguous(k: int, m: int) -> None:
-    warnings.warn(
-        f"condition(t ({k},), y ({k}, {m})) is read as ONE query with K = {k} via-points "
-        f"(t (*Q, K), y (*Q, K, m)). For {k} queries of one via-point each pass t ({k}, 1) "
-        f"and y ({k}, 1, {m}); for one query without this warning pass t (1, {k}) and "
-        f"y (1, {k}, {m}) (or filter torchpromp.ViaPointShapeWarning).",
-        ViaPointShapeWarning, stacklevel=3)
-
-
-def _same_key(a: tuple, b: tuple) -> bool:
-    return all((x is None and y is None) or (x is not None and y is not None and x[0] is y[0]
-                                             and x[1:] == y[1:]) for x, y in zip(a, b, strict=True))
-
-
-def _param_like(x, mean: Tensor, name: str) -> Tensor:
-    """A constructor input in ``mean``'s dtype/device; an ``nn.Parameter`` of that dtype
-    stays the same object (so it is registered as a parameter)."""
-    if isinstance(x, nn.Parameter) and x.dtype == mean.dtype and x.device == mean.device:
-        return x
-    return as_tensor_like(x, mean, name, validate=False)
-
-
 def _size(shape: _ShapeLike) -> torch.Size:
     return torch.Size((shape,)) if isinstance(shape, int) else torch.Size(shape)
 
 
-def _validate_params(mean, cov, basis, duration, noise_cov, cov_factor) -> None:
-    if mean.ndim < 1:
-        raise ValueError("mean must have shape (*B, n)")
-    n = mean.shape[-1]
-    if n % basis.n_basis != 0:
-        raise ValueError(f"mean has {n} weights, not a multiple of n_basis={basis.n_basis}")
-    if cov.ndim < 2 or cov.shape[-2:] != (n, n):
-        raise ValueError(f"cov must have shape (*B, {n}, {n}), got {tuple(cov.shape)}")
-    for name, x in (("cov", cov), ("noise_cov", noise_cov), ("cov_factor", cov_factor)):
-        if x is None:
-            continue
-        if x.dtype != mean.dtype:
-            raise TypeError(f"{name} has dtype {x.dtype} but mean has {mean.dtype}")
-        if x.device != mean.device:
-            raise ValueError(f"{name} is on {x.device} but mean is on {mean.device}")
-    try:
-        torch.broadcast_shapes(mean.shape[:-1], cov.shape[:-2])
-    except RuntimeError:
-        raise ValueError(f"mean {tuple(mean.shape)} and cov {tuple(cov.shape)} batch shapes "
-                         "do not broadcast") from None
-    check_finite(mean, "mean")
-    if cov_factor is None:
-        check_psd(cov, "cov")
-    else:
-        check_finite(cov, "cov")
-        check_finite(cov_factor, "cov_factor")
-        if cov_factor.ndim < 2 or cov_factor.shape[-2] != n:
-            raise ValueError(f"cov_factor must have shape (*B, {n}, r)")
-    if not bool(duration > 0) or not torch.isfinite(duration):
-        raise ValueError(f"duration must be positive and finite, got {duration.item()}")
-    if noise_cov is not None:
-        d = n // basis.n_basis
-        if noise_cov.shape != (d, d):
-            raise ValueError(f"noise_cov must have shape ({d}, {d}), got {tuple(noise_cov.shape)}")
-        check_psd(noise_cov, "noise_cov")

@@ -1,0 +1,72 @@
+"""Checks of a ProMP's parameters and of its inputs' shapes, kept apart from the
+distribution itself."""
+
+from __future__ import annotations
+
+import warnings
+
+import torch
+from torch import Tensor, nn
+
+from ._linalg import as_tensor_like, check_finite, check_psd
+
+__all__ = ["ViaPointShapeWarning"]
+
+
+class ViaPointShapeWarning(UserWarning):
+    """``condition`` got a 1-D ``t`` with a 2-D ``y``: one query of K via-points (the
+    documented reading) or K queries of one point each (a common mistake)."""
+
+
+def _warn_ambiguous(k: int, m: int) -> None:
+    warnings.warn(
+        f"condition(t ({k},), y ({k}, {m})) is read as ONE query with K = {k} via-points "
+        f"(t (*Q, K), y (*Q, K, m)). For {k} queries of one via-point each pass t ({k}, 1) "
+        f"and y ({k}, 1, {m}); for one query without this warning pass t (1, {k}) and "
+        f"y (1, {k}, {m}) (or filter torchpromp.ViaPointShapeWarning).",
+        ViaPointShapeWarning, stacklevel=3)
+
+
+def _validate_params(mean, cov, basis, duration, noise_cov, cov_factor) -> None:
+    if mean.ndim < 1:
+        raise ValueError("mean must have shape (*B, n)")
+    n = mean.shape[-1]
+    if n % basis.n_basis != 0:
+        raise ValueError(f"mean has {n} weights, not a multiple of n_basis={basis.n_basis}")
+    if cov.ndim < 2 or cov.shape[-2:] != (n, n):
+        raise ValueError(f"cov must have shape (*B, {n}, {n}), got {tuple(cov.shape)}")
+    for name, x in (("cov", cov), ("noise_cov", noise_cov), ("cov_factor", cov_factor)):
+        if x is None:
+            continue
+        if x.dtype != mean.dtype:
+            raise TypeError(f"{name} has dtype {x.dtype} but mean has {mean.dtype}")
+        if x.device != mean.device:
+            raise ValueError(f"{name} is on {x.device} but mean is on {mean.device}")
+    try:
+        torch.broadcast_shapes(mean.shape[:-1], cov.shape[:-2])
+    except RuntimeError:
+        raise ValueError(f"mean {tuple(mean.shape)} and cov {tuple(cov.shape)} batch shapes "
+                         "do not broadcast") from None
+    check_finite(mean, "mean")
+    if cov_factor is None:
+        check_psd(cov, "cov")
+    else:
+        check_finite(cov, "cov")
+        check_finite(cov_factor, "cov_factor")
+        if cov_factor.ndim < 2 or cov_factor.shape[-2] != n:
+            raise ValueError(f"cov_factor must have shape (*B, {n}, r)")
+    if not bool(duration > 0) or not torch.isfinite(duration):
+        raise ValueError(f"duration must be positive and finite, got {duration.item()}")
+    if noise_cov is not None:
+        d = n // basis.n_basis
+        if noise_cov.shape != (d, d):
+            raise ValueError(f"noise_cov must have shape ({d}, {d}), got {tuple(noise_cov.shape)}")
+        check_psd(noise_cov, "noise_cov")
+
+
+def _param_like(x, mean: Tensor, name: str) -> Tensor:
+    """A constructor input in ``mean``'s dtype/device; an ``nn.Parameter`` of that dtype
+    stays the same object (so it is registered as a parameter)."""
+    if isinstance(x, nn.Parameter) and x.dtype == mean.dtype and x.device == mean.device:
+        return x
+    return as_tensor_like(x, mean, name, validate=False)
