@@ -2,7 +2,8 @@
 
 Oracles: lerobot's own ``LeRobotDataset(repo_id, root=...)`` (opened offline), the
 float32 cast of the inputs, the exact sample weights the trajectories were drawn
-from, and a direct least-squares solve for the contextual map.
+from, and a direct least-squares solve for the contextual map. The writer's own
+format is checked in ``test_lerobot_export.py`` against lerobot's writer.
 """
 
 from __future__ import annotations
@@ -105,26 +106,6 @@ def test_states_actions_and_env_equal_inputs_within_float32_rounding(exported):
     torch.testing.assert_close(item["observation.state"][:2], q[5, 4].float(), rtol=0, atol=0)
 
 
-def test_fast_save_writes_the_same_data_as_lerobots_full_save(tmp_path):
-    import pyarrow.parquet as pq
-
-    t = torch.arange(6, dtype=F64) / 10
-    q = torch.stack([t, t**2], -1)
-    for fast in (True, False):
-        with lio.LeRobotWriter(tmp_path / str(fast), 10, 2, env_dim=2, repo_id=REPO,
-                               fast_save=fast) as w:
-            w.add_episode(t, q, 2 * q, env=[1.0, 2.0])
-            w.add_episode(t, -q, q, env=[3.0, 4.0])
-        assert LeRobotDataset(REPO, root=tmp_path / str(fast)).num_episodes == 2
-    tables = [pq.read_table(tmp_path / str(f) / "data" / "chunk-000" / "file-000.parquet")
-              for f in (True, False)]
-    assert tables[0].num_rows == 12 and tables[0].equals(tables[1])
-    import lerobot.datasets.lerobot_dataset as lds
-    from lerobot.datasets.utils import embed_images
-
-    assert lds.embed_images is embed_images  # restored after every save
-
-
 def test_interrupted_export_leaves_a_readable_dataset(tmp_path):
     """Episodes are written as they arrive, and finalize runs in a finally."""
     promp = _known_promp(seed=3)
@@ -155,24 +136,6 @@ def test_a_killed_writer_is_detected_and_a_finished_one_counted(tmp_path):
     assert lio.count_episodes(tmp_path / "ds", REPO) == 1
     assert lio.count_episodes(tmp_path / "killed", REPO) is None
     assert lio.count_episodes(tmp_path / "nothing", REPO) is None
-
-
-def test_writer_resume_appends_after_the_saved_episodes(tmp_path):
-    t = torch.arange(5, dtype=F64) / 10
-    q = torch.stack([t, -t], -1)
-    with lio.LeRobotWriter(tmp_path / "ds", 10, 2, repo_id=REPO) as w:
-        w.add_episode(t, q, q)
-        w.add_episode(t, q + 1, q)
-    with lio.LeRobotWriter(tmp_path / "ds", 10, 2, repo_id=REPO, resume=True) as w:
-        assert w.num_episodes == 2
-        w.add_episode(t, q + 2, q)
-    eps = lio.load_episodes(tmp_path / "ds", REPO, dofs=[0, 1])
-    assert len(eps) == 3
-    for i, (ti, yi) in enumerate(eps):
-        torch.testing.assert_close(yi, (q + i).float().double(), rtol=0, atol=0)
-        torch.testing.assert_close(ti, t.float().double(), rtol=0, atol=0)
-    with pytest.raises(ValueError, match="fps"):
-        lio.LeRobotWriter(tmp_path / "ds", 20, 2, repo_id=REPO, resume=True)
 
 
 def test_merged_shards_keep_every_episode_in_order(tmp_path):
@@ -207,26 +170,6 @@ def test_writer_rejects_bad_episodes_naming_the_argument(tmp_path, kwargs, match
             w.add_episode(**{**good, **kwargs})
         w.add_episode(**good)  # the writer is still usable afterwards
     assert LeRobotDataset(REPO, root=tmp_path / "ds").num_episodes == 1
-
-
-def test_a_failure_inside_lerobot_does_not_leak_frames_into_the_next_episode(tmp_path):
-    t = torch.arange(5, dtype=F64) / 10
-    q = torch.stack([t, -t], -1)
-    with lio.LeRobotWriter(tmp_path / "ds", 10, 2, repo_id=REPO) as w:
-        add_frame, calls = w._ds.add_frame, []
-
-        def flaky(frame):
-            calls.append(1)
-            if len(calls) == 3:
-                raise OSError("disk full")
-            add_frame(frame)
-
-        w._ds.add_frame = flaky
-        with pytest.raises(OSError, match="disk full"):
-            w.add_episode(t, q, q)
-        w.add_episode(t, q + 1, q)
-    (_, y), = lio.load_episodes(tmp_path / "ds", REPO, dofs=[0, 1])
-    torch.testing.assert_close(y, (q + 1).float().double(), rtol=0, atol=0)
 
 
 def test_writer_refuses_bad_settings_and_non_empty_root(tmp_path):
