@@ -32,12 +32,9 @@ import torch
 from mcap_ros2._dynamic import serialize_dynamic
 
 import torchpromp as tp
-from torchpromp.io import (
-    JOINT_STATE_MSGDEF,
-    Recorder,
-    _JointStateEncoder,
-    read_recording,
-)
+from torchpromp.io import Recorder, read_recording
+from torchpromp.io.mcap_writer import _JointStateEncoder
+from torchpromp.io.schemas import JOINT_STATE_MSGDEF
 
 T_STEPS, N_DOF, N_BASIS = 100, 7, 20
 
@@ -120,7 +117,7 @@ def main() -> None:
                     help="runs per configuration; the fastest is reported (default 2)")
     args = ap.parse_args()
     n = 300 if args.quick else args.n
-    torch.set_num_threads(max(1, torch.get_num_threads()))
+    torch.set_num_threads(1)
 
     p = make_primitive()
     t = torch.linspace(0.0, float(p.duration), T_STEPS, dtype=torch.float64)
@@ -147,9 +144,12 @@ def main() -> None:
                    "record_over_sample_state": secs / gen["sample_state_s"],
                    "cpu_record_over_sample_state": cpu / gen["sample_state_cpu_s"]}
             if payload == "full":
-                t0 = time.perf_counter()
-                back = read_recording(path)
-                row["read_s"] = time.perf_counter() - t0
+                reads = []
+                for _ in range(max(1, args.repeat)):
+                    t0 = time.perf_counter()
+                    back = read_recording(path)
+                    reads.append(time.perf_counter() - t0)
+                row["read_s"] = min(reads)
                 assert torch.equal(back.stacked("q"), q)  # bit-exact, all of it
             results.append(row)
             path.unlink()

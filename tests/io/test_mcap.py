@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 from mcap.reader import NonSeekingReader, make_reader
 from mcap.stream_reader import CRCValidationError
@@ -252,6 +252,31 @@ def test_damage_outside_chunks_fails_the_data_section_crc(recording, tmp_path):
         list(NonSeekingReader(f, validate_crcs=True).iter_messages())
     with pytest.raises(RecordingError, match="data-section CRC"):
         read_recording(bad)
+
+
+@settings(max_examples=40, deadline=None)
+@given(where=st.floats(0, 1, exclude_max=True), flip=st.integers(1, 255))
+def test_any_flipped_byte_is_an_error_or_a_correct_prefix(tmp_path_factory, where, flip):
+    """One damaged byte anywhere (magic, header, chunks, message indexes, summary, footer):
+    reading refuses with RecordingError, and recovery returns RecordingError or
+    trajectories equal to the source, never another exception or wrong data."""
+    tmp = tmp_path_factory.mktemp("flip")
+    path = tmp / "ok.mcap"
+    if not path.exists():
+        write(path, 3, compression=None)
+    data = bytearray(path.read_bytes())
+    at = int(where * len(data))
+    data[at] ^= flip
+    bad = tmp / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(RecordingError):
+        read_recording(bad)
+    try:
+        rec = recover_recording(bad)
+    except RecordingError:
+        return
+    for i, r in enumerate(rec.trajectories):
+        assert_matches_source(r, i)
 
 
 # ---------------------------------------------------------- ROS 2 and Foxglove

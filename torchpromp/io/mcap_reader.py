@@ -1,13 +1,21 @@
 """Reading recordings back into tensors.
 
-Record parsing, chunk decompression and the summary are ``mcap``'s own reader
-(``make_reader``, ``Chunk.read``); written here: the checks it does not make (the
-summary and data-section CRCs) and the decoding of torchpromp's own messages.
+``mcap``'s own: the reader (``make_reader``: footer, summary with its chunk indexes,
+channels and statistics, the metadata records), every record parse (``StreamReader``,
+``Chunk``/``MessageIndex``/``Message.read``), chunk decompression and the chunk CRC
+(``get_chunk_data_stream(validate_crc=True)``, ``breakup_chunk``), and the message counts
+per topic (the summary's ``Statistics``).
+
+Written here, because ``mcap``'s seeking reader does not do it: the summary CRC (in the
+footer) and the data-section CRC (in DataEnd) checks, and the selection of the messages
+to parse: through each chunk's message indexes, only torchpromp's own messages (the
+primitive and trajectory records, 1-2 a chunk) are parsed, not the ~100 JointState
+messages beside them (``breakup_chunk`` parses them all, which costs more than the rest
+of the read). Then the decoding of torchpromp's own messages into tensors.
 """
 
 from __future__ import annotations
 
-import io
 import json
 import os
 import struct
@@ -17,14 +25,13 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
-import lz4.frame
 import zstandard
-from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
 from mcap.records import Channel as McapChannel
-from mcap.records import Chunk, Message
+from mcap.records import Chunk, ChunkIndex, Message, MessageIndex, Statistics
+from mcap.stream_reader import StreamReader, breakup_chunk, get_chunk_data_stream
 
 from .schemas import (
     MCAP_MAGIC,
@@ -117,42 +124,50 @@ class _Collector:
         elif ch.topic == TOPIC_TRAJECTORY:
             self.trajectories.append(_decode_trajectory(bytes(data)))
 
-    def chunk(self, chunk: Chunk) -> None:
-        """Read a chunk's records, decoding only torchpromp's own messages: walking the
-        raw records is ~10x faster than parsing every JointState into a Message."""
-        data = _chunk_bytes(chunk)
-        view = memoryview(data)
-        off, end = 0, len(data)
-        head, u16, message = _RECORD_HEAD.unpack_from, _U16.unpack_from, Opcode.MESSAGE
-        counts: Counter[int] = Counter()
-        own = self._own
-        while off < end:
-            opcode, length = head(data, off)
-            off += 9
-            if off + length > end:
-                raise RecordingError("a record overruns its chunk")
-            if opcode == message:
-                # channel_id u16, sequence u32, log_time u64, publish_time u64, data
-                (channel_id,) = u16(data, off)
-                if channel_id in own:
-                    self.payload(channel_id, view[off + 22:off + length])
-                else:
-                    counts[channel_id] += 1
-            elif opcode == Opcode.CHANNEL:
-                ch = McapChannel.read(ReadDataStream(io.BytesIO(data[off:off + length])))
-                self.channels[ch.id] = ch
-                own = self._own
-            off += length
-        for channel_id, n in counts.items():
-            ch = self.channels.get(channel_id)
-            if ch is None:
-                raise RecordingError(f"message on unknown channel {channel_id}")
-            self.topics[ch.topic] += n
+    def indexed_chunk(self, f: IO[bytes], ci: ChunkIndex, size: int) -> None:
+        """Read one chunk of a complete file: its torchpromp messages, found through the
+        chunk's message indexes (all of its records with ``breakup_chunk`` when it has
+        none)."""
+        chunk = _record_at(f, ci.chunk_start_offset, Chunk, size)
+        own = [cid for cid, ch in self.channels.items() if ch.topic in _OWN_TOPICS
+               and cid in ci.message_index_offsets]
+        if not ci.message_index_offsets:
+            for r in breakup_chunk(chunk, validate_crc=True):
+                if isinstance(r, Message) and r.channel_id in own:
+                    self.message(r)
+            self.chunks += 1
+            return
+        offsets = sorted(off for cid in own for _, off in
+                         _record_at(f, ci.message_index_offsets[cid], MessageIndex, size).records)
+        stream, length = get_chunk_data_stream(chunk, validate_crc=True)
+        if length != chunk.uncompressed_size:
+            raise RecordingError("a chunk decompresses to the wrong size: the file is damaged")
+        for off in offsets:
+            if not stream.count <= off < length:
+                raise RecordingError("a message index points outside its chunk")
+            stream.read(off - stream.count)  # skip to the record (no parsing)
+            opcode, rec_len = stream.read1(), stream.read8()
+            if opcode != Opcode.MESSAGE or stream.count + rec_len > length:
+                raise RecordingError("a message index points at a record that is not a "
+                                     "message: the file is damaged")
+            self.message(Message.read(stream, rec_len))
         self.chunks += 1
 
-    @property
-    def _own(self) -> set[int]:
-        return {k for k, c in self.channels.items() if c.topic in _OWN_TOPICS}
+    def count_topics(self, stats: Statistics | None, f: IO[bytes],
+                     chunk_indexes: list[ChunkIndex], size: int) -> None:
+        """Messages per topic: the summary's statistics, else the message indexes."""
+        counts: Counter[int] = Counter()
+        if stats is not None:
+            counts.update(stats.channel_message_counts)
+        else:
+            for ci in chunk_indexes:
+                for cid, off in ci.message_index_offsets.items():
+                    counts[cid] += len(_record_at(f, off, MessageIndex, size).records)
+        for cid, n in counts.items():
+            ch = self.channels.get(cid)
+            if ch is None:
+                raise RecordingError(f"message on unknown channel {cid}")
+            self.topics[ch.topic] = n
 
     def recording(self, path: Path, complete: bool, dropped: int = 0) -> Recording:
         fmt = self.metadata.get("torchpromp.format")
@@ -194,15 +209,11 @@ def read_recording(path: str | os.PathLike) -> Recording:
             col.channels = dict(summary.channels)
             for m in reader.iter_metadata():
                 col.metadata[m.name] = dict(m.metadata)
-            # Chunks through the chunk index, in file order: the message indexes between
-            # them are not needed here, and parsing them costs more than the chunks.
-            for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
-                f.seek(ci.chunk_start_offset)
-                opcode, _ = _RECORD_HEAD.unpack(f.read(9))
-                if opcode != Opcode.CHUNK:
-                    raise RecordingError(f"{path}: the chunk index points at a record "
-                                         f"that is not a chunk (opcode {opcode})")
-                col.chunk(Chunk.read(ReadDataStream(f)))
+            size = f.seek(0, os.SEEK_END)
+            chunk_indexes = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+            for ci in chunk_indexes:  # file order
+                col.indexed_chunk(f, ci, size)
+            col.count_topics(summary.statistics, f, chunk_indexes, size)
         except RecordingError:
             raise
         except _PARSE_ERRORS as e:
@@ -211,33 +222,29 @@ def read_recording(path: str | os.PathLike) -> Recording:
     return col.recording(path, complete=True)
 
 
-_RECORD_HEAD = struct.Struct("<BQ")
 _OWN_TOPICS = (TOPIC_PRIMITIVE, TOPIC_TRAJECTORY)
-_U16 = struct.Struct("<H")
 
 
-def _chunk_bytes(chunk: Chunk) -> bytes:
-    """The decompressed records of a chunk, checked against the chunk's CRC."""
-    if chunk.compression == "zstd":
-        data = zstandard.decompress(chunk.data, chunk.uncompressed_size)
-    elif chunk.compression == "lz4":
-        data = lz4.frame.decompress(chunk.data)
-    elif chunk.compression == "":
-        data = chunk.data
-    else:
-        raise RecordingError(f"unsupported chunk compression {chunk.compression!r}")
-    if len(data) != chunk.uncompressed_size or (
-            chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc):
-        raise RecordingError("chunk CRC mismatch: the file is damaged; recover_recording() "
-                             "keeps the intact prefix")
-    return data
+def _record_at(f: IO[bytes], offset: int, kind: type, size: int):
+    """The record at file ``offset``, parsed by ``mcap``'s StreamReader; it must be a
+    ``kind`` (what the summary's index says is there)."""
+    f.seek(offset)
+    rec = next(iter(StreamReader(f, skip_magic=True, emit_chunks=True,
+                                 record_size_limit=size).records), None)
+    if not isinstance(rec, kind):
+        raise RecordingError(f"the summary's index points at a {type(rec).__name__}, not a "
+                             f"{kind.__name__}: the file is damaged")
+    return rec
 
 
 def _check_summary_crc(f: IO[bytes], path: Path) -> int:
-    """Validate the footer's summary CRC (the seeking mcap reader does not); return the
-    offset where the summary starts (0: no summary)."""
+    """Validate the closing magic and the footer's summary CRC (the seeking mcap reader
+    checks neither); return the offset where the summary starts (0: no summary)."""
     f.seek(-(8 + 20 + 1 + 8), os.SEEK_END)  # footer record (opcode, length, 20 B) + magic
     raw = f.read(29)
+    if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+        raise RecordingError(f"{path} does not end with the MCAP magic bytes: the file is "
+                             "damaged or truncated; recover_recording() keeps the intact data")
     opcode, length, summary_start, _, crc = struct.unpack("<BQQQI", raw)
     if opcode != Opcode.FOOTER or length != 20:
         raise RecordingError(f"{path}: no footer record before the closing magic")

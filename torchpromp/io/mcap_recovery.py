@@ -1,7 +1,13 @@
 """Recovery of an unfinished or truncated recording: the one part that ``mcap``
-cannot do, since its reader needs a footer. Records are scanned in file order with
-``mcap``'s ``StreamReader``; this module decides what is kept and rewrites a valid
-file through the same sink as :class:`~torchpromp.io.mcap_writer.Recorder`.
+cannot do, since its reader needs a footer.
+
+``mcap``'s own: the scan in file order (``StreamReader``, record parsing), chunk
+decompression and the chunk CRC (``breakup_chunk(validate_crc=True)``), and the writing
+of the recovered file (``mcap.writer.Writer``, through the same sink as
+:class:`~torchpromp.io.mcap_writer.Recorder`). Written here: where to stop (the first
+record that is truncated or fails its CRC), which messages count (those up to each
+chunk's commit record) and the rewrite's layout, so that the result equals the file a
+clean run stopped there writes.
 """
 
 from __future__ import annotations
