@@ -111,7 +111,7 @@ def merge_child(shards: list[str], out: str) -> None:
     torch.set_num_threads(1)
     import lerobot.datasets.lerobot_dataset  # noqa: F401  (imports, not the merge)
 
-    from torchpromp.io.lerobot_export import merge_lerobot
+    from torchpromp.io.lerobot_merge import merge_lerobot
 
     base = _rss_mb()
     t0 = time.perf_counter()

@@ -20,6 +20,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from torchpromp.io import lerobot_export as le
+from torchpromp.io.lerobot_merge import merge_lerobot
 
 pytest.importorskip("lerobot")
 import pyarrow.parquet as pq
@@ -156,7 +157,7 @@ def test_streaming_merge_equals_a_direct_export_byte_for_byte(tmp_path, monkeypa
     direct = _files(_write(tmp_path / "direct", eps))
     shards = [_write(tmp_path / f"s{i}", part)
               for i, part in enumerate((eps[:3], eps[3:4], eps[4:]))]
-    assert le.merge_lerobot(shards, tmp_path / "merged", REPO) == len(eps)
+    assert merge_lerobot(shards, tmp_path / "merged", REPO) == len(eps)
     merged = _files(tmp_path / "merged")
     assert sorted(merged) == sorted(direct)
     assert merged == direct
@@ -176,10 +177,10 @@ def test_merge_refuses_mismatched_or_missing_shards(tmp_path):
     with le.LeRobotWriter(tmp_path / "b", FPS + 1, D, E, repo_id=REPO) as w:
         w.add_episode(None, np.zeros((3, D)), np.zeros((3, D)), np.zeros(E))
     with pytest.raises(ValueError, match="other fps or features"):
-        le.merge_lerobot([a, tmp_path / "b"], tmp_path / "m1")
+        merge_lerobot([a, tmp_path / "b"], tmp_path / "m1")
     with pytest.raises(FileNotFoundError, match="not a LeRobot dataset"):
-        le.merge_lerobot([a, tmp_path / "nothing"], tmp_path / "m2")
+        merge_lerobot([a, tmp_path / "nothing"], tmp_path / "m2")
     with pytest.raises(ValueError, match="empty"):
-        le.merge_lerobot([], tmp_path / "m3")
+        merge_lerobot([], tmp_path / "m3")
     with pytest.raises(FileExistsError, match="not empty"):
-        le.merge_lerobot([a], a)
+        merge_lerobot([a], a)

@@ -30,8 +30,11 @@ so a killed writer loses at most the trajectory in progress. Such a file has no 
 keeps every trajectory whose commit record arrived intact (chunk CRCs checked), and can
 rewrite it as a valid, indexed file (byte-identical to what a clean run that stopped
 there would have written).
-LeRobot datasets are in :mod:`torchpromp.io.lerobot` (imported on use: lerobot is an
-optional dependency).
+LeRobot datasets (imported on use: lerobot is an optional dependency):
+:mod:`torchpromp.io.lerobot` reads them and fits ProMPs from them,
+:mod:`torchpromp.io.lerobot_export` writes them (``LeRobotWriter``, ``export_lerobot``),
+:mod:`torchpromp.io.lerobot_merge` merges per-shard datasets by streaming
+(``merge_lerobot``).
 """
 
 from .mcap_reader import iter_joint_states, read_recording, summarize

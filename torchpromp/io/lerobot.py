@@ -7,8 +7,9 @@ Reading goes through lerobot's own ``LeRobotDataset(repo_id, root=...)``, offlin
 :class:`~torchpromp.context_regression.LinearContextProMP` (weights regressed on a
 context read from a feature). The fits are the maths layer's; this module only reads.
 
-Writing (export, streaming merge of shards) is :mod:`torchpromp.io.lerobot_export`; its
-names are re-exported here.
+Writing is :mod:`torchpromp.io.lerobot_export` (export) and
+:mod:`torchpromp.io.lerobot_merge` (streaming merge of shards); their names are
+re-exported here.
 
 lerobot is an optional dependency (``pip install torchpromp[lerobot]``); it is
 imported only when these functions run.
@@ -35,8 +36,8 @@ from .lerobot_export import (
     LeRobotWriter,
     export_lerobot,
     lerobot_features,
-    merge_lerobot,
 )
+from .lerobot_merge import merge_lerobot
 
 __all__ = [
     "ACTION_KEY",

@@ -24,10 +24,10 @@ set), so the whole folder is a function of the episodes, byte for byte. The resu
 read with lerobot's own ``LeRobotDataset(repo_id, root=...)``.
 
 Scale-out: each worker writes its shard's episodes with its own :class:`LeRobotWriter`
-(an ordinary, loadable dataset); :func:`merge_lerobot` streams the shards, one row
-group at a time, into the final dataset through the same sink, so memory stays flat in
-the number of episodes and the merged folder is byte-identical to a direct export of
-the same episodes in the same order.
+(an ordinary, loadable dataset); :func:`~torchpromp.io.lerobot_merge.merge_lerobot`
+streams the shards, one row group at a time, into the final dataset through the same
+sink, so memory stays flat in the number of episodes and the merged folder is
+byte-identical to a direct export of the same episodes in the same order.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 from torch import Tensor
 
-__all__ = ["Episode", "LeRobotWriter", "export_lerobot", "lerobot_features", "merge_lerobot"]
+__all__ = ["Episode", "LeRobotWriter", "export_lerobot", "feature_stats", "lerobot_features"]
 
 DEFAULT_REPO_ID = "torchpromp/generated"
 STATE_KEY = "observation.state"
@@ -494,112 +494,3 @@ def export_lerobot(root: str | Path, episodes: Iterable, fps: int, repo_id: str 
     finally:
         writer.close()
     return writer.num_episodes
-
-
-# ------------------------------------------------------------------------ merge
-def merge_lerobot(shards: Sequence[str | Path], root: str | Path,
-                  repo_id: str = DEFAULT_REPO_ID) -> int:
-    """Merge finished shard datasets (same fps and features) into one at ``root``, in the
-    order given; returns the episode count.
-
-    Streams: each shard's data and episodes metadata are read one parquet row group at a
-    time, re-indexed (episode, frame and task indices) and written through the same sink
-    as :class:`LeRobotWriter`, so memory does not grow with the number of episodes and
-    the result equals, byte for byte, a direct export of the same episodes in the same
-    order (shards written by :class:`LeRobotWriter`; per-episode stats are copied, not
-    recomputed). ``repo_id`` is only a label.
-    """
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    utils, _ = _lerobot_utils()
-    roots = [Path(s) for s in shards]
-    if not roots:
-        raise ValueError("shards is empty: nothing to merge")
-    infos = []
-    for r in roots:
-        if not (r / "meta" / "info.json").is_file():
-            raise FileNotFoundError(f"shard {r} is not a LeRobot dataset (no meta/info.json)")
-        infos.append(json.loads((r / "meta" / "info.json").read_text()))
-    first = infos[0]
-    for r, info in zip(roots, infos, strict=True):
-        if info["fps"] != first["fps"] or info["features"] != first["features"]:
-            raise ValueError(f"shard {r} has other fps or features than shard {roots[0]}")
-    own = {k: {**v, "shape": tuple(v["shape"])} for k, v in first["features"].items()
-           if k not in utils.DEFAULT_FEATURES}
-    sink = _Sink(Path(root), first["fps"], own, first.get("robot_type"))
-    for r in roots:
-        tasks = pq.read_table(r / utils.DEFAULT_TASKS_PATH).to_pandas()
-        remap = np.zeros(len(tasks), dtype=np.int64)
-        for name, ti in zip(tasks.index, tasks["task_index"], strict=True):
-            remap[int(ti)] = sink.task_index(str(name))
-        frames = _ShardFrames(r, utils)
-        for ep_path in sorted((r / "meta" / "episodes").glob("*/*.parquet")):
-            meta = pq.ParquetFile(ep_path)
-            for g in range(meta.num_row_groups):
-                for row in meta.read_row_group(g).to_pylist():
-                    _merge_one(sink, pa, frames.take(row), row, remap)
-    sink.close()
-    return sink.n_episodes
-
-
-class _ShardFrames:
-    """The frames of one shard's episodes, in order, read one data row group at a time."""
-
-    def __init__(self, root: Path, utils) -> None:
-        self.root, self.utils = root, utils
-        self.key: tuple | None = None
-        self.file = self.table = None
-        self.group = self.offset = 0
-
-    def take(self, row: dict):
-        """The data rows of the episode described by ``row`` (its metadata row)."""
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-
-        key = (row["data/chunk_index"], row["data/file_index"])
-        if self.key != key:
-            path = self.root / self.utils.DEFAULT_DATA_PATH.format(chunk_index=key[0],
-                                                                   file_index=key[1])
-            self.key, self.file, self.group, self.table, self.offset = (
-                key, pq.ParquetFile(path), 0, None, 0)
-        n, parts = row["length"], []
-        while n:
-            if self.table is None or self.offset == self.table.num_rows:
-                if self.group >= self.file.num_row_groups:
-                    raise ValueError(f"shard {self.root}: the data ends before episode "
-                                     f"{row['episode_index']}")
-                self.table, self.offset = self.file.read_row_group(self.group), 0
-                self.group += 1
-            k = min(n, self.table.num_rows - self.offset)
-            parts.append(self.table.slice(self.offset, k))
-            self.offset += k
-            n -= k
-        return parts[0] if len(parts) == 1 else pa.concat_tables(parts)
-
-
-def _merge_one(sink: _Sink, pa, data, row: dict, remap: np.ndarray) -> None:
-    n = data.num_rows
-    ep, start = sink.n_episodes, sink.n_frames
-    frame = data.column("frame_index").to_numpy()
-    task_idx = remap[data.column("task_index").to_numpy()]
-    names = data.column_names
-    cols = [data.column(k).combine_chunks() for k in names]
-    cols[names.index("episode_index")] = pa.array(np.full(n, ep, dtype=np.int64))
-    cols[names.index("index")] = pa.array(np.arange(start, start + n, dtype=np.int64))
-    cols[names.index("task_index")] = pa.array(task_idx)
-    table = pa.Table.from_arrays(cols, schema=sink.schema)
-    # the index columns' stats follow the new indices; the rest are copied
-    redo = {"episode_index": np.full(n, ep, dtype=np.int64),
-            "index": np.arange(start, start + n, dtype=np.int64), "task_index": task_idx,
-            "frame_index": frame}
-    for key in ("episode_index", "index", "task_index"):
-        for name, v in feature_stats(redo[key]).items():
-            row[f"stats/{key}/{name}"] = v.tolist()
-    stats: dict[str, dict[str, np.ndarray]] = {}
-    for k, v in row.items():
-        if k.startswith("stats/"):
-            _, feat, name = k.split("/")
-            stats.setdefault(feat, {})[name] = np.asarray(v)
-    row = {**row, "episode_index": ep}
-    sink.add(table, row, stats)
