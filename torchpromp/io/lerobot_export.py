@@ -8,8 +8,9 @@ What lerobot 0.4.4's own writer does, per episode (``add_frame`` x T, then
 and ``info.json``/``stats.json`` rewritten (stats re-aggregated) after every episode;
 the data parquet gets one row group per episode and its open writer keeps every row
 group's metadata until ``finalize``. ``save_episode(episode_data=...)`` takes a whole
-episode buffer but runs the same steps, so no call of lerobot's writer gets under
-~10 ms a 161-frame episode.
+episode buffer as arrays, but runs the same steps (measured: ~0.8x the time of the
+frame-by-frame path), so lerobot's writer cannot be made several times faster by
+calling it differently.
 
 So this module writes the same files with pyarrow directly, one episode as whole
 arrays: the data table (the schema lerobot derives from the features, with its

@@ -1,11 +1,12 @@
 """Streaming merge of per-shard LeRobot datasets into one (see
 :mod:`torchpromp.io.lerobot_export` for the format and the sink both use).
 
-lerobot's own ``aggregate_datasets`` holds every episode's metadata and stats until it
-finishes (+0.15 MB an episode); this merge reads each shard one parquet row group at a
-time and writes through :class:`~torchpromp.io.lerobot_export.LeRobotWriter`'s sink, so
-its memory does not grow with the number of episodes, and the merged folder equals a
-direct export of the same episodes, byte for byte.
+lerobot's own ``aggregate_datasets`` keeps what it merges in memory until it finishes
+(+0.15 MB an episode, as measured in issue 14); this merge reads each shard one parquet
+row group at a time and writes through
+:class:`~torchpromp.io.lerobot_export.LeRobotWriter`'s sink, so its memory does not grow
+with the number of episodes, and the merged folder equals a direct export of the same
+episodes, byte for byte.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ def merge_lerobot(shards: Sequence[str | Path], root: str | Path,
     order given; returns the episode count.
 
     Streams: each shard's data and episodes metadata are read one parquet row group at a
-    time, re-indexed (episode, frame and task indices) and written through the same sink
+    time, re-indexed (episode, global frame and task indices) and written through the same sink
     as :class:`LeRobotWriter`, so memory does not grow with the number of episodes and
     the result equals, byte for byte, a direct export of the same episodes in the same
     order (shards written by :class:`LeRobotWriter`; per-episode stats are copied, not
@@ -105,7 +106,6 @@ class _ShardFrames:
 def _merge_one(sink: _Sink, pa, data, row: dict, remap: np.ndarray) -> None:
     n = data.num_rows
     ep, start = sink.n_episodes, sink.n_frames
-    frame = data.column("frame_index").to_numpy()
     task_idx = remap[data.column("task_index").to_numpy()]
     names = data.column_names
     cols = [data.column(k).combine_chunks() for k in names]
@@ -115,15 +115,14 @@ def _merge_one(sink: _Sink, pa, data, row: dict, remap: np.ndarray) -> None:
     table = pa.Table.from_arrays(cols, schema=sink.schema)
     # the index columns' stats follow the new indices; the rest are copied
     redo = {"episode_index": np.full(n, ep, dtype=np.int64),
-            "index": np.arange(start, start + n, dtype=np.int64), "task_index": task_idx,
-            "frame_index": frame}
-    for key in ("episode_index", "index", "task_index"):
-        for name, v in feature_stats(redo[key]).items():
+            "index": np.arange(start, start + n, dtype=np.int64), "task_index": task_idx}
+    for key, x in redo.items():
+        for name, v in feature_stats(x).items():
             row[f"stats/{key}/{name}"] = v.tolist()
     stats: dict[str, dict[str, np.ndarray]] = {}
     for k, v in row.items():
         if k.startswith("stats/"):
-            _, feat, name = k.split("/")
+            feat, name = k[len("stats/"):].rsplit("/", 1)
             stats.setdefault(feat, {})[name] = np.asarray(v)
     row = {**row, "episode_index": ep}
     sink.add(table, row, stats)
