@@ -11,8 +11,9 @@
 
    Best of ``--repeat`` runs, in the same process; ms per episode and frames/s.
 2. Merge: ``merge_lerobot`` of ``--shards`` shard datasets holding n episodes in all,
-   for each n of ``--merge-n``, each in a fresh process: peak RSS of the process, and its
-   growth over the RSS after the imports (flat in n if the merge streams).
+   for each n of ``--merge-n``, each in a fresh process: peak RSS of the process, its
+   growth over the RSS after the imports, and arrow's peak of live buffers (flat in n if
+   the merge streams; the RSS peak also carries the allocator's wandering high-water mark).
 
     python scripts/bench_lerobot_export.py [--episodes 40] [--merge-n 100 1000] [--json PATH]
 """
@@ -110,6 +111,7 @@ def merge_child(shards: list[str], out: str) -> None:
     """Runs in a fresh process: the merge alone, with its memory."""
     torch.set_num_threads(1)
     import lerobot.datasets.lerobot_dataset  # noqa: F401  (imports, not the merge)
+    import pyarrow as pa
 
     from torchpromp.io.lerobot_merge import merge_lerobot
 
@@ -118,8 +120,11 @@ def merge_child(shards: list[str], out: str) -> None:
     n = merge_lerobot(shards, out)
     secs = time.perf_counter() - t0
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    # the allocator's high-water mark wanders by tens of MB; arrow's own peak of live
+    # buffers is the cleaner sign of streaming
     print(json.dumps({"episodes": n, "merge_s": secs, "rss_after_imports_mb": base,
-                      "peak_rss_mb": peak, "growth_mb": peak - base}))
+                      "peak_rss_mb": peak, "growth_mb": peak - base,
+                      "arrow_peak_mb": pa.default_memory_pool().max_memory() / 2**20}))
 
 
 def bench_merge(ns: list[int], n_shards: int, tmp: Path) -> list[dict]:
@@ -178,10 +183,11 @@ def main() -> None:
         print(f"{r['writer']:<20} {r['ms_per_episode']:11.2f} {r['frames_per_s']:10.0f} {sp}")
     print(f"\nmerge_lerobot of {args.shards} shards (fresh process each)")
     print(f"{'episodes':>9} {'merge s':>8} {'dataset MB':>11} {'RSS after imports':>18} "
-          f"{'peak RSS MB':>12} {'growth MB':>10}")
+          f"{'peak RSS MB':>12} {'growth MB':>10} {'arrow peak MB':>14}")
     for r in merge:
         print(f"{r['episodes']:9d} {r['merge_s']:8.2f} {r['dataset_mb']:11.1f} "
-              f"{r['rss_after_imports_mb']:18.1f} {r['peak_rss_mb']:12.1f} {r['growth_mb']:10.1f}")
+              f"{r['rss_after_imports_mb']:18.1f} {r['peak_rss_mb']:12.1f} {r['growth_mb']:10.1f} "
+              f"{r['arrow_peak_mb']:14.1f}")
     if args.json:
         args.json.write_text(json.dumps({"export": export, "merge": merge}, indent=2))
 
