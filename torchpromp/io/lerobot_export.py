@@ -422,7 +422,7 @@ class LeRobotWriter:
         n_t = next(iter(columns.values())).shape[0]
         ep, start = sink.n_episodes, sink.n_frames
         frame = np.arange(n_t, dtype=np.int64)
-        task_idx = sink.task_index(task)
+        task_idx = sink.tasks.get(task, len(sink.tasks))  # registered once it is written
         # lerobot's buffer holds timestamps as Python floats k / fps (float64 for the
         # stats), stored as float32
         ts = frame / self.fps
@@ -442,6 +442,7 @@ class LeRobotWriter:
             for name, v in st.items():
                 row[f"stats/{key}/{name}"] = v.tolist()
         sink.add(table, row, stats)
+        sink.task_index(task)
 
     def close(self) -> None:
         """Finish the dataset (last row group, parquet footers, metadata); idempotent."""
