@@ -21,7 +21,7 @@ def export_lerobot_from_shards(paths: list[Path], root: Path, model: Model) -> i
 
     recipe = model.recipe
     names = model.kin.joint_names if model.kin is not None else None
-    with LeRobotWriter(root, recipe.fps, recipe.n_dof, recipe.env_dim, task=recipe.task,
+    with LeRobotWriter(root, recipe.fps, recipe.state_dim, recipe.env_dim, task=recipe.task,
                        robot_type=recipe.robot, dof_names=names,
                        env_names=recipe.env_names()) as writer:
         for path in paths:
@@ -31,6 +31,8 @@ def export_lerobot_from_shards(paths: list[Path], root: Path, model: Model) -> i
                 parts = [r.context["targets"].reshape(-1)]
                 if r.obstacles is not None:
                     parts += [r.obstacles.reshape(-1), r.obstacle_radii.reshape(-1)]
+                if "xi" in r.context:  # per-trajectory confidences (Recipe.env_names)
+                    parts.append(r.context["xi"].reshape(-1))
                 writer.add_episode(r.t, r.q, r.qd, torch.cat(parts))
         return writer.num_episodes
 

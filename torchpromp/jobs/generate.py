@@ -115,6 +115,8 @@ def generate(recipe: Recipe | str | Path, out: str | Path, n: int | None = None,
         "status": dict(sorted(status.items())),
         "shards": len(seeds),
         "contextual_psd_repaired": model.info["psd_repaired"],
+        # whole-arm (or flange / point) clearance margin of every trajectory, metres
+        "min_margin": [m for r in results for m in r.min_margin],
         "seconds": {"contextual_fit": model.fit_seconds, **dict(stages), "merge": merge_s,
                     "lerobot": lerobot_s,
                     "total": time.perf_counter() - t_start},

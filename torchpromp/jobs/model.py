@@ -31,6 +31,9 @@ class Model:
     q_home: Tensor | None = None
     fit_seconds: float = 0.0
     info: dict = field(default_factory=dict)
+    arm_points: object | None = None  # LinkPoints along the whole arm (wam7, whole_arm)
+    arm_radii: Tensor | None = None  # (P,) each point's link radius
+    hand_radius: float = 0.0  # the largest radius at the flange's (x, y): hand and tool
 
     @property
     def mapped(self) -> bool:
@@ -71,8 +74,80 @@ def recipe_prior(recipe: Recipe, dtype: torch.dtype = torch.float64, device=None
             if p.y is not None:
                 fixed[i] = (torch.as_tensor(fixed_y, dtype=dtype, device=device)[i]
                             if mapped else torch.tensor(p.y, dtype=dtype, device=device))
-    return from_endpoints(y0, yT, recipe.basis(dtype, device), recipe.prior_var, fixed_t,
-                          fixed, recipe.lam, recipe.duration, dtype=dtype, device=device)
+    basis = recipe.basis(dtype, device)
+    if recipe.prior == "isotropic":
+        return from_endpoints(y0, yT, basis, recipe.prior_var, fixed_t, fixed, recipe.lam,
+                              recipe.duration, dtype=dtype, device=device)
+    # min_jerk: the mean as Algorithm 2's, Sigma^0 = K I + the min-jerk reaches' covariance
+    mean = from_endpoints(y0, yT, basis, recipe.prior_var, duration=recipe.duration,
+                          dtype=dtype, device=device).mean
+    cov = recipe.prior_var * torch.eye(mean.numel(), dtype=dtype, device=device) \
+        + min_jerk_covariance(basis, recipe.duration, recipe.prior_goal_std,
+                              recipe.prior_via_t, recipe.prior_via_std, dtype, device)
+    prior = ProMP(mean, cov, basis, recipe.duration)
+    if not recipe.fixed_points:
+        return prior
+    ts = torch.tensor(fixed_t, dtype=dtype, device=device)
+    obs_cov = recipe.lam**2 * prior.marginals(ts, noise=False)[1] if recipe.lam > 0 else None
+    post = prior.condition(ts, fixed, obs_cov, method="product", include_prior=True)
+    return ProMP(post.mean, post.cov, basis, recipe.duration, validate=False)
+
+
+def min_jerk_shapes(t: Tensor, duration: float, via_t: tuple[float, ...] = ()) -> Tensor:
+    """Minimum-jerk displacement profiles on the grid ``t (T,)`` -> ``(1 + V, T)``.
+
+    Row 0 moves the end point by 1: ``10 s^3 - 15 s^4 + 6 s^5`` (rest to rest,
+    ``s = t / duration``). Row ``1 + v`` moves a via-point at ``via_t[v]`` by 1 with
+    both ends at rest where they were: the minimum of the discrete jerk
+    ``sum (third difference)^2`` on ``t`` under those constraints (a KKT solve).
+    """
+    s = t / duration
+    rows = [10 * s**3 - 15 * s**4 + 6 * s**5]
+    n = t.numel()
+    if via_t:
+        d3 = torch.diff(torch.eye(n, dtype=t.dtype, device=t.device), n=3, dim=0)  # (n-3, n)
+        h = d3.mT @ d3
+        for tv in via_t:
+            k = int(torch.argmin((t - tv).abs()))
+            c = torch.zeros(7, n, dtype=t.dtype, device=t.device)
+            for i, j in enumerate((0, 1, 2, n - 3, n - 2, n - 1)):  # rest at both ends
+                c[i, j] = 1.0
+            c[6, k] = 1.0
+            kkt = torch.cat([torch.cat([h, c.mT], 1),
+                             torch.cat([c, torch.zeros(7, 7, dtype=t.dtype, device=t.device)],
+                                       1)])
+            rhs = torch.zeros(n + 7, dtype=t.dtype, device=t.device)
+            rhs[-1] = 1.0
+            rows.append(torch.linalg.solve(kkt, rhs)[:n])
+    return torch.stack(rows)
+
+
+def min_jerk_covariance(basis, duration: float, goal_std, via_t=(), via_std=None,
+                        dtype: torch.dtype = torch.float64, device=None, n_fit: int = 200
+                        ) -> Tensor:
+    """Weight covariance ``(d Nf, d Nf)`` of minimum-jerk reaches whose end point (and
+    via-points) are perturbed independently per DoF with standard deviations
+    ``goal_std (d,)`` (and ``via_std (d,)`` at every ``via_t``).
+
+    A reach's displacement is linear in its perturbations, ``delta_y(t) = sum_c
+    h_c(t) e_c`` (:func:`min_jerk_shapes`), so its weights are ``sum_c a_c e_c`` with
+    ``a_c`` the least-squares fit of ``h_c`` by the basis, and the covariance is
+    ``sum_c std_c^2 a_c a_c^T`` in each DoF's block (DoF-major), exact, no sampling.
+    Conditioning a prior with this covariance on a new end point shifts the whole
+    mean by ``h_0(t)`` times the offset, as a minimum-jerk reach to it would.
+    """
+    goal_std = torch.as_tensor(goal_std, dtype=dtype, device=device)
+    d = goal_std.numel()
+    t = torch.linspace(0.0, duration, n_fit, dtype=dtype, device=device)
+    shapes = min_jerk_shapes(t, duration, tuple(via_t))  # (C, T)
+    phi = basis(t / duration)  # (T, Nf)
+    a = torch.linalg.lstsq(phi, shapes.mT).solution.mT  # (C, Nf)
+    std = [goal_std]
+    if via_t:
+        std += [torch.as_tensor(via_std, dtype=dtype, device=device)] * len(via_t)
+    var = torch.stack(std).square()  # (C, d)
+    blocks = torch.einsum("cj,ca,cb->jab", var, a, a)  # (d, Nf, Nf)
+    return torch.block_diag(*blocks.unbind(0)).reshape(d * a.shape[1], d * a.shape[1])
 
 def sample_targets(recipe: Recipe, n: int, prior=None, generator: torch.Generator | None = None,
                    dtype: torch.dtype = torch.float64, device=None) -> Tensor:
@@ -127,9 +202,18 @@ def build_model(recipe: Recipe) -> Model:
         kin = Kinematics(wam7(base_offset=None if ts is None else list(ts.base_offset)))
         if ts is not None:
             q_home = torch.tensor(ts.q_home, dtype=F64)
-    if recipe.space == "task" and recipe.robot == "wam7":
-        raise RecipeError("primitive.space = 'task' for wam7 is not generated yet: use "
-                          "space = 'joint' with targets = 'task'")
+    arm_points = arm_radii = None
+    hand_radius = 0.0
+    if kin is not None and recipe.obstacles.whole_arm:
+        from ..robots.wam import WAM7_LINK_RADII, wam7_arm_points
+
+        radii = ts.link_radii if ts is not None and ts.link_radii else WAM7_LINK_RADII
+        arm_points, arm_radii = wam7_arm_points(radii, 0.0 if ts is None else ts.tool_length)
+        hand = [r for n, r in zip(arm_points.links, arm_radii.tolist(), strict=True)
+                if n == "wam_link7"]
+        hand_radius = max(hand)
+    if recipe.lifted:
+        _check_liftable(kin, recipe, q_home)
     if recipe.point_dim != recipe.n_dof:
         # plane points -> joints by IK
         y0 = _to_joint(kin, recipe, q_home, torch.tensor(recipe.start.centre, dtype=F64))
@@ -147,7 +231,24 @@ def build_model(recipe: Recipe) -> Model:
     shared = ctx(prior.mean_trajectory(ctx.explore_t).unsqueeze(0))
     primitive = ProMP(prior.mean, shared.cov[0], prior.basis, prior.duration, validate=False)
     return Model(recipe, prior, ctx, primitive, kin, q_home, time.perf_counter() - t0,
-                 {"psd_repaired": ctx.psd_repairs > 0})
+                 {"psd_repaired": ctx.psd_repairs > 0}, arm_points, arm_radii, hand_radius)
+
+
+def _check_liftable(kin, recipe: Recipe, q_home: Tensor) -> None:
+    """The plane's start and the goal range's corners must be reachable with a vertical
+    tool from ``task_space.q_home`` (else the recipe cannot be generated)."""
+    from ..robots.ik import lift_plane
+
+    g = recipe.goal
+    pts = torch.tensor([recipe.start.centre, g.low, g.high, (g.low[0], g.high[1]),
+                        (g.high[0], g.low[1])], dtype=F64)
+    lifted = lift_plane(kin, pts[:, None, :], recipe.task_space.height, q_home)
+    bad = lifted.plane_error[:, 0] > 1e-6
+    if bool(bad.any()):
+        raise RecipeError(f"task_space: the plane point {pts[int(bad.nonzero()[0])].tolist()} "
+                          f"at height {recipe.task_space.height} is not reachable with a "
+                          "vertical tool from task_space.q_home (IK residual "
+                          f"{lifted.plane_error.max().item():.3g} m)")
 
 
 # ---------------------------------------------------------------------------- shards

@@ -2,89 +2,36 @@
 
 A recipe says everything a generation run needs, and nothing about how it runs:
 the robot and the space the primitive lives in, the demonstration-free ProMP
-(start, goal, fixed interest points; paper Algorithm 2), the exploration points
-and their context distributions with the contextual fit's settings (Algorithm 3,
-Eqs. 11-15), the obstacle distribution with clearance, metric ``v`` and
-Mahalanobis bound ``b`` (Eqs. 16-18), and the output (count, shards, seed,
-sampling rate). :func:`load_recipe` parses and checks it; every error is a
-:class:`RecipeError` naming the key, what was expected and what was found, and
-unknown keys are rejected (a typo never silently falls back to a default).
+(start, goal, fixed interest points, the prior covariance; paper Algorithm 2), the
+exploration points and their context distributions with the contextual fit's
+settings (Algorithm 3, Eqs. 11-15), the obstacle distribution with its shapes,
+clearance, metric ``v`` and Mahalanobis bound ``b`` (Eqs. 16-18), the arm's task
+plane and link radii, and the output (count, shards, seed, sampling rate).
 
-Schema (see ``datasets/README.md`` for the annotated version)::
-
-    name = "..."                      # required
-    description = "..."               # optional
-    robot = "wam7" | "planar2" | "none"
-
-    [primitive]
-    space = "joint" | "task"          # the primitive's DoF: wam7 joints, or the plane
-    targets = "task" | "joint"        # wam7 joint space: where start/goal/points live
-    duration = 8.0                    # s; duration * fps must be an integer
-    fps = 25                          # int, frames at exactly k / fps
-    n_basis = 15                      # Nf, basis functions per DoF
-    prior_var = 0.01                  # K of Sigma^0 = K I
-    lam = 0.01                        # lambda of the fixed points (Algorithm 2)
-    basis_margin = 0.0                # centres spread over [-margin, 1 + margin]
-
-    [start]                           # value = [...]  or  low = [...], high = [...]
-    [goal]                            # a range makes the endpoint a context (see below)
-
-    [[fixed_points]]                  # any number
-    t = 0.0
-    y = "min_jerk" | [...]
-
-    [[exploration]]                   # any number (at least one in total)
-    t = 4.0
-    context = "prior" | "box"         # box: targets ~ U[low, high]
-    low = [...]
-    high = [...]
-
-    [contextual]
-    sigma_lambda = 0.2
-    degree = 3
-    n_samples = 500
-    combine = "product" | "exact"
-    intercept = false                 # optional; true adds a constant covariance term
-
-    [obstacles]                       # optional table; count = 0 means none
-    count = 2
-    low = [...]                       # centre range, in the obstacle space
-    high = [...]
-    radius = 0.035 | [0.03, 0.04]     # fixed or uniform range
-    clearance = 0.05                  # required distance = radius + clearance (D)
-    metric = [0.0, 1.0]               # v of M = diag(v) / ||v||
-    mahalanobis = 2.0 | "none"        # b of Eq. 16, or no bound
-    mode = "paper" | "trajectory"     # see AVOIDANCE_MODES
-
-    [task_space]                      # wam7 with space = "task" only
-    plane = "xy"
-    height = 0.3                      # z of the plane in the shoulder frame (m)
-    q_home = [...7]                   # posture: IK seed and redundancy resolution
-    base_offset = [0.0, 0.0, 0.0]     # shoulder in the world frame (m)
-
-    [output]
-    n_trajectories = 1000
-    shard_size = 250
-    seed = 0
-    task = "..."                      # the LeRobot task string
+The schema is declarative: :data:`SCHEMA` lists every key of every section with its
+type, range or choices, default and meaning, and one reader checks a recipe against
+it (:func:`load_recipe`); ``datasets/README.md``'s schema table is generated from it
+(:func:`schema_markdown`). Every error is a :class:`RecipeError` naming the key,
+what was expected and what was found, and the recipe file; unknown keys are
+rejected (a typo never silently falls back to a default). Limits of the model
+(e.g. ``contextual.n_samples`` against the contextual fit's features) are checked
+here too, so a recipe that loads is one the job can run.
 
 Spaces. ``planar2`` and ``none`` recipes live in one space: the primitive's DoF
-are the task coordinates. A ``wam7`` recipe's primitive is over the 7 joints
-(``space = "joint"``, default) or over the horizontal plane (``space = "task"``,
-the paper's Fig. 5 setting, lifted to the arm by inverse kinematics). With
-``space = "joint"`` the start, goal, fixed and exploration points are given in the
-plane (``targets = "task"``, default: ``(x, y)`` at ``task_space.height``, to be
-mapped to joints by inverse kinematics / task-space conditioning from
-``task_space.q_home``) or directly as joint vectors (``targets = "joint"``).
-Obstacles of a joint-space WAM recipe are Cartesian points ``(x, y, z)`` in the
-shoulder frame (a metric with ``v_z = 0`` makes them vertical cylinders, like
-bottles on a table); otherwise they live in the primitive's space.
+are the task coordinates. A ``wam7`` recipe's primitive is over the horizontal
+plane (``space = "task"``, the paper's Fig. 5 setting: a 2-D primitive lifted to
+the 7 joints by differential inverse kinematics that keeps the flange in the plane
+``z = task_space.height`` with a vertical tool) or over the 7 joints
+(``space = "joint"``; its points are flange positions in the plane mapped to
+joints by inverse kinematics, ``targets = "task"``, or joint vectors,
+``targets = "joint"``). Obstacles of a joint-space WAM recipe have Cartesian
+centres ``(x, y, z)``; otherwise they live in the primitive's space (for the WAM
+in task space: ``(x, y)`` in the plane, at the plane's height).
 
-A ``start`` or ``goal`` given as a range is a
-context variable. The initial ProMP is built from the range's centre, and the
-range becomes an exploration point at ``t = 0`` (start) or ``t = duration``
-(goal) with a ``box`` context; :attr:`Recipe.explore` lists all exploration
-points, these included, in time order.
+A ``start`` or ``goal`` given as a range is a context variable. The initial ProMP
+is built from the range's centre, and the range becomes an exploration point at
+``t = 0`` (start) or ``t = duration`` (goal) with a ``box`` context;
+:attr:`Recipe.explore` lists all exploration points, these included, in time order.
 """
 
 from __future__ import annotations
@@ -92,7 +39,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -100,32 +47,36 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from .recipe_schema import (
+    AVOIDANCE_MODES,
+    PRIORS,
+    ROBOTS,
+    SCHEMA,
+    SHAPES,
+    Key,
+    RecipeError,
+    _check,
+    _read,
+    schema_markdown,
+)
+
 __all__ = [
     "AVOIDANCE_MODES",
+    "PRIORS",
     "ROBOTS",
+    "SCHEMA",
+    "SHAPES",
     "Box",
     "Exploration",
     "FixedPoint",
+    "Key",
     "Obstacles",
     "Recipe",
     "RecipeError",
     "TaskSpace",
     "load_recipe",
+    "schema_markdown",
 ]
-
-#: Robots a recipe can name. ``wam7``: the 7-DoF Barrett WAM; ``planar2``: a point in
-#: the plane (the paper's Fig. 4 setting); ``none``: any number of DoF, no kinematics.
-ROBOTS = ("wam7", "planar2", "none")
-#: Avoidance modes, as ``torchpromp.avoid`` names them: ``paper`` is Eq. 16/18 at the
-#: closest time (equality, b as a ball); ``trajectory`` keeps the clearance as an
-#: inequality over the whole trajectory (sequential convex programming).
-AVOIDANCE_MODES = ("paper", "trajectory")
-CONTEXTS = ("prior", "box")
-COMBINE = ("product", "exact")
-
-
-class RecipeError(ValueError):
-    """A recipe that does not parse or does not make sense; the message names the key."""
 
 
 # ----------------------------------------------------------------- dataclasses
@@ -147,6 +98,11 @@ class Box:
     @property
     def centre(self) -> tuple[float, ...]:
         return tuple(0.5 * (a + b) for a, b in zip(self.low, self.high, strict=True))
+
+    @property
+    def std(self) -> tuple[float, ...]:
+        """Standard deviation of ``U[low, high]`` per entry, ``(high - low) / sqrt(12)``."""
+        return tuple((b - a) / math.sqrt(12.0) for a, b in zip(self.low, self.high, strict=True))
 
     def sample(self, n: int, generator: torch.Generator | None = None,
                dtype: torch.dtype = torch.float64, device=None) -> Tensor:
@@ -180,7 +136,9 @@ class Exploration:
 class Obstacles:
     """Obstacle distribution: ``count`` centres uniform in ``centre`` (obstacle space:
     the plane for task-space and planar recipes, Cartesian 3-D for a joint-space
-    WAM), radii uniform in ``radius``; required distance ``radius + clearance``."""
+    WAM), radii uniform in ``radius``; required distance ``radius + clearance``
+    (plus the link radius for the arm's points). ``shape = "cylinder"``: vertical,
+    from ``bottom`` to ``top`` metres relative to the centre's height."""
 
     count: int = 0
     centre: Box | None = None
@@ -189,6 +147,21 @@ class Obstacles:
     metric: tuple[float, ...] | None = None
     mahalanobis: float | None = None
     mode: str = "paper"
+    shape: str = "sphere"
+    bottom: float = 0.0
+    top: float = 0.0
+    whole_arm: bool = True
+    metric_norm: str = "euclidean"
+
+    def metric_weights(self) -> tuple[float, ...] | None:
+        """``w`` of the clearance distance ``sqrt(sum_i w_i d_i^2)``: ``v`` itself
+        (``euclidean``) or ``v / ||v||`` (``paper``, the paper's ``M``)."""
+        if self.metric is None:
+            return None
+        if self.metric_norm == "euclidean":
+            return self.metric
+        norm = math.sqrt(sum(x * x for x in self.metric))
+        return tuple(x / norm for x in self.metric)
 
     def sample(self, n: int, generator: torch.Generator | None = None,
                dtype: torch.dtype = torch.float64, device=None) -> tuple[Tensor, Tensor]:
@@ -204,18 +177,21 @@ class Obstacles:
 
 @dataclass(frozen=True)
 class TaskSpace:
-    """How a WAM task-space primitive maps to the arm: the horizontal plane
-    ``z = height`` (shoulder frame), the posture ``q_home`` (IK seed, redundancy)."""
+    """How a WAM recipe's plane maps to the arm: the horizontal plane ``z = height``
+    (shoulder frame), the posture ``q_home`` (IK seed, redundancy), a tool of
+    ``tool_length`` below the flange, and the link radii (None: the robot's)."""
 
     plane: str = "xy"
     height: float = 0.0
     q_home: tuple[float, ...] = (0.0,) * 7
     base_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    tool_length: float = 0.0
+    link_radii: tuple[float, float, float] | None = None
 
 
 @dataclass(frozen=True)
 class Recipe:
-    """A parsed, checked recipe (see the module docstring for the schema)."""
+    """A parsed, checked recipe (see :data:`SCHEMA` for every key)."""
 
     name: str
     robot: str
@@ -244,12 +220,24 @@ class Recipe:
     task: str
     description: str = ""
     source: str = field(default="", compare=False, repr=False)
+    prior: str = "isotropic"
+    prior_goal_std: tuple[float, ...] | None = None
+    prior_via_t: tuple[float, ...] = ()
+    prior_via_std: tuple[float, ...] | None = None
+    xi: tuple[float, float] = (1.0, 1.0)
+    path: str = field(default="", compare=False, repr=False)
 
     # ------------------------------------------------------------- derived
     @property
     def n_dof(self) -> int:
         """DoF of the primitive (7 for a joint-space WAM, else the point dimension)."""
         return 7 if (self.robot == "wam7" and self.space == "joint") else self.start.dim
+
+    @property
+    def state_dim(self) -> int:
+        """DoF of the recorded trajectories (LeRobot state): the 7 joints of any WAM
+        recipe (a task-space one is lifted), else the primitive's."""
+        return 7 if self.robot == "wam7" else self.n_dof
 
     @property
     def point_dim(self) -> int:
@@ -266,12 +254,22 @@ class Recipe:
         return 3 if (self.robot == "wam7" and self.space == "joint") else self.n_dof
 
     @property
+    def lifted(self) -> bool:
+        """A WAM task-space recipe: a plane primitive lifted to the joints."""
+        return self.robot == "wam7" and self.space == "task"
+
+    @property
     def n_shards(self) -> int:
         return math.ceil(self.n_trajectories / self.shard_size)
 
     @property
     def explore_t(self) -> tuple[float, ...]:
         return tuple(p.t for p in self.explore)
+
+    @property
+    def n_features(self) -> int:
+        """Polynomial context features of the contextual fit (``P * degree * d``)."""
+        return len(self.explore) * self.degree * self.n_dof
 
     def times(self, dtype: torch.dtype = torch.float64, device=None) -> Tensor:
         """Frame times ``k / fps``, ``k = 0 .. n_frames - 1`` ``(T,)``."""
@@ -290,13 +288,15 @@ class Recipe:
     def env_names(self) -> list[str]:
         """Column names of the flattened environment state: the exploration targets
         (``P * point_dim``), then obstacle centres (``O * obstacle_dim``) and radii
-        (``O``)."""
+        (``O``), then the exploration points' confidences ``xi`` when they vary."""
         axes = _axis_names(self.point_dim, self.targets == "joint")
         names = [f"target{p}_{a}" for p in range(len(self.explore)) for a in axes]
         obs_axes = _axis_names(self.obstacle_dim, False)
         for o in range(self.obstacles.count):
             names += [f"obstacle{o}_{a}" for a in obs_axes]
         names += [f"obstacle{o}_radius" for o in range(self.obstacles.count)]
+        if self.xi[0] != self.xi[1]:
+            names += [f"xi{p}" for p in range(len(self.explore))]
         return names
 
     @property
@@ -324,6 +324,7 @@ class Recipe:
         """Plain-data form (for ``summary.json``)."""
         d = dataclasses.asdict(self)
         d.pop("source")
+        d.pop("path")
         return d
 
 
@@ -336,21 +337,11 @@ def _axis_names(dim: int, joint: bool) -> list[str]:
 
 
 # --------------------------------------------------------------------- parsing
-_TOP = {"name", "description", "robot", "primitive", "start", "goal", "fixed_points",
-        "exploration", "contextual", "obstacles", "task_space", "output"}
-_PRIMITIVE = {"space", "targets", "duration", "fps", "n_basis", "prior_var", "lam", "basis_margin"}
-_BOX = {"value", "low", "high"}
-_FIXED = {"t", "y"}
-_EXPLORE = {"t", "context", "low", "high"}
-_CONTEXTUAL = {"sigma_lambda", "degree", "n_samples", "combine", "intercept"}
-_OBSTACLES = {"count", "low", "high", "radius", "clearance", "metric", "mahalanobis", "mode"}
-_TASK_SPACE = {"plane", "height", "q_home", "base_offset"}
-_OUTPUT = {"n_trajectories", "shard_size", "seed", "task"}
-
-
 def load_recipe(source: str | Path) -> Recipe:
     """Parse and check a recipe from a path (``str`` ending in ``.toml`` or a
-    :class:`~pathlib.Path`) or from TOML text. Raises :class:`RecipeError`."""
+    :class:`~pathlib.Path`) or from TOML text. Raises :class:`RecipeError`, whose
+    message ends with the recipe file when there is one."""
+    path = None
     if isinstance(source, Path) or (isinstance(source, str) and "\n" not in source and (
             source.endswith(".toml") or Path(source).is_file())):
         path = Path(source)
@@ -364,43 +355,81 @@ def load_recipe(source: str | Path) -> Recipe:
         raise TypeError(f"source must be a path or TOML text, got {type(source).__name__}")
     try:
         data = tomllib.loads(text)
+        recipe = _parse(data)
     except tomllib.TOMLDecodeError as exc:
-        raise RecipeError(f"recipe is not valid TOML: {exc}") from None
-    recipe = _parse(data)
-    return dataclasses.replace(recipe, source=text)
+        raise RecipeError(f"recipe is not valid TOML: {exc}"
+                          + (f" (recipe file {path})" if path else "")) from None
+    except RecipeError as exc:
+        if path is None:
+            raise
+        raise RecipeError(f"{exc} (recipe file {path})") from None
+    return dataclasses.replace(recipe, source=text, path="" if path is None else str(path))
+
+
+def _table(data: Mapping, key: str, required: bool = False) -> dict:
+    if key not in data:
+        if required:
+            raise RecipeError(f"{key}: required table [{key}] is missing")
+        return {}
+    value = data[key]
+    if not isinstance(value, dict):
+        raise RecipeError(f"{key}: expected a table [{key}], got {type(value).__name__}")
+    return value
+
+
+def _array(data: Mapping, key: str, what: str) -> list[dict]:
+    value = data.get(key, [])
+    if not isinstance(value, list):
+        raise RecipeError(f"{key}: expected an array of tables [[{key}]], got "
+                          f"{type(value).__name__}")
+    for i, p in enumerate(value):
+        if not isinstance(p, dict):
+            raise RecipeError(f"{key}[{i}]: expected a table with {what}, got "
+                              f"{type(p).__name__}")
+    return value
+
+
+def _box(v: dict, key: str) -> Box:
+    if v["value"] is not None:
+        if v["low"] is not None or v["high"] is not None:
+            raise RecipeError(f"{key}: give either value or low/high, not both")
+        return Box(v["value"], v["value"])
+    if v["low"] is None or v["high"] is None:
+        raise RecipeError(f"{key}: expected value = [...] or both low = [...] and high = [...]")
+    return _ordered(v["low"], v["high"], key)
+
+
+def _ordered(low: tuple, high: tuple, key: str) -> Box:
+    if len(high) != len(low):
+        raise RecipeError(f"{key}.high: expected {len(low)} numbers like low, got {len(high)}")
+    for j, (a, b) in enumerate(zip(low, high, strict=True)):
+        if a > b:
+            raise RecipeError(f"{key}.low: expected low <= high in every entry, got "
+                              f"low[{j}] = {a} > high[{j}] = {b}")
+    return Box(low, high)
 
 
 def _parse(data: dict) -> Recipe:
-    _known(data, _TOP, "")
-    name = _str(data, "name", "")
-    description = _str(data, "description", "", default="")
-    robot = _choice(data, "robot", "", ROBOTS, default="none")
-
-    prim = _table(data, "primitive", required=True)
-    _known(prim, _PRIMITIVE, "primitive")
+    top = _read(data, "", "", {})
+    robot = top["robot"]
     wam = robot == "wam7"
-    space = _choice(prim, "space", "primitive", ("task", "joint"),
-                    default="joint" if wam else "task")
+    pr = _read(_table(data, "primitive", required=True), "primitive", "primitive",
+               {"outer": {"robot": robot}, "d": None, "duration": math.inf},
+               skip=("prior_goal_std", "prior_via_std", "prior_via_t"))
+    space, targets, duration, fps = pr["space"], pr["targets"], pr["duration"], pr["fps"]
     if space == "joint" and not wam:
         raise RecipeError("primitive.space: 'joint' needs robot = 'wam7' (other robots "
                           f"have no joint space distinct from the task), got robot = {robot!r}")
-    targets = _choice(prim, "targets", "primitive", ("task", "joint"), default="task")
     if targets == "joint" and space != "joint":
         raise RecipeError("primitive.targets: 'joint' needs space = 'joint' (robot = 'wam7'), "
                           f"got space = {space!r}")
-    duration = _num(prim, "duration", "primitive", positive=True)
-    fps = _int(prim, "fps", "primitive", low=1)
     n_frames = duration * fps
     if abs(n_frames - round(n_frames)) > 1e-9 * max(1.0, n_frames):
         raise RecipeError(f"primitive.duration: duration * fps must be a whole number of "
                           f"frames (frames are at k / fps), got {duration} * {fps} = {n_frames}")
-    n_basis = _int(prim, "n_basis", "primitive", low=2)
-    prior_var = _num(prim, "prior_var", "primitive", positive=True)
-    lam = _num(prim, "lam", "primitive", low=0.0, default=1e-2)
-    margin = _num(prim, "basis_margin", "primitive", low=0.0, default=0.0)
 
-    start = _box(_table(data, "start", required=True), "start")
-    goal = _box(_table(data, "goal", required=True), "goal")
+    start = _box(_read(_table(data, "start", required=True), "start", "start", {}), "start")
+    goal = _box(_read(_table(data, "goal", required=True), "goal", "goal", {}), "goal")
     d = start.dim
     expected_d = {"planar2": 2, "wam7": 7 if targets == "joint" else 2}.get(robot)
     if expected_d is not None and d != expected_d:
@@ -409,10 +438,41 @@ def _parse(data: dict) -> Recipe:
                           f"got {d} values")
     if goal.dim != d:
         raise RecipeError(f"goal: expected {d} values like start, got {goal.dim}")
+    dims = {"d": d, "duration": duration}
+    prior_extra = _read({k: v for k, v in data["primitive"].items()
+                         if k.startswith("prior_")}, "primitive", "primitive", dims,
+                        skip=tuple(k.name for k in SCHEMA["primitive"]
+                                   if not k.name.startswith("prior_") or k.name == "prior_var"))
+    goal_std, via_t, via_std = (prior_extra["prior_goal_std"], prior_extra["prior_via_t"],
+                                prior_extra["prior_via_std"])
+    if pr["prior"] == "min_jerk":
+        if goal_std is None:
+            goal_std = goal.std
+        if via_t and via_std is None:
+            raise RecipeError("primitive.prior_via_std: required with prior_via_t (the std of "
+                              f"the via-point perturbations, {d} numbers)")
+    elif any(k in data["primitive"] for k in ("prior_goal_std", "prior_via_t", "prior_via_std")):
+        raise RecipeError("primitive.prior_goal_std: prior_goal_std/prior_via_t/prior_via_std "
+                          "are only for prior = 'min_jerk'")
 
-    fixed = tuple(_fixed_point(p, i, d, duration)
-                  for i, p in enumerate(_array(data, "fixed_points")))
-    explore = [_exploration(p, i, d, duration) for i, p in enumerate(_array(data, "exploration"))]
+    fixed = []
+    for i, p in enumerate(_array(data, "fixed_points", "t and y")):
+        v = _read(p, "fixed_points[]", f"fixed_points[{i}]", dims)
+        fixed.append(FixedPoint(v["t"], v["y"]))
+    explore = []
+    for i, p in enumerate(_array(data, "exploration", "t and context")):
+        key = f"exploration[{i}]"
+        v = _read(p, "exploration[]", key, dims)
+        if v["context"] == "box":
+            if v["low"] is None or v["high"] is None:
+                raise RecipeError(f"{key}: context = 'box' needs low = [...] and high = [...] "
+                                  f"({d} numbers each)")
+            explore.append(Exploration(v["t"], "box", _ordered(v["low"], v["high"], key)))
+        elif v["low"] is not None or v["high"] is not None:
+            raise RecipeError(f"{key}: low/high are only for context = 'box', got context = "
+                              f"{v['context']!r}")
+        else:
+            explore.append(Exploration(v["t"], "prior", None))
     for box, key, t in ((start, "start", 0.0), (goal, "goal", duration)):
         if not box.is_fixed:
             if any(abs(p.t - t) < 1e-12 for p in explore):
@@ -430,267 +490,75 @@ def _parse(data: dict) -> Recipe:
                           "start/goal range), got none")
     explore.sort(key=lambda p: p.t)
 
-    ctx = _table(data, "contextual", required=True)
-    _known(ctx, _CONTEXTUAL, "contextual")
-    sigma_lambda = _num(ctx, "sigma_lambda", "contextual", low=0.0)
-    degree = _int(ctx, "degree", "contextual", low=1)
-    n_samples = _int(ctx, "n_samples", "contextual", low=1)
-    combine = _choice(ctx, "combine", "contextual", COMBINE, default="product")
-    intercept = _get(ctx, "intercept", "contextual", False)
-    if not isinstance(intercept, bool):
-        raise RecipeError(f"{_where('contextual', 'intercept')}: expected true or false, "
-                          f"got {intercept!r}")
-
+    ctx = _read(_table(data, "contextual", required=True), "contextual", "contextual", dims)
     obstacle_dim = 3 if (wam and space == "joint") else d
     obstacles = _obstacles(_table(data, "obstacles"), obstacle_dim)
-
-    ts_table = _table(data, "task_space")
-    if wam and targets == "task":
-        if ts_table is None:
-            raise RecipeError("task_space: required for robot = 'wam7' with points in the "
-                              "plane (the plane height and the arm's posture)")
-        task_space = _task_space(ts_table)
-    elif ts_table is not None and not wam:
+    ts_table = _table(data, "task_space") if "task_space" in data else None
+    if ts_table is not None and not wam:
         raise RecipeError(f"task_space: only for robot = 'wam7', got robot = {robot!r}")
-    else:
-        task_space = _task_space(ts_table) if ts_table is not None else None
-
-    out = _table(data, "output", required=True)
-    _known(out, _OUTPUT, "output")
-    n_traj = _int(out, "n_trajectories", "output", low=1)
-    shard_size = _int(out, "shard_size", "output", low=1, default=min(n_traj, 1000))
-    seed = _int(out, "seed", "output", low=0, default=0)
-    task = _str(out, "task", "output", default=description or name)
-
+    if wam and targets == "task" and ts_table is None:
+        raise RecipeError("task_space: required for robot = 'wam7' with points in the "
+                          "plane (the plane height and the arm's posture)")
+    task_space = None
+    if ts_table is not None:
+        v = _read(ts_table, "task_space", "task_space", dims)
+        task_space = TaskSpace(v["plane"], v["height"], v["q_home"], v["base_offset"],
+                               v["tool_length"], v["link_radii"])
+    out = _read(_table(data, "output", required=True), "output", "output", dims)
     recipe = Recipe(
-        name=name, robot=robot, space=space, targets=targets, duration=duration, fps=fps,
-        n_basis=n_basis, prior_var=prior_var, lam=lam, basis_margin=margin, start=start, goal=goal,
-        fixed_points=fixed, explore=tuple(explore), sigma_lambda=sigma_lambda, degree=degree,
-        n_samples=n_samples, combine=combine, intercept=intercept, obstacles=obstacles,
-        task_space=task_space, n_trajectories=n_traj, shard_size=shard_size, seed=seed, task=task,
-        description=description,
-    )
+        name=top["name"], robot=robot, space=space, targets=targets, duration=duration,
+        fps=fps, n_basis=pr["n_basis"], prior_var=pr["prior_var"], lam=pr["lam"],
+        basis_margin=pr["basis_margin"], start=start, goal=goal, fixed_points=tuple(fixed),
+        explore=tuple(explore), sigma_lambda=ctx["sigma_lambda"], degree=ctx["degree"],
+        n_samples=ctx["n_samples"], combine=ctx["combine"], intercept=ctx["intercept"],
+        obstacles=obstacles, task_space=task_space, n_trajectories=out["n_trajectories"],
+        shard_size=out["shard_size"], seed=out["seed"],
+        task=out["task"] or top["description"] or top["name"], description=top["description"],
+        prior=pr["prior"], prior_goal_std=goal_std, prior_via_t=via_t, prior_via_std=via_std,
+        xi=ctx["xi"])
+    if recipe.prior == "min_jerk" and not any(s > 0 for s in (goal_std or ())) \
+            and not via_t:
+        raise RecipeError("primitive.prior_goal_std: the min_jerk prior needs a perturbation: "
+                          "a goal range, prior_goal_std > 0 or via-points")
     _check_recipe(recipe)
     return recipe
 
 
-def _check_recipe(r: Recipe) -> None:
-    """Invariants that also hold after :meth:`Recipe.with_overrides`."""
-    for key, value in (("output.n_trajectories", r.n_trajectories),
-                       ("output.shard_size", r.shard_size)):
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise RecipeError(f"{key}: expected an integer >= 1, got {value!r}")
-    if isinstance(r.seed, bool) or not isinstance(r.seed, int) or not 0 <= r.seed < 2**63:
-        raise RecipeError(f"output.seed: expected an integer in [0, 2^63), got {r.seed!r}")
-    if not r.task:
-        raise RecipeError("output.task: expected a non-empty string")
-
-
-# ------------------------------------------------------------------- sections
-def _box(table: dict, key: str) -> Box:
-    _known(table, _BOX, key)
-    if "value" in table:
-        if "low" in table or "high" in table:
-            raise RecipeError(f"{key}: give either value or low/high, not both")
-        v = _vec(table, "value", key)
-        return Box(v, v)
-    if "low" not in table or "high" not in table:
-        raise RecipeError(f"{key}: expected value = [...] or both low = [...] and high = [...]")
-    return _range(table, key)
-
-
-def _range(table: dict, key: str, dim: int | None = None) -> Box:
-    low = _vec(table, "low", key, dim)
-    high = _vec(table, "high", key, len(low))
-    for j, (a, b) in enumerate(zip(low, high, strict=True)):
-        if a > b:
-            raise RecipeError(f"{key}.low: expected low <= high in every entry, got "
-                              f"low[{j}] = {a} > high[{j}] = {b}")
-    return Box(low, high)
-
-
-def _fixed_point(p: Any, i: int, d: int, duration: float) -> FixedPoint:
-    key = f"fixed_points[{i}]"
-    if not isinstance(p, dict):
-        raise RecipeError(f"{key}: expected a table with t and y, got {type(p).__name__}")
-    _known(p, _FIXED, key)
-    t = _time(p, key, duration)
-    y = p.get("y", "min_jerk")
-    if y == "min_jerk":
-        return FixedPoint(t, None)
-    if isinstance(y, str):
-        raise RecipeError(f"{key}.y: expected 'min_jerk' or a list of {d} numbers, got {y!r}")
-    return FixedPoint(t, _vec(p, "y", key, d))
-
-
-def _exploration(p: Any, i: int, d: int, duration: float) -> Exploration:
-    key = f"exploration[{i}]"
-    if not isinstance(p, dict):
-        raise RecipeError(f"{key}: expected a table with t and context, got {type(p).__name__}")
-    _known(p, _EXPLORE, key)
-    t = _time(p, key, duration)
-    context = _choice(p, "context", key, CONTEXTS, default="prior")
-    if context == "box":
-        if "low" not in p or "high" not in p:
-            raise RecipeError(f"{key}: context = 'box' needs low = [...] and high = [...] "
-                              f"({d} numbers each)")
-        return Exploration(t, "box", _range(p, key, d))
-    if "low" in p or "high" in p:
-        raise RecipeError(f"{key}: low/high are only for context = 'box', got context = "
-                          f"{context!r}")
-    return Exploration(t, "prior", None)
-
-
-def _obstacles(table: dict | None, k: int) -> Obstacles:
-    if table is None:
-        return Obstacles()
-    _known(table, _OBSTACLES, "obstacles")
-    count = _int(table, "count", "obstacles", low=0)
+def _obstacles(table: dict, k: int) -> Obstacles:
+    count = _read({"count": table["count"]} if "count" in table else {}, "obstacles",
+                  "obstacles", {}, skip=tuple(x.name for x in SCHEMA["obstacles"]
+                                              if x.name != "count"))["count"]
     if count == 0:
+        _read(table, "obstacles", "obstacles", {"k": k}, skip=tuple(
+            x.name for x in SCHEMA["obstacles"]))  # unknown keys only
         return Obstacles()
-    if "low" not in table or "high" not in table:
-        raise RecipeError(f"obstacles: expected low = [...] and high = [...] ({k} numbers "
-                          "each: the range of obstacle centres)")
-    centre = _range(table, "obstacles", k)
-    r = table.get("radius")
-    if isinstance(r, list):
-        if len(r) != 2 or not all(_is_num(x) for x in r) or not 0 <= r[0] <= r[1]:
-            raise RecipeError(f"obstacles.radius: expected a number >= 0 or [low, high] with "
-                              f"0 <= low <= high, got {r!r}")
-        radius = (float(r[0]), float(r[1]))
-    else:
-        rr = _num(table, "radius", "obstacles", low=0.0)
-        radius = (rr, rr)
-    clearance = _num(table, "clearance", "obstacles", low=0.0)
+    v = _read(table, "obstacles", "obstacles", {"k": k})
+    centre = _ordered(v["low"], v["high"], "obstacles")
+    radius, clearance = v["radius"], v["clearance"]
     if radius[0] + clearance <= 0:
         raise RecipeError("obstacles.clearance: radius + clearance must be positive "
                           "(the required distance D of Eq. 16), got 0")
-    metric = _vec(table, "metric", "obstacles", k) if "metric" in table else (1.0,) * k
-    if any(v < 0 for v in metric) or not any(v > 0 for v in metric):
+    metric = v["metric"] if v["metric"] is not None else (1.0,) * k
+    if any(x < 0 for x in metric) or not any(x > 0 for x in metric):
         raise RecipeError(f"obstacles.metric: expected {k} numbers >= 0, not all zero "
                           f"(v of M = diag(v)/||v||), got {list(metric)}")
-    b = table.get("mahalanobis", "none")
-    if b == "none":
-        maha = None
-    elif not _is_num(b) or not b > 0:
-        raise RecipeError(f"obstacles.mahalanobis: expected a number > 0 (the bound b of "
-                          f"Eq. 16) or 'none', got {b!r}")
-    else:
-        maha = float(b)
-    mode = _choice(table, "mode", "obstacles", AVOIDANCE_MODES, default="paper")
-    return Obstacles(count, centre, radius, clearance, metric, maha, mode)
+    if v["shape"] == "cylinder" and not v["bottom"] < v["top"]:
+        raise RecipeError(f"obstacles.top: a cylinder needs bottom < top, got bottom = "
+                          f"{v['bottom']}, top = {v['top']}")
+    return Obstacles(count, centre, radius, clearance, metric, v["mahalanobis"], v["mode"],
+                     v["shape"], v["bottom"], v["top"], v["whole_arm"], v["metric_norm"])
 
 
-def _task_space(table: dict) -> TaskSpace:
-    _known(table, _TASK_SPACE, "task_space")
-    plane = _choice(table, "plane", "task_space", ("xy",), default="xy")
-    height = _num(table, "height", "task_space", default=0.0)
-    q_home = _vec(table, "q_home", "task_space", 7) if "q_home" in table else (0.0,) * 7
-    base = _vec(table, "base_offset", "task_space", 3) if "base_offset" in table else (0.0,) * 3
-    return TaskSpace(plane, height, q_home, base)
-
-
-# --------------------------------------------------------------------- scalars
-def _where(parent: str, key: str) -> str:
-    return f"{parent}.{key}" if parent else key
-
-
-def _known(table: Mapping, allowed: set[str], parent: str) -> None:
-    unknown = sorted(set(table) - allowed)
-    if unknown:
-        where = f"[{parent}]" if parent else "the top level"
-        raise RecipeError(f"{_where(parent, unknown[0])}: unknown key in {where}; allowed "
-                          f"keys are {sorted(allowed)}")
-
-
-_MISSING = object()
-
-
-def _get(table: Mapping, key: str, parent: str, default: Any) -> Any:
-    if key in table:
-        return table[key]
-    if default is _MISSING:
-        raise RecipeError(f"{_where(parent, key)}: required key is missing")
-    return default
-
-
-def _table(data: Mapping, key: str, required: bool = False) -> dict | None:
-    if key not in data:
-        if required:
-            raise RecipeError(f"{key}: required table [{key}] is missing")
-        return None
-    value = data[key]
-    if not isinstance(value, dict):
-        raise RecipeError(f"{key}: expected a table [{key}], got {type(value).__name__}")
-    return value
-
-
-def _array(data: Mapping, key: str) -> list:
-    value = data.get(key, [])
-    if not isinstance(value, list):
-        raise RecipeError(f"{key}: expected an array of tables [[{key}]], got "
-                          f"{type(value).__name__}")
-    return value
-
-
-def _is_num(x: Any) -> bool:
-    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
-
-
-def _num(table: Mapping, key: str, parent: str, *, low: float | None = None,
-         positive: bool = False, default: Any = _MISSING) -> float:
-    value = _get(table, key, parent, default)
-    where = _where(parent, key)
-    if not _is_num(value):
-        raise RecipeError(f"{where}: expected a finite number, got {value!r}")
-    value = float(value)
-    if positive and not value > 0:
-        raise RecipeError(f"{where}: expected a number > 0, got {value}")
-    if low is not None and value < low:
-        raise RecipeError(f"{where}: expected a number >= {low}, got {value}")
-    return value
-
-
-def _int(table: Mapping, key: str, parent: str, *, low: int | None = None,
-         default: Any = _MISSING) -> int:
-    value = _get(table, key, parent, default)
-    where = _where(parent, key)
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise RecipeError(f"{where}: expected an integer, got {value!r}")
-    if low is not None and value < low:
-        raise RecipeError(f"{where}: expected an integer >= {low}, got {value}")
-    return value
-
-
-def _str(table: Mapping, key: str, parent: str, default: Any = _MISSING) -> str:
-    value = _get(table, key, parent, default)
-    if not isinstance(value, str) or (default is _MISSING and not value):
-        raise RecipeError(f"{_where(parent, key)}: expected a non-empty string, got {value!r}")
-    return value
-
-
-def _choice(table: Mapping, key: str, parent: str, options: Sequence[str],
-            default: Any = _MISSING) -> str:
-    value = _get(table, key, parent, default)
-    if value not in options:
-        raise RecipeError(f"{_where(parent, key)}: expected one of {list(options)}, "
-                          f"got {value!r}")
-    return value
-
-
-def _vec(table: Mapping, key: str, parent: str, dim: int | None = None) -> tuple[float, ...]:
-    value = _get(table, key, parent, _MISSING)
-    where = _where(parent, key)
-    if not isinstance(value, list) or not value or not all(_is_num(x) for x in value):
-        want = f"a list of {dim} numbers" if dim else "a non-empty list of numbers"
-        raise RecipeError(f"{where}: expected {want}, got {value!r}")
-    if dim is not None and len(value) != dim:
-        raise RecipeError(f"{where}: expected {dim} numbers, got {len(value)}")
-    return tuple(float(x) for x in value)
-
-
-def _time(p: Mapping, key: str, duration: float) -> float:
-    t = _num(p, "t", key)
-    if not 0.0 <= t <= duration:
-        raise RecipeError(f"{key}.t: expected a time in [0, duration = {duration:g}], got {t}")
-    return t
+def _check_recipe(r: Recipe) -> None:
+    """Invariants that also hold after :meth:`Recipe.with_overrides`, the model's limits
+    among them."""
+    for sec, name in (("output", "n_trajectories"), ("output", "shard_size"),
+                      ("output", "seed"), ("output", "task"), ("contextual", "n_samples"),
+                      ("primitive", "prior_var"), ("primitive", "n_basis")):
+        key = next(k for k in SCHEMA[sec] if k.name == name)
+        _check(key, getattr(r, name), f"{sec}.{name}", {})
+    if r.n_samples < r.n_features:
+        raise RecipeError(
+            f"contextual.n_samples: expected an integer >= {r.n_features} (the contextual fit "
+            f"has P * degree * d = {len(r.explore)} * {r.degree} * {r.n_dof} polynomial "
+            f"features; fewer samples leave K_w underdetermined), got {r.n_samples}")

@@ -4,9 +4,10 @@ ProMP, avoid the obstacles, check every recorded frame, and record the shard."""
 from __future__ import annotations
 
 import json
+import math
 import time
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -29,6 +30,7 @@ class ShardResult:
     status: Counter
     seconds: dict[str, float]
     feasible: int
+    min_margin: list[float] = field(default_factory=list)  # whole-arm margin per trajectory
 
 
 # The convex solver enforces clearance on a grid of at most this many intervals,
@@ -38,25 +40,55 @@ AVOID_INTERVALS = 40
 CLEARANCE_SAFETY = 1.02
 
 
+def _metric_clearance(o, required: Tensor, k: int) -> tuple[Tensor, tuple | None]:
+    """The recipe's clearance as ``torchpromp.avoid`` measures it: ``avoid`` uses
+    ``M = diag(v) / ||v||``; a Euclidean recipe (``sqrt(sum v_i d_i^2) >= D``) asks for
+    ``D / sqrt(||v||)`` in that metric."""
+    v = o.metric or (1.0,) * k
+    if o.metric_norm == "euclidean":
+        required = required / math.sqrt(math.sqrt(sum(x * x for x in v)))
+    return required, tuple(v)
+
+
 def _avoid(model: Model, dist: ProMP, obs: Tensor, radii: Tensor, t: Tensor):
-    """Avoid the obstacles for every trajectory: weights ``(n, nw)``, status names."""
-    o = model.recipe.obstacles
-    clearance = CLEARANCE_SAFETY * (radii + o.clearance)  # (n, O)
+    """Avoid the obstacles for every trajectory: weights ``(n, nw)``, status names.
+
+    Planar and lifted (WAM in the plane) recipes avoid in the primitive's space; for
+    a lifted recipe the flange's required distance adds the hand's (and tool's)
+    radius, the rest of the arm is kept clear by the lift. A joint-space WAM recipe
+    avoids through the kinematics, with every arm point when ``whole_arm``."""
+    recipe, o = model.recipe, model.recipe.obstacles
+    extra = model.hand_radius if recipe.lifted else 0.0
+    required = CLEARANCE_SAFETY * (radii + o.clearance + extra)  # (n, O)
     t = t[::max(1, (t.numel() - 1) // AVOID_INTERVALS)]
-    if model.kin is None and o.mode == "paper":  # Eq. 16/18, all problems in one call
-        res = avoid(dist, obs, clearance, metric=o.metric, mahalanobis=o.mahalanobis,
-                    mode="paper")
-        return res.weights, res.status_names()
-    if model.kin is not None:  # Cartesian clearance of the flange through the kinematics
+    if model.kin is not None and not recipe.lifted:
         from ..robots.taskspace import avoid_task
 
+        points, clear = model.arm_points, required[:, None, :]  # (n, 1, O)
+        if points is not None:  # each arm point's own radius
+            clear = clear + CLEARANCE_SAFETY * model.arm_radii[None, :, None]
+            if o.shape == "cylinder":
+                # the horizontal distance is exact for points inside the height band;
+                # points that stay above it on the mean keep only a token clearance
+                # (the every-frame check uses the true geometry)
+                z = model.kin.points(dist.mean_trajectory(t), points)[..., 2]  # (n, T, P)
+                top = obs[:, None, None, :, 2] + o.top + model.arm_radii[None, None, :, None]
+                above = (z[..., None] > top).all(1)  # (n, P, O)
+                clear = torch.where(above, torch.full_like(clear, 1e-6), clear)
+        clear, v = _metric_clearance(o, clear, 3)
+
         def solve(i: int):
-            return avoid_task(dist[i], model.kin, obs[i], clearance[i], t=t, metric=o.metric,
-                              mahalanobis=o.mahalanobis)
+            return avoid_task(dist[i], model.kin, obs[i], clear[i], points=points, t=t,
+                              metric=v, mahalanobis=o.mahalanobis)
     else:
+        clear, v = _metric_clearance(o, required, obs.shape[-1])
+        if o.mode == "paper":  # Eq. 16/18, all problems in one call
+            res = avoid(dist, obs, clear, metric=v, mahalanobis=o.mahalanobis, mode="paper")
+            return res.weights, res.status_names()
+
         def solve(i: int):
-            return avoid(dist[i], obs[i], clearance[i], metric=o.metric,
-                         mahalanobis=o.mahalanobis, mode="trajectory", t=t)
+            return avoid(dist[i], obs[i], clear[i], metric=v, mahalanobis=o.mahalanobis,
+                         mode="trajectory", t=t)
     results = [solve(i) for i in range(dist.batch_shape[0])]  # cvxpy: one problem at a time
     return (torch.stack([r.weights for r in results]),
             [name for r in results for name in r.status_names()])
@@ -64,16 +96,44 @@ def _avoid(model: Model, dist: ProMP, obs: Tensor, radii: Tensor, t: Tensor):
 
 @torch.no_grad()
 def clearance_margin(points: Tensor, obs: Tensor, radii: Tensor, recipe: Recipe) -> Tensor:
-    """Smallest ``dist_M(point, obstacle) - (radius + clearance)`` over frames and
-    obstacles, per trajectory: points ``(n, T, k)``, obs ``(n, O, k)`` -> ``(n,)``.
-    ``dist_M`` uses the recipe's metric ``M = diag(v) / ||v||`` (paper Section IV)."""
+    """Smallest ``dist(point, obstacle) - (radius + clearance)`` over frames and
+    obstacles, per trajectory, in the recipe's metric: points ``(n, T, k)``, obs
+    ``(n, O, k)`` -> ``(n,)`` (planar recipes; the arm uses :func:`arm_margin`)."""
     o = recipe.obstacles
-    v = torch.ones(obs.shape[-1], dtype=obs.dtype) if o.metric is None else \
-        torch.tensor(o.metric, dtype=obs.dtype)
-    v = v / v.norm()
+    w = o.metric_weights() or (1.0,) * obs.shape[-1]
+    if o.metric is None and o.metric_norm == "paper":
+        w = tuple(x / math.sqrt(len(w)) for x in w)
+    w = torch.tensor(w, dtype=obs.dtype)
     diff = points[:, :, None, :] - obs[:, None, :, :]  # (n, T, O, k)
-    dist = (diff.square() * v).sum(-1).sqrt()
+    dist = (diff.square() * w).sum(-1).sqrt()
     return (dist - (radii + o.clearance)[:, None, :]).amin((1, 2))
+
+
+@torch.no_grad()
+def arm_margin(model: Model, q: Tensor, obs3: Tensor, radii: Tensor) -> Tensor:
+    """Whole-arm margin per frame ``(n, T)``: the smallest true distance of every arm
+    point to every obstacle (sphere or vertical cylinder) minus its link radius and
+    the recipe's clearance. q ``(n, T, 7)``, obs3 ``(n, O, 3)``, radii ``(n, O)``."""
+    from ..robots.clearance import obstacle_distance
+
+    o = model.recipe.obstacles
+    pts = model.kin.points(q, model.arm_points)  # (n, T, P, 3)
+    d = obstacle_distance(pts, obs3[:, None], radii[:, None], o.shape, o.bottom, o.top)
+    return (d - model.arm_radii[:, None] - o.clearance).amin((-2, -1))
+
+
+def _lift(model: Model, xy: Tensor, obs3: Tensor, radii: Tensor):
+    """Plane paths ``(n, T, 2)`` -> joints ``(n, T, 7)`` by differential IK, the arm kept
+    clear in the null space; returns the :class:`~torchpromp.robots.ik.PlaneLift`."""
+    from ..robots.ik import lift_plane
+
+    o, ts = model.recipe.obstacles, model.recipe.task_space
+    kw = {}
+    if model.arm_points is not None and o.count:
+        kw = dict(points=model.arm_points, point_radii=model.arm_radii, obstacles=obs3,
+                  obstacle_radii=radii, shape=o.shape, bottom=o.bottom, top=o.top,
+                  clearance=o.clearance)
+    return lift_plane(model.kin, xy, ts.height, model.q_home, **kw)
 
 
 @torch.no_grad()
@@ -94,13 +154,21 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
     t = recipe.times(F64)
     targets = sample_targets(recipe, n, prior=model.prior, generator=gen)  # (n, P, k)
     obs, radii = recipe.obstacles.sample(n, gen)
+    lo, hi = recipe.xi
+    xi = None
+    if lo != hi:  # each trajectory's confidence in its exploration points (Eq. 13)
+        xi = lo + (hi - lo) * torch.rand(n, len(recipe.explore), dtype=F64, generator=gen)
     y = _targets_to_primitive(model, targets)
     lap("context")
-    # the contextual ProMP of every context in one call (Eq. 11); xi = 1 shares Eq. 13's
-    # covariance, which the model computed once
+    # the contextual ProMP of every context in one call (Eq. 11); a shared xi shares
+    # Eq. 13's covariance, which the model computed once
     means = model.ctx.mean_of(y)
-    dist = ProMP(means, model.primitive.cov, model.prior.basis, model.prior.duration,
-                 validate=False)
+    if xi is None and lo == 1.0:
+        cov = model.primitive.cov
+    else:
+        cov = model.ctx(y, xi if xi is not None else torch.full(
+            (n, len(recipe.explore)), lo, dtype=F64)).cov
+    dist = ProMP(means, cov, model.prior.basis, model.prior.duration, validate=False)
     lap("conditioning")
     if recipe.obstacles.count:
         weights, status = _avoid(model, dist, obs, radii, t)
@@ -110,23 +178,49 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
     feasible = torch.isfinite(weights).all(-1)
     # an infeasible problem keeps the unavoided mean, marked as such
     weights = torch.where(feasible[:, None], weights, means)
-    q = dist.trajectory(weights, t)
-    qd = dist.trajectory(weights, t, observe="velocity")
-    ee = tube = None
-    if model.kin is not None:
+    y_path = dist.trajectory(weights, t)
+    ee = tube = plane = None
+    margin = torch.full((n,), math.inf, dtype=F64)
+    if recipe.lifted:
+        plane = y_path
+        h = recipe.task_space.height
+        obs3 = torch.cat([obs, torch.full_like(obs[..., :1], h)], -1) if recipe.obstacles.count \
+            else obs
+        lifted = _lift(model, plane, obs3, radii)
+        q = lifted.q
+        qd = torch.gradient(q, spacing=1.0 / recipe.fps, dim=1, edge_order=2)[0]
+        lost = lifted.plane_error.amax(-1) > 1e-3  # the flange left the plane: IK failed
+        status = ["IK_FAILED" if b and f else s for s, b, f in
+                  zip(status, lost.tolist(), feasible.tolist(), strict=True)]
+        feasible = feasible & ~lost
+        ee = model.kin.flange_position(q)
+        m, c = dist.marginals(t)
+        std = c.diagonal(dim1=-2, dim2=-1).clamp_min(0).sqrt()
+        tube = (torch.cat([m, torch.full_like(m[..., :1], h)], -1),
+                torch.cat([std, torch.zeros_like(std[..., :1])], -1))
+    else:
+        q = y_path
+        qd = dist.trajectory(weights, t, observe="velocity")
+        obs3 = obs
+    if model.kin is not None and not recipe.lifted:
         from ..robots.taskspace import task_marginals
 
         ee = model.kin.flange_position(q)
         tube_mean, tube_cov = task_marginals(dist, model.kin, t)
         tube = (tube_mean, tube_cov.diagonal(dim1=-2, dim2=-1).clamp_min(0).sqrt())
-    elif recipe.n_dof in (2, 3):
+    elif recipe.n_dof in (2, 3) and model.kin is None:
         ee = q
         m, c = dist.marginals(t)
         tube = (m, c.diagonal(dim1=-2, dim2=-1).clamp_min(0).sqrt())
     if recipe.obstacles.count:
-        # every recorded frame is checked, whatever the solver promised (paper mode
-        # holds the clearance at one time only)
-        margin = clearance_margin(ee if model.kin is not None else q, obs, radii, recipe)
+        # every recorded frame is checked with the true geometry, whatever the solver
+        # promised (paper mode holds the clearance at one time only)
+        if model.arm_points is not None:
+            margin = arm_margin(model, q, obs3, radii).amin(-1)
+        elif model.kin is not None:
+            margin = clearance_margin(ee, obs, radii, recipe)
+        else:
+            margin = clearance_margin(q, obs, radii, recipe)
         violated = feasible & (margin < -1e-6)
         status = ["CLEARANCE_VIOLATED" if v else s for s, v in zip(status, violated.tolist(),
                                                                    strict=True)]
@@ -140,23 +234,31 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
     with Recorder(mcap_path, meta, **_recorder_options(model)) as rec:
         pid = rec.add_primitive(model.primitive, name=recipe.name)
         for i in range(n):
+            context = {"targets": targets[i], "y": y[i]}
+            if xi is not None:
+                context["xi"] = xi[i]
+            if plane is not None:  # the plane primitive's path; q is its lift
+                context["plane_path"] = plane[i]
+            info = {"shard": index, "feasible": bool(feasible[i])}
+            if recipe.obstacles.count:
+                info["min_margin"] = float(margin[i])
             rec.write_trajectory(
-                t, q[i], qd[i], primitive=pid,
-                context={"targets": targets[i], "y": y[i]},
+                t, q[i], qd[i], primitive=pid, context=context,
                 obstacles=obs[i] if recipe.obstacles.count else None,
                 obstacle_radii=radii[i] if recipe.obstacles.count else None,
                 status=status[i].lower(), ee_path=None if ee is None else ee[i],
                 tube=None if tube is None else (tube[0][i], tube[1][i]),
-                weights=weights[i], mean=means[i],
-                info={"shard": index, "feasible": bool(feasible[i])})
+                weights=weights[i], mean=means[i], info=info)
             if progress is not None:
                 progress.update(1)
     lap("recording")
+    margins = [float(x) for x in margin] if recipe.obstacles.count else []
     result = ShardResult(index, n, Counter(s.lower() for s in status), dict(secs),
-                         int(feasible.sum()))
+                         int(feasible.sum()), margins)
     (shard_dir / SHARD_DONE).write_text(json.dumps(
         {"index": index, "n": n, "seed": seed, "feasible": result.feasible,
-         "status": dict(result.status), "seconds": result.seconds}, indent=1))
+         "status": dict(result.status), "seconds": result.seconds,
+         "min_margin": margins}, indent=1))
     return result
 
 
@@ -174,5 +276,6 @@ def _load_done(shard_dir: Path) -> ShardResult | None:
     if not done.is_file():
         return None
     d = json.loads(done.read_text())
-    return ShardResult(d["index"], d["n"], Counter(d["status"]), d["seconds"], d["feasible"])
+    return ShardResult(d["index"], d["n"], Counter(d["status"]), d["seconds"], d["feasible"],
+                       d.get("min_margin", []))
 

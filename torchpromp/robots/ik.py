@@ -1,6 +1,10 @@
-"""Inverse kinematics of the flange, batched over targets."""
+"""Inverse kinematics of the flange, batched over targets, and the differential IK that
+lifts plane paths to the arm (:func:`lift_plane`)."""
 
 from __future__ import annotations
+
+import math
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
@@ -34,3 +38,116 @@ def solve_ik(kin, x: Tensor, q_home: Tensor, iters: int = 200, damping: float = 
         q = torch.minimum(torch.maximum(q + step, lo), hi)
     return q, (kin.flange_position(q) - x).norm(dim=-1)
 
+
+
+@dataclass
+class PlaneLift:
+    """Result of :func:`lift_plane`.
+
+    q: joint trajectories ``(*B, T, 7)``.
+    plane_error: ``(*B, T)`` flange position error ``||f(q) - x||`` (m).
+    axis_error: ``(*B, T)`` angle (rad) between the tool axis and straight down.
+    margin: ``(*B, T)`` smallest ``distance - radius_p - clearance`` over arm points
+        and obstacles (``inf`` without obstacles).
+    """
+
+    q: Tensor
+    plane_error: Tensor
+    axis_error: Tensor
+    margin: Tensor
+
+
+def lift_plane(kin, xy: Tensor, height: float, q_home: Tensor, *, points=None,
+               point_radii: Tensor | None = None, obstacles: Tensor | None = None,
+               obstacle_radii: Tensor | None = None, shape: str = "sphere",
+               bottom: float = 0.0, top: float = 0.0, clearance: float = 0.0,
+               first_iters: int = 100, iters: int = 5, damping: float = 1e-3,
+               posture: float = 0.05, push: float = 20.0, buffer: float = 0.05) -> PlaneLift:
+    """Differential IK of plane paths: the flange on ``xy`` at ``z = height`` with the
+    tool axis (flange z) pointing straight down, batched over trajectories.
+
+    The task has 5 rows for 7 joints: the flange position (3) and the tool axis'
+    tilt (2, as the horizontal offset of a point 10 cm along the flange's z axis).
+    The first frame is solved from ``q_home`` (``first_iters`` damped least-squares
+    steps); every later frame starts from the previous one (``iters`` steps), so
+    the joint trajectory follows the path on one branch. The 2-D null space (the
+    elbow's swivel, the roll about the tool) serves two secondary goals: the posture
+    ``q_home`` and the clearance of ``points`` (e.g.
+    :func:`~torchpromp.robots.wam7_arm_points`): every point within ``buffer`` of
+    its required distance ``point_radius + clearance`` from an obstacle
+    (:func:`~torchpromp.robots.clearance.obstacle_distance`) is pushed out along
+    the distance's gradient through its Jacobian. Each frame's last two steps drop the
+    secondary goals and the damping (the task is settled exactly). Joints are
+    clamped to the limits at every step.
+
+    xy ``(*B, T, 2)``; obstacles ``(*B, O, 3)``, obstacle_radii ``(*B, O)``;
+    q_home ``(7,)``. Returns :class:`PlaneLift`.
+    """
+    from .clearance import obstacle_distance
+    from .kinematics import LinkPoints
+
+    if xy.ndim < 2 or xy.shape[-1] != 2:
+        raise ValueError(f"xy must have shape (*B, T, 2), got {tuple(xy.shape)}")
+    if not isinstance(iters, int) or iters < 1 or not isinstance(first_iters, int):
+        raise ValueError(f"iters must be an int >= 1, got {iters!r}")
+    batch, n_t = xy.shape[:-2], xy.shape[-2]
+    flat = xy.reshape(-1, n_t, 2)
+    n = flat.shape[0]
+    target = torch.cat([flat, torch.full_like(flat[..., :1], float(height))], -1)  # (N, T, 3)
+    home = q_home.to(xy)
+    lo, hi = kin.lower.to(xy), kin.upper.to(xy)
+    eye5 = torch.eye(5, dtype=xy.dtype, device=xy.device)
+    eye7 = torch.eye(home.shape[-1], dtype=xy.dtype, device=xy.device)
+    tool = LinkPoints.origins(kin.end_frame) + LinkPoints.at((kin.end_frame, (0.0, 0.0, 0.1)))
+    use_obs = obstacles is not None and points is not None and obstacles.shape[-2] > 0
+    if use_obs:
+        tool = tool + points
+        obs = obstacles.reshape(n, -1, 3)
+        o_rad = obstacle_radii.reshape(n, -1)
+        need = point_radii.to(xy)[:, None] + clearance  # (P, 1)
+
+    def evaluate(q: Tensor, x: Tensor, secondary: bool):
+        """Task error (N, 5), task Jacobian (N, 5, 7), margins (N, P, O), push (N, 7)."""
+        pos, jac = kin.point_jacobians(q, tool)
+        err = torch.cat([x - pos[:, 0], pos[:, 0, :2] - pos[:, 1, :2]], -1)
+        jt = torch.cat([jac[:, 0], (jac[:, 1] - jac[:, 0])[:, :2]], -2)
+        if not use_obs:
+            return err, jt, None, None
+        with torch.enable_grad():
+            p = pos[:, 2:].detach().requires_grad_(secondary)
+            dist = obstacle_distance(p, obs, o_rad, shape, bottom, top)
+            m = dist - need
+            g = None
+            if secondary:
+                deficit = (buffer - m).clamp_min(0).detach()
+                (dp,) = torch.autograd.grad((dist * deficit).sum(), p)
+                g = torch.einsum("npc,npcj->nj", dp, jac[:, 2:])
+        return err, jt, m.detach(), g
+
+    def step(q: Tensor, x: Tensor, secondary: bool) -> Tensor:
+        err, jt, _, g = evaluate(q, x, secondary)
+        a = jt @ jt.mT + (damping**2 if secondary else 1e-10) * eye5
+        dq = (jt.mT @ torch.linalg.solve(a, err.unsqueeze(-1))).squeeze(-1)
+        if secondary:
+            goal = posture * (home - q) + (push * g if g is not None else 0.0)
+            null = eye7 - jt.mT @ torch.linalg.solve(a, jt)
+            dq = dq + (null @ goal.unsqueeze(-1)).squeeze(-1)
+        return torch.minimum(torch.maximum(q + dq, lo), hi)
+
+    q = home.expand(n, -1).clone()
+    for it in range(first_iters):  # the first frame, from q_home
+        q = step(q, target[:, 0], it < first_iters - 5)
+    out, p_err, a_err, marg = [], [], [], []
+    for k in range(n_t):  # time steps, each batched over the trajectories
+        for it in range(iters):
+            q = step(q, target[:, k], it < iters - 2)
+        err, _, m, _ = evaluate(q, target[:, k], False)
+        out.append(q)
+        p_err.append(err[:, :3].norm(dim=-1))
+        a_err.append(torch.arctan(err[:, 3:].norm(dim=-1) / 0.1))
+        marg.append(m.amin((-2, -1)) if m is not None else torch.full_like(p_err[-1], math.inf))
+    shape_bt = (*batch, n_t)
+    return PlaneLift(torch.stack(out, -2).reshape(*shape_bt, -1),
+                     torch.stack(p_err, -1).reshape(shape_bt),
+                     torch.stack(a_err, -1).reshape(shape_bt),
+                     torch.stack(marg, -1).reshape(shape_bt))

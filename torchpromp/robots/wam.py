@@ -32,9 +32,11 @@ __all__ = [
     "WAM7_D7_MANUAL",
     "WAM7_DH",
     "WAM7_JOINT_LIMITS",
+    "WAM7_LINK_RADII",
     "WAM_PEDESTAL_HEIGHT",
     "load_serial_chain",
     "wam7",
+    "wam7_arm_points",
     "wam7_link_points",
     "wam7_urdf",
 ]
@@ -62,6 +64,14 @@ WAM7_JOINT_LIMITS: tuple[tuple[float, float], ...] = (
     (-1.6, 1.6),
     (-3.0, 3.0),
 )
+
+#: Radii (m) of the cylinders that enclose the WAM's links around the skeleton of
+#: :func:`wam7_link_points`: upper arm (shoulder -> elbow), forearm (elbow -> wrist
+#: centre), hand (wrist -> flange). Rounded up from the outer diameters on Barrett's
+#: WAM outline drawings: the upper arm's ~11 cm (its elbow housing is the widest
+#: part), the forearm's ~9 cm tube and wrist housing, the ~9 cm wrist differential.
+#: Conservative envelopes, not a mesh.
+WAM7_LINK_RADII: tuple[float, float, float] = (0.06, 0.045, 0.045)
 
 WAM7_D7_MANUAL = 0.06  # Barrett's manual (used by the shipped URDF)
 WAM7_D7_LIBBARRETT = 0.0609  # libbarrett's configuration files
@@ -253,3 +263,41 @@ def wam7_link_points(n_upper_arm: int = 5, n_forearm: int = 5, n_hand: int = 2,
         links += [link] * s.numel()
     return LinkPoints(tuple(links), torch.cat(offsets))
 
+
+
+def wam7_arm_points(link_radii: Sequence[float] = WAM7_LINK_RADII, tool_length: float = 0.0,
+                    spacing: float = 0.05, d7: float = WAM7_D7_MANUAL
+                    ) -> tuple[LinkPoints, Tensor]:
+    """Points along the whole arm, each with the radius it must keep from obstacles.
+
+    The skeleton of :func:`wam7_link_points` with points no more than ``spacing``
+    apart on each segment (upper arm, forearm, hand), each carrying its link's
+    radius from ``link_radii``, and, with ``tool_length > 0``, a tool along the
+    flange's z axis sampled the same way with the hand's radius. Spheres of radius
+    ``R`` at points ``s`` apart cover a cylinder of radius ``sqrt(R^2 - (s/2)^2)``
+    around their segment, so each point's radius is ``sqrt(r^2 + (s/2)^2)``: a
+    clearance held at the points holds for the link's whole cylinder.
+
+    Returns ``(points, radii)``: :class:`LinkPoints` ``P`` and ``(P,)`` float64.
+    """
+    radii = tuple(float(r) for r in link_radii)
+    if len(radii) != 3 or not all(math.isfinite(r) and r >= 0 for r in radii):
+        raise ValueError(f"link_radii must be 3 radii >= 0 (upper arm, forearm, hand), "
+                         f"got {link_radii!r}")
+    if not (isinstance(tool_length, int | float) and 0 <= tool_length < math.inf):
+        raise ValueError(f"tool_length must be a length >= 0 (m), got {tool_length!r}")
+    if not (isinstance(spacing, int | float) and spacing > 0):
+        raise ValueError(f"spacing must be a positive length (m), got {spacing!r}")
+    a3, d3 = WAM7_DH[2][0], WAM7_DH[2][2]
+    a4, d5 = WAM7_DH[3][0], WAM7_DH[4][2]
+    n_up = max(1, math.ceil(math.hypot(a3, d3) / spacing))
+    n_fore = max(1, math.ceil(math.hypot(a4, d5) / spacing))
+    n_hand = max(1, math.ceil((d7 + tool_length) / spacing))
+    pts = wam7_link_points(n_up, n_fore, n_hand, d7 + tool_length)
+    r = torch.tensor([radii[0]] * n_up + [radii[1]] * n_fore + [radii[2]] * (n_hand + 1),
+                     dtype=torch.float64)
+    # the spheres at the samples cover the link's cylinder between them
+    step = torch.tensor([math.hypot(a3, d3) / n_up] * n_up + [math.hypot(a4, d5) / n_fore]
+                        * n_fore + [(d7 + tool_length) / n_hand] * (n_hand + 1),
+                        dtype=torch.float64)
+    return pts, (r.square() + (step / 2).square()).sqrt()
