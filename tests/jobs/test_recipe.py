@@ -20,7 +20,8 @@ from torchpromp.prior import min_jerk
 
 F64 = torch.float64
 DATASETS = Path(__file__).resolve().parents[2] / "datasets"
-WAM = DATASETS / "wam_reach.toml"
+WAM = DATASETS / "wam_reach_joint.toml"  # the joint-space WAM recipe
+WAM_PLANE = DATASETS / "wam_reach.toml"  # the default: the plane, lifted to the arm
 PLANAR = DATASETS / "planar_2dof.toml"
 
 
@@ -74,7 +75,7 @@ def _set(data: dict, dotted: str, value) -> dict:
 # ------------------------------------------------------------ shipped recipes
 def test_shipped_wam_recipe_is_the_papers_horizontal_reach():
     r = load_recipe(WAM)
-    assert isinstance(r, Recipe) and r.name == "wam_reach"
+    assert isinstance(r, Recipe) and r.name == "wam_reach_joint"
     assert (r.robot, r.space, r.targets) == ("wam7", "joint", "task")
     assert r.n_dof == 7 and r.point_dim == 2 and r.n_dof * r.n_basis == 140
     assert r.start.is_fixed and not r.goal.is_fixed
@@ -87,6 +88,19 @@ def test_shipped_wam_recipe_is_the_papers_horizontal_reach():
     assert r.task_space is not None and len(r.task_space.q_home) == 7
     assert r.n_frames == round(r.duration * r.fps) + 1
     assert r.env_dim == len(r.env_names()) == 2 + 2 * 3 + 2
+    assert r.obstacles.shape == "cylinder" and r.obstacles.whole_arm
+
+
+def test_default_recipe_is_the_papers_planar_reach_with_bottles():
+    r = load_recipe(WAM_PLANE)
+    assert (r.robot, r.space, r.n_dof, r.state_dim, r.lifted) == ("wam7", "task", 2, 7, True)
+    assert r.explore_t == (r.duration,) and r.explore[0].box == r.goal
+    o = r.obstacles
+    assert (o.count, o.shape, o.bottom, o.top) == (2, "cylinder", -0.05, 0.20)
+    assert o.metric_norm == "euclidean" and o.whole_arm and r.obstacle_dim == 2
+    assert r.prior == "min_jerk" and r.prior_goal_std == r.goal.std
+    assert r.xi[0] < r.xi[1] <= 1.0  # xi is part of every trajectory's context
+    assert r.env_names()[-1] == "xi0"
 
 
 def test_shipped_planar_recipe_is_the_fig4_setting():

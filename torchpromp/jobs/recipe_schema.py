@@ -287,7 +287,10 @@ def _read(table: Mapping, section: str, where: str, dims: Mapping[str, Any],
         elif k.default is REQUIRED:
             raise RecipeError(f"{_where(where, k.name)}: required key is missing")
         else:
-            out[k.name] = k.default(out) if callable(k.default) else k.default
+            val = k.default(out) if callable(k.default) else k.default
+            if k.kind == "range" and _is_num(val):  # a fixed default is the range [v, v]
+                val = (float(val), float(val))
+            out[k.name] = val
     return out
 
 

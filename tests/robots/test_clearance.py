@@ -1,0 +1,70 @@
+"""Obstacle distances against brute force, and the arm's covering spheres."""
+
+import math
+
+import pytest
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+
+from torchpromp.robots.clearance import obstacle_distance
+from torchpromp.robots.wam import WAM7_LINK_RADII, wam7_arm_points
+
+F64 = torch.float64
+
+
+def _cylinder_surface(r: float, bottom: float, top: float, n: int = 200) -> torch.Tensor:
+    """Dense samples of a solid cylinder's surface (mantle and both discs)."""
+    a = torch.linspace(0, 2 * math.pi, n, dtype=F64)
+    z = torch.linspace(bottom, top, n, dtype=F64)
+    rr = torch.linspace(0, r, n // 2, dtype=F64)
+    mantle = torch.stack([r * a.cos()[:, None].expand(n, n), r * a.sin()[:, None].expand(n, n),
+                          z[None].expand(n, n)], -1).reshape(-1, 3)
+    discs = [torch.stack([(rr[:, None] * a.cos()), (rr[:, None] * a.sin()),
+                          torch.full((n // 2, n), h, dtype=F64)], -1).reshape(-1, 3)
+             for h in (bottom, top)]
+    return torch.cat([mantle, *discs])
+
+
+@given(x=st.floats(-0.3, 0.3), y=st.floats(-0.3, 0.3), z=st.floats(-0.3, 0.4))
+def test_cylinder_distance_outside_is_the_distance_to_the_solid(x, y, z):
+    r, bottom, top = 0.05, -0.05, 0.2
+    p = torch.tensor([[x, y, z]], dtype=F64)
+    d = obstacle_distance(p, torch.zeros(1, 3, dtype=F64), torch.tensor([r], dtype=F64),
+                          "cylinder", bottom, top)[0, 0]
+    inside = math.hypot(x, y) < r and bottom < z < top
+    if inside:  # minus the depth: the nearest face
+        assert float(d) == pytest.approx(-min(r - math.hypot(x, y), z - bottom, top - z))
+    else:
+        brute = (_cylinder_surface(r, bottom, top) - p).norm(dim=-1).min()
+        assert float(d) == pytest.approx(float(brute), abs=2e-3)  # the sampling's spacing
+
+
+def test_sphere_distance_and_shapes_broadcast():
+    pts = torch.tensor([[[1.0, 0.0, 0.0], [0.0, 0.0, 0.0]]], dtype=F64)  # (1, 2, 3)
+    c = torch.zeros(1, 1, 3, dtype=F64)
+    d = obstacle_distance(pts, c, torch.tensor([[0.25]], dtype=F64))
+    assert d.shape == (1, 2, 1)
+    torch.testing.assert_close(d[0, :, 0], torch.tensor([0.75, -0.25], dtype=F64))
+    with pytest.raises(ValueError, match="shape must be"):
+        obstacle_distance(pts, c, torch.tensor([[0.25]], dtype=F64), "cube")
+    with pytest.raises(ValueError, match="bottom < top"):
+        obstacle_distance(pts, c, torch.tensor([[0.25]], dtype=F64), "cylinder", 0.1, 0.0)
+
+
+def test_arm_points_spheres_cover_each_links_cylinder():
+    pts, radii = wam7_arm_points(tool_length=0.1)
+    assert radii.shape == (len(pts),)
+    # every link keeps at least its own radius, and each point's sphere covers the
+    # cylinder between it and its neighbour on the same link
+    r_of = {"wam_link3": WAM7_LINK_RADII[0], "wam_link4": WAM7_LINK_RADII[1],
+            "wam_link7": WAM7_LINK_RADII[2]}
+    for i, (link, off) in enumerate(zip(pts.links, pts.offsets, strict=True)):
+        r = r_of[link]
+        assert float(radii[i]) >= r
+        if i + 1 < len(pts) and pts.links[i + 1] == link:
+            half = float((pts.offsets[i + 1] - off).norm()) / 2
+            assert float(radii[i]) ** 2 >= r**2 + half**2 - 1e-12
+    assert float(pts.offsets[-1, 2]) == pytest.approx(0.06 + 0.1)  # flange + tool
+    with pytest.raises(ValueError, match="link_radii"):
+        wam7_arm_points((0.1, 0.1))

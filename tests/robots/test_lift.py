@@ -1,0 +1,48 @@
+"""Differential IK of plane paths: flange in the plane, tool vertical, joints in limits,
+and the arm pushed clear of a bottle in the null space."""
+
+import torch
+
+from torchpromp.prior import min_jerk
+from torchpromp.robots import Kinematics, wam7
+from torchpromp.robots.ik import lift_plane
+from torchpromp.robots.wam import wam7_arm_points
+
+F64 = torch.float64
+Q_HOME = torch.tensor([0.0, 1.3, 0.0, 2.0, 0.0, 0.6, 0.0], dtype=F64)
+
+
+def _paths(n_t: int = 41) -> torch.Tensor:
+    t = torch.linspace(0, 8, n_t, dtype=F64)
+    goals = torch.tensor([[0.7, 0.05], [0.65, -0.1]], dtype=F64)
+    return torch.stack([min_jerk(torch.tensor([0.35, 0.0], dtype=F64), g, t, 8.0)
+                        for g in goals])  # (2, T, 2)
+
+
+def test_lift_keeps_the_flange_in_the_plane_with_a_vertical_tool():
+    kin = Kinematics(wam7())
+    xy = _paths()
+    res = lift_plane(kin, xy, -0.3, Q_HOME)
+    assert res.q.shape == (2, 41, 7)
+    pose = kin.flange_pose(res.q)  # independent check by forward kinematics
+    torch.testing.assert_close(pose[..., :2, 3], xy, rtol=0, atol=1e-8)
+    assert float((pose[..., 2, 3] + 0.3).abs().max()) < 1e-8
+    assert float((pose[..., 2, 2] + 1).abs().max()) < 1e-8  # tool axis straight down
+    assert bool(((res.q >= kin.lower) & (res.q <= kin.upper)).all())
+    assert float(res.plane_error.max()) < 1e-8
+    # one branch: neighbouring frames stay close (the path moves ~1 cm per frame)
+    assert float(res.q.diff(dim=1).abs().max()) < 0.1
+
+
+def test_null_space_push_raises_the_arms_margin():
+    kin = Kinematics(wam7())
+    xy = _paths()
+    pts, radii = wam7_arm_points()
+    obs = torch.tensor([[0.5, 0.12, -0.3]], dtype=F64).expand(2, 1, 3)
+    orad = torch.full((2, 1), 0.03, dtype=F64)
+    kw = dict(points=pts, point_radii=radii, obstacles=obs, obstacle_radii=orad,
+              shape="cylinder", bottom=-0.05, top=0.2, clearance=0.01)
+    plain = lift_plane(kin, xy, -0.3, Q_HOME, push=0.0, **kw)
+    pushed = lift_plane(kin, xy, -0.3, Q_HOME, **kw)
+    assert float(pushed.plane_error.max()) < 1e-6  # the task still holds
+    assert float(pushed.margin.min()) >= float(plain.margin.min())
