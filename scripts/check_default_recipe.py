@@ -74,7 +74,7 @@ def main() -> None:
               ("LeRobot states == MCAP joints", res["lerobot_states_equal_mcap"])]
     print(f"{'property':36s} {'holds':>6s}")
     for name, ok in checks:
-        print(f"{name:36s} {str(ok):>6s}")
+        print(f"{name:36s} {ok!s:>6}")
     print(json.dumps(res, indent=1))
     if args.json:
         args.json.write_text(json.dumps(res, indent=1))

@@ -1,0 +1,76 @@
+"""The default recipe end to end at small n: the plane primitive lifted to the WAM; every
+solved trajectory's whole arm clear of the bottles at every frame and its flange in the
+plane (recomputed here by forward kinematics); LeRobot states equal the MCAP joints."""
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from torchpromp.io import read_recording
+from torchpromp.jobs.generate import DEFAULT_RECIPE, generate
+from torchpromp.jobs.model import build_model
+from torchpromp.jobs.recipe import load_recipe
+from torchpromp.robots.clearance import obstacle_distance
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("default") / "run"
+    recipe = load_recipe(DEFAULT_RECIPE).with_overrides(n_trajectories=6, seed=11,
+                                                        shard_size=6)
+    summary = generate(recipe, out, progress=False, plots=True)
+    return out, summary, recipe
+
+
+def test_recording_keeps_plane_primitive_joints_and_context(run):
+    out, summary, recipe = run
+    rec = read_recording(out / "trajectories.mcap")
+    assert len(rec) == 6 == len(summary["min_margin"])
+    for r in rec.trajectories:
+        assert r.q.shape == (recipe.n_frames, 7)
+        assert r.context["plane_path"].shape == (recipe.n_frames, 2)
+        assert r.weights.shape == (2 * recipe.n_basis,)  # the plane primitive's weights
+        assert recipe.xi[0] <= float(r.context["xi"][0]) <= recipe.xi[1]
+        if not r.info["feasible"]:
+            assert r.status not in ("solved", "clear")
+    assert (out / "plots" / "trajectories.png").is_file()
+
+
+def test_solved_trajectories_are_clear_and_in_the_plane(run):
+    out, summary, recipe = run
+    model = build_model(recipe)
+    o, h = recipe.obstacles, recipe.task_space.height
+    rec = read_recording(out / "trajectories.mcap")
+    for r, m in zip(rec.trajectories, summary["min_margin"], strict=True):
+        pts = model.kin.points(r.q, model.arm_points)
+        obs3 = torch.cat([r.obstacles, torch.full_like(r.obstacles[:, :1], h)], -1)
+        d = obstacle_distance(pts, obs3, r.obstacle_radii, o.shape, o.bottom, o.top)
+        margin = float((d - model.arm_radii[:, None] - o.clearance).min())
+        assert margin == pytest.approx(m, abs=1e-9)  # summary.json reports this geometry
+        if r.info["feasible"]:
+            assert margin >= -1e-6
+            flange = model.kin.flange_position(r.q)
+            assert float((flange[:, 2] - h).abs().max()) <= 0.01
+            torch.testing.assert_close(flange[:, :2], r.context["plane_path"], rtol=0,
+                                       atol=1e-3)
+
+
+def test_lerobot_states_equal_the_mcap_joint_states(run):
+    os.environ["HF_HUB_OFFLINE"] = "1"
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    out, summary, recipe = run
+    ds = LeRobotDataset("torchpromp/generated", root=Path(out) / "lerobot")
+    assert ds.meta.total_episodes == summary["n_feasible"]
+    rec = read_recording(out / "trajectories.mcap")
+    solved = [r for r in rec.trajectories if r.info["feasible"]]
+    table = ds.hf_dataset.with_format("numpy")
+    ep = np.asarray(table["episode_index"])
+    state = np.stack(table["observation.state"])
+    env = np.stack(table["observation.environment_state"])
+    for e, r in enumerate(solved):
+        np.testing.assert_array_equal(state[ep == e][:, :7], r.q.numpy().astype(np.float32))
+        assert env.shape[1] == recipe.env_dim  # targets, bottles, radii, xi
