@@ -38,6 +38,11 @@ class ShardResult:
 # then checked against the true distance (see clearance_margin).
 AVOID_INTERVALS = 40
 CLEARANCE_SAFETY = 1.02
+# A lifted recipe's flange keeps this much more than the hand's radius in the plane:
+# the lower forearm leans a few centimetres from the flange's vertical.
+LIFT_MARGIN = 0.03
+# Joint steps above this per frame (rad) mean the lift changed branch: not solved.
+MAX_JOINT_STEP = 0.25
 
 
 def _metric_clearance(o, required: Tensor, k: int) -> tuple[Tensor, tuple | None]:
@@ -58,7 +63,7 @@ def _avoid(model: Model, dist: ProMP, obs: Tensor, radii: Tensor, t: Tensor):
     radius, the rest of the arm is kept clear by the lift. A joint-space WAM recipe
     avoids through the kinematics, with every arm point when ``whole_arm``."""
     recipe, o = model.recipe, model.recipe.obstacles
-    extra = model.hand_radius if recipe.lifted else 0.0
+    extra = model.hand_radius + LIFT_MARGIN if recipe.lifted else 0.0
     required = CLEARANCE_SAFETY * (radii + o.clearance + extra)  # (n, O)
     t = t[::max(1, (t.numel() - 1) // AVOID_INTERVALS)]
     if model.kin is not None and not recipe.lifted:
@@ -126,14 +131,27 @@ def _lift(model: Model, xy: Tensor, obs3: Tensor, radii: Tensor):
     """Plane paths ``(n, T, 2)`` -> joints ``(n, T, 7)`` by differential IK, the arm kept
     clear in the null space; returns the :class:`~torchpromp.robots.ik.PlaneLift`."""
     from ..robots.ik import lift_plane
+    from ..robots.wam import wam7_mirror_posture
 
     o, ts = model.recipe.obstacles, model.recipe.task_space
     kw = {}
+    home = model.q_home.expand(xy.shape[0], -1)
     if model.arm_points is not None and o.count:
         kw = dict(points=model.arm_points, point_radii=model.arm_radii, obstacles=obs3,
                   obstacle_radii=radii, shape=o.shape, bottom=o.bottom, top=o.top,
                   clearance=o.clearance)
-    return lift_plane(model.kin, xy, ts.height, model.q_home, **kw)
+        # the elbow swings away from the obstacles: q_home's side (its elbow's y) where
+        # the flange passes the nearest obstacle on that side, the mirror image else
+        d = (xy[:, :, None, :] - obs3[:, None, :, :2]).norm(dim=-1) - radii[:, None]  # (n,T,O)
+        k = d.flatten(1).argmin(1)
+        frame, which = k // d.shape[2], k % d.shape[2]
+        rows = torch.arange(xy.shape[0])
+        side = xy[rows, frame, 1] - obs3[rows, which, 1]  # > 0: flange passes at +y
+        elbow_y = float(model.kin.points(model.q_home, model.arm_points)[
+            model.arm_points.links.index("wam_link4"), 1])
+        flip = (side * elbow_y) < 0
+        home = torch.where(flip[:, None], wam7_mirror_posture(home), home)
+    return lift_plane(model.kin, xy, ts.height, home, **kw)
 
 
 @torch.no_grad()
@@ -189,7 +207,9 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
         lifted = _lift(model, plane, obs3, radii)
         q = lifted.q
         qd = torch.gradient(q, spacing=1.0 / recipe.fps, dim=1, edge_order=2)[0]
-        lost = lifted.plane_error.amax(-1) > 1e-3  # the flange left the plane: IK failed
+        # the flange left the plane, or the arm jumped between branches: IK failed
+        lost = (lifted.plane_error.amax(-1) > 1e-3) | \
+            (q.diff(dim=1).abs().amax((1, 2)) > MAX_JOINT_STEP)
         status = ["IK_FAILED" if b and f else s for s, b, f in
                   zip(status, lost.tolist(), feasible.tolist(), strict=True)]
         feasible = feasible & ~lost

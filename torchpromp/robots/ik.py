@@ -81,7 +81,7 @@ def lift_plane(kin, xy: Tensor, height: float, q_home: Tensor, *, points=None,
     clamped to the limits at every step.
 
     xy ``(*B, T, 2)``; obstacles ``(*B, O, 3)``, obstacle_radii ``(*B, O)``;
-    q_home ``(7,)``. Returns :class:`PlaneLift`.
+    q_home ``(7,)`` or one posture per path ``(*B, 7)``. Returns :class:`PlaneLift`.
     """
     from .clearance import obstacle_distance
     from .kinematics import LinkPoints
@@ -94,7 +94,7 @@ def lift_plane(kin, xy: Tensor, height: float, q_home: Tensor, *, points=None,
     flat = xy.reshape(-1, n_t, 2)
     n = flat.shape[0]
     target = torch.cat([flat, torch.full_like(flat[..., :1], float(height))], -1)  # (N, T, 3)
-    home = q_home.to(xy)
+    home = q_home.to(xy).expand(*batch, q_home.shape[-1]).reshape(n, -1)
     lo, hi = kin.lower.to(xy), kin.upper.to(xy)
     eye5 = torch.eye(5, dtype=xy.dtype, device=xy.device)
     eye7 = torch.eye(home.shape[-1], dtype=xy.dtype, device=xy.device)
@@ -134,7 +134,7 @@ def lift_plane(kin, xy: Tensor, height: float, q_home: Tensor, *, points=None,
             dq = dq + (null @ goal.unsqueeze(-1)).squeeze(-1)
         return torch.minimum(torch.maximum(q + dq, lo), hi)
 
-    q = home.expand(n, -1).clone()
+    q = home.clone()
     for it in range(first_iters):  # the first frame, from q_home
         q = step(q, target[:, 0], it < first_iters - 5)
     out, p_err, a_err, marg = [], [], [], []

@@ -38,6 +38,7 @@ __all__ = [
     "wam7",
     "wam7_arm_points",
     "wam7_link_points",
+    "wam7_mirror_posture",
     "wam7_urdf",
 ]
 
@@ -301,3 +302,25 @@ def wam7_arm_points(link_radii: Sequence[float] = WAM7_LINK_RADII, tool_length: 
                         * n_fore + [(d7 + tool_length) / n_hand] * (n_hand + 1),
                         dtype=torch.float64)
     return pts, (r.square() + (step / 2).square()).sqrt()
+
+
+def wam7_mirror_posture(q: Tensor) -> Tensor:
+    """The WAM posture mirrored through the shoulder's x-z plane, ``q (*B, 7)``.
+
+    Joints about vertical-in-the-zero-pose axes (1, 3, 5, 7) change sign, the others
+    keep theirs: the mirrored arm reaches the mirrored flange position with the
+    mirrored orientation. Joint 5's limits are not symmetric, so where ``-q5`` falls
+    outside them the wrist takes its other branch (``q5 -/+ pi``, ``q6 -> -q6``),
+    which points the tool along the same axis with the flange rolled by ``pi`` about
+    it (free for a symmetric tool). Used to put the elbow on the other side.
+    """
+    sign = torch.tensor([-1.0, 1.0, -1.0, 1.0, -1.0, 1.0, -1.0], dtype=q.dtype,
+                        device=q.device)
+    m = q * sign
+    lo5, hi5 = WAM7_JOINT_LIMITS[4]
+    out = (m[..., 4] < lo5) | (m[..., 4] > hi5)
+    q5 = torch.where(m[..., 4] > hi5, m[..., 4] - math.pi, m[..., 4] + math.pi)
+    m = m.clone()
+    m[..., 4] = torch.where(out, q5, m[..., 4])
+    m[..., 5] = torch.where(out, -m[..., 5], m[..., 5])
+    return m
