@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 import torchpromp as tp
 from torchpromp.avoid import AvoidStatus
-from torchpromp.robots import load_serial_chain, wam7, wam7_link_points, wam7_urdf
+from torchpromp.robots import load_serial_chain, wam7, wam7_chain, wam7_link_points, wam7_urdf
 from torchpromp.robots.kinematics import Kinematics, LinkPoints
 from torchpromp.robots.taskspace import avoid_task, condition_task, task_marginals, task_mean
 
@@ -231,7 +231,7 @@ def test_bad_inputs_are_clear_errors(kin):
     with pytest.raises(ValueError, match="method must be"):
         task_marginals(p, kin, t, method="unscented")
     with pytest.raises(TypeError, match="kin must be"):
-        task_mean(p, wam7(), t)
+        task_mean(p, wam7_chain(), t)  # a bare chain; wam7() is a Kinematics
     with pytest.raises(ValueError, match=r"t must lie in \[0, duration"):
         condition_task(p, kin, torch.tensor([1.5], dtype=F64), torch.zeros(1, 3, dtype=F64))
 

@@ -78,7 +78,8 @@ class Kinematics:
     Parameters
     ----------
     chain:
-        The arm; its end frame is the flange. Build it in float64 for float64 work
+        The arm (a ``SerialChain``, or a ``Kinematics`` whose chain is shared); its end
+        frame is the flange. Build it in float64 for float64 work
         (a float32 chain is refused for float64 inputs: its offsets are already
         rounded). Copies for other dtypes/devices are made on first use.
     enforce_limits:
@@ -93,8 +94,10 @@ class Kinematics:
 
     def __init__(self, chain: pk.SerialChain, enforce_limits: bool = False,
                  limit_tol: float = 1e-9, analytical_grad: bool = True) -> None:
+        if isinstance(chain, Kinematics):  # e.g. Kinematics(tp.robots.wam7(), ...)
+            chain = chain.chain
         if not isinstance(chain, pk.SerialChain):
-            raise TypeError(f"chain must be a pytorch_kinematics.SerialChain, "
+            raise TypeError(f"chain must be a pytorch_kinematics.SerialChain or a Kinematics, "
                             f"got {type(chain).__name__}")
         self.chain = chain
         self.enforce_limits = bool(enforce_limits)
@@ -124,6 +127,10 @@ class Kinematics:
         self._moves = mask  # (F, n): joint j moves frame f
         types = [chain.joint_type_indices[f].item() for f in dof_frame]
         self._revolute = torch.tensor([t == 1 for t in types], dtype=torch.bool)
+
+    def get_joint_limits(self) -> tuple[list[float], list[float]]:
+        """The chain's joint limits ``(lower, upper)``, as ``SerialChain`` gives them."""
+        return self.chain.get_joint_limits()
 
     def __repr__(self) -> str:
         return (f"Kinematics(n_joints={self.n_joints}, end_frame={self.end_frame!r}, "

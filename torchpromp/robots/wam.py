@@ -25,7 +25,7 @@ import torch
 from pytorch_kinematics.urdf_parser_py.urdf import URDF
 from torch import Tensor
 
-from .kinematics import LinkPoints
+from .kinematics import Kinematics, LinkPoints
 
 __all__ = [
     "WAM7_D7_LIBBARRETT",
@@ -37,6 +37,7 @@ __all__ = [
     "load_serial_chain",
     "wam7",
     "wam7_arm_points",
+    "wam7_chain",
     "wam7_link_points",
     "wam7_mirror_posture",
     "wam7_urdf",
@@ -195,6 +196,20 @@ def _base_matrix(base_offset) -> Tensor:
 
 
 def wam7(
+    dtype: torch.dtype = torch.float64,
+    device: torch.device | str | None = None,
+    base_offset: Sequence[float] | Tensor | None = None,
+    d7: float = WAM7_D7_MANUAL,
+) -> Kinematics:
+    """The 7-DoF Barrett WAM as a :class:`~torchpromp.robots.Kinematics`, ready for every
+    task-space function (``tp.robots.task_mean(promp, tp.robots.wam7(), t)``); its
+    pytorch-kinematics chain is :attr:`Kinematics.chain` (or :func:`wam7_chain`).
+    ``Kinematics(wam7(), enforce_limits=True)`` rewraps it with other settings.
+    Parameters as :func:`wam7_chain`."""
+    return Kinematics(wam7_chain(dtype, device, base_offset, d7))
+
+
+def wam7_chain(
     dtype: torch.dtype = torch.float64,
     device: torch.device | str | None = None,
     base_offset: Sequence[float] | Tensor | None = None,
