@@ -43,6 +43,10 @@ CLEARANCE_SAFETY = 1.02
 LIFT_MARGIN = 0.03
 # Joint steps above this per frame (rad) mean the lift changed branch: not solved.
 MAX_JOINT_STEP = 0.25
+# Upward push over standing obstacles (lift_plane's rise) for the upper arm: at full
+# reach its elbow hangs low, and rising (the elbow's swivel up) is its way out.
+RISE = 1.0
+RISERS = ("wam_link3",)
 
 
 def _metric_clearance(o, required: Tensor, k: int) -> tuple[Tensor, tuple | None]:
@@ -140,6 +144,9 @@ def _lift(model: Model, xy: Tensor, obs3: Tensor, radii: Tensor):
         kw = dict(points=model.arm_points, point_radii=model.arm_radii, obstacles=obs3,
                   obstacle_radii=radii, shape=o.shape, bottom=o.bottom, top=o.top,
                   clearance=o.clearance)
+        if o.shape == "cylinder":  # the upper arm can rise over a bottle's top
+            kw["rise"] = torch.tensor([RISE * (n in RISERS) for n in model.arm_points.links],
+                                      dtype=xy.dtype)
         # the elbow swings away from the obstacles: q_home's side (its elbow's y) where
         # the flange passes the nearest obstacle on that side, the mirror image else
         d = (xy[:, :, None, :] - obs3[:, None, :, :2]).norm(dim=-1) - radii[:, None]  # (n,T,O)

@@ -62,7 +62,8 @@ def lift_plane(kin, xy: Tensor, height: float, q_home: Tensor, *, points=None,
                obstacle_radii: Tensor | None = None, shape: str = "sphere",
                bottom: float = 0.0, top: float = 0.0, clearance: float = 0.0,
                first_iters: int = 100, iters: int = 5, damping: float = 1e-3,
-               posture: float = 0.05, push: float = 20.0, buffer: float = 0.05) -> PlaneLift:
+               posture: float = 0.05, push: float = 20.0, buffer: float = 0.05,
+               rise: Tensor | None = None) -> PlaneLift:
     """Differential IK of plane paths: the flange on ``xy`` at ``z = height`` with the
     tool axis (flange z) pointing straight down, batched over trajectories.
 
@@ -76,8 +77,11 @@ def lift_plane(kin, xy: Tensor, height: float, q_home: Tensor, *, points=None,
     :func:`~torchpromp.robots.wam7_arm_points`): every point within ``buffer`` of
     its required distance ``point_radius + clearance`` from an obstacle
     (:func:`~torchpromp.robots.clearance.obstacle_distance`) is pushed out along
-    the distance's gradient through its Jacobian. Each frame's last two steps drop the
-    secondary goals and the damping (the task is settled exactly). Joints are
+    the distance's gradient through its Jacobian; points with ``rise (P,) > 0`` (e.g.
+    the upper arm, for cylinders standing on a table) are pushed upwards as well, by
+    that weight: the way over the top, which the horizontal gradient does not see.
+    Each frame's last two steps drop the secondary goals and the damping (the task
+    is settled exactly). Joints are
     clamped to the limits at every step.
 
     xy ``(*B, T, 2)``; obstacles ``(*B, O, 3)``, obstacle_radii ``(*B, O)``;
@@ -120,7 +124,10 @@ def lift_plane(kin, xy: Tensor, height: float, q_home: Tensor, *, points=None,
             g = None
             if secondary:
                 deficit = (buffer - m).clamp_min(0).detach()
-                (dp,) = torch.autograd.grad((dist * deficit).sum(), p)
+                obj = (dist * deficit).sum()
+                if rise is not None:  # points that may also escape over a standing obstacle
+                    obj = obj + (p[..., 2] * (deficit.sum(-1) * rise)).sum()
+                (dp,) = torch.autograd.grad(obj, p)
                 g = torch.einsum("npc,npcj->nj", dp, jac[:, 2:])
         return err, jt, m.detach(), g
 
