@@ -54,12 +54,13 @@ def plot_run(mcap_path: Path, recipe: Recipe, out_dir: Path, max_lines: int = 40
     ax_top.set_aspect("equal", adjustable="datalim")
     ax_top.set_xlabel("x (m)" if recipe.robot == "wam7" else "y_1")
     ax_top.set_ylabel("y (m)" if recipe.robot == "wam7" else "y_2")
-    ax_top.set_title(f"{'flange paths, arm poses (first 3)' if recipe.robot == 'wam7' else 'paths'}"
-                     f" (first {len(trajs)}; obstacles x, discs, required distance for the "
-                     "first 8; red dotted = unsolved)", fontsize=9)
+    what = "flange paths, arm poses of the first 3" if recipe.robot == "wam7" else "paths"
+    ax_top.set_title(f"{what} (first {len(trajs)}); bottles x, discs, required distance "
+                     "(first 8);\nred dotted = unsolved, with its status", fontsize=9)
     ax_q.set_xlabel("t (s)")
     ax_q.set_ylabel("q (rad)" if recipe.robot == "wam7" else "y")
-    ax_q.set_title("primitive DoF over time", fontsize=9)
+    ax_q.set_title("joint trajectories (the plane primitive lifted by IK)" if recipe.lifted
+                   else "primitive DoF over time", fontsize=9)
     fig.suptitle(f"torchpromp generate: {recipe.name} ({len(rec)} trajectories)")
     fig.tight_layout()
     path = out_dir / "trajectories.png"

@@ -152,6 +152,7 @@ class Obstacles:
     top: float = 0.0
     whole_arm: bool = True
     metric_norm: str = "euclidean"
+    objective: str = "euclidean"
 
     def metric_weights(self) -> tuple[float, ...] | None:
         """``w`` of the clearance distance ``sqrt(sum_i w_i d_i^2)``: ``v`` itself
@@ -546,7 +547,8 @@ def _obstacles(table: dict, k: int) -> Obstacles:
         raise RecipeError(f"obstacles.top: a cylinder needs bottom < top, got bottom = "
                           f"{v['bottom']}, top = {v['top']}")
     return Obstacles(count, centre, radius, clearance, metric, v["mahalanobis"], v["mode"],
-                     v["shape"], v["bottom"], v["top"], v["whole_arm"], v["metric_norm"])
+                     v["shape"], v["bottom"], v["top"], v["whole_arm"], v["metric_norm"],
+                     v["objective"])
 
 
 def _check_recipe(r: Recipe) -> None:

@@ -147,6 +147,9 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
         K("mahalanobis", "bound", None, "b of Eq. 16, or 'none'", low=0, open_low=True),
         K("mode", "choice", "paper", "Eq. 16/18 at the closest time, or clearance at every "
           "time", choices=AVOIDANCE_MODES),
+        K("objective", "choice", "euclidean", "trajectory mode: the closest weights "
+          "(euclidean) or the most likely ones (mahalanobis, ||u||^2 for w = mu + L u)",
+          choices=("euclidean", "mahalanobis")),
         K("shape", "choice", "sphere", "sphere (metric distance to the centre) or vertical "
           "cylinder", choices=SHAPES),
         K("bottom", "num", 0.0, "cylinder: bottom relative to the centre's height (m)"),

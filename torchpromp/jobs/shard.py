@@ -97,7 +97,7 @@ def _avoid(model: Model, dist: ProMP, obs: Tensor, radii: Tensor, t: Tensor):
 
         def solve(i: int):
             return avoid(dist[i], obs[i], clear[i], metric=v, mahalanobis=o.mahalanobis,
-                         mode="trajectory", t=t)
+                         mode="trajectory", t=t, objective=o.objective)
     results = [solve(i) for i in range(dist.batch_shape[0])]  # cvxpy: one problem at a time
     return (torch.stack([r.weights for r in results]),
             [name for r in results for name in r.status_names()])
