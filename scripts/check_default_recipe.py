@@ -45,8 +45,9 @@ def main() -> None:
     o, h = recipe.obstacles, recipe.task_space.height
     rec = read_recording(out / "trajectories.mcap")
     solved = [r for r in rec.trajectories if r.info["feasible"]]
-    margins, plane = [], []
+    margins, plane, target = [], [], []
     for r in solved:
+        target.append(float((r.context["plane_path"][-1] - r.context["targets"][-1]).norm()))
         pts = model.kin.points(r.q, model.arm_points)  # (T, P, 3)
         obs3 = torch.cat([r.obstacles, torch.full_like(r.obstacles[:, :1], h)], -1)
         d = obstacle_distance(pts, obs3, r.obstacle_radii, o.shape, o.bottom, o.top)
@@ -65,6 +66,7 @@ def main() -> None:
         "status": summary["status"],
         "min_whole_arm_margin_m": min(margins) if margins else None,
         "max_flange_plane_error_m": max(plane) if plane else None,
+        "max_end_point_error_m": max(target) if target else None,
         "lerobot_states_equal_mcap": bool(equal) and ds.meta.total_episodes == len(solved),
         "seconds_total": summary["seconds"]["total"],
     }

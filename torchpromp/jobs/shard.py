@@ -41,6 +41,8 @@ CLEARANCE_SAFETY = 1.02
 # A lifted recipe's flange keeps this much more than the hand's radius in the plane:
 # the lower forearm leans a few centimetres from the flange's vertical.
 LIFT_MARGIN = 0.03
+# A lifted reach must pass its exploration targets (its end point) within this (m).
+TARGET_TOL = 0.01
 # Joint steps above this per frame (rad) mean the lift changed branch: not solved.
 MAX_JOINT_STEP = 0.25
 # Upward push over standing obstacles (lift_plane's rise) for the upper arm: at full
@@ -220,6 +222,14 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
         status = ["IK_FAILED" if b and f else s for s, b, f in
                   zip(status, lost.tolist(), feasible.tolist(), strict=True)]
         feasible = feasible & ~lost
+        # the reach must go where its context says: the plane path at the exploration
+        # times within TARGET_TOL of the targets (the avoidance may not move them)
+        tp_ = torch.tensor(recipe.explore_t, dtype=F64)
+        miss = (dist.trajectory(weights, tp_) - targets).norm(dim=-1).amax(-1)  # (n,)
+        missed = feasible & (miss > TARGET_TOL)
+        status = ["TARGET_MISSED" if b else s for s, b in zip(status, missed.tolist(),
+                                                              strict=True)]
+        feasible = feasible & ~missed
         ee = model.kin.flange_position(q)
         m, c = dist.marginals(t)
         std = c.diagonal(dim1=-2, dim2=-1).clamp_min(0).sqrt()
@@ -269,6 +279,8 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
             info = {"shard": index, "feasible": bool(feasible[i])}
             if recipe.obstacles.count:
                 info["min_margin"] = float(margin[i])
+            if plane is not None:
+                info["target_error"] = float(miss[i])
             rec.write_trajectory(
                 t, q[i], qd[i], primitive=pid, context=context,
                 obstacles=obs[i] if recipe.obstacles.count else None,
