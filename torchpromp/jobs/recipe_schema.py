@@ -297,6 +297,17 @@ def _read(table: Mapping, section: str, where: str, dims: Mapping[str, Any],
     return out
 
 
+def _toml(v: Any) -> str:
+    """A default as it is written in TOML."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return f'"{v}"'
+    if isinstance(v, tuple | list):
+        return "[" + ", ".join(_toml(x) for x in v) + "]"
+    return _fmt(v)
+
+
 def schema_markdown() -> str:
     """The schema as a Markdown table (``datasets/README.md`` holds this text)."""
     rows = ["| section | key | type | range / choices | default | meaning |",
@@ -316,6 +327,6 @@ def schema_markdown() -> str:
             elif callable(k.default) or k.default is None:
                 default = "see meaning"
             else:
-                default = f"`{k.default!r}`"
+                default = f"`{_toml(k.default)}`"
             rows.append(f"| {sec} | `{k.name}` | {k.kind} | {rng} | {default} | {k.doc} |")
     return "\n".join(rows) + "\n"
