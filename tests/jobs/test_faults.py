@@ -361,18 +361,14 @@ def test_a_recipe_the_model_cannot_be_built_from_is_one_line_and_writes_nothing(
     assert len(err) == 1 or case == "prior_var_tiny", err  # MKL prints its own line
     assert err[-1].startswith("torchpromp generate: error:")
     if case == "unreachable_goal":  # needs the robot's kinematics: checked before writing
-        assert "[3.05, 0.0] is not reachable" in err[-1]
+        assert "error: goal: the plane point [3.0, -0.1]" in err[-1]
+        assert "is not reachable" in err[-1]
     assert not out.exists()
 
 
-# The model's limits belong in the recipe's validation (one place for the validator and
-# the model's limits): these XPASS, and their marks go, once it has them.
-_RECIPE_LIMIT = pytest.mark.xfail(strict=True, reason="the recipe's validation does not "
-                                  "know this model limit yet")
-
-
-@pytest.mark.parametrize("case", [pytest.param(c, marks=_RECIPE_LIMIT) for c in
-                                  ("n_samples_1", "prior_var_huge", "prior_var_tiny")])
+# The model's limits live in the recipe's schema (one place for the validator and the
+# model's limits): a recipe the model cannot be built from is refused when it is read.
+@pytest.mark.parametrize("case", ["n_samples_1", "prior_var_huge", "prior_var_tiny"])
 def test_a_model_limit_is_refused_when_the_recipe_is_read_naming_the_key(tmp_path, case):
     from torchpromp.jobs.recipe import load_recipe
 
@@ -380,7 +376,7 @@ def test_a_model_limit_is_refused_when_the_recipe_is_read_naming_the_key(tmp_pat
         load_recipe(_broken(tmp_path, case))
 
 
-@pytest.mark.parametrize("n", [pytest.param(10**20, marks=_RECIPE_LIMIT)])
+@pytest.mark.parametrize("n", [10**9, 10**20])
 def test_an_absurd_n_is_refused_by_the_recipe(recipe_file, n):
     from torchpromp.jobs.recipe import load_recipe
 

@@ -225,6 +225,8 @@ def _generate(model: Model, seeds: list[int], sizes: list[int], out: Path, progr
         "status": dict(sorted(status.items())),
         "shards": len(seeds),
         "contextual_psd_repaired": model.info["psd_repaired"],
+        # whole-arm (or flange / point) clearance margin of every trajectory, metres
+        "min_margin": [m for r in results for m in r.min_margin],
         "seconds": {"contextual_fit": model.fit_seconds, **dict(stages), "merge": merge_s,
                     "lerobot": lerobot_s,
                     "total": time.perf_counter() - t_start},
