@@ -20,6 +20,11 @@ shards' recordings in order and streams their solved trajectories into the LeRob
 dataset (memory bounded by one shard; lerobot's own dataset aggregation holds every
 episode's data in memory). An interrupted run keeps its finished shards and is
 continued with ``--resume``.
+
+The shards run in ``--workers N`` local processes or on Ray (``--ray local`` or
+``--ray ADDRESS``, see :mod:`torchpromp.jobs.parallel`); the model fit and every
+shard use one torch thread, so the outputs are byte-identical whatever ran them
+and whatever OMP_NUM_THREADS says.
 """
 
 from __future__ import annotations
@@ -36,9 +41,19 @@ from tqdm import tqdm
 
 from .export import export_lerobot_from_shards, merge_recordings
 from .model import build_model
+from .parallel import (
+    RAY_INSTALL,
+    ShardRun,
+    ShardTask,
+    default_workers,
+    make_executor,
+    one_thread,
+    ray_available,
+    worker_stats,
+)
 from .plots import plot_run
 from .recipe import Recipe, RecipeError, load_recipe
-from .shard import ShardResult, _load_done, _recorder_options, run_shard
+from .shard import ShardResult, _load_done, _recorder_options, peak_rss_mb
 
 __all__ = ["generate"]
 
@@ -48,8 +63,19 @@ DEFAULT_RECIPE = Path(__file__).resolve().parents[2] / "datasets" / "wam_reach.t
 # ------------------------------------------------------------------------ the job
 def generate(recipe: Recipe | str | Path, out: str | Path, n: int | None = None,
              seed: int | None = None, overwrite: bool = False, resume: bool = False,
-             progress: bool = True, plots: bool = True) -> dict:
-    """Run a recipe into ``out``; returns the summary (also written to summary.json)."""
+             progress: bool = True, plots: bool = True, workers: int = 1,
+             ray: str | None = None) -> dict:
+    """Run a recipe into ``out``; returns the summary (also written to summary.json).
+
+    ``workers``: shards in that many local processes (1: in this process); ``ray``:
+    ``"local"`` (a local Ray instance with ``workers`` CPUs) or a Ray cluster's
+    address. The outputs are the same bytes either way. Everything runs with one
+    torch thread (this process's setting is restored on return)."""
+    with one_thread():
+        return _generate(recipe, out, n, seed, overwrite, resume, progress, plots, workers, ray)
+
+
+def _generate(recipe, out, n, seed, overwrite, resume, progress, plots, workers, ray) -> dict:
     if not isinstance(recipe, Recipe):
         recipe = load_recipe(recipe)
     recipe = recipe.with_overrides(n_trajectories=n, seed=seed)
@@ -60,14 +86,18 @@ def generate(recipe: Recipe | str | Path, out: str | Path, n: int | None = None,
                                   "--resume to continue an interrupted run")
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
-    t_start = time.perf_counter()
+    t_start, cpu_start = time.perf_counter(), time.process_time()
     model = build_model(recipe)
+    rss = {"contextual_fit": peak_rss_mb()}
     seeds, sizes = recipe.shard_seeds(), recipe.shard_sizes()
     shards_dir = out / "shards"
     results: list[ShardResult] = []
+    runs: list[ShardRun] = []
     bar = tqdm(total=recipe.n_trajectories, desc="trajectories", unit="traj",
                disable=not progress)
+    t_shards = time.perf_counter()
     try:
+        tasks = []
         for i, (s, k) in enumerate(zip(seeds, sizes, strict=True)):
             shard_dir = shards_dir / f"shard_{i:04d}"
             done = _load_done(shard_dir)
@@ -77,7 +107,16 @@ def generate(recipe: Recipe | str | Path, out: str | Path, n: int | None = None,
                 continue
             if shard_dir.exists():  # an interrupted shard: redo it from its seed
                 shutil.rmtree(shard_dir)
-            results.append(run_shard(model, i, k, s, shard_dir, bar))
+            tasks.append(ShardTask(i, k, s, shard_dir))
+        _show_counts(bar, results)
+        # seam: a per-worker LeRobot export goes in as shard_export (see jobs.parallel)
+        executor = make_executor(model, min(workers, max(1, len(tasks))) if ray is None
+                                 else workers, ray, shard_export=None)
+        with executor:
+            for run in executor.imap(tasks, bar):
+                results.append(run.result)
+                runs.append(run)
+                _show_counts(bar, results)
     except KeyboardInterrupt:
         bar.close()
         print(f"\ninterrupted: {len(results)} of {len(seeds)} shards are complete in "
@@ -85,6 +124,8 @@ def generate(recipe: Recipe | str | Path, out: str | Path, n: int | None = None,
               file=sys.stderr)
         raise
     bar.close()
+    shards_s = time.perf_counter() - t_shards
+    rss["shards"] = peak_rss_mb()
 
     t_merge = time.perf_counter()
     shard_dirs = [shards_dir / f"shard_{i:04d}" for i in range(len(seeds))]
@@ -97,10 +138,12 @@ def generate(recipe: Recipe | str | Path, out: str | Path, n: int | None = None,
             stale.unlink()
     n_mcap = merge_recordings([d / "trajectories.mcap" for d in shard_dirs],
                               out / "trajectories.mcap", meta, **_recorder_options(model))
+    rss["merge"] = peak_rss_mb()
     t_lerobot = time.perf_counter()
     n_episodes = export_lerobot_from_shards([d / "trajectories.mcap" for d in shard_dirs],
                                             out / "lerobot", model)
     lerobot_s = time.perf_counter() - t_lerobot
+    rss["lerobot"] = peak_rss_mb()
     merge_s = time.perf_counter() - t_merge - lerobot_s
 
     status = sum((r.status for r in results), Counter())
@@ -117,7 +160,13 @@ def generate(recipe: Recipe | str | Path, out: str | Path, n: int | None = None,
         "contextual_psd_repaired": model.info["psd_repaired"],
         "seconds": {"contextual_fit": model.fit_seconds, **dict(stages), "merge": merge_s,
                     "lerobot": lerobot_s,
+                    "shards_wall": shards_s,  # the stages above sum over the shards
                     "total": time.perf_counter() - t_start},
+        # the driver's peak RSS at the end of each stage; the workers' own below
+        "peak_rss_mb": rss,
+        "parallel": {"executor": executor.name, "workers": executor.workers,
+                     "driver_cpu_s": time.process_time() - cpu_start},
+        "workers": worker_stats(runs),
         "versions": _versions(),
         "outputs": {"mcap": "trajectories.mcap", "lerobot": "lerobot", "plots": "plots"},
     }
@@ -125,6 +174,11 @@ def generate(recipe: Recipe | str | Path, out: str | Path, n: int | None = None,
     if plots:
         plot_run(out / "trajectories.mcap", recipe, out / "plots")
     return summary
+
+
+def _show_counts(bar: tqdm, results: list[ShardResult]) -> None:
+    solved = sum(r.feasible for r in results)
+    bar.set_postfix(solved=solved, unsolved=sum(r.n for r in results) - solved)
 
 
 def _versions() -> dict[str, str]:
@@ -152,12 +206,30 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("--resume", action="store_true", help="continue an interrupted run")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--workers", type=_positive_int, default=default_workers(),
+                   help="worker processes (default: the number of cores, here %(default)s); "
+                        "with --ray local, the local instance's CPUs")
+    p.add_argument("--ray", metavar="local|ADDRESS", default=None,
+                   help="run the shards on Ray: 'local' starts a local instance with "
+                        "--workers CPUs, an ADDRESS (HEAD:6379) joins a running cluster; "
+                        "needs pip install 'torchpromp[ray]'")
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
+    return value
 
 
 def run(args) -> int:
+    if args.ray is not None and not ray_available():
+        print(f"torchpromp generate: error: {RAY_INSTALL}", file=sys.stderr)
+        return 2
     try:
         summary = generate(args.recipe, args.out, args.n, args.seed, args.overwrite,
-                           args.resume, progress=not args.quiet, plots=not args.no_plots)
+                           args.resume, progress=not args.quiet, plots=not args.no_plots,
+                           workers=args.workers, ray=args.ray)
     except (RecipeError, FileExistsError, FileNotFoundError) as exc:
         print(f"torchpromp generate: error: {exc}", file=sys.stderr)
         return 2
@@ -166,4 +238,9 @@ def run(args) -> int:
           f"{s['lerobot_episodes']} LeRobot episodes, {s['seconds']['total']:.1f} s")
     print(f"  {args.out / 'trajectories.mcap'}\n  {args.out / 'lerobot'}\n"
           f"  {args.out / 'summary.json'}\n  {args.out / 'plots'}")
+    if len(s["workers"]) > 1:
+        print(f"  {s['parallel']['executor']}, {len(s['workers'])} workers:")
+        for name, w in s["workers"].items():
+            print(f"    {name}: {w['shards']} shards, {w['trajectories']} trajectories, "
+                  f"{w['trajectories_per_s']:.2f} traj/s, peak {w['peak_rss_mb']:.0f} MB")
     return 0

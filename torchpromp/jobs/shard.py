@@ -4,9 +4,10 @@ ProMP, avoid the obstacles, check every recorded frame, and record the shard."""
 from __future__ import annotations
 
 import json
+import sys
 import time
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -29,6 +30,7 @@ class ShardResult:
     status: Counter
     seconds: dict[str, float]
     feasible: int
+    peak_rss_mb: dict[str, float] = field(default_factory=dict)  # at each stage's end
 
 
 # The convex solver enforces clearance on a grid of at most this many intervals,
@@ -82,12 +84,14 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
     """Generate shard ``index`` (``n`` trajectories from ``seed``) into ``shard_dir``."""
     recipe = model.recipe
     secs: Counter = Counter()
+    rss: dict[str, float] = {}
     clock = time.perf_counter()
 
     def lap(stage: str) -> None:
         nonlocal clock
         now = time.perf_counter()
         secs[stage] += now - clock
+        rss[stage] = peak_rss_mb()
         clock = now
 
     gen = torch.Generator().manual_seed(seed)
@@ -153,10 +157,11 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
                 progress.update(1)
     lap("recording")
     result = ShardResult(index, n, Counter(s.lower() for s in status), dict(secs),
-                         int(feasible.sum()))
+                         int(feasible.sum()), rss)
     (shard_dir / SHARD_DONE).write_text(json.dumps(
         {"index": index, "n": n, "seed": seed, "feasible": result.feasible,
-         "status": dict(result.status), "seconds": result.seconds}, indent=1))
+         "status": dict(result.status), "seconds": result.seconds,
+         "peak_rss_mb": rss}, indent=1))
     return result
 
 
@@ -174,5 +179,16 @@ def _load_done(shard_dir: Path) -> ShardResult | None:
     if not done.is_file():
         return None
     d = json.loads(done.read_text())
-    return ShardResult(d["index"], d["n"], Counter(d["status"]), d["seconds"], d["feasible"])
+    return ShardResult(d["index"], d["n"], Counter(d["status"]), d["seconds"], d["feasible"],
+                       d.get("peak_rss_mb", {}))
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident memory so far, in MB (0 where the OS does not say)."""
+    try:
+        import resource
+    except ImportError:  # Windows
+        return 0.0
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 2**20 if sys.platform == "darwin" else peak / 1024  # bytes on macOS, KiB else
 

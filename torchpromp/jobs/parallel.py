@@ -1,0 +1,334 @@
+"""Running the shards of a generation in parallel: in the driver's own process, in
+local worker processes, or as Ray tasks (a local instance or an existing cluster).
+
+Every executor runs the same :func:`run_task` on a shard: :func:`run_shard` with
+one intra-op torch thread, so a shard's bytes never depend on which process, how
+many workers or how many cores ran it (torch's reductions round differently with
+different thread counts). The model is built once by the driver and pickled to
+the workers (measured: pickling a WAM model is 0.7 MB and 15 ms, rebuilding it
+0.35 s per worker).
+
+- :class:`InProcess`: shard after shard in the driver (``--workers 1``);
+- :class:`LocalProcesses`: ``N`` spawned worker processes on this machine; each
+  writes its shard's folder itself;
+- :class:`RayTasks`: one Ray task per shard (``--ray local`` or ``--ray ADDRESS``).
+  A task writes its shard in a temporary folder on its node and sends the folder's
+  files back; the driver writes them into its own shards folder, ``done.json``
+  last, so nodes need no shared file system.
+
+Shards come back in completion order, as :class:`ShardRun` (the shard's result,
+which worker ran it, its wall and CPU time and the worker's peak memory).
+
+Seam for a per-worker export: every executor takes ``shard_export``, a picklable
+module-level ``f(model, shard_dir)`` run in the worker right after the shard's
+recording is written (e.g. the shard's own LeRobot episodes into
+``shard_dir / "lerobot"``); whatever it writes in ``shard_dir`` reaches the
+driver's shards folder with the recording (with Ray too), for the driver's merge.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing
+import os
+import shutil
+import signal
+import socket
+import tempfile
+import time
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from .model import Model
+from .shard import SHARD_DONE, ShardResult, peak_rss_mb, run_shard
+
+__all__ = ["RAY_INSTALL", "InProcess", "LocalProcesses", "RayTasks", "ShardRun", "ShardTask",
+           "default_workers", "make_executor", "one_thread", "ray_available", "run_task",
+           "worker_stats"]
+
+RAY_INSTALL = "--ray needs Ray, an optional extra: pip install 'torchpromp[ray]'"
+
+ShardExport = Callable[[Model, Path], None]
+
+
+@dataclass(frozen=True)
+class ShardTask:
+    """Shard ``index``: ``n`` trajectories from ``seed``, into the driver's ``shard_dir``."""
+
+    index: int
+    n: int
+    seed: int
+    shard_dir: Path
+
+
+@dataclass
+class ShardRun:
+    """A finished shard and what running it cost its worker."""
+
+    result: ShardResult
+    worker: str  # "host:pid"
+    wall_s: float
+    cpu_s: float
+    peak_rss_mb: float  # the worker process's peak so far
+
+
+def default_workers() -> int:
+    """The number of cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+@contextlib.contextmanager
+def one_thread():
+    """Run the block with one intra-op torch thread (restored afterwards), so that its
+    results do not depend on the machine's core count or OMP_NUM_THREADS."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def run_task(model: Model, task: ShardTask, shard_dir: Path | None = None,
+             progress: tqdm | None = None, shard_export: ShardExport | None = None) -> ShardRun:
+    """Run one shard with one torch thread into ``shard_dir`` (default ``task.shard_dir``)."""
+    shard_dir = task.shard_dir if shard_dir is None else shard_dir
+    wall, cpu = time.perf_counter(), time.process_time()
+    with one_thread():
+        result = run_shard(model, task.index, task.n, task.seed, shard_dir, progress)
+        if shard_export is not None:
+            shard_export(model, shard_dir)
+    return ShardRun(result, f"{socket.gethostname()}:{os.getpid()}", time.perf_counter() - wall,
+                    time.process_time() - cpu, peak_rss_mb())
+
+
+# -------------------------------------------------------------------- executors
+class InProcess:
+    """Shards one after another in the driver; the bar advances per trajectory."""
+
+    name = "in-process"
+
+    def __init__(self, model: Model, shard_export: ShardExport | None = None):
+        self.model, self.shard_export, self.workers = model, shard_export, 1
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        return None
+
+    def imap(self, tasks: Iterable[ShardTask], progress: tqdm | None = None
+             ) -> Iterator[ShardRun]:
+        for task in tasks:
+            yield run_task(self.model, task, progress=progress, shard_export=self.shard_export)
+
+
+# the model and export hook of a local worker process, set once by _init_worker
+_WORKER: dict = {}
+
+
+def _init_worker(model: Model, shard_export: ShardExport | None) -> None:
+    # Ctrl-C reaches the whole process group: the driver alone handles it (and
+    # terminates the workers), so a worker never dies half-way through a reply
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    torch.set_num_threads(1)
+    _WORKER.update(model=model, shard_export=shard_export)
+
+
+def _work(task: ShardTask) -> ShardRun:
+    return run_task(_WORKER["model"], task, shard_export=_WORKER["shard_export"])
+
+
+class LocalProcesses:
+    """``workers`` spawned processes (fork is unsafe once torch has started threads).
+
+    A shard that raises re-raises its exception in the driver; a worker that dies
+    (killed, out of memory) raises ``BrokenProcessPool``; either way, and on Ctrl-C,
+    the remaining workers are terminated."""
+
+    name = "processes"
+
+    def __init__(self, model: Model, workers: int, shard_export: ShardExport | None = None,
+                 fn: Callable = _work):
+        if not isinstance(workers, int) or workers < 1:
+            raise ValueError(f"workers must be a positive int, got {workers!r}")
+        self.model, self.workers, self.shard_export, self.fn = model, workers, shard_export, fn
+        self.pool: ProcessPoolExecutor | None = None
+
+    def __enter__(self):
+        self.pool = ProcessPoolExecutor(self.workers, multiprocessing.get_context("spawn"),
+                                        initializer=_init_worker,
+                                        initargs=(self.model, self.shard_export))
+        return self
+
+    def __exit__(self, exc_type, *exc) -> None:
+        pool, self.pool = self.pool, None
+        if pool is None:
+            return
+        if exc_type is not None:  # an error or Ctrl-C: stop the workers now, not after their shards
+            # ProcessPoolExecutor has no public way to kill running workers before 3.14
+            procs = list((getattr(pool, "_processes", None) or {}).values())
+            for p in procs:
+                p.terminate()
+            pool.shutdown(wait=False, cancel_futures=True)
+            for p in procs:
+                p.join(5)
+        else:
+            pool.shutdown(wait=True)
+
+    def imap(self, tasks: Iterable[ShardTask], progress: tqdm | None = None
+             ) -> Iterator[ShardRun]:
+        if self.pool is None:
+            raise RuntimeError("use LocalProcesses as a context manager")
+        pending = {self.pool.submit(self.fn, task) for task in tasks}
+        while pending:
+            done, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in done:
+                run = fut.result()  # re-raises the worker's exception
+                if progress is not None:
+                    progress.update(run.result.n)
+                yield run
+
+
+def ray_available() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("ray") is not None
+
+
+def _ray_shard(model: Model, task: ShardTask, shard_export: ShardExport | None
+               ) -> tuple[ShardRun, dict[str, bytes]]:
+    """A Ray task: the shard in a temporary folder of its node, returned as its files."""
+    with tempfile.TemporaryDirectory(prefix="torchpromp-shard-") as tmp:
+        shard_dir = Path(tmp) / task.shard_dir.name
+        run = run_task(model, task, shard_dir, shard_export=shard_export)
+        files = {p.relative_to(shard_dir).as_posix(): p.read_bytes()
+                 for p in sorted(shard_dir.rglob("*")) if p.is_file()}
+    return run, files
+
+
+def _write_shard_files(shard_dir: Path, files: dict[str, bytes]) -> None:
+    """A Ray shard's files into the driver's shard folder; ``done.json`` last, so an
+    interrupted copy is redone on --resume."""
+    if shard_dir.exists():
+        shutil.rmtree(shard_dir)
+    for rel in sorted(files, key=lambda r: r == SHARD_DONE):
+        path = shard_dir / rel
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(files[rel])
+
+
+class RayTasks:
+    """One Ray task per shard. ``address="local"`` starts a private local instance with
+    ``workers`` CPUs (shut down afterwards); any other address connects to a running
+    cluster (``ray start --head`` on one machine, ``ray start --address HEAD:6379`` on
+    the others; every node needs the same torchpromp and torch). At most two tasks per
+    CPU are in flight, so results wait in the object store only briefly."""
+
+    name = "ray"
+
+    def __init__(self, model: Model, address: str = "local", workers: int | None = None,
+                 shard_export: ShardExport | None = None):
+        if not ray_available():
+            raise ImportError(RAY_INSTALL)
+        if workers is not None and (not isinstance(workers, int) or workers < 1):
+            raise ValueError(f"workers must be a positive int, got {workers!r}")
+        self.model, self.address, self.shard_export = model, address, shard_export
+        self.workers = workers
+        self._started = False
+        self._refs: list = []
+
+    def __enter__(self):
+        import ray
+
+        if self.address == "local":
+            ray.init(num_cpus=self.workers or default_workers(), include_dashboard=False,
+                     log_to_driver=False, configure_logging=False)
+        else:
+            ray.init(address=self.address, log_to_driver=False, configure_logging=False)
+        self._started = True
+        if self.address != "local" or self.workers is None:
+            self.workers = max(1, int(ray.cluster_resources().get("CPU", 1)))
+        self._model_ref = ray.put(self.model)  # one copy per node, not one per task
+        self._remote = ray.remote(num_cpus=1, max_retries=0)(_ray_shard)
+        return self
+
+    def __exit__(self, exc_type, *exc) -> None:
+        import ray
+
+        if not self._started:
+            return
+        if exc_type is not None:
+            for ref in self._refs:
+                with contextlib.suppress(Exception):
+                    ray.cancel(ref, force=True)
+        self._refs = []
+        ray.shutdown()  # stops a local instance; only disconnects from a cluster
+        self._started = False
+
+    def imap(self, tasks: Iterable[ShardTask], progress: tqdm | None = None
+             ) -> Iterator[ShardRun]:
+        import ray
+
+        todo = list(tasks)[::-1]
+        window = 2 * self.workers
+        shard_dirs: dict = {}
+        while todo or self._refs:
+            while todo and len(self._refs) < window:
+                task = todo.pop()
+                ref = self._remote.remote(self._model_ref, task, self.shard_export)
+                shard_dirs[ref] = task.shard_dir
+                self._refs.append(ref)
+            done, self._refs = ray.wait(self._refs, num_returns=1)
+            for ref in done:
+                run, files = ray.get(ref)  # re-raises the task's exception (RayTaskError)
+                _write_shard_files(shard_dirs.pop(ref), files)
+                if progress is not None:
+                    progress.update(run.result.n)
+                yield run
+
+
+def make_executor(model: Model, workers: int = 1, ray: str | None = None,
+                  shard_export: ShardExport | None = None):
+    """The executor for ``--workers N`` / ``--ray local|ADDRESS`` (a context manager
+    with ``imap(tasks, progress)``)."""
+    if ray is not None:
+        if not isinstance(ray, str) or not ray:
+            raise ValueError(f"ray must be 'local' or a cluster address, got {ray!r}")
+        return RayTasks(model, ray, workers, shard_export)
+    if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
+        raise ValueError(f"workers must be a positive int, got {workers!r}")
+    if workers == 1:
+        return InProcess(model, shard_export)
+    return LocalProcesses(model, workers, shard_export)
+
+
+def worker_stats(runs: list[ShardRun]) -> dict[str, dict]:
+    """Per worker: shards, trajectories, busy wall/CPU seconds, throughput while busy,
+    peak RSS, and seconds and peak RSS per stage (summed / max over its shards)."""
+    out: dict[str, dict] = {}
+    for r in sorted(runs, key=lambda r: r.result.index):
+        w = out.setdefault(r.worker, {"shards": 0, "trajectories": 0, "solved": 0,
+                                      "wall_s": 0.0, "cpu_s": 0.0, "peak_rss_mb": 0.0,
+                                      "seconds": {}, "stage_peak_rss_mb": {}})
+        w["shards"] += 1
+        w["trajectories"] += r.result.n
+        w["solved"] += r.result.feasible
+        w["wall_s"] += r.wall_s
+        w["cpu_s"] += r.cpu_s
+        w["peak_rss_mb"] = max(w["peak_rss_mb"], r.peak_rss_mb)
+        for k, v in r.result.seconds.items():
+            w["seconds"][k] = w["seconds"].get(k, 0.0) + v
+        for k, v in r.result.peak_rss_mb.items():
+            w["stage_peak_rss_mb"][k] = max(w["stage_peak_rss_mb"].get(k, 0.0), v)
+    for w in out.values():
+        w["trajectories_per_s"] = w["trajectories"] / w["wall_s"] if w["wall_s"] else 0.0
+    return out
