@@ -147,8 +147,19 @@ def _work(task: ShardTask) -> ShardRun:
     return run_task(_WORKER["model"], task, shard_export=_WORKER["shard_export"])
 
 
+def _context():
+    """Workers forked from a fork server that has imported torch and torchpromp once
+    (no torch threads started there), else spawned; never forked from the driver,
+    whose torch threads may hold locks."""
+    if "forkserver" not in multiprocessing.get_all_start_methods():  # Windows
+        return multiprocessing.get_context("spawn")
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload([__name__])
+    return ctx
+
+
 class LocalProcesses:
-    """``workers`` spawned processes (fork is unsafe once torch has started threads).
+    """``workers`` local worker processes (see :func:`_context`).
 
     A shard that raises re-raises its exception in the driver; a worker that dies
     (killed, out of memory) raises ``BrokenProcessPool``; either way, and on Ctrl-C,
@@ -164,7 +175,7 @@ class LocalProcesses:
         self.pool: ProcessPoolExecutor | None = None
 
     def __enter__(self):
-        self.pool = ProcessPoolExecutor(self.workers, multiprocessing.get_context("spawn"),
+        self.pool = ProcessPoolExecutor(self.workers, _context(),
                                         initializer=_init_worker,
                                         initargs=(self.model, self.shard_export))
         return self

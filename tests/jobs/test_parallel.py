@@ -1,0 +1,192 @@
+"""Parallel generation: the same bytes whatever runs the shards (one process, two
+worker processes, a local Ray instance) and whatever OMP_NUM_THREADS says; worker
+failures and Ctrl-C reach the driver; per-worker statistics add up."""
+
+import json
+import os
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchpromp.jobs import generate as generate_mod
+from torchpromp.jobs import parallel
+from torchpromp.jobs.cli import main
+from torchpromp.jobs.parallel import LocalProcesses, ShardRun, one_thread, worker_stats
+from torchpromp.jobs.shard import ShardResult
+
+DATASETS = Path(__file__).resolve().parents[2] / "datasets"
+HAS_RAY = parallel.ray_available()
+
+# n = 8 in 4 shards, so both workers get shards; each configuration in a fresh
+# process, as a user runs the command, with the thread count set before torch loads
+CHILD = """
+import json, sys
+from torchpromp.jobs.generate import generate
+from torchpromp.jobs.recipe import load_recipe
+r = load_recipe(sys.argv[1]).with_overrides(n_trajectories=8, shard_size=2, n_samples=200)
+for spec in sys.argv[3:]:
+    workers, ray = spec.split(":")
+    s = generate(r, f"{sys.argv[2]}/{workers}-{ray}", progress=False, plots=False,
+                 workers=int(workers), ray=ray or None)
+    print(json.dumps({"spec": spec, "executor": s["parallel"]["executor"],
+                      "workers": sorted(s["workers"])}))
+"""
+
+
+def _outputs(folder: Path) -> dict[str, bytes]:
+    """Every byte of the MCAP recording and the LeRobot dataset."""
+    files = [folder / "trajectories.mcap", *sorted((folder / "lerobot").rglob("*"))]
+    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in files if p.is_file()}
+
+
+def _generate_in_child(out: Path, threads: int, *specs: str) -> list[dict]:
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": str(threads),
+           "MKL_NUM_THREADS": str(threads)}
+    proc = subprocess.run([sys.executable, "-c", CHILD, str(DATASETS / "planar_2dof.toml"),
+                           str(out), *specs], capture_output=True, text=True, env=env,
+                          timeout=240)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
+
+
+def test_same_bytes_for_one_or_two_workers_ray_and_any_thread_count(tmp_path):
+    one = _generate_in_child(tmp_path / "omp1", 1, "1:")
+    many = _generate_in_child(tmp_path / "omp2", 2, "1:", "2:", *(["2:local"] if HAS_RAY else []))
+    assert [r["executor"] for r in one + many] == \
+        ["in-process", "in-process", "processes", *(["ray"] if HAS_RAY else [])]
+    assert all(len(r["workers"]) == 2 for r in many[1:]), many  # both workers ran shards
+    reference = _outputs(tmp_path / "omp1" / "1-")
+    assert "trajectories.mcap" in reference and any(k.endswith(".parquet") for k in reference)
+    for run in ["omp2/1-", "omp2/2-", *(["omp2/2-local"] if HAS_RAY else [])]:
+        got = _outputs(tmp_path / run)
+        assert got.keys() == reference.keys(), run
+        differ = [k for k in reference if got[k] != reference[k] and not (
+            # the key order of stats.json is not reproducible yet (its writer is to sort
+            # them): until then its content, not its bytes
+            k.endswith("meta/stats.json") and json.loads(got[k]) == json.loads(reference[k]))]
+        assert not differ, f"{run}: {differ} differ from OMP_NUM_THREADS=1, --workers 1"
+    summary = json.loads((tmp_path / "omp2" / "2-" / "summary.json").read_text())
+    stats = summary["workers"]
+    assert sum(w["trajectories"] for w in stats.values()) == summary["n_trajectories"] == 8
+    assert sum(w["shards"] for w in stats.values()) == summary["shards"] == 4
+    assert sum(w["solved"] for w in stats.values()) == summary["n_feasible"]
+    for w in stats.values():
+        assert w["peak_rss_mb"] > 0 and w["cpu_s"] > 0
+        assert set(w["seconds"]) == set(w["stage_peak_rss_mb"]) >= {"avoidance", "recording"}
+    assert set(summary["peak_rss_mb"]) == {"contextual_fit", "shards", "merge", "lerobot"}
+
+
+@pytest.mark.skipif(HAS_RAY, reason="ray is installed")
+def test_ray_missing_gets_a_one_line_install_hint(tmp_path):
+    with pytest.raises(ImportError, match=r"pip install 'torchpromp\[ray\]'"):
+        parallel.RayTasks(None)
+
+
+def test_cli_without_ray_prints_how_to_install_it(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(generate_mod, "ray_available", lambda: False)
+    code = main(["generate", str(DATASETS / "planar_2dof.toml"), "--out", str(tmp_path / "o"),
+                 "--ray", "local", "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1
+    assert "pip install 'torchpromp[ray]'" in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_cli_workers_must_be_positive(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        main(["generate", "--out", str(tmp_path / "o"), "--workers", "0"])
+    assert "--workers" in capsys.readouterr().err
+
+
+def test_one_thread_restores_the_callers_setting():
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        with pytest.raises(RuntimeError), one_thread():
+            assert torch.get_num_threads() == 1
+            raise RuntimeError("inside")
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
+def _alive(pids: list[int]) -> list[int]:
+    alive = []
+    for pid in pids:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            continue
+        alive.append(pid)
+    return alive
+
+
+def test_worker_errors_and_crashes_reach_the_driver_and_stop_the_workers():
+    # a worker that raises: its exception, in the driver
+    with pytest.raises(ValueError, match="invalid literal"), \
+            LocalProcesses(None, 1, fn=int) as ex:
+        list(ex.imap(["not a number"]))
+    # a worker that dies outright (as if killed or out of memory): an error, not a hang
+    from concurrent.futures.process import BrokenProcessPool
+
+    with pytest.raises(BrokenProcessPool), LocalProcesses(None, 1, fn=os._exit) as ex:
+        list(ex.imap([3]))
+
+
+def test_interrupt_terminates_busy_workers():
+    t0 = time.perf_counter()
+    with pytest.raises(KeyboardInterrupt), LocalProcesses(None, 2, fn=time.sleep) as ex:
+        busy = [ex.pool.submit(time.sleep, 60) for _ in range(2)]
+        while not all(f.running() for f in busy):
+            time.sleep(0.05)
+        pids = list(ex.pool._processes)
+        assert len(pids) == 2 and _alive(pids) == pids
+        raise KeyboardInterrupt  # as Ctrl-C does, while the driver waits on shards
+    assert time.perf_counter() - t0 < 30  # not the workers' 60 s
+    assert not _alive(pids)
+
+
+def test_worker_stats_sum_per_worker():
+    def run(index, worker, n, solved, wall, cpu, rss, seconds):
+        res = ShardResult(index, n, Counter(solved=solved), seconds, solved,
+                          {k: rss - 1 for k in seconds})
+        return ShardRun(res, worker, wall, cpu, rss)
+
+    runs = [run(0, "a", 4, 3, 2.0, 1.5, 100.0, {"avoidance": 1.0, "recording": 0.5}),
+            run(2, "a", 2, 2, 1.0, 0.5, 120.0, {"avoidance": 0.25}),
+            run(1, "b", 4, 1, 4.0, 3.0, 90.0, {"avoidance": 2.0})]
+    stats = worker_stats(runs)
+    assert stats["a"] == {"shards": 2, "trajectories": 6, "solved": 5, "wall_s": 3.0,
+                          "cpu_s": 2.0, "peak_rss_mb": 120.0,
+                          "seconds": {"avoidance": 1.25, "recording": 0.5},
+                          "stage_peak_rss_mb": {"avoidance": 119.0, "recording": 99.0},
+                          "trajectories_per_s": 2.0}
+    assert stats["b"]["trajectories_per_s"] == 1.0 and stats["b"]["shards"] == 1
+
+
+def test_bad_executor_arguments_are_refused():
+    with pytest.raises(ValueError, match="workers"):
+        parallel.make_executor(None, workers=0)
+    with pytest.raises(ValueError, match="ray"):
+        parallel.make_executor(None, workers=2, ray="")
+    assert isinstance(parallel.make_executor(None, workers=1), parallel.InProcess)
+    assert isinstance(parallel.make_executor(None, workers=3), parallel.LocalProcesses)
+
+
+def test_ray_shard_files_are_written_done_json_last(tmp_path, monkeypatch):
+    order = []
+    real = Path.write_bytes
+    monkeypatch.setattr(Path, "write_bytes", lambda p, b: (order.append(p.name), real(p, b)))
+    shard = tmp_path / "shard_0000"
+    shard.mkdir()
+    (shard / "stale.txt").write_text("from an interrupted run")
+    parallel._write_shard_files(shard, {"done.json": b"{}", "trajectories.mcap": b"x",
+                                        "lerobot/data.parquet": b"y"})
+    assert order[-1] == "done.json" and len(order) == 3
+    assert not (shard / "stale.txt").exists()
+    assert (shard / "lerobot" / "data.parquet").read_bytes() == b"y"
