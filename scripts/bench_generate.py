@@ -1,18 +1,28 @@
-"""Throughput and memory of the main job, ``torchpromp generate``, split by stage.
+"""Throughput and memory of the main job, ``torchpromp generate``, by executor and stage.
 
-Each run is a fresh process (so peak RSS is that run's own) generating ``n``
-trajectories from a recipe (default: the WAM reach recipe) into a temporary
-directory. Memory should stay flat as ``n`` grows: shards stream to disk and
-nothing accumulates across them.
+Each configuration is a fresh process (so peak RSS is that run's own) generating
+``n`` trajectories from a recipe (default: the WAM reach recipe) into a temporary
+directory: in-process (``--workers 1``), in local worker processes (``--workers
+2``, ...), and on a local Ray instance (``--ray local``). Memory should stay flat
+as ``n`` grows: shards stream to disk and nothing accumulates across them, so
+``--big`` runs one large ``n`` to compare its peak RSS with the small runs'.
 
-    python scripts/bench_generate.py                      # n = 1,000 and 10,000
-    python scripts/bench_generate.py --n 50 200 --json runs/bench_generate.json
-    python scripts/bench_generate.py --quick              # n = 20 and 60
+Columns: trajectories/s over the whole run (fit, shards, merge, LeRobot export)
+and over the shard phase alone; the speed-up over ``--workers 1`` at the same n;
+CPU seconds (the driver's plus every worker's shards; Ray's own daemons are not
+counted); peak RSS of the driver and of the largest worker; seconds per stage
+(the shard stages are summed over the workers).
+
+    python scripts/bench_generate.py                         # n = 1,000: 1 and 2 workers, Ray
+    python scripts/bench_generate.py --n 200 --workers 1 2 --no-ray --json runs/bench.json
+    python scripts/bench_generate.py --n 1000 --big 100000   # + one n = 100,000 run (hours)
+    python scripts/bench_generate.py --quick                 # n = 40 in 2-trajectory shards
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import subprocess
@@ -23,54 +33,93 @@ from pathlib import Path
 DEFAULT_RECIPE = Path(__file__).resolve().parents[1] / "datasets" / "wam_reach.toml"
 
 CHILD = """
-import json, resource, sys
+import json, sys
 from torchpromp.jobs.generate import generate
-summary = generate(sys.argv[1], sys.argv[2], n=int(sys.argv[3]), progress=False, plots=False)
-summary["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+from torchpromp.jobs.recipe import load_recipe
+from torchpromp.jobs.shard import peak_rss_mb
+recipe, out, n, workers, ray, shard_size = sys.argv[1:7]
+r = load_recipe(recipe).with_overrides(n_trajectories=int(n))
+if int(shard_size):
+    r = r.with_overrides(shard_size=int(shard_size))
+summary = generate(r, out, workers=int(workers), ray=ray or None, progress=False, plots=False)
+summary["peak_rss_mb_driver"] = peak_rss_mb()
 print(json.dumps(summary))
 """
 
 STAGES = ("contextual_fit", "context", "conditioning", "avoidance", "kinematics", "recording",
-          "lerobot", "merge")
+          "merge", "lerobot")
 
 
-def run_one(recipe: Path, n: int) -> dict:
+def run_one(recipe: Path, n: int, workers: int, ray: str | None, shard_size: int) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         out = subprocess.run([sys.executable, "-c", CHILD, str(recipe), str(Path(tmp) / "run"),
-                              str(n)], check=True, capture_output=True, text=True,
+                              str(n), str(workers), ray or "", str(shard_size)],
+                             check=True, capture_output=True, text=True,
                              env={**os.environ, "HF_HUB_OFFLINE": "1"})
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    s = json.loads(out.stdout.strip().splitlines()[-1])
+    sec, ws = s["seconds"], s["workers"].values()
+    return {"config": ("ray local" if ray else "workers") + f" {workers}", "n": n,
+            "workers": workers, "executor": s["parallel"]["executor"],
+            "trajectories_per_s": n / sec["total"], "total_s": sec["total"],
+            "shard_trajectories_per_s": n / sec["shards_wall"], "shards_s": sec["shards_wall"],
+            "cpu_s": s["parallel"]["driver_cpu_s"] + sum(w["cpu_s"] for w in ws),
+            "peak_rss_mb_driver": s["peak_rss_mb_driver"],
+            "peak_rss_mb_worker": max((w["peak_rss_mb"] for w in ws), default=0.0),
+            "n_infeasible": s["n_infeasible"], "seconds": sec, "per_worker": s["workers"]}
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("recipe", nargs="?", type=Path, default=DEFAULT_RECIPE)
-    ap.add_argument("--n", type=int, nargs="+", default=[1_000, 10_000])
+    ap.add_argument("--n", type=int, nargs="+", default=[1_000])
+    ap.add_argument("--workers", type=int, nargs="+", default=[1, 2],
+                    help="local worker counts to run at every n")
+    ap.add_argument("--ray-workers", type=int, default=2, help="CPUs of the local Ray run")
+    ap.add_argument("--no-ray", action="store_true", help="skip the Ray run")
+    ap.add_argument("--big", type=int, default=None, help="one more run at this n")
+    ap.add_argument("--big-workers", type=int, default=2)
+    ap.add_argument("--shard-size", type=int, default=0, help="override the recipe's")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args(argv)
-    sizes = [20, 60] if args.quick else args.n
+    sizes, shard = ([40], 2) if args.quick else (args.n, args.shard_size)
+    ray = not args.no_ray and importlib.util.find_spec("ray") is not None
+    if not args.no_ray and not ray:
+        print("ray is not installed: skipping the Ray run (pip install 'torchpromp[ray]')")
 
+    configs = [(n, w, None) for n in sizes for w in args.workers]
+    configs += [(n, args.ray_workers, "local") for n in sizes] if ray else []
+    configs += [(args.big, args.big_workers, None)] if args.big else []
     rows = []
-    for n in sizes:
-        s = run_one(args.recipe, n)
-        total = s["seconds"]["total"]
-        rows.append({"n": n, "trajectories_per_s": n / total, "total_s": total,
-                     "peak_rss_mb": s["peak_rss_mb"], "n_infeasible": s["n_infeasible"],
-                     "seconds": s["seconds"]})
+    for n, w, r in configs:
+        rows.append(run_one(args.recipe, n, w, r, shard))
+        print(f"  done: {rows[-1]['config']}, n = {n}: {rows[-1]['total_s']:.1f} s", flush=True)
+    base = {r["n"]: r["trajectories_per_s"] for r in rows if r["executor"] == "in-process"}
+    for r in rows:
+        r["speedup"] = r["trajectories_per_s"] / base[r["n"]] if r["n"] in base else None
 
-    head = f"{'n':>7} {'traj/s':>8} {'total s':>8} {'peak MB':>8} {'unsolved':>8} " + " ".join(
-        f"{k[:9]:>9}" for k in STAGES)
-    print(f"recipe: {args.recipe.name}   (seconds per stage; peak RSS of the run's process)")
+    head = (f"{'config':>11} {'n':>7} {'traj/s':>7} {'shard/s':>7} {'speedup':>7} {'total s':>8} "
+            f"{'CPU s':>7} {'drv MB':>7} {'wrk MB':>7} {'unsolv':>6} "
+            + " ".join(f"{k[:9]:>9}" for k in STAGES))
+    print(f"recipe: {args.recipe.name}   (cpu {os.cpu_count()}; seconds per stage, "
+          "shard stages summed over workers; peak RSS of the driver / largest worker)")
     print(head)
     print("-" * len(head))
     for r in rows:
-        print(f"{r['n']:>7d} {r['trajectories_per_s']:>8.2f} {r['total_s']:>8.1f} "
-              f"{r['peak_rss_mb']:>8.0f} {r['n_infeasible']:>8d} "
+        sp = f"{r['speedup']:.2f}x" if r["speedup"] else "-"
+        print(f"{r['config']:>11} {r['n']:>7d} {r['trajectories_per_s']:>7.2f} "
+              f"{r['shard_trajectories_per_s']:>7.2f} {sp:>7} {r['total_s']:>8.1f} "
+              f"{r['cpu_s']:>7.1f} {r['peak_rss_mb_driver']:>7.0f} {r['peak_rss_mb_worker']:>7.0f} "
+              f"{r['n_infeasible']:>6d} "
               + " ".join(f"{r['seconds'].get(k, 0.0):>9.2f}" for k in STAGES))
+        if r["executor"] == "ray":
+            for name, w in r["per_worker"].items():
+                print(f"{'':>11} {name}: {w['trajectories']} traj, "
+                      f"{w['trajectories_per_s']:.2f} traj/s, peak {w['peak_rss_mb']:.0f} MB")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"recipe": str(args.recipe), "rows": rows}, indent=2))
+        args.json.write_text(json.dumps({"recipe": str(args.recipe), "cpu_count": os.cpu_count(),
+                                         "rows": rows}, indent=2))
     return 0
 
 

@@ -81,10 +81,10 @@ def test_same_bytes_for_one_or_two_workers_ray_and_any_thread_count(tmp_path):
     assert set(summary["peak_rss_mb"]) == {"contextual_fit", "shards", "merge", "lerobot"}
 
 
-@pytest.mark.skipif(HAS_RAY, reason="ray is installed")
-def test_ray_missing_gets_a_one_line_install_hint(tmp_path):
-    with pytest.raises(ImportError, match=r"pip install 'torchpromp\[ray\]'"):
-        parallel.RayTasks(None)
+def test_ray_missing_gets_a_one_line_install_hint(monkeypatch):
+    monkeypatch.setattr(parallel, "ray_available", lambda: False)
+    with pytest.raises(ImportError, match=r"^[^\n]*pip install 'torchpromp\[ray\]'$"):
+        parallel.make_executor(None, workers=2, ray="local")
 
 
 def test_cli_without_ray_prints_how_to_install_it(tmp_path, capsys, monkeypatch):
