@@ -190,3 +190,12 @@ def test_ray_shard_files_are_written_done_json_last(tmp_path, monkeypatch):
     assert order[-1] == "done.json" and len(order) == 3
     assert not (shard / "stale.txt").exists()
     assert (shard / "lerobot" / "data.parquet").read_bytes() == b"y"
+
+
+def test_workers_start_with_one_thread_pools_and_the_driver_env_is_restored(monkeypatch):
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "7")
+    monkeypatch.delenv("MKL_NUM_THREADS", raising=False)
+    with LocalProcesses(None, 1, fn=os.getenv) as ex:
+        got = list(ex.imap(["OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OMP_NUM_THREADS"]))
+    assert got == ["1", "1", "1"]
+    assert os.environ["OPENBLAS_NUM_THREADS"] == "7" and "MKL_NUM_THREADS" not in os.environ

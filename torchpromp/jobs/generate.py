@@ -45,6 +45,7 @@ from .parallel import (
     RAY_INSTALL,
     ShardRun,
     ShardTask,
+    check_executor,
     default_workers,
     make_executor,
     one_thread,
@@ -71,6 +72,7 @@ def generate(recipe: Recipe | str | Path, out: str | Path, n: int | None = None,
     ``"local"`` (a local Ray instance with ``workers`` CPUs) or a Ray cluster's
     address. The outputs are the same bytes either way. Everything runs with one
     torch thread (this process's setting is restored on return)."""
+    check_executor(workers, ray)
     with one_thread():
         return _generate(recipe, out, n, seed, overwrite, resume, progress, plots, workers, ray)
 
@@ -111,7 +113,7 @@ def _generate(recipe, out, n, seed, overwrite, resume, progress, plots, workers,
         _show_counts(bar, results)
         # seam: a per-worker LeRobot export goes in as shard_export (see jobs.parallel)
         executor = make_executor(model, min(workers, max(1, len(tasks))) if ray is None
-                                 else workers, ray, shard_export=None)
+                                 else workers, ray if tasks else None, shard_export=None)
         with executor:
             for run in executor.imap(tasks, bar):
                 results.append(run.result)

@@ -47,13 +47,17 @@ from tqdm import tqdm
 from .model import Model
 from .shard import SHARD_DONE, ShardResult, peak_rss_mb, run_shard
 
-__all__ = ["RAY_INSTALL", "InProcess", "LocalProcesses", "RayTasks", "ShardRun", "ShardTask",
-           "default_workers", "make_executor", "one_thread", "ray_available", "run_task",
-           "worker_stats"]
+__all__ = ["ONE_THREAD_ENV", "RAY_INSTALL", "InProcess", "LocalProcesses", "RayTasks",
+           "ShardRun", "ShardTask", "check_executor", "default_workers", "make_executor",
+           "one_thread", "ray_available", "run_task", "worker_stats"]
 
 RAY_INSTALL = "--ray needs Ray, an optional extra: pip install 'torchpromp[ray]'"
 
 ShardExport = Callable[[Model, Path], None]
+
+# thread pools of the libraries under torch, cvxpy and numpy: one thread per worker
+# (read when a library loads, so set in the environment a worker starts with)
+ONE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
 
 
 @dataclass(frozen=True)
@@ -95,6 +99,30 @@ def one_thread():
         yield
     finally:
         torch.set_num_threads(before)
+
+
+@contextlib.contextmanager
+def _environ(values: dict[str, str]):
+    """``os.environ`` updated with ``values`` inside the block (processes started there
+    inherit it), restored afterwards."""
+    saved = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def check_executor(workers: int, ray: str | None) -> None:
+    """Refuse bad ``workers`` / ``ray`` arguments (before any work is done)."""
+    if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
+        raise ValueError(f"workers must be a positive int, got {workers!r}")
+    if ray is not None and (not isinstance(ray, str) or not ray):
+        raise ValueError(f"ray must be 'local' or a cluster address, got {ray!r}")
 
 
 def run_task(model: Model, task: ShardTask, shard_dir: Path | None = None,
@@ -175,8 +203,16 @@ class LocalProcesses:
         self.pool: ProcessPoolExecutor | None = None
 
     def __enter__(self):
-        self.pool = ProcessPoolExecutor(self.workers, _context(),
-                                        initializer=_init_worker,
+        ctx = _context()
+        # workers (and the fork server) start with one-thread BLAS/OpenMP pools; the pool
+        # starts its processes on the first submit, so the environment stays set until exit
+        self._env = _environ(ONE_THREAD_ENV)
+        self._env.__enter__()
+        if ctx.get_start_method() == "forkserver":
+            from multiprocessing import forkserver
+
+            forkserver.ensure_running()  # no-op if this process already runs one
+        self.pool = ProcessPoolExecutor(self.workers, ctx, initializer=_init_worker,
                                         initargs=(self.model, self.shard_export))
         return self
 
@@ -184,6 +220,7 @@ class LocalProcesses:
         pool, self.pool = self.pool, None
         if pool is None:
             return
+        self._env.__exit__(None, None, None)
         if exc_type is not None:  # an error or Ctrl-C: stop the workers now, not after their shards
             # ProcessPoolExecutor has no public way to kill running workers before 3.14
             procs = list((getattr(pool, "_processes", None) or {}).values())
@@ -260,16 +297,18 @@ class RayTasks:
     def __enter__(self):
         import ray
 
-        if self.address == "local":
+        self._owned = not ray.is_initialized()  # else: the caller's own connection
+        if self._owned and self.address == "local":
             ray.init(num_cpus=self.workers or default_workers(), include_dashboard=False,
                      log_to_driver=False, configure_logging=False)
-        else:
+        elif self._owned:
             ray.init(address=self.address, log_to_driver=False, configure_logging=False)
         self._started = True
         if self.address != "local" or self.workers is None:
             self.workers = max(1, int(ray.cluster_resources().get("CPU", 1)))
         self._model_ref = ray.put(self.model)  # one copy per node, not one per task
-        self._remote = ray.remote(num_cpus=1, max_retries=0)(_ray_shard)
+        self._remote = ray.remote(num_cpus=1, max_retries=0,
+                                  runtime_env={"env_vars": ONE_THREAD_ENV})(_ray_shard)
         return self
 
     def __exit__(self, exc_type, *exc) -> None:
@@ -282,7 +321,8 @@ class RayTasks:
                 with contextlib.suppress(Exception):
                     ray.cancel(ref, force=True)
         self._refs = []
-        ray.shutdown()  # stops a local instance; only disconnects from a cluster
+        if self._owned:
+            ray.shutdown()  # stops a local instance; only disconnects from a cluster
         self._started = False
 
     def imap(self, tasks: Iterable[ShardTask], progress: tqdm | None = None
@@ -311,12 +351,9 @@ def make_executor(model: Model, workers: int = 1, ray: str | None = None,
                   shard_export: ShardExport | None = None):
     """The executor for ``--workers N`` / ``--ray local|ADDRESS`` (a context manager
     with ``imap(tasks, progress)``)."""
+    check_executor(workers, ray)
     if ray is not None:
-        if not isinstance(ray, str) or not ray:
-            raise ValueError(f"ray must be 'local' or a cluster address, got {ray!r}")
         return RayTasks(model, ray, workers, shard_export)
-    if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
-        raise ValueError(f"workers must be a positive int, got {workers!r}")
     if workers == 1:
         return InProcess(model, shard_export)
     return LocalProcesses(model, workers, shard_export)
