@@ -111,9 +111,11 @@ def _generate(recipe, out, n, seed, overwrite, resume, progress, plots, workers,
                 shutil.rmtree(shard_dir)
             tasks.append(ShardTask(i, k, s, shard_dir))
         _show_counts(bar, results)
+        if not tasks:  # every shard done already (--resume): start no workers
+            workers, ray = 1, None
         # seam: a per-worker LeRobot export goes in as shard_export (see jobs.parallel)
-        executor = make_executor(model, min(workers, max(1, len(tasks))) if ray is None
-                                 else workers, ray if tasks else None, shard_export=None)
+        executor = make_executor(model, workers if ray else min(workers, len(tasks)), ray,
+                                 shard_export=None)
         with executor:
             for run in executor.imap(tasks, bar):
                 results.append(run.result)
