@@ -65,6 +65,7 @@ def run_one(recipe: Path, n: int, workers: int, ray: str | None, shard_size: int
             "cpu_s": s["parallel"]["driver_cpu_s"] + sum(w["cpu_s"] for w in ws),
             "peak_rss_mb_driver": s["peak_rss_mb_driver"],
             "peak_rss_mb_worker": max((w["peak_rss_mb"] for w in ws), default=0.0),
+            "driver_stage_peak_rss_mb": s["peak_rss_mb"],
             "n_infeasible": s["n_infeasible"], "seconds": sec, "per_worker": s["workers"]}
 
 
