@@ -62,7 +62,9 @@ def run_one(recipe: Path, n: int, workers: int, ray: str | None, shard_size: int
             "workers": workers, "executor": s["parallel"]["executor"],
             "trajectories_per_s": n / sec["total"], "total_s": sec["total"],
             "shard_trajectories_per_s": n / sec["shards_wall"], "shards_s": sec["shards_wall"],
-            "cpu_s": s["parallel"]["driver_cpu_s"] + sum(w["cpu_s"] for w in ws),
+            # in-process, the one "worker" is the driver itself: not counted twice
+            "cpu_s": s["parallel"]["driver_cpu_s"] + sum(
+                w["cpu_s"] for w in ws if s["parallel"]["executor"] != "in-process"),
             "peak_rss_mb_driver": s["peak_rss_mb_driver"],
             "peak_rss_mb_worker": max((w["peak_rss_mb"] for w in ws), default=0.0),
             "driver_stage_peak_rss_mb": s["peak_rss_mb"],
