@@ -15,7 +15,7 @@ setup: $(STAMP)
 $(STAMP): pyproject.toml Makefile
 	test -x $(PY) || python3 -m venv $(VENV)
 	$(PIP) install --quiet torch==2.14.1 torchvision==0.29.1
-	$(PIP) install --quiet -e '.[lerobot,dev,bench]'
+	$(PIP) install --quiet -e '.[lerobot,dev,bench,ray]'
 	# lerobot 0.4.x pins torch<2.11; its dataset side works with torch 2.14, so
 	# install it without its dependency pins (the dataset requirements come from
 	# the [lerobot] extra above).

@@ -70,6 +70,15 @@ def _copy(reference: Path, dst: Path) -> Path:
     return dst
 
 
+def _drop_lerobot(out: Path) -> None:
+    """Remove the LeRobot dataset and the shards' own exports, so that the driver's
+    export stage writes episodes again."""
+    shutil.rmtree(out / "lerobot")
+    for shard in (out / "shards").iterdir():
+        shutil.rmtree(shard / "lerobot", ignore_errors=True)
+        (shard / "lerobot_done.json").unlink(missing_ok=True)
+
+
 def _same_outputs(out: Path, reference: Path) -> None:
     assert (out / "trajectories.mcap").read_bytes() == \
         (reference / "trajectories.mcap").read_bytes()
@@ -82,8 +91,12 @@ def _same_outputs(out: Path, reference: Path) -> None:
 
 
 def _cli(capfd, *argv) -> tuple[int, list[str]]:
-    """Run the CLI in-process: exit code, non-empty stderr lines (fd level)."""
-    code = main([str(a) for a in argv])
+    """Run the CLI in-process: exit code, non-empty stderr lines (fd level). ``generate``
+    runs its shards in this process (``--workers 1``), where faults are injected."""
+    argv = [str(a) for a in argv]
+    if argv[0] == "generate" and "--workers" not in argv:
+        argv += ["--workers", "1"]
+    code = main(argv)
     err = capfd.readouterr().err
     return code, [line for line in err.splitlines() if line.strip()]
 
@@ -267,7 +280,7 @@ def test_disk_full_in_the_lerobot_export_leaves_no_half_written_dataset(
 
     out = _copy(reference, tmp_path / "run")
     (out / "trajectories.mcap").unlink()
-    shutil.rmtree(out / "lerobot")
+    _drop_lerobot(out)
     with monkeypatch.context() as m:
         _fail_on_call(m, LeRobotWriter, "add_episode", 2,
                       OSError(errno.ENOSPC, "No space left on device"))
@@ -406,6 +419,7 @@ def test_ctrl_c_is_one_line_with_the_resume_hint_in_every_stage(
     if stage != "generating the shards":  # start from finished shards: faster
         _copy(reference, out)
         (out / "trajectories.mcap").unlink()
+        _drop_lerobot(out)
     target = {"building the model": (gen_mod, "build_model"),
               "generating the shards": (Recorder, "write_trajectory"),
               "merging the shards": (gen_mod, "merge_recordings"),
@@ -431,7 +445,7 @@ def test_a_real_sigint_during_the_lerobot_export_is_one_line_and_resumes(
         reference, recipe_file, tmp_path):
     out = _copy(reference, tmp_path / "run")
     (out / "trajectories.mcap").unlink()
-    shutil.rmtree(out / "lerobot")
+    _drop_lerobot(out)
     code = textwrap.dedent(f"""
         import os, signal, sys
         from torchpromp.io.lerobot import LeRobotWriter

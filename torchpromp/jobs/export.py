@@ -3,12 +3,17 @@ shard (memory bounded by one shard)."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import torch
 
 from ..io import Recorder, read_recording
 from .model import Model
+from .outdir import atomic_write_text, read_json, remove_path
+
+#: Marker a shard's own LeRobot export leaves when it is complete: {"episodes": n}.
+LEROBOT_DONE = "lerobot_done.json"
 
 
 def export_lerobot_from_shards(paths: list[Path], root: Path, model: Model) -> int:
@@ -55,3 +60,27 @@ def merge_recordings(paths: list[Path], out: Path, metadata: dict[str, str],
                 n += 1
     return n
 
+
+def export_shard_lerobot(model: Model, shard_dir: Path) -> int:
+    """The solved trajectories of one shard's recording into its own LeRobot dataset
+    ``shard_dir/lerobot`` (none when nothing was solved: a dataset without episodes
+    cannot be loaded), then the :data:`LEROBOT_DONE` marker. Runs in the worker that
+    recorded the shard, so the export is as parallel as the shards."""
+    root = shard_dir / "lerobot"
+    remove_path(root)
+    recording = shard_dir / "trajectories.mcap"
+    solved = sum(bool(r.info.get("feasible", False))
+                 for r in read_recording(recording).trajectories)
+    n = export_lerobot_from_shards([recording], root, model) if solved else 0
+    atomic_write_text(shard_dir / LEROBOT_DONE, json.dumps({"episodes": n}))
+    return n
+
+
+def shard_episodes(model: Model, shard_dir: Path) -> int:
+    """Episodes of a shard's own LeRobot dataset, exporting it here first where its
+    worker did not finish that (an older or interrupted shard)."""
+    done = read_json(shard_dir / LEROBOT_DONE)
+    if done is None or not isinstance(done.get("episodes"), int) or (
+            done["episodes"] and not (shard_dir / "lerobot").is_dir()):
+        return export_shard_lerobot(model, shard_dir)
+    return done["episodes"]

@@ -25,6 +25,11 @@ The folder is claimed, locked and written as :mod:`torchpromp.jobs.outdir` descr
 (a manifest of what the run writes, a lock naming its PID, atomic markers); the merged
 recording and the LeRobot dataset are written under ``.partial`` names and renamed
 when complete, and no LeRobot dataset is written when no trajectory was solved.
+
+The shards run in ``--workers N`` local processes or on Ray (``--ray local`` or
+``--ray ADDRESS``, see :mod:`torchpromp.jobs.parallel`); the model fit and every
+shard use one torch thread, so the outputs are byte-identical whatever ran them
+and whatever OMP_NUM_THREADS says.
 """
 
 from __future__ import annotations
@@ -43,7 +48,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from ..io import RecordingError
-from .export import export_lerobot_from_shards, merge_recordings
+from .export import export_shard_lerobot, merge_recordings, shard_episodes
 from .model import Model, build_model
 from .outdir import (
     API_NAMES,
@@ -57,9 +62,20 @@ from .outdir import (
     completed_shards,
     remove_path,
 )
+from .parallel import (
+    RAY_INSTALL,
+    ShardRun,
+    ShardTask,
+    check_executor,
+    default_workers,
+    make_executor,
+    one_thread,
+    ray_available,
+    worker_stats,
+)
 from .plots import plot_run
 from .recipe import Recipe, RecipeError, load_recipe
-from .shard import ShardResult, _load_done, _recorder_options, run_shard
+from .shard import ShardResult, _load_done, _recorder_options, peak_rss_mb
 
 __all__ = ["JobInterrupted", "generate"]
 
@@ -82,7 +98,8 @@ class _Stage:
 
 def generate(recipe: Recipe | str | Path, out: str | Path, n: int | None = None,
              seed: int | None = None, overwrite: bool = False, resume: bool = False,
-             progress: bool = True, plots: bool = True) -> dict:
+             progress: bool = True, plots: bool = True, workers: int = 1,
+             ray: str | None = None) -> dict:
     """Run a recipe into the folder ``out``; returns the summary (also written to
     ``out/summary.json``).
 
@@ -93,6 +110,12 @@ def generate(recipe: Recipe | str | Path, out: str | Path, n: int | None = None,
     have the same recipe content, seed, count and shard size). When no trajectory is
     solved, no LeRobot dataset is written (``summary["outputs"]["lerobot"]`` is None).
 
+    ``workers``: shards in that many local processes (1: in this process); ``ray``:
+    ``"local"`` (a local Ray instance with ``workers`` CPUs) or a Ray cluster's address.
+    The outputs are the same bytes either way. Everything runs with one torch thread
+    (this process's setting is restored on return); a script that calls this with
+    ``workers > 1`` needs an ``if __name__ == "__main__":`` guard (workers re-import it).
+
     Raises :class:`RecipeError` for a recipe whose model cannot be built (nothing is
     written), :class:`~torchpromp.jobs.outdir.OutDirError` for a folder that cannot be
     used as asked (``FileExistsError``, ``BlockingIOError`` for a folder another run
@@ -100,12 +123,21 @@ def generate(recipe: Recipe | str | Path, out: str | Path, n: int | None = None,
     stage is in its notes; the run can be resumed once fixed), and
     :class:`JobInterrupted` (a ``KeyboardInterrupt``) on Ctrl-C.
     """
-    return _run_job(recipe, out, n, seed, overwrite, resume, progress, plots, API_NAMES)
+    return _run_job(recipe, out, n, seed, overwrite, resume, progress, plots, API_NAMES,
+                    workers, ray)
 
 
 def _run_job(recipe, out, n, seed, overwrite: bool, resume: bool, progress: bool,
-             plots: bool, names: Names) -> dict:
+             plots: bool, names: Names, workers: int = 1, ray: str | None = None) -> dict:
     """:func:`generate`, with messages naming the arguments as ``names`` spells them."""
+    check_executor(workers, ray)
+    with one_thread():
+        return _run_job_one_thread(recipe, out, n, seed, overwrite, resume, progress, plots,
+                                   names, workers, ray)
+
+
+def _run_job_one_thread(recipe, out, n, seed, overwrite, resume, progress, plots, names,
+                        workers, ray) -> dict:
     t_start = time.perf_counter()
     if not isinstance(recipe, Recipe):
         recipe = load_recipe(recipe)
@@ -122,7 +154,8 @@ def _run_job(recipe, out, n, seed, overwrite: bool, resume: bool, progress: bool
         model, seeds, sizes = _prepare(recipe)
         with RunFolder(out, recipe, overwrite, resume, names) as folder:
             ours = True
-            summary = _generate(model, seeds, sizes, out, progress, plots, stage, t_start)
+            summary = _generate(model, seeds, sizes, out, progress, plots, stage, t_start,
+                                workers, ray)
             folder.finish()
         return summary
     except KeyboardInterrupt:
@@ -164,15 +197,21 @@ def _first_line(exc: BaseException) -> str:
 
 
 def _generate(model: Model, seeds: list[int], sizes: list[int], out: Path, progress: bool,
-              plots: bool, stage: _Stage, t_start: float) -> dict:
+              plots: bool, stage: _Stage, t_start: float, workers: int = 1,
+              ray: str | None = None) -> dict:
     """The run proper, in a folder :class:`RunFolder` holds."""
     recipe = model.recipe
+    cpu_start = time.process_time()
+    rss = {"contextual_fit": peak_rss_mb()}
     stage.name = "generating the shards"
     shards_dir = out / "shards"
     results: list[ShardResult] = []
+    runs: list[ShardRun] = []
     bar = tqdm(total=recipe.n_trajectories, desc="trajectories", unit="traj",
                disable=not progress)
+    t_shards = time.perf_counter()
     try:
+        tasks = []
         for i, (s, k) in enumerate(zip(seeds, sizes, strict=True)):
             shard_dir = shards_dir / f"shard_{i:04d}"
             done = _load_done(shard_dir)
@@ -182,11 +221,24 @@ def _generate(model: Model, seeds: list[int], sizes: list[int], out: Path, progr
                 continue
             if shard_dir.exists():  # an interrupted shard: redo it from its seed
                 shutil.rmtree(shard_dir)
-            results.append(run_shard(model, i, k, s, shard_dir, bar))
+            tasks.append(ShardTask(i, k, s, shard_dir))
+        _show_counts(bar, results)
+        if not tasks:  # every shard done already (--resume): start no workers
+            workers, ray = 1, None
+        # each worker exports its shard's LeRobot episodes too; the driver only merges
+        executor = make_executor(model, workers if ray else max(1, min(workers, len(tasks))), ray,
+                                 shard_export=export_shard_lerobot)
+        with executor:
+            for run in executor.imap(tasks, bar):
+                results.append(run.result)
+                runs.append(run)
+                _show_counts(bar, results)
     except KeyboardInterrupt:
         bar.close()
         raise
     bar.close()
+    shards_s = time.perf_counter() - t_shards
+    rss["shards"] = peak_rss_mb()
 
     stage.name = "merging the shards"
     t_merge = time.perf_counter()
@@ -202,14 +254,22 @@ def _generate(model: Model, seeds: list[int], sizes: list[int], out: Path, progr
     # never holds a half-written trajectories.mcap or lerobot/
     n_mcap = merge_recordings(shard_paths, partial_mcap, meta, **_recorder_options(model))
     os.replace(partial_mcap, mcap)
+    rss["merge"] = peak_rss_mb()
     n_feasible = sum(r.feasible for r in results)
     t_lerobot = time.perf_counter()
     n_episodes = 0
     if n_feasible:  # a dataset without episodes cannot be loaded: write none
         stage.name = "exporting the LeRobot dataset"
-        n_episodes = export_lerobot_from_shards(shard_paths, partial_lerobot, model)
+        from ..io.lerobot_merge import merge_lerobot  # lerobot is heavy: load on use
+
+        roots = [path.parent / "lerobot" for path in shard_paths
+                 if shard_episodes(model, path.parent)]
+        # streams the shards' datasets, one row group at a time: byte-identical to one
+        # export of all episodes, memory flat in n
+        n_episodes = merge_lerobot(roots, partial_lerobot)
         os.replace(partial_lerobot, lerobot)
     lerobot_s = time.perf_counter() - t_lerobot
+    rss["lerobot"] = peak_rss_mb()
     merge_s = time.perf_counter() - t_merge - lerobot_s
 
     stage.name = "writing the summary"
@@ -229,7 +289,13 @@ def _generate(model: Model, seeds: list[int], sizes: list[int], out: Path, progr
         "min_margin": [m for r in results for m in r.min_margin],
         "seconds": {"contextual_fit": model.fit_seconds, **dict(stages), "merge": merge_s,
                     "lerobot": lerobot_s,
+                    "shards_wall": shards_s,  # the stages above sum over the shards
                     "total": time.perf_counter() - t_start},
+        # the driver's peak RSS at the end of each stage; the workers' own below
+        "peak_rss_mb": rss,
+        "parallel": {"executor": executor.name, "workers": executor.workers,
+                     "driver_cpu_s": time.process_time() - cpu_start},
+        "workers": worker_stats(runs),
         "versions": _versions(),
         "outputs": {"mcap": "trajectories.mcap", "lerobot": "lerobot" if n_episodes else None,
                     "plots": "plots" if plots else None},
@@ -239,6 +305,11 @@ def _generate(model: Model, seeds: list[int], sizes: list[int], out: Path, progr
         stage.name = "plotting"
         plot_run(mcap, recipe, out / "plots")
     return summary
+
+
+def _show_counts(bar: tqdm, results: list[ShardResult]) -> None:
+    solved = sum(r.feasible for r in results)
+    bar.set_postfix(solved=solved, unsolved=sum(r.n for r in results) - solved)
 
 
 def _versions() -> dict[str, str]:
@@ -292,6 +363,20 @@ def add_parser(sub, name: str) -> None:
                    help="continue the interrupted run in --out (same recipe, seed, --n)")
     p.add_argument("--no-plots", action="store_true", help="do not write plots/")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--workers", type=_positive_int, default=default_workers(),
+                   help="worker processes (default: the number of cores, here %(default)s); "
+                        "with --ray local, the local instance's CPUs")
+    p.add_argument("--ray", metavar="local|ADDRESS", default=None,
+                   help="run the shards on Ray: 'local' starts a local instance with "
+                        "--workers CPUs, an ADDRESS (HEAD:6379) joins a running cluster; "
+                        "needs pip install 'torchpromp[ray]'")
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
+    return value
 
 
 def _error(message: str) -> int:
@@ -300,9 +385,13 @@ def _error(message: str) -> int:
 
 
 def run(args) -> int:
+    if args.ray is not None and not ray_available():
+        print(f"torchpromp generate: error: {RAY_INSTALL}", file=sys.stderr)
+        return 2
     try:
         s = _run_job(args.recipe, args.out, args.n, args.seed, args.overwrite, args.resume,
-                     progress=not args.quiet, plots=not args.no_plots, names=CLI_NAMES)
+                     progress=not args.quiet, plots=not args.no_plots, names=CLI_NAMES,
+                     workers=args.workers, ray=args.ray)
     except (RecipeError, OutDirError) as exc:
         return _error(str(exc))
     except RecordingError as exc:  # a finished shard's recording damaged since
@@ -319,6 +408,11 @@ def run(args) -> int:
     outputs = [args.out / "trajectories.mcap", args.out / "summary.json"]
     outputs += [args.out / v for k, v in s["outputs"].items() if v and k != "mcap"]
     print("".join(f"  {p}\n" for p in outputs), end="")
+    if len(s["workers"]) > 1:
+        print(f"  {s['parallel']['executor']}, {len(s['workers'])} workers:")
+        for name, w in s["workers"].items():
+            print(f"    {name}: {w['shards']} shards, {w['trajectories']} trajectories, "
+                  f"{w['trajectories_per_s']:.2f} traj/s, peak {w['peak_rss_mb']:.0f} MB")
     if not s["lerobot_episodes"]:
         print(f"torchpromp generate: no trajectory was solved ({s['n_infeasible']} of "
               f"{s['n_trajectories']} unsolved, see {args.out / 'summary.json'}): no LeRobot "

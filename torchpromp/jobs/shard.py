@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -32,6 +33,7 @@ class ShardResult:
     seconds: dict[str, float]
     feasible: int
     min_margin: list[float] = field(default_factory=list)  # whole-arm margin per trajectory
+    peak_rss_mb: dict[str, float] = field(default_factory=dict)  # at each stage's end
 
 
 # The convex solver enforces clearance on a grid of at most this many intervals,
@@ -170,12 +172,14 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
     """Generate shard ``index`` (``n`` trajectories from ``seed``) into ``shard_dir``."""
     recipe = model.recipe
     secs: Counter = Counter()
+    rss: dict[str, float] = {}
     clock = time.perf_counter()
 
     def lap(stage: str) -> None:
         nonlocal clock
         now = time.perf_counter()
         secs[stage] += now - clock
+        rss[stage] = peak_rss_mb()
         clock = now
 
     gen = torch.Generator().manual_seed(seed)
@@ -294,11 +298,11 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
     lap("recording")
     margins = [float(x) for x in margin] if recipe.obstacles.count else []
     result = ShardResult(index, n, Counter(s.lower() for s in status), dict(secs),
-                         int(feasible.sum()), margins)
+                         int(feasible.sum()), margins, rss)
     atomic_write_text(shard_dir / SHARD_DONE, json.dumps(
         {"index": index, "n": n, "seed": seed, "feasible": result.feasible,
          "status": dict(result.status), "seconds": result.seconds,
-         "min_margin": margins}, indent=1))
+         "min_margin": margins, "peak_rss_mb": rss}, indent=1))
     return result
 
 
@@ -320,7 +324,18 @@ def _load_done(shard_dir: Path) -> ShardResult | None:
     try:
         return ShardResult(int(d["index"]), int(d["n"]), Counter(d["status"]),
                            dict(d["seconds"]), int(d["feasible"]),
-                           [float(x) for x in d.get("min_margin", [])])
+                           [float(x) for x in d.get("min_margin", [])],
+                           dict(d.get("peak_rss_mb", {})))
     except (KeyError, TypeError, ValueError):
         return None
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident memory so far, in MB (0 where the OS does not say)."""
+    try:
+        import resource
+    except ImportError:  # Windows
+        return 0.0
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 2**20 if sys.platform == "darwin" else peak / 1024  # bytes on macOS, KiB else
 
