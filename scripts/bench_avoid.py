@@ -1,4 +1,4 @@
-"""Benchmark obstacle avoidance (torchpromp.avoidance).
+"""Benchmark obstacle avoidance (torchpromp.avoid).
 
 1. Paper mode (Eq. 16): N problems (the Fig. 4 ProMP, random obstacles near its
    mean, metric 8:1, Mahalanobis bound 2) in one vectorised call, against a
@@ -28,8 +28,9 @@ import torch
 from scipy.optimize import minimize
 
 import torchpromp as tp
-from torchpromp import avoidance, fig4
-from torchpromp.avoidance import AvoidStatus, avoid
+from torchpromp.avoid import AvoidStatus, avoid
+from torchpromp.avoid import scp as avoidance
+from torchpromp.jobs import fig4
 
 F64 = torch.float64
 

@@ -21,14 +21,14 @@ from pathlib import Path
 
 import torch
 
-from .basis import GaussianBasis
-from .conditioning import apply_observation, observation_rows
-from .promp import ProMP
+from ..basis import GaussianBasis
+from ..conditioning import apply_observation, observation_rows
+from ..promp import ProMP
 
 __all__ = ["add_parser", "build_prior", "run"]
 
 F64 = torch.float64
-# Start and goal postures (rad), inside the WAM's joint limits (DESIGN.md section 6).
+# Start and goal postures (rad), inside the WAM's joint limits.
 WAM_START = (0.0, -1.0, 0.0, 2.0, 0.0, 0.5, 0.0)
 WAM_GOAL = (0.8, 0.4, -0.5, 1.2, 0.6, -0.3, 1.0)
 DURATION = 2.0  # s
@@ -68,7 +68,7 @@ def _draw_targets(p: ProMP, t: torch.Tensor, gen: torch.Generator) -> torch.Tens
 
 
 def run(args: argparse.Namespace) -> int:
-    from . import plotting  # matplotlib only when plotting
+    from .. import plotting  # matplotlib only when plotting
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
