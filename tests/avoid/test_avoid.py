@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 import torchpromp as tp
 from torchpromp.avoid import AvoidStatus, avoid
-from torchpromp.avoid.scp import _subproblem
+from torchpromp.avoid import clarabel_qp
 
 F64 = torch.float64
 SOLVED, CLEAR, INFEASIBLE = (int(AvoidStatus.SOLVED), int(AvoidStatus.CLEAR),
@@ -532,17 +532,17 @@ def test_points_fn_with_wrong_shapes_is_refused(fig4_like):
         avoid(fig4_like, [[0.1, 0.1]], 0.1, mode="trajectory", points_fn=bad)
 
 
-def test_subproblem_is_reused_across_iterations_and_calls(fig4_like):
+def test_clarabel_solvers_are_reused_across_iterations_and_calls(fig4_like):
     t = torch.linspace(0, 1, 40, dtype=F64)
     obs = fig4_like.mean_trajectory(t)[10:11] + 0.01
-    avoid(fig4_like, obs, 0.05, mode="trajectory", t=t)
-    before = _subproblem.cache_info()
-    res = avoid(fig4_like, obs + 0.005, 0.05, mode="trajectory", t=t)
-    after = _subproblem.cache_info()
-    assert after.misses == before.misses and after.hits > before.hits
+    avoid(fig4_like, obs, 0.05, mode="trajectory", t=t, solver="clarabel")
+    before = set(clarabel_qp._DEFAULT._cache)
+    res = avoid(fig4_like, obs + 0.005, 0.05, mode="trajectory", t=t, solver="clarabel")
+    assert set(clarabel_qp._DEFAULT._cache) == before  # updated in place, none rebuilt
     assert int(res.iterations) >= 1
-    prob, _, _ = _subproblem(fig4_like.n_weights, 40, 0, False, False)
-    assert prob.is_dcp(dpp=True)
+    bat = avoid(fig4_like, obs + 0.005, 0.05, mode="trajectory", t=t, solver="batched")
+    assert bat.status_names() == res.status_names()
+    assert torch.allclose(bat.objective, res.objective, rtol=1e-5)
 
 
 # ------------------------------------------------------------------ bad input

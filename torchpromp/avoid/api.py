@@ -32,9 +32,11 @@ Two modes behind one function, :func:`avoid`:
     from the trajectory (forward kinematics) through the ``points_fn`` hook, and
     optional position bounds. Solved by sequential convex programming: the
     clearance is replaced by the tangent half-space of the (convex) metric
-    distance, an inner approximation, and the points map by its Jacobian; the
-    convex subproblem is one cached, DPP-parametrised cvxpy problem, solved by
-    Clarabel (or any conic solver cvxpy has).
+    distance, an inner approximation, and the points map by its Jacobian. All
+    problems of a batch advance together and their convex subproblems are solved
+    in one batched interior-point solve (``solver="batched"``), or one at a time by
+    Clarabel (``solver="clarabel"``, the reference); stalled problems are
+    restarted from each obstacle's own solution.
 """
 
 from __future__ import annotations
@@ -135,7 +137,10 @@ def avoid(
         Trajectory mode: the subproblem asks for ``D (1 + margin)``, so that a
         solver's feasibility tolerance cannot leave the answer just below ``D``.
     solver:
-        Trajectory mode: cvxpy solver name (default Clarabel).
+        Trajectory mode: ``"auto"`` (default, = ``"batched"``): all subproblems of a
+        batch in one call of :func:`torchpromp.avoid.qp.solve_qp` (CPU or CUDA);
+        ``"clarabel"``: the same SCP with Clarabel on one subproblem at a time
+        (:mod:`torchpromp.avoid.clarabel_qp`).
 
     Returns
     -------
@@ -149,7 +154,10 @@ def avoid(
     map that subproblem is an inner approximation, so ``INFEASIBLE`` is conclusive
     when the half-space is the only way around (e.g. an obstacle on a fixed point),
     but a solution around the far side of an obstacle may exist that it does not
-    see. Trajectory mode solves one problem at a time (cvxpy has no batched solve).
+    see. Statuses: ``SOLVED``; ``CLEAR``; ``INFEASIBLE`` with ``info["reason"]``
+    where proven; ``LOCALLY_INFEASIBLE`` where every start stalled;
+    ``NOT_CONVERGED`` (feasible, not certified) at ``max_iter``. ``clearance`` may
+    also be ``(*B, P, O)``, per problem.
     """
     if not isinstance(promp, ProMP):
         raise TypeError(f"promp must be a ProMP, got {type(promp).__name__}")

@@ -25,16 +25,23 @@ class AvoidStatus(IntEnum):
     #: Nothing to avoid: the mean already has the clearance; returned unchanged.
     CLEAR = 1
     #: No point at the clearance lies inside the Mahalanobis bound (trajectory
-    #: mode: the convex inner approximation has none, see :func:`avoid`).
+    #: mode: proven, ``info["reason"]`` says how: a fixed point inside a clearance,
+    #: or the ball's image inside one; or the convex subproblem at an iterate has no
+    #: solution, see :func:`avoid`).
     INFEASIBLE = 2
-    #: The numerical solver failed (cvxpy status other than optimal/infeasible,
-    #: or a root finder that did not bracket).
+    #: The numerical solver failed (a subproblem not solved within its iteration
+    #: limit and not proven infeasible, or a root finder that did not bracket).
     SOLVER_FAILED = 3
-    #: Not certified: trajectory mode stopped at ``max_iter`` (``feasible`` says
-    #: whether the last iterate keeps the clearance); paper mode, the block descent
-    #: over several obstacles did not settle, or (``d >= 3``) no duality
-    #: certificate of global optimality exists: the weights are feasible.
+    #: Feasible but not certified: trajectory mode, the SCP stopped at ``max_iter``
+    #: with an iterate that keeps the clearance (returned) but has not met the
+    #: convergence test; paper mode, the block descent over several obstacles did not
+    #: settle, or (``d >= 3``) no duality certificate of global optimality exists.
+    #: The weights are always feasible with this status.
     NOT_CONVERGED = 4
+    #: Trajectory mode: no start of the SCP (the mean, then each obstacle's own
+    #: solution) reached a point with the clearance, and infeasibility is not proven
+    #: (a solution may exist that the local method does not find). Weights are NaN.
+    LOCALLY_INFEASIBLE = 5
 
 
 @dataclass

@@ -1,67 +1,37 @@
 """Trajectory mode: whole-trajectory clearance by sequential convex programming in
 whitened coordinates ``w = mu + L u`` (tangent half-spaces of the convex metric
-distance, an inner approximation; link points through their Jacobian).
+distance, an inner approximation; link points through their Jacobian), for a whole
+batch of problems at once.
+
+All problems of a batch advance together: one evaluation of the points (and their
+Jacobians) for every unfinished problem, one linearisation, one batched solve of
+all subproblems (:func:`~torchpromp.avoid.qp.solve_qp`, or Clarabel one problem at
+a time, :mod:`~torchpromp.avoid.clarabel_qp`), then per-problem acceptance, trust
+regions and convergence; finished problems leave the active set. Problems whose
+SCP stalls are restarted from each obstacle's own solution (multi-start) and the
+best feasible answer is kept.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
-import warnings
-from functools import lru_cache
 
-import numpy as np
 import torch
 from torch import Tensor
 
 from .._linalg import symmetrize
 from ..promp import ProMP
 from .paper import _mdist
+from .qp import QPStatus, solve_qp
 from .result import AvoidResult, AvoidStatus
 
-
-# ============================================================ trajectory mode
-@lru_cache(maxsize=32)
-def _subproblem(n: int, m_clear: int, m_lim: int, bounded: bool, trust: bool):
-    """The convex SCP subproblem for ``n`` weights coordinates, built once per shape
-    and reused (DPP: only parameters change, so cvxpy never recompiles)::
-
-        min  || wv * u ||^2  (+ pen * sum(s))
-        s.t. G u >= h        (- s, s >= 0)  (tangent half-spaces of the clearance)
-             lo <= A u <= hi                (position bounds, if any)
-             ||u|| <= b                     (Mahalanobis bound, if any)
-             ||u - u_k|| <= rho             (trust region, for non-linear points)
-
-    With a trust region (non-linear points) the clearance rows are elastic (slack
-    ``s`` with an exact L1 penalty), so a short step is always possible.
-    """
-    import cvxpy as cp
-
-    u = cp.Variable(n)
-    par = {"wv": cp.Parameter(n, nonneg=True), "G": cp.Parameter((m_clear, n)),
-           "h": cp.Parameter(m_clear)}
-    cost = cp.sum_squares(cp.multiply(par["wv"], u))
-    if trust:
-        slack = cp.Variable(m_clear, nonneg=True)
-        par["pen"] = cp.Parameter(nonneg=True)
-        cons = [par["G"] @ u + slack >= par["h"]]
-        cost = cost + par["pen"] * cp.sum(slack)
-    else:
-        cons = [par["G"] @ u >= par["h"]]
-    if m_lim:
-        par["A"] = cp.Parameter((m_lim, n))
-        par["lo"] = cp.Parameter(m_lim)
-        par["hi"] = cp.Parameter(m_lim)
-        cons += [par["A"] @ u >= par["lo"], par["A"] @ u <= par["hi"]]
-    if bounded:
-        par["b"] = cp.Parameter(nonneg=True)
-        cons.append(cp.norm(u, 2) <= par["b"])
-    if trust:
-        par["uk"] = cp.Parameter(n)
-        par["rho"] = cp.Parameter(nonneg=True)
-        cons.append(cp.norm(u - par["uk"], 2) <= par["rho"])
-    prob = cp.Problem(cp.Minimize(cost), cons)
-    assert prob.is_dcp(dpp=True)
-    return prob, u, par
+#: L1 penalty on clearance shortfall, relative to the objective's scale (the start's
+#: objective, b^2, or 1) per clearance D; large enough to be exact in practice.
+_PENALTY = 1e3
+#: a start is abandoned when its merit improved by less than this (relatively) over
+#: the last ``_STALL_STEPS`` accepted steps while it still violates the clearance
+_STALL_GAIN, _STALL_STEPS = 1e-3, 5
 
 
 def _identity_points(q: Tensor) -> tuple[Tensor, Tensor]:
@@ -71,10 +41,41 @@ def _identity_points(q: Tensor) -> tuple[Tensor, Tensor]:
     return q.unsqueeze(1), eye.expand(t, 1, d, d)
 
 
+@contextlib.contextmanager
+def _one_thread():
+    """The SCP's tensors are small: one intra-op thread is faster than several on a
+    busy machine, and the results do not depend on the machine's thread count."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
+def _shared_cov(cov: Tensor, batch, n: int) -> Tensor | None:
+    """The one ``(n, n)`` covariance of the batch if all problems share it (one
+    un-batched matrix, an expanded view, or equal copies), else None."""
+    if math.prod(cov.shape[:-2]) <= 1:
+        return cov.reshape(n, n)
+    full = cov.expand(*batch, n, n).reshape(-1, n, n)
+    if full.stride(0) == 0 or bool((full == full[:1]).all()):
+        return full[0]
+    return None
+
+
+def _qp_solver(solver: str | None):
+    if solver in (None, "auto", "batched"):
+        return solve_qp
+    if solver == "clarabel":
+        from .clarabel_qp import solve_qp_clarabel
+
+        return solve_qp_clarabel  # its persistent solvers, one per shape
+    raise ValueError(f"solver must be 'auto', 'batched' or 'clarabel', got {solver!r}")
+
+
 def _avoid_trajectory(promp, obstacles, clearance, m, b, t, points_fn, q_min, q_max,
                       objective, max_iter, tol, margin, trust_radius, solver) -> AvoidResult:
-    import cvxpy as cp
-
     n = promp.n_weights
     if not isinstance(max_iter, int) or max_iter < 1:
         raise ValueError(f"max_iter must be a positive int, got {max_iter!r}")
@@ -82,266 +83,425 @@ def _avoid_trajectory(promp, obstacles, clearance, m, b, t, points_fn, q_min, q_
         raise ValueError(f"trust_radius must be positive, got {trust_radius}")
     if b is not None and b.ndim:
         raise ValueError("mahalanobis must be a scalar in trajectory mode")
-    tt = (torch.linspace(0, 1, 100, dtype=promp.dtype, device=promp.device) * promp.duration
+    qp = _qp_solver(solver)
+    with _one_thread(), torch.no_grad():
+        return _solve_batch(promp, obstacles, clearance, m, b, t, points_fn, q_min, q_max,
+                            objective, max_iter, tol, margin, trust_radius, qp, n)
+
+
+def _solve_batch(promp, obstacles, clearance, m, b, t, points_fn, q_min, q_max, objective,
+                 max_iter, tol, margin, trust_radius, qp, n) -> AvoidResult:
+    dt, dev = promp.dtype, promp.device
+    tt = (torch.linspace(0, 1, 100, dtype=dt, device=dev) * promp.duration
           if t is None else promp._times(t).reshape(-1))
     n_obs, k = obstacles.shape[-2:]
-    batch = torch.broadcast_shapes(promp.batch_shape, obstacles.shape[:-2])
+    cl_batch = clearance.shape[:-2] if clearance.ndim > 2 else ()
+    batch = torch.broadcast_shapes(promp.batch_shape, obstacles.shape[:-2], cl_batch)
     nb = math.prod(batch)
-    # the conic solver sees numbers, not graphs: trajectory mode is not differentiable
     mean = promp.mean.detach().expand(*batch, n).reshape(nb, n)
-    cov = promp.cov.detach().expand(*batch, n, n).reshape(nb, n, n)
+    if nb == 0 or n_obs == 0:  # nothing to solve: the mean, CLEAR
+        st = torch.full((nb,), int(AvoidStatus.CLEAR), dtype=torch.long, device=dev)
+        zero = mean.new_zeros(nb)
+        return AvoidResult(mean.reshape(*batch, n), torch.ones(batch, dtype=torch.bool,
+                                                               device=dev),
+                           st.reshape(batch), promp, zero.reshape(batch), zero.reshape(batch),
+                           torch.full(batch, math.inf, dtype=dt, device=dev),
+                           iterations=st.new_zeros(batch), info={"reason": [""] * nb})
     obs = obstacles.detach().expand(*batch, n_obs, k).reshape(nb, n_obs, k)
-    clearance = clearance.detach()
     lo_b, hi_b = _limits(promp, q_min, q_max, tt.numel())
 
     # w = mu + L u with L = U sqrt(lam): directions of zero variance (hard via-points)
-    # are dropped exactly, so they cannot move.
-    lam, vec = torch.linalg.eigh(symmetrize(cov))
+    # are dropped exactly, so they cannot move. A covariance shared by the batch is
+    # factored once.
+    cov = promp.cov.detach()
+    shared = _shared_cov(cov, batch, n)
+    covs = shared[None] if shared is not None else cov.expand(*batch, n, n).reshape(nb, n, n)
+    lam, vec = torch.linalg.eigh(symmetrize(covs))
     keep = lam > 1e-10 * lam.amax(-1, keepdim=True).clamp_min(torch.finfo(lam.dtype).tiny)
     sq = torch.where(keep, lam.clamp_min(0).sqrt(), torch.zeros_like(lam))
-    ell = vec * sq.unsqueeze(-2)  # (nb, n, n)
-    phi = promp.basis(tt / promp.duration)  # (T, Nf)
-    # positions of each column of L: (nb, d, Nf, n), (T, Nf) -> (nb, T, d, n)
-    amat = torch.einsum("bjfr,tf->btjr", ell.unflatten(1, (promp.n_dof, -1)), phi.detach())
-    y0 = promp.trajectory(mean, tt).detach()  # (nb, T, d)
+    ell = vec * sq.unsqueeze(-2)  # (E, n, n), E = 1 when shared
     # ||w - mu||^2 = ||L u||^2 = sum lam u^2; dropped directions get weight 1 (u = 0)
     wv = torch.where(keep, sq, torch.ones_like(sq)) if objective == "euclidean" \
         else torch.ones_like(sq)
 
     # Between grid points: 3 more times per interval where clearance is checked, and
-    # enforced too (rows added, problem solved again) where it falls short by more
-    # than 1% of D. Without it a trajectory pinned inside an obstacle (a hard
-    # via-point there) could dodge the grid by oscillating between its points.
-    frac = torch.tensor([0.25, 0.5, 0.75], dtype=promp.dtype, device=promp.device)
+    # enforced too wherever it falls short by more than 1% of D. Without it a
+    # trajectory pinned inside an obstacle (a hard via-point there) could dodge the
+    # grid by oscillating between its points.
+    frac = torch.tensor([0.25, 0.5, 0.75], dtype=dt, device=dev)
     t_fine = (tt[:-1, None] + (tt[1:] - tt[:-1])[:, None] * frac).reshape(-1)
-    amat_f = torch.einsum("bjfr,tf->btjr", ell.unflatten(1, (promp.n_dof, -1)),
-                          promp.basis(t_fine / promp.duration).detach())
-    y0_f = promp.trajectory(mean, t_fine).detach()
+    t_all = torch.cat([tt, t_fine])
+    phi = promp.basis(t_all / promp.duration).detach()  # (Ta, Nf)
+    q0 = promp.trajectory(mean, t_all).detach()  # (nb, Ta, d)
 
-    scp = _SCP(points_fn, m, clearance, b, lo_b, hi_b, max_iter, tol, margin, trust_radius,
-               solver or cp.CLARABEL)
-    u_all = torch.zeros(nb, n, dtype=promp.dtype, device=promp.device)
-    status = torch.zeros(nb, dtype=torch.long)
-    feasible = torch.zeros(nb, dtype=torch.bool)
-    iters = torch.zeros(nb, dtype=torch.long)
-    short = torch.zeros(nb, dtype=promp.dtype)
-    n_t = tt.numel()
-    for i in range(nb):  # one conic solve at a time: cvxpy has no batched solve
-        extra = torch.zeros(t_fine.numel(), dtype=torch.bool, device=tt.device)
-        total, u = 0, None
-        for _ in range(4):
-            u, st, ok, it, sh = scp.solve(torch.cat([y0[i], y0_f[i][extra]]),
-                                          torch.cat([amat[i], amat_f[i][extra]]), obs[i],
-                                          wv[i], n_t, u)
-            total += it
-            if not ok or t_fine.numel() == 0:
-                break
-            pts, _ = scp.points_fn(y0_f[i] + amat_f[i] @ u)
-            f = _mdist(pts.unsqueeze(-2) - obs[i], m)  # (F, P, O)
-            dip = (f < scp.dd * 0.99).flatten(1).any(-1) & ~extra
-            if not bool(dip.any()):
-                break
-            extra |= dip
-        else:
-            st, ok = AvoidStatus.NOT_CONVERGED, False
-        u_all[i], feasible[i], iters[i], short[i], status[i] = u, ok, total, sh, int(st)
-    dev = promp.device
-    weights = mean + (ell @ u_all.unsqueeze(-1)).squeeze(-1)
-    nan = torch.tensor(float("nan"), dtype=promp.dtype, device=dev)
-    feasible, status = feasible.to(dev), status.to(dev)
-    weights = torch.where(feasible[:, None], weights, nan).reshape(*batch, n)
-    obj = (weights - promp.mean.expand(*batch, n)).square().sum(-1)
-    return AvoidResult(weights, feasible.reshape(batch), status.reshape(batch), promp, obj,
-                       torch.where(feasible, u_all.norm(dim=-1), nan).reshape(batch),
-                       -short.to(dev).reshape(batch),
-                       iterations=iters.to(dev).reshape(batch))
+    eng = _Engine(q0, ell, wv, phi, tt.numel(), promp.n_dof, obs, m, clearance, b, lo_b, hi_b,
+                  points_fn, max_iter, tol, margin, trust_radius, qp)
+    pid = torch.arange(nb, device=dev)
+    on = torch.ones(nb, n_obs, dtype=torch.bool, device=dev)
+    first = eng.run(pid, mean.new_zeros(nb, n), on, from_mean=True)
+    u, status, feas, iters = first["u"], first["status"], first["feasible"], first["iterations"]
+    short, starts = first["short"], torch.ones(nb, dtype=torch.long, device=dev)
+    reason = [""] * nb
+    proof = eng.proof(promp, tt, mean)  # (nb,) reason codes, 0: none
+    for i in proof.nonzero().squeeze(-1).tolist():
+        reason[i] = _REASONS[int(proof[i])]
+    status = torch.where(proof > 0, int(AvoidStatus.INFEASIBLE), status)
+    feas = feas & (proof == 0)
+
+    # multi-start where the SCP did not solve (and no proof says there is nothing to find)
+    retry = ~feas & (proof == 0) & (status != int(AvoidStatus.CLEAR))
+    retry_ids = retry.nonzero().squeeze(-1)
+    best_obj = torch.where(feas, (wv.expand(nb, n) * u).square().sum(-1)
+                           if wv.shape[0] == 1 else (wv * u).square().sum(-1),
+                           torch.full_like(short, math.inf))
+    if retry_ids.numel() and n_obs > 1:
+        r_pid = retry_ids.repeat_interleave(n_obs)
+        one = torch.eye(n_obs, dtype=torch.bool, device=dev).repeat(retry_ids.numel(), 1)
+        alone = eng.run(r_pid, mean.new_zeros(r_pid.numel(), n), one, from_mean=True)
+        again = eng.run(r_pid, alone["u"], on[r_pid], from_mean=False)
+        obj = (eng.wv_of(r_pid) * again["u"]).square().sum(-1)
+        obj = torch.where(again["feasible"], obj, torch.full_like(obj, math.inf))
+        obj = obj.reshape(-1, n_obs)
+        best, arg = obj.min(-1)
+        pick = r_pid.reshape(-1, n_obs)[:, 0]
+        sel = torch.arange(pick.numel(), device=dev) * n_obs + arg
+        win = torch.isfinite(best)
+        for key, dst in (("u", u), ("short", short)):
+            dst[pick[win]] = again[key][sel[win]]
+        status[pick[win]] = again["status"][sel[win]]
+        feas[pick[win]] = True
+        best_obj[pick[win]] = best[win]
+        iters[pick] += (alone["iterations"] + again["iterations"]).reshape(-1, n_obs).sum(-1)
+        starts[pick] += n_obs
+    # every start stalled or failed without a proof: locally infeasible
+    lost = ~feas & (proof == 0) & (status != int(AvoidStatus.CLEAR)) & \
+        (status != int(AvoidStatus.SOLVER_FAILED))
+    status = torch.where(lost, int(AvoidStatus.LOCALLY_INFEASIBLE), status)
+    for i in lost.nonzero().squeeze(-1).tolist():
+        reason[i] = "no start of the SCP reached a point with the clearance"
+
+    weights = mean + eng.l_times(pid, u)
+    nan = torch.tensor(float("nan"), dtype=dt, device=dev)
+    weights = torch.where(feas[:, None], weights, nan).reshape(*batch, n)
+    obj = (weights - promp.mean.detach().expand(*batch, n)).square().sum(-1)
+    return AvoidResult(weights, feas.reshape(batch), status.reshape(batch), promp, obj,
+                       torch.where(feas, u.norm(dim=-1), nan).reshape(batch),
+                       -short.reshape(batch), iterations=iters.reshape(batch),
+                       info={"reason": reason, "starts": starts.reshape(batch),
+                             "merit_history": first["history"]})
 
 
-class _SCP:
-    """Sequential convex programming for one problem at a time (see :func:`avoid`).
+_REASONS = {1: "a fixed point of the trajectory lies inside an obstacle's clearance",
+            2: "the Mahalanobis ball's image at some time lies inside an obstacle's "
+               "clearance (the ball is disjoint from the clear set)"}
 
-    Holds what all problems of one call share; the cvxpy problem itself is cached
-    across calls by :func:`_subproblem`."""
 
-    def __init__(self, points_fn, m, clearance, b, lo, hi, max_iter, tol, margin,
-                 trust_radius, solver) -> None:
+class _Engine:
+    """The batched SCP over problems ``pid`` of one call (see module docstring).
+
+    Data: ``q0 (nb, Ta, d)`` the mean path on the grid (first ``T``) and the check
+    times, ``ell (E, n, n)`` (``E = 1``: shared), ``phi (Ta, Nf)``, ``obs (nb, O, k)``."""
+
+    def __init__(self, q0, ell, wv, phi, n_grid, d, obs, m, clearance, b, lo, hi, points_fn,
+                 max_iter, tol, margin, trust_radius, qp) -> None:
+        self.q0, self.ell, self.wv, self.phi, self.T, self.d = q0, ell, wv, phi, n_grid, d
+        self.obs, self.m, self.b, self.lo, self.hi = obs, m, b, lo, hi
         self.linear = points_fn is None
         self.points_fn = _identity_points if self.linear else points_fn
-        self.m, self.clearance, self.b, self.lo, self.hi = m, clearance, b, lo, hi
-        self.max_iter, self.tol, self.margin = max_iter, tol, margin
-        self.trust_radius, self.solver = trust_radius, solver
-        self.dd: Tensor | None = None
-        self.n_lim = 0
-        self.pen = _PENALTY
+        self.max_iter, self.tol, self.margin, self.tr = max_iter, tol, margin, trust_radius
+        self.qp = qp
+        self.nf = phi.shape[-1]
+        self.n = ell.shape[-1]
+        self.dd = None
+        self.clearance = clearance
+        self.shared = ell.shape[0] == 1
+        if lo is not None:  # bound rows on the grid: A (T d, n), shared when L is
+            amat = torch.einsum("tf,ejfn->etjn", phi[:n_grid],
+                                ell.unflatten(1, (d, self.nf)))
+            self.amat = amat.reshape(ell.shape[0], n_grid * d, self.n)
 
-    def _eval(self, u: Tensor, q0: Tensor, amat: Tensor, obs: Tensor):
-        """Points, Jacobians and metric distances at ``w = mu + L u``."""
-        q = q0 + amat @ u  # (T, d)
-        pts, jac = self.points_fn(q)
+    # ---- linear maps
+    def ell_of(self, pid: Tensor) -> Tensor:
+        return self.ell if self.shared else self.ell[pid]
+
+    def wv_of(self, pid: Tensor) -> Tensor:
+        return self.wv.expand(pid.numel(), -1) if self.shared else self.wv[pid]
+
+    def l_times(self, pid: Tensor, u: Tensor) -> Tensor:
+        """``L u`` ``(R, n)``."""
+        if self.shared:
+            return u @ self.ell[0].T
+        return (self.ell[pid] @ u[..., None]).squeeze(-1)
+
+    def path(self, pid: Tensor, u: Tensor) -> Tensor:
+        """Joint path ``(R, Ta, d)`` of ``w = mu + L u``."""
+        dw = self.l_times(pid, u).unflatten(-1, (self.d, self.nf))
+        return self.q0[pid] + torch.einsum("rjf,tf->rtj", dw, self.phi)
+
+    def evaluate(self, pid: Tensor, u: Tensor, on: Tensor):
+        """Path, point Jacobians, offsets and metric distances ``f (R, Ta, P, O)``
+        (``inf`` for obstacles switched off)."""
+        q = self.path(pid, u)
+        r, ta, d = q.shape
+        pts, jac = self.points_fn(q.reshape(r * ta, d))
         if self.dd is None:
-            self._check_points(pts, jac, q, obs)
-        diff = pts.unsqueeze(-2) - obs  # (T, P, O, k)
-        return q, jac, diff, _mdist(diff, self.m)
+            self._check(pts, jac, q, pid)
+        n_p, k = pts.shape[-2:]
+        pts, jac = pts.reshape(r, ta, n_p, k), jac.reshape(r, ta, n_p, k, d).contiguous()
+        diff = pts.unsqueeze(-2) - self.obs[pid][:, None, None]  # (R, Ta, P, O, k)
+        f = _mdist(diff, self.m)
+        f = torch.where(on[:, None, None, :], f, torch.full_like(f, math.inf))
+        return q, jac, diff, f
 
-    def _check_points(self, pts: Tensor, jac: Tensor, q: Tensor, obs: Tensor) -> None:
-        n_t, d = q.shape
-        n_obs, k = obs.shape
-        if pts.ndim != 3 or pts.shape[0] != n_t or pts.shape[-1] != k:
-            raise ValueError(f"points_fn must return p of shape ({n_t}, P, {k}) (k = the "
+    def _check(self, pts, jac, q, pid) -> None:
+        rt, d = q.shape[0] * q.shape[1], q.shape[2]
+        n_obs, k = self.obs.shape[-2:]
+        if pts.ndim != 3 or pts.shape[0] != rt or pts.shape[-1] != k:
+            raise ValueError(f"points_fn must return p of shape ({rt}, P, {k}) (k = the "
                              f"obstacles' dimension), got {tuple(pts.shape)}")
         n_pts = pts.shape[1]
-        if tuple(jac.shape) != (n_t, n_pts, k, d):
-            raise ValueError(f"points_fn must return J of shape ({n_t}, {n_pts}, {k}, {d}), "
+        if tuple(jac.shape) != (rt, n_pts, k, d):
+            raise ValueError(f"points_fn must return J of shape ({rt}, {n_pts}, {k}, {d}), "
                              f"got {tuple(jac.shape)}")
+        cl = self.clearance
+        nb = self.obs.shape[0]
         try:
-            self.dd = self.clearance.expand(n_pts, n_obs)
-        except RuntimeError:
-            raise ValueError(f"clearance must broadcast to (P, O) = ({n_pts}, {n_obs}), got "
-                             f"{tuple(self.clearance.shape)}") from None
-
-    def _feasible(self, q: Tensor, f: Tensor, u: Tensor) -> tuple[bool, float]:
-        short = float((self.dd - f).amax())
-        ok = short <= 1e-7 * float(self.dd.max()) and _within(q[:self.n_lim], self.lo,
-                                                                self.hi, 1e-7)
-        if self.b is not None:
-            ok = ok and float(u.norm()) <= float(self.b) * (1 + 1e-6)
-        return ok, short
-
-    def solve(self, q0: Tensor, amat: Tensor, obs: Tensor, wv: Tensor, n_lim: int,
-              u0: Tensor | None = None):
-        """q0 ``(T, d)`` mean path, amat ``(T, d, n)`` its map from u, obs ``(O, k)``,
-        wv ``(n,)`` objective weights; the position bounds apply to the first
-        ``n_lim`` times; ``u0`` a warm start (default the mean)
-        -> (u, status, feasible, iterations, shortfall)."""
-        import cvxpy as cp
-
-        _, d, n = amat.shape
-        self.n_lim = n_lim
-        u = torch.zeros(n, dtype=q0.dtype, device=q0.device) if u0 is None else u0
-        q, jac, diff, f = self._eval(u, q0, amat, obs)
-        dd = self.dd
-        clear = bool((dd - f).amax() <= 0) and _within(q[:n_lim], self.lo, self.hi)
-        if clear and u0 is None:
-            return u, AvoidStatus.CLEAR, True, 0, float((dd - f).amax())
-        m_lim = 0 if self.lo is None else n_lim * d
-        loaded: dict[int, tuple] = {}
-
-        def problem(cap: int):
-            """The cached subproblem with ``cap`` clearance rows, loaded with this
-            problem's fixed data."""
-            if cap not in loaded:
-                prob, var, par = _subproblem(n, cap, m_lim, self.b is not None, not self.linear)
-                par["wv"].value = wv.cpu().numpy()
-                if self.b is not None:
-                    par["b"].value = float(self.b)
-                if m_lim:
-                    par["A"].value = amat[:n_lim].reshape(n_lim * d, n).cpu().numpy()
-                    par["lo"].value = (self.lo - q0[:n_lim]).reshape(-1).cpu().numpy()
-                    par["hi"].value = (self.hi - q0[:n_lim]).reshape(-1).cpu().numpy()
-                loaded[cap] = (prob, var, par)
-            return loaded[cap]
-
-        # Clearance rows enter the subproblem only near an obstacle (within twice the
-        # largest clearance); a step that violates a row left out brings it in and is
-        # solved again, so every accepted iterate is checked against all of them.
-        reach = dd * (1 + self.margin) + dd.amax()
-        active = f < reach
-        rho = self.trust_radius
-        # exact-penalty weight in objective units per unit of distance
-        scale = max(1.0, float((wv * u).square().sum()),
-                    0.0 if self.b is None else float(self.b) ** 2)
-        self.pen = _PENALTY * scale / float(dd.max())
-        merit = self._merit(float((wv * u).square().sum()), dd - f, q[:n_lim])
-        status, it = AvoidStatus.NOT_CONVERGED, 0
-        while it < self.max_iter:
-            it += 1
-            gmat, hvec = self._linearise(u, diff, f, jac, amat)
-            rows = active.reshape(-1).nonzero().squeeze(-1)
-            cap = min(_row_bucket(rows.numel()), active.numel())
-            prob, var, par = problem(cap)
-            g_np = np.zeros((cap, n))
-            h_np = -np.ones(cap)  # padding rows: 0 >= -1
-            g_np[:rows.numel()] = gmat[rows].cpu().numpy()
-            h_np[:rows.numel()] = hvec[rows].cpu().numpy()
-            par["G"].value = g_np
-            par["h"].value = h_np
-            if not self.linear:
-                par["uk"].value = u.cpu().numpy()
-                par["rho"].value = rho
-                par["pen"].value = self.pen
-            try:
-                with warnings.catch_warnings():  # "inaccurate": we check the answer ourselves
-                    warnings.simplefilter("ignore", UserWarning)
-                    prob.solve(solver=self.solver, warm_start=False)
-            except cp.error.SolverError:
-                status = AvoidStatus.SOLVER_FAILED
-                break
-            if prob.status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
-                if not self.linear and rho < 1e3 * self.trust_radius:
-                    rho *= 4.0  # position bounds out of the trust region's reach
-                    continue
-                # the convex inner approximation has no point inside the bound
-                status = AvoidStatus.INFEASIBLE
-                break
-            if prob.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or var.value is None:
-                status = AvoidStatus.SOLVER_FAILED
-                break
-            u_new = torch.as_tensor(var.value, dtype=q0.dtype, device=q0.device)
-            q_n, jac_n, diff_n, f_n = self._eval(u_new, q0, amat, obs)
-            missed = (f_n < dd) & ~active
-            if bool(missed.any()):
-                active |= missed | (f_n < reach)
-                if self.linear:
-                    continue  # same linearisation, more rows
-            merit_new = self._merit(float((wv * u_new).square().sum()), dd - f_n, q_n[:n_lim])
-            step = float((u_new - u).norm())
-            gain = merit - merit_new
-            # identity map: every iterate keeps the clearance (inner approximation), so
-            # every step is taken; otherwise a merit test drives the trust region
-            accept = self.linear or merit_new <= merit + 1e-12 * (1 + abs(merit))
-            if accept:
-                u, q, jac, diff, f, merit = u_new, q_n, jac_n, diff_n, f_n, merit_new
-                rho = min(2 * rho, 1e3 * self.trust_radius)
-                small = step <= self.tol * (1 + float(u.norm())) or (
-                    it > 1 and abs(gain) <= self.tol * max(abs(merit), 1e-12))
-                if small and (self.linear or self._feasible(q, f, u)[0]):
-                    status = AvoidStatus.SOLVED
-                    break
+            if cl.ndim > 2:
+                dd = cl.expand(*cl.shape[:-2], n_pts, n_obs).reshape(-1, n_pts, n_obs)
+                dd = dd.expand(nb, n_pts, n_obs)
             else:
-                rho *= 0.5
-                if rho < 1e-10:  # no descent left within any trust region
-                    break
-        ok, short = self._feasible(q, f, u)
-        if status == AvoidStatus.SOLVED and not ok:
-            status = AvoidStatus.NOT_CONVERGED
-        ok = ok and status in (AvoidStatus.SOLVED, AvoidStatus.NOT_CONVERGED)
-        return u, status, ok, it, short
+                dd = cl.expand(n_pts, n_obs).expand(nb, n_pts, n_obs)
+        except RuntimeError:
+            raise ValueError(f"clearance must broadcast to (P, O) = ({n_pts}, {n_obs}) (or "
+                             f"(*B, P, O)), got {tuple(cl.shape)}") from None
+        self.dd = dd  # (nb, P, O)
 
-    def _merit(self, obj: float, short: Tensor, q: Tensor) -> float:
-        """Exact-penalty merit for the trust-region test: objective plus a large
-        multiple of the clearance shortfall and the bound violations."""
-        viol = float(short.clamp_min(0).sum())
+    # ---- SCP pieces
+    def shortfall(self, pid, f, act):
+        """Per-row shortfall ``(R, Ta, P, O)``: grid rows and enforced check rows
+        against ``D``, the other check rows against ``0.99 D``."""
+        dd = self.dd[pid][:, None]
+        sf = dd - f
+        fine_free = torch.zeros_like(act)
+        fine_free[:, self.T:] = ~act[:, self.T:]
+        return torch.where(fine_free, sf - 0.01 * dd, sf)
+
+    def violation(self, pid, q, f, act) -> Tensor:
+        viol = self.shortfall(pid, f, act).clamp_min(0).flatten(1).sum(-1)
         if self.lo is not None:
-            viol += float((self.lo - q).clamp_min(0).sum() + (q - self.hi).clamp_min(0).sum())
-        return obj + self.pen * viol
+            qg = q[:, :self.T]
+            viol = viol + ((self.lo - qg).clamp_min(0) + (qg - self.hi).clamp_min(0)) \
+                .flatten(1).sum(-1)
+        return viol
 
-    def _linearise(self, u, diff, f, jac, amat) -> tuple[Tensor, Tensor]:
-        """Tangent half-spaces ``G u >= h`` of ``||p(u) - c||_M >= D (1 + margin)``.
+    def feasible(self, pid, q, f, act, u) -> tuple[Tensor, Tensor]:
+        sf = self.shortfall(pid, f, act).flatten(1).amax(-1)
+        ok = sf <= 1e-7 * self.dd[pid].flatten(1).amax(-1)
+        if self.lo is not None:
+            qg = q[:, :self.T]
+            ok = ok & ((qg >= self.lo - 1e-7) & (qg <= self.hi + 1e-7)).flatten(1).all(-1)
+        if self.b is not None:
+            ok = ok & (u.norm(dim=-1) <= float(self.b) * (1 + 1e-6))
+        grid = (self.dd[pid][:, None] - f[:, :self.T]).flatten(1).amax(-1)
+        return ok, grid
+
+    def rows(self, pid, u, jac, diff, f, act):
+        """Tangent half-spaces ``G u >= h`` of ``||p(u) - c||_M >= D (1 + margin)`` for
+        the active rows, padded: ``G (R, m, n)``, ``h (R, m)``, ``mask (R, m)``.
 
         The metric distance is convex, so ``||p - c||_M >= n^T (p - c)`` with
         ``n = M (p_k - c) / ||p_k - c||_M``: the half-space lies inside the feasible
         set (an inner approximation); ``p`` is linearised through ``J``."""
-        m = self.m
-        nrm = m * diff / f.clamp_min(1e-12).unsqueeze(-1)  # (T, P, O, k)
-        degenerate = f < 1e-12
+        r = pid.numel()
+        flat = act.flatten(1)
+        cnt = flat.sum(-1)
+        mmax = _row_bucket(int(cnt.max()) if r else 0)  # few shapes (Clarabel's cache)
+        ri, ci = flat.nonzero(as_tuple=True)
+        _, ta, n_p, n_o = act.shape
+        ti, rest = ci // (n_p * n_o), ci % (n_p * n_o)
+        pi, oi = rest // n_o, rest % n_o
+        start = torch.cumsum(cnt, 0) - cnt
+        slot = torch.arange(ri.numel(), device=ri.device) - start[ri]
+        fr = f[ri, ti, pi, oi]
+        dv = diff[ri, ti, pi, oi]  # (Q, k)
+        nrm = self.m * dv / fr.clamp_min(1e-12)[:, None]
+        degenerate = fr < 1e-12
         if bool(degenerate.any()):  # the path runs through a centre: any normal will do
-            e = torch.zeros(m.numel(), dtype=m.dtype, device=m.device)
-            e[int(m.argmax())] = 1.0 / m.max().sqrt()
-            nrm = torch.where(degenerate.unsqueeze(-1), m * e, nrm)
-        # G = n^T J A: (T,P,O,k), (T,P,k,d), (T,d,n) -> (T,P,O,n)
-        gmat = torch.einsum("tpok,tpkd,tdn->tpon", nrm, jac, amat)
-        hvec = self.dd * (1 + self.margin) - f + gmat @ u
-        return gmat.reshape(-1, gmat.shape[-1]), hvec.reshape(-1)
+            e = torch.zeros_like(self.m)
+            e[int(self.m.argmax())] = 1.0 / self.m.max().sqrt()
+            nrm = torch.where(degenerate[:, None], self.m * e, nrm)
+        cj = torch.einsum("qk,qkd->qd", nrm, jac[ri, ti, pi])  # (Q, d)
+        # G_row = (c (x) phi_t)^T L: coefficient on the weights, then through L
+        cw = (cj[:, :, None] * self.phi[ti][:, None, :]).reshape(-1, self.n)
+        gw = u.new_zeros(r, mmax, self.n)
+        gw[ri, slot] = cw
+        g = gw @ self.ell[0] if self.shared else torch.bmm(gw, self.ell[pid])
+        h = u.new_full((r, mmax), -1.0)
+        mask = torch.zeros(r, mmax, dtype=torch.bool, device=u.device)
+        mask[ri, slot] = True
+        gu = (g * u[:, None, :]).sum(-1)
+        h[ri, slot] = (self.dd[pid][ri, pi, oi] * (1 + self.margin) - fr + gu[ri, slot])
+        return g, h, mask
+
+    def run(self, pid: Tensor, u0: Tensor, on: Tensor, from_mean: bool) -> dict:
+        """SCP for problems ``pid`` from ``u0``, obstacles ``on (R, O)``."""
+        r, n = u0.shape
+        dev, dt = u0.device, u0.dtype
+        status = torch.full((r,), int(AvoidStatus.NOT_CONVERGED), dtype=torch.long,
+                            device=dev)
+        iters = torch.zeros(r, dtype=torch.long, device=dev)
+        hist = torch.full((r, self.max_iter + 1), math.nan, dtype=dt, device=dev)
+        u = u0.clone()
+        q, jac, diff, f = self.evaluate(pid, u, on)
+        dd = self.dd[pid][:, None]  # (R, 1, P, O)
+        reach = dd * (1 + self.margin) + self.dd[pid].flatten(1).amax(-1)[:, None, None, None]
+        act = f < reach
+        act[:, self.T:] = f[:, self.T:] < 0.99 * dd
+        wv = self.wv_of(pid)
+        obj = (wv * u).square().sum(-1)
+        grid_clear = (dd - f[:, :self.T]).flatten(1).amax(-1) <= 0
+        if self.lo is not None:
+            qg = q[:, :self.T]
+            grid_clear &= ((qg >= self.lo) & (qg <= self.hi)).flatten(1).all(-1)
+        done = grid_clear & from_mean
+        status[done] = int(AvoidStatus.CLEAR)
+        scale = torch.maximum(torch.ones_like(obj), obj)
+        if self.b is not None:
+            scale = torch.maximum(scale, torch.full_like(obj, float(self.b) ** 2))
+        pen = _PENALTY * scale / self.dd[pid].flatten(1).amax(-1)
+        merit = obj + pen * self.violation(pid, q, f, act)
+        hist[:, 0] = merit
+        rho = torch.full((r,), self.tr, dtype=dt, device=dev)
+        n_acc = torch.zeros(r, dtype=torch.long, device=dev)
+        acc_hist = torch.full((r, _STALL_STEPS + 1), math.inf, dtype=dt, device=dev)
+        acc_hist[:, -1] = merit
+        for _ in range(self.max_iter):
+            a = (~done).nonzero().squeeze(-1)
+            if a.numel() == 0:
+                break
+            iters[a] += 1
+            pa = pid[a]
+            ua = u[a]
+            g, h, mask = self.rows(pa, ua, jac[a], diff[a], f[a], act[a])
+            d2 = 2 * self.wv_of(pa).square()
+            kw: dict = {}
+            if self.lo is not None:
+                q0g = self.q0[pa, :self.T].reshape(a.numel(), -1)
+                kw.update(A=self.amat[0] if self.shared else self.amat[pa],
+                          lo=self.lo.reshape(-1) - q0g, hi=self.hi.reshape(-1) - q0g)
+            if self.b is not None:
+                kw["ball"] = float(self.b)
+            if not self.linear:
+                kw.update(trust_center=ua, trust_radius=rho[a], penalty=pen[a])
+            sol = self.qp(d2, torch.zeros_like(ua), g, h, mask, **kw)
+            st = sol.status
+            # infeasible subproblem: widen the trust region (bounds out of its reach), or stop
+            inf = st == int(QPStatus.INFEASIBLE)
+            widen = inf & (not self.linear) & (rho[a] < 1e3 * self.tr)
+            rho[a[widen]] *= 4.0
+            stop = inf & ~widen
+            status[a[stop]] = int(AvoidStatus.INFEASIBLE)
+            done[a[stop]] = True
+            fail = st == int(QPStatus.MAX_ITER)
+            status[a[fail]] = int(AvoidStatus.SOLVER_FAILED)
+            done[a[fail]] = True
+            ok = st == int(QPStatus.SOLVED)
+            s = a[ok]
+            if s.numel() == 0:
+                continue
+            un = sol.u[ok]
+            ps = pid[s]
+            qn, jn, dn, fn = self.evaluate(ps, un, on[s])
+            dds = dd[s]
+            missed = torch.zeros_like(act[s])
+            missed[:, :self.T] = (fn[:, :self.T] < dds) & ~act[s][:, :self.T]
+            missed[:, self.T:] = (fn[:, self.T:] < 0.99 * dds) & ~act[s][:, self.T:]
+            any_missed = missed.flatten(1).any(-1)
+            grow = missed.clone()
+            grow[:, :self.T] |= any_missed[:, None, None, None] & (fn[:, :self.T] <
+                                                                   reach[s])
+            act[s] |= grow
+            obj_n = (self.wv_of(ps) * un).square().sum(-1)
+            merit_n = obj_n + pen[s] * self.violation(ps, qn, fn, act[s])
+            step = (un - u[s]).norm(dim=-1)
+            gain = merit[s] - merit_n
+            if self.linear:  # every iterate keeps the clearance: take it, unless rows were
+                accept = ~any_missed  # missed (then solve again with them)
+            else:
+                accept = merit_n <= merit[s] + 1e-12 * (1 + merit[s].abs())
+            acc = s[accept]
+            rej = s[~accept & ~(self.linear & any_missed)]
+            # accepted
+            u[acc], q[acc], jac[acc], diff[acc], f[acc] = un[accept], qn[accept], \
+                jn[accept], dn[accept], fn[accept]
+            merit[acc] = merit_n[accept]
+            rho[acc] = torch.clamp(2 * rho[acc], max=1e3 * self.tr)
+            n_acc[acc] += 1
+            acc_hist[acc] = torch.cat([acc_hist[acc][:, 1:], merit_n[accept][:, None]], -1)
+            hist[acc, iters[acc]] = merit_n[accept]
+            small = (step[accept] <= self.tol * (1 + un[accept].norm(dim=-1))) | (
+                (iters[acc] > 1) & (gain[accept].abs() <= self.tol
+                                    * merit_n[accept].abs().clamp_min(1e-12)))
+            feas_now, _ = self.feasible(pid[acc], q[acc], f[acc], act[acc], u[acc])
+            fin = small & (feas_now | self.linear)
+            status[acc[fin]] = int(AvoidStatus.SOLVED)
+            done[acc[fin]] = True
+            # stalled: little merit gain over the last accepted steps, still infeasible
+            old = acc_hist[acc][:, 0]
+            stall = (n_acc[acc] >= _STALL_STEPS) & ~feas_now & ~fin & (
+                old - merit[acc] <= _STALL_GAIN * merit[acc].abs().clamp_min(1e-12))
+            done[acc[stall]] = True
+            # rejected: shrink the trust region
+            rho[rej] *= 0.5
+            hist[rej, iters[rej]] = merit[rej]
+            dead = rej[rho[rej] < 1e-10]  # no descent left within any trust region
+            done[dead] = True
+        feas, grid = self.feasible(pid, q, f, act, u)
+        status = torch.where((status == int(AvoidStatus.SOLVED)) & ~feas,
+                             int(AvoidStatus.NOT_CONVERGED), status)
+        clear = status == int(AvoidStatus.CLEAR)
+        good = (status == int(AvoidStatus.SOLVED)) | (status == int(AvoidStatus.NOT_CONVERGED))
+        feas = (feas & good) | clear
+        return {"u": u, "status": status, "feasible": feas, "iterations": iters,
+                "short": grid, "history": hist}
+
+    def proof(self, promp: ProMP, tt: Tensor, mean: Tensor) -> Tensor:
+        """Reason codes ``(nb,)`` where infeasibility is proven: 1, a fixed point
+        (zero marginal variance) inside a clearance; 2 (identity map, bound ``b``), at
+        some grid time ``t`` even the farthest point of the ball's image,
+        ``||q0_t - c||_M + b sigma_max(M^1/2 A_t)``, is inside the clearance."""
+        nb = mean.shape[0]
+        dev = mean.device
+        tg = tt
+        phi = promp.basis(tg / promp.duration)  # (T, Nf)
+        ell = self.ell.unflatten(1, (self.d, self.nf))  # (E, d, Nf, n)
+        a_t = torch.einsum("tf,ejfn->etjn", phi, ell)  # (E, T, d, n)
+        q0 = self.q0[:, :self.T]
+        pts, _ = self.points_fn(q0.reshape(-1, self.d))
+        pts = pts.reshape(nb, self.T, -1, pts.shape[-1])
+        f = _mdist(pts.unsqueeze(-2) - self.obs[:, None, None], self.m)  # (nb, T, P, O)
+        dd = self.dd[:, None]
+        scale = a_t.abs().amax((-1, -2), keepdim=False)  # (E, T)
+        tiny = 1e-12 * (1 + a_t.abs().amax())
+        fixed = scale <= tiny  # (E, T)
+        code = torch.zeros(nb, dtype=torch.long, device=dev)
+        inside = (f < dd * (1 - 1e-9))  # (nb, T, P, O)
+        fixed_in = (inside & fixed.expand(nb, -1)[..., None, None]).flatten(1).any(-1)
+        code[fixed_in] = 1
+        if self.linear and self.b is not None:
+            ma = a_t * self.m.sqrt()[:, None]  # rows scaled by M^1/2
+            gram = symmetrize(ma @ ma.transpose(-1, -2))  # (E, T, d, d)
+            gram = torch.nan_to_num(gram)
+            smax = torch.linalg.eigvalsh(gram)[..., -1].clamp_min(0).sqrt()  # (E, T)
+            far = f + float(self.b) * smax.expand(nb, -1)[..., None, None]
+            ball_in = (far < dd * (1 - 1e-9)).flatten(1).any(-1) & (code == 0)
+            code[ball_in] = 2
+        return code
+
+
+def _row_bucket(k: int) -> int:
+    """Row capacity of the padded subproblems: a power of two ``>= k`` (at least 16)."""
+    return max(16, 1 << max(k - 1, 0).bit_length())
 
 
 def _limits(promp: ProMP, q_min, q_max, n_t: int) -> tuple[Tensor | None, Tensor | None]:
@@ -364,24 +524,7 @@ def _limits(promp: ProMP, q_min, q_max, n_t: int) -> tuple[Tensor | None, Tensor
         out.append(x)
     if bool((out[0] > out[1]).any()):
         raise ValueError("q_min must not exceed q_max")
-    # infinite bounds become vacuous finite ones (solvers dislike inf)
+    # infinite bounds become vacuous finite ones (the rows stay well scaled)
     big = 1e6 * (1 + max(float(x[torch.isfinite(x)].abs().max()) if torch.isfinite(x).any()
                          else 1.0 for x in out))
     return out[0].clamp_min(-big), out[1].clamp_max(big)
-
-
-def _within(q: Tensor, lo: Tensor | None, hi: Tensor | None, tol: float = 0.0) -> bool:
-    if lo is None:
-        return True
-    return bool(((q >= lo - tol) & (q <= hi + tol)).all())
-
-
-def _row_bucket(k: int) -> int:
-    """Row capacity of the cached subproblem: a power of two ``>= k`` (at least 16),
-    so that a handful of shapes serve every call."""
-    return max(16, 1 << max(k - 1, 0).bit_length())
-
-
-#: L1 penalty on clearance shortfall, relative to the objective's scale (the start's
-#: objective, b^2, or 1) per clearance D; large enough to be exact in practice.
-_PENALTY = 1e3
