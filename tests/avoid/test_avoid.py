@@ -13,8 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import torchpromp as tp
-from torchpromp.avoid import AvoidStatus, avoid
-from torchpromp.avoid import clarabel_qp
+from torchpromp.avoid import AvoidStatus, avoid, clarabel_qp
 
 F64 = torch.float64
 SOLVED, CLEAR, INFEASIBLE = (int(AvoidStatus.SOLVED), int(AvoidStatus.CLEAR),

@@ -38,11 +38,19 @@ def _avoid_paper(promp: ProMP, obstacles: Tensor, clearance: Tensor, m: Tensor,
     factor = None if promp.cov_factor is None else promp.cov_factor.unsqueeze(-3)
     _, s_cov = project_cov(base, factor, phi[..., None, None, :], d, None)  # (*B, O, d, d)
     s_cov = s_cov.expand(*batch, n_obs, d, d)
-    chol_s = robust_cholesky(s_cov, "the marginal covariance at the closest time")
-
+    # a point the ProMP fixes (zero marginal variance at t*) inside a clearance: no
+    # trajectory of the distribution avoids it. Those blocks get an identity
+    # covariance so that no degenerate factor (or NaN) reaches LAPACK.
     a = z0 - obs  # ball centre (the mean) relative to each obstacle
     dist0 = _mdist(a, m)  # (*B, O)
     active = dist0 < dd if skip_clear else torch.ones_like(dist0, dtype=torch.bool)
+    var_scale = promp.cov.detach().diagonal(dim1=-2, dim2=-1).amax(-1)  # (*Bp,)
+    var_scale = var_scale.expand(batch)[..., None] * phi.square().sum(-1)  # (*B, O)
+    s_tr = s_cov.diagonal(dim1=-2, dim2=-1).sum(-1)
+    pinned = (s_tr <= 1e-10 * var_scale) & (dist0 < dd)  # (*B, O)
+    eye_d = torch.eye(d, dtype=s_cov.dtype, device=s_cov.device)
+    s_cov = torch.where(pinned[..., None, None], eye_d, s_cov)
+    chol_s = robust_cholesky(s_cov, "the marginal covariance at the closest time")
 
     # Gram of the obstacles' basis vectors: delta_i = z_i - z0_i = sum_k G_ik alpha_k
     gram = phi @ phi.mT  # (*B, O, O)
@@ -104,13 +112,22 @@ def _avoid_paper(promp: ProMP, obstacles: Tensor, clearance: Tensor, m: Tensor,
                          int(AvoidStatus.NOT_CONVERGED), status)
     status = torch.where(~any_active, int(AvoidStatus.CLEAR), status)
     feasible = feasible | ~any_active
+    stuck = pinned.any(-1)
+    status = torch.where(stuck, int(AvoidStatus.INFEASIBLE), status)
+    feasible = feasible & ~stuck
+    codes = torch.where(stuck, 1, torch.where(status == int(AvoidStatus.INFEASIBLE), 2, 0))
+    texts = {0: "", 1: "an obstacle's clearance contains a point the ProMP fixes (zero "
+             "variance at the closest time)",
+             2: "no point at the clearance lies inside the Mahalanobis bound at the closest "
+             "time"}
+    reason = [texts[c] for c in codes.reshape(-1).tolist()]
     nan = torch.tensor(float("nan"), dtype=a.dtype, device=a.device)
     weights = torch.where(feasible[..., None], weights, nan)
     obj = torch.where(feasible, obj, nan)
     maha = torch.where(feasible, maha.amax(-1), nan)
     clear = torch.where(feasible, clear, nan)
     return AvoidResult(weights, feasible, status, promp, obj, maha, clear,
-                       closest_time=t_star, iterations=it_count)
+                       closest_time=t_star, iterations=it_count, info={"reason": reason})
 
 
 def _mdist(x: Tensor, m: Tensor) -> Tensor:
@@ -266,6 +283,12 @@ def _trig_roots(k: Tensor) -> Tensor:
     angles ``(*N, 4)``: eigenvalues of the companion matrix of ``z^2 p(z)`` in
     ``z = e^{i th}``, then Newton-polished on the real function. Spurious angles
     (complex roots) are returned too; callers treat all as candidates."""
+    # no NaN/inf may reach LAPACK (it aborts the process): such rows get a benign
+    # polynomial and NaN angles back (callers drop non-finite candidates)
+    bad = ~torch.isfinite(k).all(-1)
+    benign = torch.zeros_like(k)
+    benign[..., 3] = 1.0  # cos 2th: roots at +-pi/4, +-3pi/4
+    k = torch.where(bad[..., None], benign, k)
     kc = k.to(torch.complex128 if k.dtype == torch.float64 else torch.complex64)
     c4 = (kc[..., 3] - 1j * kc[..., 4]) / 2
     c3 = (kc[..., 1] - 1j * kc[..., 2]) / 2
@@ -281,6 +304,9 @@ def _trig_roots(k: Tensor) -> Tensor:
     comp[..., 1, 0] = 1
     comp[..., 2, 1] = 1
     comp[..., 3, 2] = 1
+    ok = torch.isfinite(torch.view_as_real(comp)).flatten(-3).all(-1)
+    comp = torch.where(ok[..., None, None], comp, torch.zeros_like(comp))  # finite always
+    bad = bad | ~ok
     th = torch.linalg.eigvals(comp).angle().to(k.dtype)  # (*N, 4)
     dk = _trig_deriv(k)
     for _ in range(4):
@@ -289,7 +315,7 @@ def _trig_roots(k: Tensor) -> Tensor:
         nxt = th - step.clamp(-0.5, 0.5)
         better = _trig_eval(k, nxt).abs() <= v.abs()
         th = torch.where(better, nxt, th)
-    return th
+    return torch.where(bad[..., None], torch.full_like(th, float("nan")), th)
 
 
 def _reduced_ellipse(p, a, m, dist, chol_s, b):

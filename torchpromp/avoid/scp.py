@@ -317,7 +317,7 @@ class _Engine:
         cnt = flat.sum(-1)
         mmax = _row_bucket(int(cnt.max()) if r else 0)  # few shapes (Clarabel's cache)
         ri, ci = flat.nonzero(as_tuple=True)
-        _, ta, n_p, n_o = act.shape
+        n_p, n_o = act.shape[-2:]
         ti, rest = ci // (n_p * n_o), ci % (n_p * n_o)
         pi, oi = rest // n_o, rest % n_o
         start = torch.cumsum(cnt, 0) - cnt
@@ -345,7 +345,7 @@ class _Engine:
 
     def run(self, pid: Tensor, u0: Tensor, on: Tensor, from_mean: bool) -> dict:
         """SCP for problems ``pid`` from ``u0``, obstacles ``on (R, O)``."""
-        r, n = u0.shape
+        r = u0.shape[0]
         dev, dt = u0.device, u0.dtype
         status = torch.full((r,), int(AvoidStatus.NOT_CONVERGED), dtype=torch.long,
                             device=dev)
