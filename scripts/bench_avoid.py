@@ -7,10 +7,12 @@
    Mahalanobis inequality, started at the mean (a local method: the table also
    says how often it ends at a worse stationary point or disagrees on
    feasibility). The peer runs on a subset; throughput is per problem.
-2. Trajectory mode (SCP + cvxpy/Clarabel): the Fig. 4 ProMP with two obstacles
-   and a 7-DoF, 20-basis ProMP, 100 time steps each: median latency per solve
-   with the cached DPP problem, and with a fresh cvxpy problem per call (what
-   the cache saves).
+2. Trajectory mode (SCP), solver="batched" (all problems in one call, batched
+   subproblem solves) against solver="clarabel" (the same SCP, Clarabel on one
+   subproblem at a time): 256 Fig. 4 problems (two obstacles each, b = 3, 100
+   time steps), and a 7-DoF x 20 WAM joint-space ProMP with whole-arm link
+   points (avoid_task). Problems/s by wall clock and by process CPU time (the
+   machine may be shared), verdicts and objectives compared.
 
 Usage: python scripts/bench_avoid.py [--quick] [--json PATH] [--threads N]
 """
@@ -20,7 +22,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import statistics
 import time
 
 import numpy as np
@@ -29,7 +30,6 @@ from scipy.optimize import minimize
 
 import torchpromp as tp
 from torchpromp.avoid import AvoidStatus, avoid
-from torchpromp.avoid import scp as avoidance
 from torchpromp.jobs import fig4
 
 F64 = torch.float64
@@ -117,39 +117,80 @@ def seven_dof() -> tp.ProMP:
     return tp.ProMP.from_endpoints(y0, y_t, basis, prior_var=0.05, fixed_t=[0.0, 1.0])
 
 
-def bench_trajectory(name: str, p: tp.ProMP, obs: torch.Tensor, radii, runs: int,
-                     b: float | None) -> dict:
+def _compare(name: str, run, n: int, n_ref: int) -> dict:
+    """``run(solver, k)`` solves the first ``k`` problems; batched on all ``n``, the
+    Clarabel reference on the first ``n_ref``; verdicts and objectives compared there."""
+    run("batched", min(n, 4))  # warm-up (imports, caches)
+    t0, c0 = time.perf_counter(), time.process_time()
+    bat = run("batched", n)
+    wall_b, cpu_b = time.perf_counter() - t0, time.process_time() - c0
+    t0, c0 = time.perf_counter(), time.process_time()
+    ref = run("clarabel", n_ref)
+    wall_r, cpu_r = time.perf_counter() - t0, time.process_time() - c0
+    sb, sr = bat.status.reshape(-1)[:n_ref], ref.status.reshape(-1)
+    fb, fr = bat.feasible.reshape(-1)[:n_ref], ref.feasible.reshape(-1)
+    both = fb & fr
+    ob, orf = bat.objective.reshape(-1)[:n_ref][both], ref.objective.reshape(-1)[both]
+    rel = ((ob - orf).abs() / orf.abs().clamp_min(1e-12))
+    counts = {s.name: int((bat.status == int(s)).sum()) for s in AvoidStatus
+              if int((bat.status == int(s)).sum())}
+    return {"case": name, "problems": n, "ref_problems": n_ref,
+            "batched_per_s": n / wall_b, "batched_cpu_per_s": n / max(cpu_b, 1e-9),
+            "clarabel_per_s": n_ref / wall_r, "clarabel_cpu_per_s": n_ref / max(cpu_r, 1e-9),
+            "speedup_wall": (n / wall_b) / (n_ref / wall_r),
+            "speedup_cpu": (n / max(cpu_b, 1e-9)) / (n_ref / max(cpu_r, 1e-9)),
+            "status_identical": float((sb == sr).float().mean()),
+            "feasible_identical": float((fb == fr).float().mean()),
+            "objective_rel_max": float(rel.max()) if rel.numel() else math.nan,
+            "objective_within_1e-3": float((rel <= 1e-3).float().mean()) if rel.numel()
+            else math.nan,
+            "status_counts": counts,
+            "iterations_mean": float(bat.iterations.float().mean())}
+
+
+def fig4_problems(n: int, seed: int):
+    """The Fig. 4 ProMP and ``n`` problems of two obstacles each near its mean."""
+    _, p, _ = fig4.build((0.005, 0.2), 0)
+    gen = torch.Generator().manual_seed(seed)
+    ts = torch.rand(n, 2, generator=gen, dtype=F64) * 0.6 + 0.2
+    ym = p.mean_trajectory(ts.reshape(-1)).reshape(n, 2, 2)
+    obs = ym + 0.03 * torch.randn(n, 2, 2, generator=gen, dtype=F64)
+    return p, obs
+
+
+def bench_fig4(n: int, n_ref: int) -> dict:
+    p, obs = fig4_problems(n, seed=3)
     t = torch.linspace(0, 1, 100, dtype=F64)
-    avoidance._subproblem.cache_clear()
-    t0 = time.perf_counter()
-    first = avoid(p, obs, radii, mode="trajectory", t=t, mahalanobis=b)
-    first_s = time.perf_counter() - t0
-    cached, cpu, fresh, iters = [], [], [], []
-    gen = torch.Generator().manual_seed(0)
-    jitters = [0.01 * torch.randn(obs.shape, generator=gen, dtype=F64) for _ in range(runs)]
-    for jitter in jitters:
-        t0, c0 = time.perf_counter(), time.process_time()
-        r = avoid(p, obs + jitter, radii, mode="trajectory", t=t, mahalanobis=b)
-        cached.append(time.perf_counter() - t0)
-        cpu.append(time.process_time() - c0)
-        iters.append(int(r.iterations))
-    cached_fn = avoidance._subproblem
-    try:  # the same solves with a fresh cvxpy problem (compiled) per call
-        avoidance._subproblem = cached_fn.__wrapped__
-        for jitter in jitters[:max(2, runs // 5)]:
-            t0 = time.perf_counter()
-            avoid(p, obs + jitter, radii, mode="trajectory", t=t, mahalanobis=b)
-            fresh.append(time.perf_counter() - t0)
-    finally:
-        avoidance._subproblem = cached_fn
-    fresh_ref = statistics.median(cached[:len(fresh)])
-    return {"case": name, "n_weights": p.n_weights, "time_steps": 100,
-            "obstacles": int(obs.shape[-2]), "status": first.status_names()[0],
-            "first_call_s": first_s, "median_s": statistics.median(cached),
-            "median_cpu_s": statistics.median(cpu),
-            "median_iterations": statistics.median(iters),
-            "median_fresh_problem_s": statistics.median(fresh),
-            "median_cached_same_problems_s": fresh_ref}
+    radii = torch.tensor([0.06, 0.04], dtype=F64)
+
+    def run(solver, k):
+        return avoid(p, obs[:k], radii, mode="trajectory", t=t, mahalanobis=3.0, solver=solver)
+    return _compare("Fig. 4 ProMP, 2 obstacles, b=3", run, n, n_ref)
+
+
+def bench_wam(n: int, n_ref: int) -> dict:
+    """7-DoF x 20 joint-space ProMP, whole-arm link points, Cartesian obstacles."""
+    from torchpromp.robots import wam7, wam7_link_points
+    from torchpromp.robots.kinematics import Kinematics
+    from torchpromp.robots.taskspace import avoid_task
+
+    kin = Kinematics(wam7())
+    p = seven_dof()
+    pts = wam7_link_points()
+    gen = torch.Generator().manual_seed(5)
+    ts = torch.rand(n, 2, generator=gen, dtype=F64) * 0.5 + 0.25
+    x = kin.points(p.mean_trajectory(ts.reshape(-1)), pts)  # (2n, P, 3)
+    pick = torch.randint(x.shape[1], (2 * n,), generator=gen)
+    obs = x[torch.arange(2 * n), pick].reshape(n, 2, 3)
+    obs = obs + 0.03 * torch.randn(n, 2, 3, generator=gen, dtype=F64)
+    t = torch.linspace(0, 1, 40, dtype=F64)
+
+    def run(solver, k):
+        return avoid_task(p, kin, obs[:k], 0.08, points=pts, t=t, mahalanobis=3.0,
+                          solver=solver)
+    row = _compare(f"WAM 7x20, {len(pts)} link points, 2 obst.", run, n, n_ref)
+    row["link_points"] = len(pts)
+    return row
 
 
 def main() -> None:
@@ -159,49 +200,42 @@ def main() -> None:
     ap.add_argument("--json", type=str, default=None, help="write results as JSON")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch intra-op threads (default 1: these are small problems)")
+    ap.add_argument("--trajectory-only", action="store_true", help="skip paper mode")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    n, n_peer, reps, runs = (1000, 100, 2, 5) if args.quick else (10_000, 1000, 3, 30)
+    n, n_peer, reps = (1000, 100, 2) if args.quick else (10_000, 1000, 3)
 
-    paper = bench_paper(n, n_peer, reps)
-    print(f"\nPaper mode (Eq. 16, Fig. 4 ProMP, v=(8,1), b=2), threads={args.threads}")
-    print(f"{'solver':<36}{'problems':>10}{'seconds':>10}{'problems/s':>14}")
-    print(f"{'torchpromp (one batched call)':<36}{n:>10}{paper['torchpromp_seconds']:>10.3f}"
-          f"{paper['torchpromp_per_s']:>14.0f}")
-    print(f"{'scipy SLSQP, one by one':<36}{n_peer:>10}{paper['slsqp_seconds']:>10.3f}"
-          f"{paper['slsqp_per_s']:>14.0f}")
-    print(f"throughput ratio: {paper['ratio']:.0f}x  (torchpromp CPU time for the batch: "
-          f"{paper['torchpromp_cpu_seconds']:.3f} s)")
-    print(f"status counts: {paper['status_counts']}")
-    print(f"SLSQP vs global optimum on the {n_peer} shared problems: worse local optimum "
-          f"{paper['slsqp_worse_local_optimum']}, better {paper['slsqp_better']}, "
-          f"misses a feasible problem {paper['slsqp_misses_feasible']}, feasible where we say "
-          f"infeasible {paper['slsqp_feasible_we_call_infeasible']}")
+    paper = None
+    if not args.trajectory_only:
+        paper = bench_paper(n, n_peer, reps)
+        print(f"\nPaper mode (Eq. 16, Fig. 4 ProMP, v=(8,1), b=2), threads={args.threads}")
+        print(f"{'solver':<36}{'problems':>10}{'seconds':>10}{'problems/s':>14}")
+        print(f"{'torchpromp (one batched call)':<36}{n:>10}{paper['torchpromp_seconds']:>10.3f}"
+              f"{paper['torchpromp_per_s']:>14.0f}")
+        print(f"{'scipy SLSQP, one by one':<36}{n_peer:>10}{paper['slsqp_seconds']:>10.3f}"
+              f"{paper['slsqp_per_s']:>14.0f}")
+        print(f"throughput ratio: {paper['ratio']:.0f}x  (torchpromp CPU time for the batch: "
+              f"{paper['torchpromp_cpu_seconds']:.3f} s)")
+        print(f"status counts: {paper['status_counts']}")
+        print(f"SLSQP vs global optimum on the {n_peer} shared problems: worse local optimum "
+              f"{paper['slsqp_worse_local_optimum']}, better {paper['slsqp_better']}, "
+              f"misses a feasible problem {paper['slsqp_misses_feasible']}, feasible where we say "
+              f"infeasible {paper['slsqp_feasible_we_call_infeasible']}")
 
-    _, p2, _ = fig4.build((0.005, 0.2), 0)
-    tt = torch.tensor([0.35, 0.7], dtype=F64)
-    ym = p2.mean_trajectory(tt)
-    obs2 = ym + torch.tensor([[0.03, -0.02], [-0.02, 0.03]], dtype=F64)
-    p7 = seven_dof()
-    ym7 = p7.mean_trajectory(tt)
-    obs7 = ym7 + 0.02
-    rows = [bench_trajectory("Fig. 4 ProMP, 2 obstacles", p2, obs2,
-                             torch.tensor([0.06, 0.04], dtype=F64), runs, None),
-            bench_trajectory("Fig. 4 ProMP, 2 obstacles, b=3", p2, obs2,
-                             torch.tensor([0.06, 0.04], dtype=F64), runs, 3.0),
-            bench_trajectory("7-DoF x 20 basis, 2 obstacles", p7, obs7,
-                             torch.tensor([0.1, 0.1], dtype=F64), runs, None)]
-    print("\nTrajectory mode (SCP, cvxpy + Clarabel, 100 time steps)")
-    print(f"{'case':<32}{'n':>5}{'status':>12}{'iters':>6}{'first':>9}{'median':>9}"
-          f"{'cpu':>9}{'fresh':>9}")
+    rows = [bench_fig4(*((64, 16) if args.quick else (256, 256))),
+            bench_wam(*((4, 2) if args.quick else (16, 8)))]
+    print(f"\nTrajectory mode (SCP), threads={args.threads}: solver='batched' vs 'clarabel' "
+          "(problems/s, wall; CPU-time rate in brackets)")
+    print(f"{'case':<40}{'batched':>16}{'clarabel':>16}{'x wall':>7}{'x cpu':>7}"
+          f"{'status=':>8}{'feas=':>7}{'obj<=1e-3':>10}")
     for r in rows:
-        print(f"{r['case']:<32}{r['n_weights']:>5}{r['status']:>12}"
-              f"{r['median_iterations']:>6.0f}{r['first_call_s'] * 1e3:>7.0f}ms"
-              f"{r['median_s'] * 1e3:>7.1f}ms{r['median_cpu_s'] * 1e3:>7.1f}ms"
-              f"{r['median_fresh_problem_s'] * 1e3:>7.0f}ms")
-    print("first: first call (compiles the DPP problem); median: wall time of later calls "
-          "(cached problem); cpu: their process CPU time (the machine may be shared); "
-          "fresh: a new cvxpy problem per call")
+        print(f"{r['case']:<40}{r['batched_per_s']:>7.1f} ({r['batched_cpu_per_s']:>6.1f})"
+              f"{r['clarabel_per_s']:>7.1f} ({r['clarabel_cpu_per_s']:>6.1f})"
+              f"{r['speedup_wall']:>7.1f}{r['speedup_cpu']:>7.1f}{r['status_identical']:>8.3f}"
+              f"{r['feasible_identical']:>7.3f}{r['objective_within_1e-3']:>10.3f}")
+        print(f"    batched statuses {r['status_counts']}, mean SCP iterations "
+              f"{r['iterations_mean']:.1f}, max objective rel. diff "
+              f"{r['objective_rel_max']:.1e} ({r['problems']} batched, {r['ref_problems']} ref)")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump({"paper": paper, "trajectory": rows, "threads": args.threads,

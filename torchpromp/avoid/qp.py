@@ -494,7 +494,7 @@ def _step(blks, scal, lam, ds, dz, like: Tensor) -> Tensor:
 
 
 # =================================================================== the IPM
-def _ipm(hess, q: Tensor, blocks: list, tol: float, max_iter: int):
+def _ipm(hess, q: Tensor, blocks: list, tol: float, max_iter: int, stall: bool = True):
     """Solve ``min 1/2 x^T P x + q^T x  s.t.  h - G x in K`` for ``(B,)`` problems;
     ``hess`` is a :class:`_DenseHess` or :class:`_StructHess` (``P`` and the Newton
     systems).
@@ -552,6 +552,9 @@ def _ipm(hess, q: Tensor, blocks: list, tol: float, max_iter: int):
     it = torch.zeros(bsz, dtype=torch.long, device=dev)
     data = (hs, qq, hnorm, qnorm)
     best_m = q.new_full((bsz,), float("inf"))
+    # primal residuals of the last iterations: one that stagnates far from feasibility
+    # (an infeasible problem) leaves for phase one early instead of running max_iter
+    pres_hist = q.new_full((bsz, _STAG_WINDOW), float("inf"))
     bx, bs, bz = x, s, z
     bp, bd = q.new_zeros(bsz), q.new_zeros(bsz)
 
@@ -584,7 +587,9 @@ def _ipm(hess, q: Tensor, blocks: list, tol: float, max_iter: int):
         bz = [torch.where(better[:, None], zi, b_) for zi, b_ in zip(z, bz, strict=True)]
         bp, bd = torch.where(better, pobj, bp), torch.where(better, dobj, bd)
         almost = (best_m <= _REDUCED * tol) & (~finite | (merit > 100 * best_m))
-        done = conv | ~finite | almost
+        stagnant = stall & (it >= 2 * _STAG_WINDOW) & (pres > 1e-4) & (pres > 0.5 * pres_hist[:, 0])
+        pres_hist = torch.cat([pres_hist[:, 1:], pres[:, None]], -1)
+        done = conv | ~finite | almost | stagnant
         worse = almost | ~finite
         if bool(worse.any()):  # back to the best (finite) iterate
             x = torch.where(worse[:, None], bx, x)
@@ -604,6 +609,7 @@ def _ipm(hess, q: Tensor, blocks: list, tol: float, max_iter: int):
                 return out_x, out_s, out_z, out_ok, out_it, out_p, out_d
             idx, x, it = idx[keep], x[keep], it[keep]
             bx, best_m, bp, bd = bx[keep], best_m[keep], bp[keep], bd[keep]
+            pres_hist = pres_hist[keep]
             bs, bz = [b_[keep] for b_ in bs], [b_[keep] for b_ in bz]
             s, z = [si[keep] for si in s], [zi[keep] for zi in z]
             rz, rx = [r[keep] for r in rz], rx[keep]
@@ -658,6 +664,8 @@ def _ipm(hess, q: Tensor, blocks: list, tol: float, max_iter: int):
     return out_x, out_s, out_z, out_ok, out_it, out_p, out_d
 
 
+#: stagnation window (iterations) of the primal residual, see :func:`_ipm`
+_STAG_WINDOW = 5
 #: accuracy (in units of ``tol``) accepted when round-off stops the IPM short of ``tol``
 _REDUCED = 100.0
 
@@ -846,7 +854,7 @@ def _phase_one(blocks, fail, elastic, n, tol, max_iter):
     pmat = torch.zeros(bsz, ny, ny, dtype=dt, device=dev)
     pmat.diagonal(dim1=-2, dim2=-1)[:, :n] = 1e-10  # keeps the reduced system definite
     x, _, _, ok, its, pobj, dobj = _ipm(_DenseHess(pmat, init_reg=1.0), q, out, tol,
-                                        max_iter)
+                                        max_iter, stall=False)
     # the dual objective bounds t from below (weak duality), up to the 1e-10 term
     low = torch.where(ok, torch.minimum(dobj, x[:, n]), torch.full_like(pobj, float("nan")))
     return x[:, n], low, ok, its
