@@ -12,7 +12,9 @@
    subproblem at a time): 256 Fig. 4 problems (two obstacles each, b = 3, 100
    time steps), and a 7-DoF x 20 WAM joint-space ProMP with whole-arm link
    points (avoid_task). Problems/s by wall clock and by process CPU time (the
-   machine may be shared), verdicts and objectives compared.
+   machine may be shared), verdicts and objectives compared; solver="auto" too.
+   WAM: 40 time steps, clearance 5 cm around bottles 7 cm from a random link
+   point of the mean.
 
 Usage: python scripts/bench_avoid.py [--quick] [--json PATH] [--threads N]
 """
@@ -127,6 +129,9 @@ def _compare(name: str, run, n: int, n_ref: int) -> dict:
     t0, c0 = time.perf_counter(), time.process_time()
     ref = run("clarabel", n_ref)
     wall_r, cpu_r = time.perf_counter() - t0, time.process_time() - c0
+    t0, c0 = time.perf_counter(), time.process_time()
+    auto = run("auto", n)
+    wall_a, cpu_a = time.perf_counter() - t0, time.process_time() - c0
     sb, sr = bat.status.reshape(-1)[:n_ref], ref.status.reshape(-1)
     fb, fr = bat.feasible.reshape(-1)[:n_ref], ref.feasible.reshape(-1)
     both = fb & fr
@@ -137,6 +142,9 @@ def _compare(name: str, run, n: int, n_ref: int) -> dict:
     return {"case": name, "problems": n, "ref_problems": n_ref,
             "batched_per_s": n / wall_b, "batched_cpu_per_s": n / max(cpu_b, 1e-9),
             "clarabel_per_s": n_ref / wall_r, "clarabel_cpu_per_s": n_ref / max(cpu_r, 1e-9),
+            "auto_per_s": n / wall_a, "auto_cpu_per_s": n / max(cpu_a, 1e-9),
+            "auto_status_identical": float((auto.status.reshape(-1)[:n_ref] == sr).float()
+                                           .mean()),
             "speedup_wall": (n / wall_b) / (n_ref / wall_r),
             "speedup_cpu": (n / max(cpu_b, 1e-9)) / (n_ref / max(cpu_r, 1e-9)),
             "status_identical": float((sb == sr).float().mean()),
@@ -181,12 +189,14 @@ def bench_wam(n: int, n_ref: int) -> dict:
     ts = torch.rand(n, 2, generator=gen, dtype=F64) * 0.5 + 0.25
     x = kin.points(p.mean_trajectory(ts.reshape(-1)), pts)  # (2n, P, 3)
     pick = torch.randint(x.shape[1], (2 * n,), generator=gen)
-    obs = x[torch.arange(2 * n), pick].reshape(n, 2, 3)
-    obs = obs + 0.03 * torch.randn(n, 2, 3, generator=gen, dtype=F64)
+    # bottles 7 cm from a random link point of the mean, in a random direction
+    dirs = torch.randn(2 * n, 3, generator=gen, dtype=F64)
+    dirs = dirs / dirs.norm(dim=-1, keepdim=True)
+    obs = (x[torch.arange(2 * n), pick] + 0.07 * dirs).reshape(n, 2, 3)
     t = torch.linspace(0, 1, 40, dtype=F64)
 
     def run(solver, k):
-        return avoid_task(p, kin, obs[:k], 0.08, points=pts, t=t, mahalanobis=3.0,
+        return avoid_task(p, kin, obs[:k], 0.05, points=pts, t=t, mahalanobis=3.0,
                           solver=solver)
     row = _compare(f"WAM 7x20, {len(pts)} link points, 2 obst.", run, n, n_ref)
     row["link_points"] = len(pts)
@@ -233,6 +243,9 @@ def main() -> None:
               f"{r['clarabel_per_s']:>7.1f} ({r['clarabel_cpu_per_s']:>6.1f})"
               f"{r['speedup_wall']:>7.1f}{r['speedup_cpu']:>7.1f}{r['status_identical']:>8.3f}"
               f"{r['feasible_identical']:>7.3f}{r['objective_within_1e-3']:>10.3f}")
+        print(f"    solver='auto' (Clarabel below 512 subproblems on CPU): "
+              f"{r['auto_per_s']:.1f} ({r['auto_cpu_per_s']:.1f}) problems/s, statuses "
+              f"identical to 'clarabel' on {r['auto_status_identical']:.3f}")
         print(f"    batched statuses {r['status_counts']}, mean SCP iterations "
               f"{r['iterations_mean']:.1f}, max objective rel. diff "
               f"{r['objective_rel_max']:.1e} ({r['problems']} batched, {r['ref_problems']} ref)")

@@ -137,10 +137,14 @@ def avoid(
         Trajectory mode: the subproblem asks for ``D (1 + margin)``, so that a
         solver's feasibility tolerance cannot leave the answer just below ``D``.
     solver:
-        Trajectory mode: ``"auto"`` (default, = ``"batched"``): all subproblems of a
-        batch in one call of :func:`torchpromp.avoid.qp.solve_qp` (CPU or CUDA);
-        ``"clarabel"``: the same SCP with Clarabel on one subproblem at a time
-        (:mod:`torchpromp.avoid.clarabel_qp`).
+        Trajectory mode, how the SCP's subproblems are solved (the SCP itself is
+        batched either way): ``"batched"``: all unfinished problems' subproblems in
+        one call of :func:`torchpromp.avoid.qp.solve_qp` (CPU or CUDA);
+        ``"clarabel"``: Clarabel on one subproblem at a time
+        (:mod:`torchpromp.avoid.clarabel_qp`, the reference); ``"auto"`` (default):
+        batched on CUDA or for at least 512 subproblems at once, Clarabel otherwise
+        (on CPU the batched solver only catches up with Clarabel per problem at
+        such batch sizes).
 
     Returns
     -------

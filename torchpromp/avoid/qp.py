@@ -167,15 +167,18 @@ def _jdot(x: Tensor) -> Tensor:
 
 
 def _circ(x: Tensor, y: Tensor) -> Tensor:
-    return torch.cat([(x * y).sum(-1, keepdim=True), x[:, :1] * y[:, 1:] + y[:, :1] * x[:, 1:]],
-                     -1)
+    """Jordan product ``(x . y, x_0 y_1 + y_0 x_1)`` (no concatenation: fewer ops)."""
+    out = x[:, :1] * y + y[:, :1] * x
+    out[:, 0] = (x * y).sum(-1)
+    return out
 
 
 def _circ_solve(lam: Tensor, v: Tensor) -> Tensor:
     """``t`` with ``lam o t = v``."""
     t0 = (lam[:, 0] * v[:, 0] - (lam[:, 1:] * v[:, 1:]).sum(-1)) / _jdot(lam)
-    t1 = (v[:, 1:] - t0[:, None] * lam[:, 1:]) / lam[:, :1]
-    return torch.cat([t0[:, None], t1], -1)
+    out = (v - t0[:, None] * lam) / lam[:, :1]
+    out[:, 0] = t0
+    return out
 
 
 def _nt(s: Tensor, z: Tensor):
@@ -183,8 +186,7 @@ def _nt(s: Tensor, z: Tensor):
     ss, zz = _jdot(s).clamp_min(1e-300).sqrt(), _jdot(z).clamp_min(1e-300).sqrt()
     sb, zb = s / ss[:, None], z / zz[:, None]
     gam = ((1 + (sb * zb).sum(-1)) / 2).clamp_min(1e-300).sqrt()
-    jz = torch.cat([zb[:, :1], -zb[:, 1:]], -1)
-    wb = (sb + jz) / (2 * gam[:, None])
+    wb = (sb + _jv(zb)) / (2 * gam[:, None])
     v = wb.clone()
     v[:, 0] += 1
     v = v / (2 * (wb[:, 0] + 1)).sqrt()[:, None]
@@ -193,7 +195,10 @@ def _nt(s: Tensor, z: Tensor):
 
 
 def _jv(v: Tensor) -> Tensor:
-    return torch.cat([v[:, :1], -v[:, 1:]], -1)
+    """``J v`` with ``J = diag(1, -1, ..., -1)``."""
+    out = v.neg()
+    out[:, 0] = v[:, 0]
+    return out
 
 
 def _w_apply(beta, v, x, inverse: bool = False):

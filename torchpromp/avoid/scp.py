@@ -64,14 +64,28 @@ def _shared_cov(cov: Tensor, batch, n: int) -> Tensor | None:
     return None
 
 
-def _qp_solver(solver: str | None):
-    if solver in (None, "auto", "batched"):
-        return solve_qp
-    if solver == "clarabel":
-        from .clarabel_qp import solve_qp_clarabel
+#: on CPU, ``solver="auto"`` hands a set of subproblems to the batched solver from
+#: this many on (below it Clarabel, one at a time, is faster: the batched IPM's cost
+#: per iteration is dominated by a fixed number of tensor operations)
+_AUTO_MIN_BATCH = 512
 
-        return solve_qp_clarabel  # its persistent solvers, one per shape
-    raise ValueError(f"solver must be 'auto', 'batched' or 'clarabel', got {solver!r}")
+
+def _qp_solver(solver: str | None):
+    if solver not in (None, "auto", "batched", "clarabel"):
+        raise ValueError(f"solver must be 'auto', 'batched' or 'clarabel', got {solver!r}")
+    if solver == "batched":
+        return solve_qp
+    from .clarabel_qp import solve_qp_clarabel  # its persistent solvers, one per shape
+
+    if solver == "clarabel":
+        return solve_qp_clarabel
+
+    def auto(diag, c, *args, **kw):
+        if c.is_cuda or c.shape[0] >= _AUTO_MIN_BATCH:
+            return solve_qp(diag, c, *args, **kw)
+        kw.pop("tol", None)
+        return solve_qp_clarabel(diag, c, *args, **kw)
+    return auto
 
 
 def _avoid_trajectory(promp, obstacles, clearance, m, b, t, points_fn, q_min, q_max,
