@@ -99,3 +99,30 @@ def test_zero_obstacles_and_empty_batch(models):
     torch.testing.assert_close(res.weights, prior.mean)
     empty = avoid(prior, torch.zeros(0, 1, 2, dtype=F64), 0.1, mode="trajectory")
     assert empty.weights.shape == (0, prior.n_weights) and empty.status.shape == (0,)
+
+
+def test_batch_equals_problems_one_by_one_and_shares_the_factor(models, monkeypatch):
+    """A ProMP shared by the batch: its covariance is factored once (one eigh of one
+    matrix), and each problem's answer is the one it gets alone."""
+    prior, _ = models
+    t = torch.linspace(0, 1, 30, dtype=F64)
+    ym = prior.mean_trajectory(t)
+    obs = torch.stack([ym[i] + torch.tensor([0.02, 0.0], dtype=F64)
+                       for i in (18, 20, 23)])[:, None]  # two solvable, one not
+    calls = []
+    real = torch.linalg.eigh
+
+    def counting(a, *args, **kw):
+        calls.append(tuple(a.shape))
+        return real(a, *args, **kw)
+
+    monkeypatch.setattr(torch.linalg, "eigh", counting)
+    batch = avoid(prior, obs, 0.05, mode="trajectory", t=t, mahalanobis=5.0)
+    assert calls == [(1, prior.n_weights, prior.n_weights)]
+    monkeypatch.setattr(torch.linalg, "eigh", real)
+    for i in range(3):
+        one = avoid(prior, obs[i], 0.05, mode="trajectory", t=t, mahalanobis=5.0)
+        assert int(one.status) == int(batch.status[i])
+        torch.testing.assert_close(one.objective, batch.objective[i], rtol=1e-6, atol=1e-12,
+                                   equal_nan=True)
+    assert int(batch.feasible.sum()) >= 2

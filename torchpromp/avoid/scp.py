@@ -168,7 +168,19 @@ def _solve_batch(promp, obstacles, clearance, m, b, t, points_fn, q_min, q_max, 
     best_obj = torch.where(feas, (wv.expand(nb, n) * u).square().sum(-1)
                            if wv.shape[0] == 1 else (wv * u).square().sum(-1),
                            torch.full_like(short, math.inf))
-    if retry_ids.numel() and n_obs > 1:
+    if retry_ids.numel():  # a start whose first step pushes whole stretches aside
+        alt = eng.run(retry_ids, mean.new_zeros(retry_ids.numel(), n), on[retry_ids],
+                      from_mean=True, common_first=True)
+        win = alt["feasible"] & (alt["status"] != int(AvoidStatus.CLEAR))
+        pick = retry_ids[win]
+        u[pick], short[pick], status[pick] = alt["u"][win], alt["short"][win], \
+            alt["status"][win]
+        feas[pick] = True
+        best_obj[pick] = (eng.wv_of(pick) * u[pick]).square().sum(-1)
+        iters[retry_ids] += alt["iterations"]
+        starts[retry_ids] += 1
+        retry_ids = retry_ids[~win]
+    if retry_ids.numel() and n_obs > 1:  # from each obstacle's own solution
         r_pid = retry_ids.repeat_interleave(n_obs)
         one = torch.eye(n_obs, dtype=torch.bool, device=dev).repeat(retry_ids.numel(), 1)
         alone = eng.run(r_pid, mean.new_zeros(r_pid.numel(), n), one, from_mean=True)
@@ -319,13 +331,17 @@ class _Engine:
         grid = (self.dd[pid][:, None] - f[:, :self.T]).flatten(1).amax(-1)
         return ok, grid
 
-    def rows(self, pid, u, jac, diff, f, act):
+    def rows(self, pid, u, jac, diff, f, act, common: bool = False):
         """Tangent half-spaces ``G u >= h`` of ``||p(u) - c||_M >= D (1 + margin)`` for
         the active rows, padded: ``G (R, m, n)``, ``h (R, m)``, ``mask (R, m)``.
 
         The metric distance is convex, so ``||p - c||_M >= n^T (p - c)`` with
         ``n = M (p_k - c) / ||p_k - c||_M``: the half-space lies inside the feasible
-        set (an inner approximation); ``p`` is linearised through ``J``."""
+        set (an inner approximation); ``p`` is linearised through ``J``. Any unit
+        direction gives such a half-space (``||x||_M >= (M n)^T x / ||n||_M``):
+        ``common`` uses one per obstacle, that of its closest point of the path, for
+        all of its rows (it pushes a whole stretch of the path aside, where the
+        rows' own normals ask to stretch it around a close obstacle)."""
         r = pid.numel()
         flat = act.flatten(1)
         cnt = flat.sum(-1)
@@ -344,6 +360,16 @@ class _Engine:
             e = torch.zeros_like(self.m)
             e[int(self.m.argmax())] = 1.0 / self.m.max().sqrt()
             nrm = torch.where(degenerate[:, None], self.m * e, nrm)
+        if common:  # per (problem, obstacle): the normal at its closest grid point
+            fo = f[:, :self.T].permute(0, 3, 1, 2).flatten(2)  # (R, O, T P)
+            arg = fo.argmin(-1)  # (R, O)
+            dvo = diff[:, :self.T].permute(0, 3, 1, 2, 4).flatten(2, 3)  # (R, O, T P, k)
+            dvo = torch.gather(dvo, 2, arg[..., None, None].expand(*arg.shape, 1,
+                                                                   dvo.shape[-1]))[:, :, 0]
+            fmin = torch.gather(fo, 2, arg[..., None])[..., 0]
+            nco = self.m * dvo / fmin.clamp_min(1e-12)[..., None]
+            ok = (fmin >= 1e-12)[ri, oi]
+            nrm = torch.where(ok[:, None], nco[ri, oi], nrm)
         cj = torch.einsum("qk,qkd->qd", nrm, jac[ri, ti, pi])  # (Q, d)
         # G_row = (c (x) phi_t)^T L: coefficient on the weights, then through L
         cw = (cj[:, :, None] * self.phi[ti][:, None, :]).reshape(-1, self.n)
@@ -357,8 +383,10 @@ class _Engine:
         h[ri, slot] = (self.dd[pid][ri, pi, oi] * (1 + self.margin) - fr + gu[ri, slot])
         return g, h, mask
 
-    def run(self, pid: Tensor, u0: Tensor, on: Tensor, from_mean: bool) -> dict:
-        """SCP for problems ``pid`` from ``u0``, obstacles ``on (R, O)``."""
+    def run(self, pid: Tensor, u0: Tensor, on: Tensor, from_mean: bool,
+            common_first: bool = False) -> dict:
+        """SCP for problems ``pid`` from ``u0``, obstacles ``on (R, O)``; with
+        ``common_first`` the first linearisation uses one normal per obstacle."""
         r = u0.shape[0]
         dev, dt = u0.device, u0.dtype
         status = torch.full((r,), int(AvoidStatus.NOT_CONVERGED), dtype=torch.long,
@@ -389,14 +417,15 @@ class _Engine:
         n_acc = torch.zeros(r, dtype=torch.long, device=dev)
         acc_hist = torch.full((r, _STALL_STEPS + 1), math.inf, dtype=dt, device=dev)
         acc_hist[:, -1] = merit
-        for _ in range(self.max_iter):
+        for step_i in range(self.max_iter):
             a = (~done).nonzero().squeeze(-1)
             if a.numel() == 0:
                 break
             iters[a] += 1
             pa = pid[a]
             ua = u[a]
-            g, h, mask = self.rows(pa, ua, jac[a], diff[a], f[a], act[a])
+            g, h, mask = self.rows(pa, ua, jac[a], diff[a], f[a], act[a],
+                                   common=common_first and step_i == 0)
             d2 = 2 * self.wv_of(pa).square()
             kw: dict = {}
             if self.lo is not None:
