@@ -444,9 +444,11 @@ def avoid_task(
     if joint_limits:
         full_ok = full_ok & (lim.amin(-1) >= -1e-7)
     feasible = res.feasible & full_ok
-    # a solution the full check rejects (after max_rounds) has not converged
+    # a solution the full check still rejects after max_rounds: no feasible point found
+    # (NOT_CONVERGED promises feasible weights)
     status = torch.where(res.feasible & ~full_ok,
-                         torch.full_like(res.status, int(AvoidStatus.NOT_CONVERGED)), res.status)
+                         torch.full_like(res.status, int(AvoidStatus.LOCALLY_INFEASIBLE)),
+                         res.status)
     nan = torch.tensor(float("nan"), dtype=promp.dtype, device=promp.device)
     return replace(res, feasible=feasible, status=status,
                    weights=torch.where(feasible.unsqueeze(-1), res.weights, nan),
