@@ -7,7 +7,11 @@ low-rank Hessian or not): absent rows (masks, infinite bounds) keep their
 structural entries with value zero. One ``clarabel.DefaultSolver`` is kept per
 shape and its data are replaced in place with ``solver.update(P=, q=, A=, b=)``
 (allowed with presolve off), so neither cvxpy's canonicalisation nor Clarabel's
-set-up run again for a problem of a known shape.
+set-up run again for a problem of a known shape. Equilibration is off for these
+solvers: an updated solver keeps the scaling of the first problem it was built for,
+which made answers depend on what the process had solved before (outputs must be
+reproducible); a problem they do not decide (about 1 in 1000 of the random tests)
+is solved again by a fresh, equilibrated solver.
 
 Variables ``x = (u, e)`` (``e`` the elastic slacks, if any); rows, in Clarabel's
 ``A x + s = b, s in K`` form: clearance ``-(G u + e) + s = -h`` (``s >= 0``), then
@@ -32,7 +36,7 @@ class ClarabelQP:
         self.tol, self.max_iter = tol, max_iter
         self._cache: dict[tuple, tuple] = {}
 
-    def _settings(self):
+    def _settings(self, equilibrate: bool = False):
         import clarabel
 
         st = clarabel.DefaultSettings()
@@ -43,6 +47,10 @@ class ClarabelQP:
         st.tol_ktratio = 1e-8
         st.max_iter = self.max_iter
         st.max_threads = 1
+        # updated data keep the equilibration of the first problem of a shape, which
+        # makes answers depend on what was solved before: off, so that a problem's
+        # answer is the same whatever the process solved earlier
+        st.equilibrate_enable = equilibrate
         return st
 
     @staticmethod
@@ -150,6 +158,11 @@ class ClarabelQP:
                           A=np.ascontiguousarray(av[ar, ac]), b=b)
         sol = solver.solve()
         st = sol.status
+        if st not in _decided():  # a fresh, equilibrated solver for the hard ones
+            fresh = clarabel.DefaultSolver(sp.csc_matrix(np.triu(pv)), q, sp.csc_matrix(av), b,
+                                           cones, self._settings(equilibrate=True))
+            sol = fresh.solve()
+            st = sol.status
         if st in (clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved):
             status = QPStatus.SOLVED
         elif st in (clarabel.SolverStatus.PrimalInfeasible,
@@ -159,6 +172,13 @@ class ClarabelQP:
             status = QPStatus.MAX_ITER
         return np.asarray(sol.x), np.asarray(sol.z), status, int(sol.iterations), \
             float(sol.obj_val)
+
+
+def _decided():
+    import clarabel
+
+    s = clarabel.SolverStatus
+    return (s.Solved, s.AlmostSolved, s.PrimalInfeasible, s.AlmostPrimalInfeasible)
 
 
 def _rows_cols(a) -> tuple[np.ndarray, np.ndarray]:
