@@ -10,7 +10,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.optimize import minimize
 
-from torchpromp.avoid import qp as Q
+from torchpromp.avoid import cones as Q
 from torchpromp.avoid.clarabel_qp import solve_qp_clarabel
 from torchpromp.avoid.qp import QPStatus, solve_qp
 
