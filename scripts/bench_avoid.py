@@ -116,7 +116,7 @@ def seven_dof() -> tp.ProMP:
     basis = tp.GaussianBasis(20)
     y0 = torch.tensor([0.0, -0.5, 0.2, 1.2, 0.0, 0.4, 0.0], dtype=F64)
     y_t = torch.tensor([0.8, 0.3, -0.2, 1.8, 0.5, -0.3, 0.6], dtype=F64)
-    return tp.ProMP.from_endpoints(y0, y_t, basis, prior_var=0.05, fixed_t=[0.0, 1.0])
+    return tp.from_endpoints(y0, y_t, basis, prior_var=0.05, fixed_t=[0.0, 1.0])
 
 
 def _compare(name: str, run, n: int, n_ref: int) -> dict:

@@ -39,7 +39,7 @@ def main(argv=None) -> int:
 
     f64 = torch.float64
     basis = tp.GaussianBasis(20)
-    prior = tp.ProMP.from_endpoints(torch.zeros(7, dtype=f64), torch.full((7,), 0.5, dtype=f64),
+    prior = tp.from_endpoints(torch.zeros(7, dtype=f64), torch.full((7,), 0.5, dtype=f64),
                                     basis, 1.0, fixed_t=[0.0])
     rss_before = peak_rss_mb()
     t0 = time.perf_counter()

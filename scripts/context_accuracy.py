@@ -54,7 +54,7 @@ def build_prior(cfg: dict) -> tp.ProMP:
     basis = tp.GaussianBasis(cfg["nf"])
     d = cfg["d"]
     y0, y_t = torch.zeros(d, dtype=F64), torch.full((d,), cfg["y_t"], dtype=F64)
-    return tp.ProMP.from_endpoints(y0, y_t, basis, prior_var=1.0, fixed_t=cfg["fixed_t"])
+    return tp.from_endpoints(y0, y_t, basis, prior_var=1.0, fixed_t=cfg["fixed_t"])
 
 
 def evaluate(ctx: ContextualProMP, held_out, t: torch.Tensor, noise_var: float,

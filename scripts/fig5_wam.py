@@ -77,7 +77,7 @@ def build_scenario(n_samples: int = 500, n_t: int = 40, seed: int = 0) -> Scenar
 
     # 1. the paper's 2-D task-space ProMP: Algorithm 2, then Algorithm 3
     basis2 = tp.GaussianBasis(12)
-    prior2 = tp.ProMP.from_endpoints(start, end, basis2, prior_var=0.01,
+    prior2 = tp.from_endpoints(start, end, basis2, prior_var=0.01,
                                      fixed_t=[0.0], fixed_y=start[None], duration=DURATION)
     gen = torch.Generator().manual_seed(seed)
     tic = time.perf_counter()
@@ -98,7 +98,7 @@ def build_scenario(n_samples: int = 500, n_t: int = 40, seed: int = 0) -> Scenar
     # conditioning), the nominal 2-D mean imposed on the flange at 8 times, then the
     # end conditioned 10 cm away in task space
     tic = time.perf_counter()
-    prior7 = tp.ProMP.from_endpoints(torch.tensor(SEED_Q, dtype=F64),
+    prior7 = tp.from_endpoints(torch.tensor(SEED_Q, dtype=F64),
                                      torch.tensor(SEED_Q, dtype=F64), tp.GaussianBasis(10),
                                      prior_var=0.2, duration=DURATION)
     t0 = torch.tensor([0.0], dtype=F64)

@@ -4,6 +4,7 @@ guarantees, the points_fn hook, and input validation."""
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -346,7 +347,7 @@ def test_paper_mode_runs_on_cuda():
 @pytest.fixture(scope="module")
 def fig4_like() -> tp.ProMP:
     basis = tp.GaussianBasis(12)
-    return tp.ProMP.from_endpoints(torch.zeros(2, dtype=F64), torch.full((2,), 0.4, dtype=F64),
+    return tp.from_endpoints(torch.zeros(2, dtype=F64), torch.full((2,), 0.4, dtype=F64),
                                    basis, prior_var=1e-2, fixed_t=[0.0, 0.5, 1.0])
 
 
@@ -566,8 +567,12 @@ def test_bad_input_is_refused_clearly(fig4_like, mode):
         avoid(p, [[0.1, 0.1]], 0.1, mahalanobis=0.0, mode=mode)
     with pytest.raises(ValueError, match="mahalanobis must be positive"):
         avoid(p, [[0.1, 0.1]], 0.1, mahalanobis=-2.0, mode=mode)
+    # float32 obstacles promote losslessly into a float64 ProMP; float64 into a float32
+    # ProMP would lose precision and is refused
+    res = avoid(p, torch.tensor([[0.1, 0.1]], dtype=torch.float32), 0.1, mode=mode)
+    assert res.weights.dtype == F64
     with pytest.raises(TypeError, match="dtype"):
-        avoid(p, torch.tensor([[0.1, 0.1]], dtype=torch.float32), 0.1, mode=mode)
+        avoid(copy.deepcopy(p).float(), torch.tensor([[0.1, 0.1]], dtype=F64), 0.1, mode=mode)
 
 
 def test_bad_mode_and_options_are_refused(fig4_like):

@@ -10,6 +10,7 @@ with a stated statistical tolerance.
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -278,8 +279,10 @@ def test_bad_inputs_are_refused():
         FeedbackController(p, 0.1, A, torch.zeros(4, 2, dtype=F64))
     with pytest.raises(ValueError, match="positive semi-definite"):
         FeedbackController(p, 0.1, noise=-torch.eye(4, dtype=F64))
+    # lower precision promotes losslessly (torch's rule); float64 into float32 is refused
+    assert FeedbackController(p, 0.1, A.float(), B.float()).A.dtype == F64
     with pytest.raises(TypeError, match="dtype"):
-        FeedbackController(p, 0.1, A.float(), B.float())
+        FeedbackController(copy.deepcopy(p).float(), 0.1, A, B)  # .float() is in place
     with pytest.raises(ValueError, match="metric"):
         FeedbackController(p, 0.1, metric="l1")
     ctl = FeedbackController(p, 0.1)

@@ -11,6 +11,10 @@ from torch.distributions import MultivariateNormal
 
 import torchpromp as tp
 
+# these tests use the documented one-query form t (K,), y (K, m) on purpose; the
+# warning it raises is tested in test_torch_conventions.py
+pytestmark = pytest.mark.filterwarnings("ignore::torchpromp.promp.ViaPointShapeWarning")
+
 F64 = torch.float64
 TOL = dict(rtol=0, atol=1e-10)
 
@@ -407,8 +411,8 @@ def _eye(n=6, dtype=F64):
          ValueError, "cov must be finite"),
         (lambda: tp.ProMP(torch.full((6,), float("inf"), dtype=F64), _eye(), _basis()),
          ValueError, "mean must be finite"),
-        (lambda: tp.ProMP(torch.zeros(6, dtype=F64), _eye(dtype=torch.float32), _basis()),
-         TypeError, "cov has dtype"),
+        (lambda: tp.ProMP(torch.zeros(6, dtype=torch.float32), _eye(), _basis()),
+         TypeError, "cov has dtype torch.float64, which does not convert losslessly"),
         (lambda: tp.ProMP(torch.zeros(6, dtype=F64), _eye().to("meta"), _basis()),
          ValueError, "cov is on"),
         (lambda: tp.ProMP(torch.zeros(6, dtype=F64), _eye(), _basis(), duration=0.0),
@@ -440,7 +444,8 @@ def prior(gen):
         (lambda p: p.marginals(torch.tensor([-0.5], dtype=F64)), ValueError, "t must lie in"),
         (lambda p: p.marginals(torch.tensor([float("nan")], dtype=F64)), ValueError,
          "t must be finite"),
-        (lambda p: p.marginals(torch.tensor([0.5])), TypeError, "t has dtype"),
+        (lambda p: p.float().marginals(torch.tensor([0.5], dtype=F64)), TypeError,
+         "t has dtype torch.float64, which does not convert losslessly"),
         (lambda p: p.marginals(torch.tensor([0.5], dtype=F64), observe="jerk"), ValueError,
          "observe"),
         (lambda p: p.marginals(torch.tensor([0.5], dtype=F64), dofs=[5]), ValueError, "dofs"),
@@ -452,7 +457,7 @@ def prior(gen):
                               torch.linspace(0, 2, 4, dtype=F64)), ValueError, "y must be finite"),
         (lambda p: p.trajectory(torch.zeros(17, dtype=F64), torch.zeros(1, dtype=F64)),
          ValueError, "weights"),
-        (lambda p: p.trajectory(torch.zeros(18), torch.zeros(1, dtype=F64)), TypeError,
+        (lambda p: p.float().trajectory(torch.zeros(18, dtype=F64), torch.zeros(1)), TypeError,
          "weights"),
     ],
 )

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 import torchpromp as tp
 from torchpromp.avoid import AvoidStatus
-from torchpromp.robots import load_serial_chain, wam7, wam7_link_points, wam7_urdf
+from torchpromp.robots import load_serial_chain, wam7, wam7_chain, wam7_link_points, wam7_urdf
 from torchpromp.robots.kinematics import Kinematics, LinkPoints
 from torchpromp.robots.taskspace import avoid_task, condition_task, task_marginals, task_mean
 
@@ -30,7 +30,7 @@ def kin() -> Kinematics:
 
 def wam_prior(prior_var: float = 0.05, n_basis: int = 8, dtype=F64) -> tp.ProMP:
     basis = tp.GaussianBasis(n_basis, dtype=dtype)
-    return tp.ProMP.from_endpoints(Q_START, Q_END, basis, prior_var=prior_var, dtype=dtype)
+    return tp.from_endpoints(Q_START, Q_END, basis, prior_var=prior_var, dtype=dtype)
 
 
 def dense_phi(p: tp.ProMP, t: torch.Tensor) -> torch.Tensor:
@@ -219,7 +219,7 @@ def test_cuda_conditioning_matches_cpu(kin):
 def test_bad_inputs_are_clear_errors(kin):
     p = wam_prior()
     t = torch.tensor([0.5], dtype=F64)
-    two_dof = tp.ProMP.from_endpoints((0.0, 0.0), (1.0, 1.0), tp.GaussianBasis(5), 0.1)
+    two_dof = tp.from_endpoints((0.0, 0.0), (1.0, 1.0), tp.GaussianBasis(5), 0.1)
     with pytest.raises(ValueError, match="the ProMP has 2 DoF but the arm has 7"):
         task_marginals(two_dof, kin, t)
     with pytest.raises(ValueError, match=r"x must have shape \(\*Q, K, 2\)"):
@@ -231,7 +231,7 @@ def test_bad_inputs_are_clear_errors(kin):
     with pytest.raises(ValueError, match="method must be"):
         task_marginals(p, kin, t, method="unscented")
     with pytest.raises(TypeError, match="kin must be"):
-        task_mean(p, wam7(), t)
+        task_mean(p, wam7_chain(), t)  # a bare chain; wam7() is a Kinematics
     with pytest.raises(ValueError, match=r"t must lie in \[0, duration"):
         condition_task(p, kin, torch.tensor([1.5], dtype=F64), torch.zeros(1, 3, dtype=F64))
 
@@ -245,7 +245,7 @@ def line_promp(kin) -> tp.ProMP:
     """A joint-space WAM ProMP whose flange follows a straight line in a horizontal
     plane (9 Cartesian via-points), its end then moved 10 cm sideways."""
     seed = torch.tensor([0.0, 0.9, 0.0, 1.7, 0.0, 0.55, 0.0], dtype=F64)
-    prior = tp.ProMP.from_endpoints(seed, seed, tp.GaussianBasis(10), prior_var=0.2,
+    prior = tp.from_endpoints(seed, seed, tp.GaussianBasis(10), prior_var=0.2,
                                     duration=DURATION)
     start = torch.tensor([0.35, -0.15, 0.05], dtype=F64)
     end = torch.tensor([0.70, -0.15, 0.05], dtype=F64)

@@ -45,6 +45,7 @@ import torch
 from ..avoid import AvoidResult, AvoidStatus, avoid
 from ..basis import GaussianBasis
 from ..contextual import ContextualProMP
+from ..prior import from_endpoints
 from ..promp import ProMP
 
 __all__ = ["add_parser", "reproduce", "run"]
@@ -83,7 +84,7 @@ def build(prior_var: tuple[float, float], seed: int) -> tuple[ProMP, ProMP, torc
     ``(1, 2)``."""
     f64 = torch.float64
     basis = GaussianBasis(12)
-    parts = [ProMP.from_endpoints(torch.zeros(1, dtype=f64), torch.full((1,), 0.4, dtype=f64),
+    parts = [from_endpoints(torch.zeros(1, dtype=f64), torch.full((1,), 0.4, dtype=f64),
                                   basis, prior_var=k, fixed_t=[0.5]) for k in prior_var]
     # DoF-major weights: the 2-DoF prior is the two 1-DoF priors side by side
     prior = ProMP(torch.cat([p.mean for p in parts]), torch.block_diag(*[p.cov for p in parts]),
