@@ -179,10 +179,9 @@ def bench_fig4(n: int, n_ref: int) -> dict:
 def bench_wam(n: int, n_ref: int) -> dict:
     """7-DoF x 20 joint-space ProMP, whole-arm link points, Cartesian obstacles."""
     from torchpromp.robots import wam7, wam7_link_points
-    from torchpromp.robots.kinematics import Kinematics
     from torchpromp.robots.taskspace import avoid_task
 
-    kin = Kinematics(wam7())
+    kin = wam7()
     p = seven_dof()
     pts = wam7_link_points()
     gen = torch.Generator().manual_seed(5)
