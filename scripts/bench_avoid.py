@@ -242,7 +242,7 @@ def main() -> None:
               f"{r['clarabel_per_s']:>7.1f} ({r['clarabel_cpu_per_s']:>6.1f})"
               f"{r['speedup_wall']:>7.1f}{r['speedup_cpu']:>7.1f}{r['status_identical']:>8.3f}"
               f"{r['feasible_identical']:>7.3f}{r['objective_within_1e-3']:>10.3f}")
-        print(f"    solver='auto' (Clarabel below 512 subproblems on CPU): "
+        print(f"    solver='auto' (on CPU: Clarabel for small batches of small problems): "
               f"{r['auto_per_s']:.1f} ({r['auto_cpu_per_s']:.1f}) problems/s, statuses "
               f"identical to 'clarabel' on {r['auto_status_identical']:.3f}")
         print(f"    batched statuses {r['status_counts']}, mean SCP iterations "

@@ -142,9 +142,10 @@ def avoid(
         one call of :func:`torchpromp.avoid.qp.solve_qp` (CPU or CUDA);
         ``"clarabel"``: Clarabel on one subproblem at a time
         (:mod:`torchpromp.avoid.clarabel_qp`, the reference); ``"auto"`` (default):
-        batched on CUDA or for at least 512 subproblems at once, Clarabel otherwise
-        (on CPU the batched solver only catches up with Clarabel per problem at
-        such batch sizes).
+        batched on CUDA, for at least 512 subproblems at once, for at least 64
+        weights (e.g. 7 DoF x 20), or with position bounds (joint limits); Clarabel
+        otherwise (measured on CPU: the batched solver only catches up with
+        Clarabel per problem at such sizes).
 
     Returns
     -------

@@ -65,9 +65,12 @@ def _shared_cov(cov: Tensor, batch, n: int) -> Tensor | None:
 
 
 #: on CPU, ``solver="auto"`` hands a set of subproblems to the batched solver from
-#: this many on (below it Clarabel, one at a time, is faster: the batched IPM's cost
-#: per iteration is dominated by a fixed number of tensor operations)
+#: this many on, for large ones, or with position-bound rows (then Clarabel's sparse
+#: factorisations per problem cost more than the batched dense ones); below it
+#: Clarabel, one at a time, is as fast or faster (measured, scripts/bench_qp.py)
 _AUTO_MIN_BATCH = 512
+#: ... or from this many variables (the 7-DoF x 20 WAM problem: 3.4x faster batched)
+_AUTO_MIN_N = 64
 
 
 def _qp_solver(solver: str | None):
@@ -81,7 +84,8 @@ def _qp_solver(solver: str | None):
         return solve_qp_clarabel
 
     def auto(diag, c, *args, **kw):
-        if c.is_cuda or c.shape[0] >= _AUTO_MIN_BATCH:
+        if (c.is_cuda or c.shape[0] >= _AUTO_MIN_BATCH or c.shape[1] >= _AUTO_MIN_N
+                or kw.get("A") is not None):
             return solve_qp(diag, c, *args, **kw)
         kw.pop("tol", None)
         return solve_qp_clarabel(diag, c, *args, **kw)
