@@ -100,10 +100,14 @@ def _avoid(model: Model, dist: ProMP, obs: Tensor, radii: Tensor, t: Tensor):
             res = avoid(dist, obs, clear, metric=v, mahalanobis=o.mahalanobis, mode="paper")
             return res.weights, res.status_names()
 
-        def solve(i: int):
-            return avoid(dist[i], obs[i], clear[i], metric=v, mahalanobis=o.mahalanobis,
-                         mode="trajectory", t=t, objective=o.objective)
-    results = [solve(i) for i in range(dist.batch_shape[0])]  # cvxpy: one problem at a time
+        # the whole shard in one batched SCP, each problem with its own clearance; the
+        # batched subproblem solver by name (not "auto", whose choice depends on the
+        # batch's size), so that a shard's answer never depends on where it ran
+        res = avoid(dist, obs, clear[:, None, :], metric=v, mahalanobis=o.mahalanobis,
+                    mode="trajectory", t=t, objective=o.objective, solver="batched")
+        return res.weights, res.status_names()
+    # avoid_task takes one clearance for the batch: one call per trajectory
+    results = [solve(i) for i in range(dist.batch_shape[0])]
     return (torch.stack([r.weights for r in results]),
             [name for r in results for name in r.status_names()])
 
