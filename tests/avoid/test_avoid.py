@@ -5,6 +5,7 @@ guarantees, the points_fn hook, and input validation."""
 from __future__ import annotations
 
 import copy
+import functools
 import math
 
 import numpy as np
@@ -14,7 +15,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import torchpromp as tp
-from torchpromp.avoid import AvoidStatus, avoid, clarabel_qp
+from torchpromp.avoid import AvoidStatus, clarabel_qp
+from torchpromp.avoid import avoid as _avoid
+
+# The oracles here are the paper's: distances in M = diag(v) / ||v|| (Section IV), which
+# avoid() uses when asked by name; its default is the Euclidean M = diag(v).
+avoid = functools.partial(_avoid, metric_norm="paper")
 
 F64 = torch.float64
 SOLVED, CLEAR, INFEASIBLE = (int(AvoidStatus.SOLVED), int(AvoidStatus.CLEAR),
@@ -609,3 +615,27 @@ def test_fig4_reproduces_the_papers_qualitative_outcomes(tmp_path):
     # with equal prior variances the bound can never change a feasible solution
     eq = out["scan"]["equal_prior_var"]["fraction_holding"]
     assert eq["(8,1): the bound reduces the deviation (Mahalanobis at t*)"] == 0.0
+
+
+@pytest.mark.parametrize("mode", ["paper", "trajectory"])
+def test_the_default_metric_is_euclidean_and_the_papers_is_asked_for_by_name(fig4_like, mode):
+    """``clearance`` is a Euclidean distance unless ``metric_norm="paper"``: with
+    ``v = (1, 1)`` the paper's ``M = I / sqrt(2)`` asks for ``D * 2^(1/4)`` Euclidean."""
+    p, obs, d = fig4_like, torch.tensor([[0.22, 0.18]], dtype=F64), 0.1
+    t = torch.linspace(0, float(p.duration), 41, dtype=F64)
+    kw = dict(mode=mode, skip_clear=False) if mode == "paper" else dict(mode=mode, t=t)
+    euclid = _avoid(p, obs, d, **kw)
+    paper = _avoid(p, obs, d, metric_norm="paper", **kw)
+    assert bool(euclid.feasible.all()) and bool(paper.feasible.all())
+
+    def closest(res):
+        grid = t if mode == "trajectory" else res.closest_time.reshape(1)
+        return (res.trajectory(grid) - obs[0]).norm(dim=-1).min().item()
+
+    assert closest(euclid) >= d * (1 - 1e-6)
+    assert closest(paper) >= d * 2**0.25 * (1 - 1e-6)
+    if mode == "paper":  # an equality at t*: exactly D, and D 2^(1/4)
+        assert closest(euclid) == pytest.approx(d, rel=1e-6)
+        assert closest(paper) == pytest.approx(d * 2**0.25, rel=1e-6)
+    with pytest.raises(ValueError, match="metric_norm"):
+        _avoid(p, obs, d, metric_norm="normalised", **kw)

@@ -5,6 +5,7 @@ and the batched SCP must agree with its Clarabel reference."""
 
 from __future__ import annotations
 
+import functools
 import math
 
 import pytest
@@ -13,7 +14,12 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import torchpromp as tp
-from torchpromp.avoid import AvoidStatus, avoid
+from torchpromp.avoid import AvoidStatus
+from torchpromp.avoid import avoid as _avoid
+
+# The oracles here are the paper's: distances in M = diag(v) / ||v|| (Section IV), which
+# avoid() uses when asked by name; its default is the Euclidean M = diag(v).
+avoid = functools.partial(_avoid, metric_norm="paper")
 
 F64 = torch.float64
 

@@ -72,6 +72,7 @@ def avoid(
     margin: float = 1e-7,
     trust_radius: float = 1.0,
     solver: str | None = None,
+    metric_norm: str = "euclidean",
 ) -> AvoidResult:
     r"""Move a ProMP's mean away from obstacles (paper Eqs. 16-18, and beyond).
 
@@ -87,9 +88,12 @@ def avoid(
         broadcasting to ``(P, O)`` (per point and obstacle, e.g. link radius plus
         obstacle radius). Paper mode also accepts ``(*Bo, O)``.
     metric:
-        ``v (k,)`` non-negative, not all zero: distances use
-        ``M = diag(v) / ||v||`` (paper Section IV); zeros make the clearance a slab.
-        Default: all ones.
+        ``v (k,)`` non-negative, not all zero: distances are
+        ``sqrt((x - c)^T M (x - c))`` with ``M = diag(v)`` (``metric_norm="euclidean"``,
+        the default: all ones is the Euclidean distance, in the units of ``clearance``)
+        or the paper's ``M = diag(v) / ||v||`` (``metric_norm="paper"``, Section IV;
+        then a clearance of 0.1 with ``v = (1, 1)`` is 0.119 Euclidean). Zeros make the
+        clearance a slab. Default: all ones.
     mahalanobis:
         ``b > 0`` or None (no bound). Paper: ``D_M <= b^2`` at ``t*`` (Eq. 17).
         Trajectory: ``||u|| <= b`` for ``w = mu + L u``.
@@ -179,7 +183,7 @@ def avoid(
     clearance = promp._tensor(clearance, "clearance")
     if clearance.numel() == 0 or bool((clearance <= 0).any()):
         raise ValueError(f"clearance must be positive, got {clearance.tolist()}")
-    m = _metric(promp, metric, k)
+    m = _metric(promp, metric, k, metric_norm)
     b = _bound(promp, mahalanobis)
     if points_fn is not None and mode == "paper":
         raise ValueError("points_fn is only supported with mode='trajectory'")
@@ -193,8 +197,10 @@ def avoid(
                              objective, max_iter, tol, margin, trust_radius, solver)
 
 
-def _metric(promp: ProMP, metric, k: int) -> Tensor:
-    """``v (k,)`` -> the diagonal of ``M = diag(v) / ||v||``."""
+def _metric(promp: ProMP, metric, k: int, metric_norm: str = "euclidean") -> Tensor:
+    """``v (k,)`` -> the diagonal of ``M``: ``diag(v)`` or the paper's ``diag(v) / ||v||``."""
+    if metric_norm not in ("euclidean", "paper"):
+        raise ValueError(f"metric_norm must be 'euclidean' or 'paper', got {metric_norm!r}")
     if metric is None:
         v = torch.ones(k, dtype=promp.dtype, device=promp.device)
     else:
@@ -205,7 +211,7 @@ def _metric(promp: ProMP, metric, k: int) -> Tensor:
         raise ValueError(f"metric must be non-negative, got {v.tolist()}")
     if not bool((v > 0).any()):
         raise ValueError("metric must have at least one positive entry (it is all zeros)")
-    return v / v.norm()
+    return v / v.norm() if metric_norm == "paper" else v
 
 
 def _bound(promp: ProMP, mahalanobis) -> Tensor | None:

@@ -103,7 +103,8 @@ def build(prior_var: tuple[float, float], seed: int) -> tuple[ProMP, ProMP, torc
 def solve_all(p: ProMP, obstacles: torch.Tensor) -> dict[tuple, AvoidResult]:
     """Eq. 16 for every metric, with and without the bound, each one batched call
     over all ``obstacles (N, 1, 2)``."""
-    return {(v, b): avoid(p, obstacles, CLEARANCE, metric=v, mahalanobis=b, mode="paper")
+    return {(v, b): avoid(p, obstacles, CLEARANCE, metric=v, metric_norm="paper", mahalanobis=b,
+                          mode="paper")
             for v in METRICS for b in (None, BOUND)}
 
 
@@ -145,7 +146,7 @@ def reproduce(out_dir: Path | str, seed: int = 0,
     prior, p, y_new = build(prior_var, seed)
     grid = scan_grid(p)
     flags = outcomes(solve_all(p, grid))
-    wide_res = avoid(p, grid, CLEARANCE, metric=METRICS[1], mode="paper")
+    wide_res = avoid(p, grid, CLEARANCE, metric=METRICS[1], metric_norm="paper", mode="paper")
     all_ok = flags[next(iter(flags))].clone()
     for f in flags.values():
         all_ok &= f

@@ -316,7 +316,7 @@ def _versions() -> dict[str, str]:
     from importlib.metadata import PackageNotFoundError, version
 
     out = {}
-    for pkg in ("torchpromp", "torch", "cvxpy", "mcap", "lerobot", "pytorch-kinematics"):
+    for pkg in ("torchpromp", "torch", "clarabel", "mcap", "lerobot", "pytorch-kinematics"):
         try:
             out[pkg] = version(pkg)
         except PackageNotFoundError:

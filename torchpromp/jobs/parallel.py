@@ -55,7 +55,7 @@ RAY_INSTALL = "--ray needs Ray, an optional extra: pip install 'torchpromp[ray]'
 
 ShardExport = Callable[[Model, Path], None]
 
-# thread pools of the libraries under torch, cvxpy and numpy: one thread per worker
+# thread pools of the libraries under torch, Clarabel and numpy: one thread per worker
 # (read when a library loads, so set in the environment a worker starts with)
 ONE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
 

@@ -55,13 +55,10 @@ RISERS = ("wam_link3",)
 
 
 def _metric_clearance(o, required: Tensor, k: int) -> tuple[Tensor, tuple | None]:
-    """The recipe's clearance as ``torchpromp.avoid`` measures it: ``avoid`` uses
-    ``M = diag(v) / ||v||``; a Euclidean recipe (``sqrt(sum v_i d_i^2) >= D``) asks for
-    ``D / sqrt(||v||)`` in that metric."""
-    v = o.metric or (1.0,) * k
-    if o.metric_norm == "euclidean":
-        required = required / math.sqrt(math.sqrt(sum(x * x for x in v)))
-    return required, tuple(v)
+    """The recipe's clearance and metric ``v`` as :func:`torchpromp.avoid.avoid` takes
+    them, with ``metric_norm=o.metric_norm`` (Euclidean ``M = diag(v)`` or the paper's
+    ``diag(v) / ||v||``): the same convention, so nothing to convert."""
+    return required, tuple(o.metric or (1.0,) * k)
 
 
 def _avoid(model: Model, dist: ProMP, obs: Tensor, radii: Tensor, t: Tensor):
@@ -93,18 +90,20 @@ def _avoid(model: Model, dist: ProMP, obs: Tensor, radii: Tensor, t: Tensor):
 
         def solve(i: int):
             return avoid_task(dist[i], model.kin, obs[i], clear[i], points=points, t=t,
-                              metric=v, mahalanobis=o.mahalanobis)
+                              metric=v, metric_norm=o.metric_norm, mahalanobis=o.mahalanobis)
     else:
         clear, v = _metric_clearance(o, required, obs.shape[-1])
         if o.mode == "paper":  # Eq. 16/18, all problems in one call
-            res = avoid(dist, obs, clear, metric=v, mahalanobis=o.mahalanobis, mode="paper")
+            res = avoid(dist, obs, clear, metric=v, metric_norm=o.metric_norm,
+                        mahalanobis=o.mahalanobis, mode="paper")
             return res.weights, res.status_names()
 
         # the whole shard in one batched SCP, each problem with its own clearance; the
         # batched subproblem solver by name (not "auto", whose choice depends on the
         # batch's size), so that a shard's answer never depends on where it ran
-        res = avoid(dist, obs, clear[:, None, :], metric=v, mahalanobis=o.mahalanobis,
-                    mode="trajectory", t=t, objective=o.objective, solver="batched")
+        res = avoid(dist, obs, clear[:, None, :], metric=v, metric_norm=o.metric_norm,
+                    mahalanobis=o.mahalanobis, mode="trajectory", t=t, objective=o.objective,
+                    solver="batched")
         return res.weights, res.status_names()
     # avoid_task takes one clearance for the batch: one call per trajectory
     results = [solve(i) for i in range(dist.batch_shape[0])]

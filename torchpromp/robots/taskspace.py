@@ -290,6 +290,7 @@ def avoid_task(
     t=None,
     joint_limits: bool = True,
     metric=None,
+    metric_norm: str = "euclidean",
     mahalanobis: float | None = None,
     activation: float = 0.0,
     max_rounds: int = 5,
@@ -327,8 +328,8 @@ def avoid_task(
         enough for the speed of the motion.
     joint_limits: keep the joints inside the chain's limits (position bounds).
     metric: None (default) for Euclidean distance in the base frame's units;
-        otherwise ``v (3,)`` with the paper's ``M = diag(v) / ||v||`` (as in
-        :func:`~torchpromp.avoid.avoid`; ``clearance`` is then in that metric).
+        otherwise ``v (3,)``, ``M = diag(v)`` or, with ``metric_norm="paper"``, the
+        paper's ``diag(v) / ||v||`` (as in :func:`~torchpromp.avoid.avoid`).
     mahalanobis: as in :func:`~torchpromp.avoid.avoid`.
     activation: distance (and joint-limit margin) within which constraints are
         passed to the solver from the start (0: only the violated ones, which keeps
@@ -371,13 +372,15 @@ def avoid_task(
         raise ValueError("clearance must be positive")
     tt = (torch.linspace(0, 1, 100, dtype=promp.dtype, device=promp.device) * promp.duration
           if t is None else promp._times(t).reshape(-1))
+    if metric_norm not in ("euclidean", "paper"):
+        raise ValueError(f"metric_norm must be 'euclidean' or 'paper', got {metric_norm!r}")
     if metric is None:
-        m_diag, scale = None, 3.0**-0.25  # avoid()'s M for v = ones(3) is I / sqrt(3)
+        m_diag = None
     else:
         v = promp._tensor(metric, "metric")
         if v.shape != (3,) or bool((v < 0).any()) or not bool((v > 0).any()):
             raise ValueError(f"metric must be 3 non-negative weights, not all zero, got {v}")
-        m_diag, scale = v / v.norm(), 1.0
+        m_diag = v / v.norm() if metric_norm == "paper" else v
     lo, hi = kin.lower.to(promp.mean), kin.upper.to(promp.mean)
 
     def check(q: Tensor) -> tuple[Tensor, Tensor]:
@@ -420,7 +423,8 @@ def avoid_task(
         opts = dict(kwargs)
         if limits_on:
             opts.update(q_min=lo, q_max=hi)
-        res = avoid(promp, obstacles, dd[p_on] * scale, metric=metric, mahalanobis=mahalanobis,
+        res = avoid(promp, obstacles, dd[p_on], metric=metric, metric_norm=metric_norm,
+                    mahalanobis=mahalanobis,
                     mode="trajectory", t=tt[t_on], points_fn=points_fn, tol=tol,
                     trust_radius=trust_radius, **opts)
         q = promp.trajectory(torch.nan_to_num(res.weights), tt)
