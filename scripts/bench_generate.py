@@ -17,6 +17,11 @@ counted); peak RSS of the driver and of the largest worker; seconds per stage
     python scripts/bench_generate.py --n 200 --workers 1 2 --no-ray --json runs/bench.json
     python scripts/bench_generate.py --n 1000 --big 100000   # + one n = 100,000 run (hours)
     python scripts/bench_generate.py --quick                 # n = 40 in 2-trajectory shards
+
+``--baseline CHECKOUT`` also runs another torchpromp checkout (e.g. the commit before
+the avoidance engine: ``git worktree add ../base 6e2ded6``) on its own default recipe
+in a fresh process, one worker, at the first n, and prints the per-trajectory stage
+times of both side by side with their ratios (the model build excluded).
 """
 
 from __future__ import annotations
@@ -46,6 +51,17 @@ summary["peak_rss_mb_driver"] = peak_rss_mb()
 print(json.dumps(summary))
 """
 
+BASELINE_CHILD = """
+import json, resource, sys
+try:
+    from torchpromp.jobs.generate import generate
+except ImportError:  # before the package was split into wings
+    from torchpromp.generate import generate
+summary = generate(sys.argv[1], sys.argv[2], n=int(sys.argv[3]), progress=False, plots=False)
+summary["peak_rss_mb_driver"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+print(json.dumps(summary))
+"""
+
 STAGES = ("contextual_fit", "context", "conditioning", "avoidance", "kinematics", "recording",
           "merge", "lerobot")
 
@@ -68,7 +84,50 @@ def run_one(recipe: Path, n: int, workers: int, ray: str | None, shard_size: int
             "peak_rss_mb_driver": s["peak_rss_mb_driver"],
             "peak_rss_mb_worker": max((w["peak_rss_mb"] for w in ws), default=0.0),
             "driver_stage_peak_rss_mb": s["peak_rss_mb"],
-            "n_infeasible": s["n_infeasible"], "seconds": sec, "per_worker": s["workers"]}
+            "n_infeasible": s["n_infeasible"], "status": s["status"], "seconds": sec,
+            "per_worker": s["workers"]}
+
+
+def run_baseline(checkout: Path, n: int) -> dict:
+    """The other checkout's job on its own default recipe: its summary."""
+    recipe = checkout / "datasets" / "wam_reach.toml"
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONPATH": str(checkout),
+           "OMP_NUM_THREADS": "1"}
+    with tempfile.TemporaryDirectory() as tmp:
+        out = subprocess.run([sys.executable, "-c", BASELINE_CHILD, str(recipe),
+                              str(Path(tmp) / "run"), str(n)], check=True,
+                             capture_output=True, text=True, env=env, cwd=checkout)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def per_trajectory(summary: dict) -> dict[str, float]:
+    """Seconds per trajectory by stage, and of the whole run less the model build."""
+    n, sec = summary["n_trajectories"], summary["seconds"]
+    out = {k: v / n for k, v in sec.items()
+           if k not in ("total", "shards_wall", "contextual_fit") and isinstance(v, float)}
+    out["per_trajectory_total"] = (sec["total"] - sec.get("contextual_fit", 0.0)) / n
+    return out
+
+
+def compare(base: dict, new: dict) -> dict:
+    b, w = per_trajectory(base), per_trajectory(new)
+    keys = sorted(set(b) | set(w), key=lambda k: (k == "per_trajectory_total", k))
+    print(f"\nper-trajectory seconds, baseline checkout vs this one (n = {new['n_trajectories']}, "
+          "model build excluded)")
+    print(f"{'stage':>22} {'baseline ms':>12} {'this ms':>10} {'speed-up':>9}")
+    rows = {}
+    for k in keys:
+        x, y = b.get(k), w.get(k)
+        ratio = x / y if x and y else None
+        rows[k] = {"baseline_s": x, "this_s": y, "speedup": ratio}
+        print(f"{k:>22} {1e3 * x if x is not None else float('nan'):>12.2f} "
+              f"{1e3 * y if y is not None else float('nan'):>10.2f} "
+              f"{f'{ratio:.1f}x' if ratio else '-':>9}")
+    for name, s in (("baseline", base), ("this", new)):
+        print(f"{name:>10}: {s['n_feasible']} of {s['n_trajectories']} solved, status "
+              f"{s['status']}")
+    return {"stages": rows, "baseline_status": base["status"], "this_status": new["status"],
+            "baseline_solved": base["n_feasible"], "this_solved": new["n_feasible"]}
 
 
 def main(argv=None) -> int:
@@ -84,6 +143,8 @@ def main(argv=None) -> int:
     ap.add_argument("--shard-size", type=int, default=0, help="override the recipe's")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--baseline", type=Path, default=None,
+                    help="another torchpromp checkout to compare with (its own default recipe)")
     args = ap.parse_args(argv)
     sizes, shard = ([40], 2) if args.quick else (args.n, args.shard_size)
     ray = not args.no_ray and importlib.util.find_spec("ray") is not None
@@ -119,10 +180,16 @@ def main(argv=None) -> int:
             for name, w in r["per_worker"].items():
                 print(f"{'':>11} {name}: {w['trajectories']} traj, "
                       f"{w['trajectories_per_s']:.2f} traj/s, peak {w['peak_rss_mb']:.0f} MB")
+    comparison = None
+    if args.baseline is not None:
+        mine = next(r for r in rows if r["executor"] == "in-process")
+        summary = {"n_trajectories": mine["n"], "seconds": mine["seconds"],
+                   "n_feasible": mine["n"] - mine["n_infeasible"], "status": mine["status"]}
+        comparison = compare(run_baseline(args.baseline.resolve(), mine["n"]), summary)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"recipe": str(args.recipe), "cpu_count": os.cpu_count(),
-                                         "rows": rows}, indent=2))
+                                         "rows": rows, "baseline": comparison}, indent=2))
     return 0
 
 

@@ -12,7 +12,7 @@ and the latency of task-space obstacle avoidance in the Fig. 5 scenario.
 2. Task-space avoidance (``taskspace.avoid_task``) for the Fig. 5 scenario
    (``scripts/fig5_wam.py``): a joint-space 7-DoF ProMP, two bottles kept clear of
    the flange and 13 link points at 40 time steps, joint limits on; the first
-   call (cvxpy builds its problems) and the warm calls are reported separately,
+   call (the solvers are set up) and the warm calls are reported separately,
    beside the 2-D paper-mode problem of the same figure.
 
     python scripts/bench_kinematics.py [--quick] [--json PATH] [--threads N]
@@ -162,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nTask-space avoidance, Fig. 5 scenario: joint-space 7-DoF ProMP, 13 link points, "
           f"40 steps, joint limits ({av['repeats']} warm runs; target < "
           f"{av['target_ms']:.0f} ms median)")
-    print(f"{'first call (cvxpy builds the subproblems), tol=0.01':44} {av['cold_ms']:9.1f} ms")
+    print(f"{'first call (solvers set up), tol=0.01':44} {av['cold_ms']:9.1f} ms")
     for key in ("tol=0.01", "tol=0.001"):
         r = av[key]
         print(f"{'warm, SCP ' + key + ', median [min, max]':44} {r['median_ms']:9.1f} ms "
