@@ -232,8 +232,7 @@ def test_loading_a_missing_dataset_fails_without_the_hub(tmp_path):
 def test_fitted_promp_reproduces_the_generating_mean(exported):
     promp, t, w = exported["promp"], exported["t"], exported["w"]
     # phase grid on the frames: no interpolation, so the fit sees the samples exactly
-    fit = lio.fit_promp_from_lerobot(exported["root"], REPO, promp.basis, dofs=slice(0, 2),
-                                     n_phase=N_T)
+    fit = lio.fit_promp_from_lerobot(exported["root"], REPO, promp.basis, dofs=slice(0, 2))
     assert fit.n_dof == 2 and float(fit.duration) == pytest.approx(1.0, abs=1e-6)
     # exact oracle: the mean of the weights the samples were drawn with (the basis
     # reproduces them; the difference is float32 storage and the ridge term)
@@ -248,7 +247,7 @@ def test_fitted_promp_reproduces_the_generating_mean(exported):
     torch.testing.assert_close(fit.cov, cov_ref, rtol=0, atol=2e-5)
 
 
-def test_fit_resamples_episodes_of_different_lengths_to_one_phase(tmp_path):
+def test_fit_puts_episodes_of_different_lengths_on_one_phase(tmp_path):
     """Episodes of the same smooth path at different durations and rates give the
     same ProMP mean in phase."""
     promp = _known_promp(n_dof=2, n_basis=5, seed=5)
@@ -258,8 +257,7 @@ def test_fit_resamples_episodes_of_different_lengths_to_one_phase(tmp_path):
             z = torch.arange(n, dtype=F64) / 50 / duration
             q = promp.mean_trajectory(z)  # the same path, stretched in time
             w.add_episode(None, q, torch.zeros_like(q))
-    fit = lio.fit_promp_from_lerobot(tmp_path / "ds", REPO, promp.basis, dofs=[0, 1],
-                                     n_phase=200)
+    fit = lio.fit_promp_from_lerobot(tmp_path / "ds", REPO, promp.basis, dofs=[0, 1])
     assert float(fit.duration) == pytest.approx((1.0 + 1.6 + 2.4) / 3, rel=1e-6)
     z = torch.linspace(0, 1, 41, dtype=F64)
     got = fit.mean_trajectory(z * fit.duration)

@@ -91,7 +91,7 @@ def test_promp_fitted_back_from_lerobot_reproduces_the_generating_mean(run, reci
     rec = read_recording(out / "trajectories.mcap")
     feasible = [r for r in rec.trajectories if r.info["feasible"]]
     p = fit_promp_from_lerobot(out / "lerobot", basis=recipe.basis(), key="observation.state",
-                               dofs=slice(0, recipe.n_dof), n_phase=recipe.n_frames)
+                               dofs=slice(0, recipe.n_dof))
     t = torch.linspace(0, float(p.duration), recipe.n_frames, dtype=torch.float64)
     fitted = p.mean_trajectory(t)
     empirical = torch.stack([r.q for r in feasible]).mean(0)

@@ -2,7 +2,7 @@
 
 Reading goes through lerobot's own ``LeRobotDataset(repo_id, root=...)``, offline:
 :func:`load_episodes` returns per-episode ``(t, y)`` for a chosen key and column slice;
-:func:`fit_promp_from_lerobot` resamples every episode to a common phase and calls
+:func:`fit_promp_from_lerobot` hands the episodes, each on its own phase, to
 :meth:`ProMP.fit` (paper Section II-A); :func:`fit_contextual_from_lerobot` fits a
 :class:`~torchpromp.context_regression.LinearContextProMP` (weights regressed on a
 context read from a feature). The fits are the maths layer's; this module only reads.
@@ -210,29 +210,33 @@ def _phase_demos(root, repo_id, key, dofs, n_phase, episodes, dtype, extra_keys=
 
 def fit_promp_from_lerobot(root: str | Path, repo_id: str = DEFAULT_REPO_ID,
                            basis: GaussianBasis | None = None, key: str = STATE_KEY,
-                           dofs: _DofSelect = None, n_phase: int = 100,
+                           dofs: _DofSelect = None,
                            episodes: Sequence[int] | None = None, *,
                            duration: float | None = None, ridge: float = 1e-6,
                            cov_reg: float = 1e-6, noise: bool = True,
                            dtype: torch.dtype = torch.float64) -> ProMP:
     """Fit a ProMP (paper Section II-A) to the episodes of a LeRobot dataset on disk.
 
-    Each episode's ``key`` columns ``dofs`` are resampled by linear interpolation
-    onto ``n_phase`` equally spaced points of normalised time, so episodes of any
-    length line up by phase; :meth:`ProMP.fit` then does the ridge fit per episode
-    and the Gaussian over weights. ``duration`` defaults to the mean episode
+    Each episode's ``key`` columns ``dofs`` go to :meth:`ProMP.fit` as they are, on
+    their own time stamps: the ragged fit puts every episode on its own phase
+    ``t_i / t_i[-1]`` (episodes of any length and rate line up by phase), fits all
+    of them in one batched least squares and estimates the noise from each episode's
+    own residual degrees of freedom. ``duration`` defaults to the mean episode
     duration. Note that ``observation.state`` holds ``(q, qdot)``: pass e.g.
     ``dofs=slice(0, d)`` for the positions.
     """
     if not isinstance(basis, GaussianBasis):
         raise TypeError(f"basis must be a GaussianBasis, got {type(basis).__name__}")
-    demos, dur, _, _ = _phase_demos(root, repo_id, key, dofs, n_phase, episodes, dtype)
-    duration = float(dur.mean()) if duration is None else float(duration)
-    # Where the ragged ProMP.fit (lists of per-episode t_i, y_i) lands, it replaces this
-    # resampling: load_episodes() gives exactly those lists, each on its own time grid.
-    t = torch.linspace(0.0, duration, n_phase, dtype=dtype)
-    return ProMP.fit(t, demos, basis, duration=duration, ridge=ridge,
-                     cov_reg=cov_reg, noise=noise)
+    cols, ts, starts, lengths = _read(root, repo_id, [key], episodes)
+    if (lengths < 2).any():
+        bad = int(np.flatnonzero(lengths < 2)[0])
+        raise ValueError(f"episode {bad} has {lengths[bad]} frame(s); a fit needs >= 2")
+    y = torch.as_tensor(_select(cols[key], dofs, key), dtype=dtype)
+    t = torch.as_tensor(ts, dtype=dtype)
+    t_list = [t[a:a + n] - t[a] for a, n in zip(starts, lengths, strict=True)]
+    y_list = [y[a:a + n] for a, n in zip(starts, lengths, strict=True)]
+    return ProMP.fit(t_list, y_list, basis, duration=duration, ridge=ridge, cov_reg=cov_reg,
+                     noise=noise)
 
 
 def fit_contextual_from_lerobot(root: str | Path, repo_id: str = DEFAULT_REPO_ID,
@@ -267,7 +271,8 @@ def fit_contextual_from_lerobot(root: str | Path, repo_id: str = DEFAULT_REPO_ID
     rows = starts + (frame if frame >= 0 else lengths + frame)
     ctx = torch.as_tensor(_select(cols[context_key][rows], context_idx, context_key), dtype=dtype)
     duration = float(dur.mean()) if duration is None else float(duration)
-    # the ragged ProMP.fit will replace the resampling here too (see above)
+    # the cross-covariance fit of LinearContextProMP needs every episode on one phase
+    # grid, hence the resampling here (fit_promp_from_lerobot fits the ragged episodes)
     t = torch.linspace(0.0, duration, demos.shape[1], dtype=dtype)
     return LinearContextProMP.fit(t, demos, ctx, basis, degree, duration=duration, ridge=ridge,
                                   coef_ridge=coef_ridge, cov_reg=cov_reg, noise=noise)
