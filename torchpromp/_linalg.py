@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 from torch import Tensor
 
@@ -265,3 +267,28 @@ def version_key(tensors: tuple[Tensor | None, ...]) -> tuple | None:
 def same_version_key(a: tuple, b: tuple) -> bool:
     return all((x is None and y is None) or (x is not None and y is not None and x[0] is y[0]
                                              and x[1:] == y[1:]) for x, y in zip(a, b, strict=True))
+
+
+@contextlib.contextmanager
+def one_thread():
+    """Run the block with one intra-op torch thread (restored afterwards): small tensor
+    operations are faster so on a busy machine, and results do not depend on the
+    machine's core count or OMP_NUM_THREADS."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def noise_matrix(x, d: int, ref: Tensor, name: str, validate: bool | None = None) -> Tensor:
+    """An observation-noise argument as a ``(d, d)`` tensor like ``ref`` (a number
+    ``s`` -> ``s I``)."""
+    noise = as_tensor_like(x, ref, name, validate=validate)
+    if noise.ndim == 0:
+        noise = noise * torch.eye(d, dtype=ref.dtype, device=ref.device)
+    if noise.shape != (d, d):
+        raise ValueError(f"{name} must be a number or have shape ({d}, {d}), "
+                         f"got {tuple(noise.shape)}")
+    return noise

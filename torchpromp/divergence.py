@@ -22,7 +22,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ._linalg import _resolve, as_tensor_like, gaussian_kl, robust_cholesky
+from ._linalg import _resolve, gaussian_kl, noise_matrix, robust_cholesky
 from .blending import _check_same_space
 from .promp import ProMP
 
@@ -129,13 +129,7 @@ def _noise(p: ProMP, q: ProMP | None, noise, d: int) -> Tensor:
         if len(ns) == 2 and not torch.equal(ns[0], ns[1]):
             raise ValueError("p and q have different noise_cov: pass noise explicitly")
         noise = ns[0] if ns else torch.zeros(d, d, dtype=p.dtype, device=p.device)
-    noise = as_tensor_like(noise, p.mean, "noise", validate=_resolve(p.validate_args))
-    if noise.ndim == 0:
-        noise = noise * torch.eye(d, dtype=p.dtype, device=p.device)
-    if noise.shape != (d, d):
-        raise ValueError(f"noise must be a number or have shape ({d}, {d}), "
-                         f"got {tuple(noise.shape)}")
-    return noise
+    return noise_matrix(noise, d, p.mean, "noise", validate=_resolve(p.validate_args))
 
 
 def _full_rank_tril(p: ProMP, name: str) -> Tensor:

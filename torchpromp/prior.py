@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ._linalg import as_tensor_like
+from ._linalg import as_tensor_like, noise_matrix
 from .basis import GaussianBasis
 from .promp import ProMP
 
@@ -116,10 +116,4 @@ def _noise(noise_cov, d: int, ref: Tensor) -> Tensor | None:
     """``noise_cov`` as a ``(d, d)`` tensor (a number ``s`` -> ``s I``), or None."""
     if noise_cov is None:
         return None
-    noise = as_tensor_like(noise_cov, ref, "noise_cov")
-    if noise.ndim == 0:
-        noise = noise * torch.eye(d, dtype=ref.dtype, device=ref.device)
-    if noise.shape != (d, d):
-        raise ValueError(f"noise_cov must be a number or have shape ({d}, {d}), "
-                         f"got {tuple(noise.shape)}")
-    return noise
+    return noise_matrix(noise_cov, d, ref, "noise_cov")

@@ -14,13 +14,12 @@ best feasible answer is kept.
 
 from __future__ import annotations
 
-import contextlib
 import math
 
 import torch
 from torch import Tensor
 
-from .._linalg import symmetrize
+from .._linalg import one_thread, symmetrize
 from ..promp import ProMP
 from .paper import _mdist
 from .qp import QPStatus, solve_qp
@@ -39,18 +38,6 @@ def _identity_points(q: Tensor) -> tuple[Tensor, Tensor]:
     t, d = q.shape
     eye = torch.eye(d, dtype=q.dtype, device=q.device)
     return q.unsqueeze(1), eye.expand(t, 1, d, d)
-
-
-@contextlib.contextmanager
-def _one_thread():
-    """The SCP's tensors are small: one intra-op thread is faster than several on a
-    busy machine, and the results do not depend on the machine's thread count."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old)
 
 
 def _shared_cov(cov: Tensor, batch, n: int) -> Tensor | None:
@@ -102,7 +89,7 @@ def _avoid_trajectory(promp, obstacles, clearance, m, b, t, points_fn, q_min, q_
     if b is not None and b.ndim:
         raise ValueError("mahalanobis must be a scalar in trajectory mode")
     qp = _qp_solver(solver)
-    with _one_thread(), torch.no_grad():
+    with one_thread(), torch.no_grad():
         return _solve_batch(promp, obstacles, clearance, m, b, t, points_fn, q_min, q_max,
                             objective, max_iter, tol, margin, trust_radius, qp, n)
 

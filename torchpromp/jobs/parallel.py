@@ -44,6 +44,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
+from .._linalg import one_thread
 from .model import Model
 from .shard import SHARD_DONE, ShardResult, peak_rss_mb, run_shard
 
@@ -87,18 +88,6 @@ def default_workers() -> int:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # not Linux
         return os.cpu_count() or 1
-
-
-@contextlib.contextmanager
-def one_thread():
-    """Run the block with one intra-op torch thread (restored afterwards), so that its
-    results do not depend on the machine's core count or OMP_NUM_THREADS."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
 
 
 @contextlib.contextmanager
