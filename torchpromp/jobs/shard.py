@@ -139,9 +139,10 @@ def arm_margin(model: Model, q: Tensor, obs3: Tensor, radii: Tensor) -> Tensor:
     return (d - model.arm_radii[:, None] - o.clearance).amin((-2, -1))
 
 
-def _lift(model: Model, xy: Tensor, obs3: Tensor, radii: Tensor):
+def _lift(model: Model, xy: Tensor, obs3: Tensor, radii: Tensor, other_side: bool = False):
     """Plane paths ``(n, T, 2)`` -> joints ``(n, T, 7)`` by differential IK, the arm kept
-    clear in the null space; returns the :class:`~torchpromp.robots.ik.PlaneLift`."""
+    clear in the null space; returns the :class:`~torchpromp.robots.ik.PlaneLift`.
+    ``other_side``: start from the posture with the elbow on the other side."""
     from ..robots.ik import lift_plane
     from ..robots.wam import wam7_mirror_posture
 
@@ -164,9 +165,34 @@ def _lift(model: Model, xy: Tensor, obs3: Tensor, radii: Tensor):
         side = xy[rows, frame, 1] - obs3[rows, which, 1]  # > 0: flange passes at +y
         elbow_y = float(model.kin.points(model.q_home, model.arm_points)[
             model.arm_points.links.index("wam_link4"), 1])
-        flip = (side * elbow_y) < 0
+        flip = ((side * elbow_y) < 0) != other_side
         home = torch.where(flip[:, None], wam7_mirror_posture(home), home)
     return lift_plane(model.kin, xy, ts.height, home, **kw)
+
+
+def _retry_other_side(model: Model, plane: Tensor, obs3: Tensor, radii: Tensor, q: Tensor,
+                      lost: Tensor, feasible: Tensor) -> tuple[Tensor, Tensor]:
+    """A lift that failed (IK lost) or leaves a link inside a clearance, from the
+    elbow-away posture, gets one more try from its mirror image (the arm then passes
+    on the obstacles' other side); the retry is kept where it is better."""
+    margin = arm_margin(model, q, obs3, radii).amin(-1)  # (n,) the true geometry
+    redo = (feasible & (lost | (margin < -1e-6))).nonzero().squeeze(-1)
+    if redo.numel() == 0:
+        return q, lost
+    again = _lift(model, plane[redo], obs3[redo], radii[redo], other_side=True)
+    again_lost = _lift_lost(again)
+    again_margin = arm_margin(model, again.q, obs3[redo], radii[redo]).amin(-1)
+    better = ~again_lost & (lost[redo] | (again_margin > margin[redo]))
+    q, lost = q.clone(), lost.clone()
+    q[redo[better]] = again.q[better]
+    lost[redo[better]] = False
+    return q, lost
+
+
+def _lift_lost(lifted) -> Tensor:
+    """``(n,)``: the flange left the plane, or the arm jumped between IK branches."""
+    return (lifted.plane_error.amax(-1) > 1e-3) | \
+        (lifted.q.diff(dim=1).abs().amax((1, 2)) > MAX_JOINT_STEP)
 
 
 @torch.no_grad()
@@ -222,11 +248,10 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
         obs3 = torch.cat([obs, torch.full_like(obs[..., :1], h)], -1) if recipe.obstacles.count \
             else obs
         lifted = _lift(model, plane, obs3, radii)
-        q = lifted.q
+        q, lost = lifted.q, _lift_lost(lifted)
+        if recipe.obstacles.count and model.arm_points is not None:
+            q, lost = _retry_other_side(model, plane, obs3, radii, q, lost, feasible)
         qd = torch.gradient(q, spacing=1.0 / recipe.fps, dim=1, edge_order=2)[0]
-        # the flange left the plane, or the arm jumped between branches: IK failed
-        lost = (lifted.plane_error.amax(-1) > 1e-3) | \
-            (q.diff(dim=1).abs().amax((1, 2)) > MAX_JOINT_STEP)
         status = ["IK_FAILED" if b and f else s for s, b, f in
                   zip(status, lost.tolist(), feasible.tolist(), strict=True)]
         feasible = feasible & ~lost
