@@ -166,3 +166,26 @@ def assert_psd(a: torch.Tensor, rtol: float = 1e-10, scale: float | None = None)
     if scale is None:
         scale = a.diagonal(dim1=-2, dim2=-1).abs().amax(-1).clamp_min(1e-300)
     assert bool((lo >= -rtol * scale).all()), f"smallest eigenvalue {lo.min().item():.3g}"
+
+
+def load_run(out):
+    """A generated run read back: its LeRobot dataset (lerobot's own reader, offline),
+    the dataset's columns as numpy arrays, and the MCAP's solved trajectories."""
+    import os
+
+    import numpy as np
+
+    os.environ["HF_HUB_OFFLINE"] = "1"
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from torchpromp.io import read_recording
+
+    ds = LeRobotDataset("torchpromp/generated", root=out / "lerobot")
+    table = ds.hf_dataset.with_format("numpy")
+    cols = {k: np.asarray(table[k]) for k in ("episode_index", "timestamp", "frame_index")}
+    for k in ("observation.state", "observation.environment_state"):
+        if k in table.column_names:
+            cols[k] = np.stack(table[k])
+    solved = [r for r in read_recording(out / "trajectories.mcap").trajectories
+              if r.info["feasible"]]
+    return ds, cols, solved

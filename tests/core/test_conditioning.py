@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from conftest import assert_psd, block_diag, dense_condition, dense_H, random_spd
+from conftest import assert_psd, block_diag, dense_condition, dense_H, random_promp, random_spd
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -19,12 +19,10 @@ TOL = dict(rtol=0, atol=1e-10)
 
 
 def _prior(gen, d=3, nf=7, duration=1.5, batch=(), noise=False, dtype=F64):
-    basis = tp.GaussianBasis(nf, margin=0.1)
-    n = d * nf
-    mean = torch.randn(*batch, n, generator=gen, dtype=F64).to(dtype)
-    cov = random_spd(n, gen, dtype, batch=batch)
-    noise_cov = 0.01 * torch.eye(d, dtype=dtype) if noise else None
-    return tp.ProMP(mean, cov, basis, duration=duration, noise_cov=noise_cov)
+    p = random_promp(gen, d, nf, duration, batch, dtype=dtype, margin=0.1)
+    if not noise:
+        return p
+    return tp.ProMP(p.mean, p.cov_base, p.basis, duration, 0.01 * torch.eye(d, dtype=dtype))
 
 
 def _check_against_dense(p, t, y, cov, observe="position", dofs=None, method="exact"):

@@ -139,7 +139,10 @@ def test_update_with_pinned_via_point_keeps_the_context_origin():
     step = reps.update(y, w, reward)
     assert (step.origin_shift.abs() < 3 * sd).all()
     assert step.kl == pytest.approx(0.5, rel=1e-4)
-    assert 1 < step.ess < 60
+    # ESS = 1 / sum p^2, and the Renyi-2 entropy log ESS is at most the Shannon entropy
+    # log N - KL: ESS <= N exp(-KL) (36.4 for N = 60, KL = 0.5)
+    assert step.ess == pytest.approx(1 / float(step.weights.square().sum()), rel=1e-9)
+    assert 1 < step.ess <= 60 * math.exp(-step.kl) * (1 + 1e-9)
     # the policy still passes through the context at the exploration time
     m = model(y).mean_trajectory(model.explore_t)
     assert ((m - y).abs().amax(0) < miss + 3 * sd).all()

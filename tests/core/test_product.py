@@ -2,10 +2,20 @@
 
 from __future__ import annotations
 
+import functools
+
 import mpmath
 import pytest
 import torch
-from conftest import assert_psd, block_diag, dense_condition, dense_H, eq78, random_spd
+from conftest import (
+    assert_psd,
+    block_diag,
+    dense_condition,
+    dense_H,
+    eq78,
+    random_promp,
+    random_spd,
+)
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -29,10 +39,7 @@ def _pair(gen, n=8, nf=4, batch1=(), batch2=()):
     return p1, p2
 
 
-def _prior(gen, d=2, nf=6):
-    basis = tp.GaussianBasis(nf, margin=0.1)
-    n = d * nf
-    return tp.ProMP(torch.randn(n, generator=gen, dtype=F64), random_spd(n, gen), basis)
+_prior = functools.partial(random_promp, d=2, nf=6, duration=1.0, margin=0.1)
 
 
 # ----------------------------------------------------------- high precision

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import functools
+
 import pytest
 import torch
-from conftest import dense_condition, dense_H, random_spd
+from conftest import dense_condition, dense_H, random_promp, random_spd
 from hypothesis import given
 from hypothesis import strategies as st
 from torch.distributions import MultivariateNormal
@@ -19,13 +21,7 @@ F64 = torch.float64
 TOL = dict(rtol=0, atol=1e-10)
 
 
-def _prior(gen, d=3, nf=6, duration=2.0, batch=(), noise=True, dtype=F64):
-    basis = tp.GaussianBasis(nf, margin=0.05)
-    n = d * nf
-    mean = torch.randn(*batch, n, generator=gen, dtype=F64).to(dtype)
-    cov = random_spd(n, gen, dtype, batch=batch)
-    noise_cov = random_spd(d, gen, dtype, scale=1e-2) if noise else None
-    return tp.ProMP(mean, cov, basis, duration=duration, noise_cov=noise_cov)
+_prior = functools.partial(random_promp, d=3, nf=6, noise=True)
 
 
 def _posterior(p, gen):

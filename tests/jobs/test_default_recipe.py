@@ -2,12 +2,12 @@
 solved trajectory's whole arm clear of the bottles at every frame and its flange in the
 plane (recomputed here by forward kinematics); LeRobot states equal the MCAP joints."""
 
-import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from conftest import load_run
 
 from torchpromp.io import read_recording
 from torchpromp.jobs.generate import DEFAULT_RECIPE, generate
@@ -59,18 +59,11 @@ def test_solved_trajectories_are_clear_and_in_the_plane(run):
 
 
 def test_lerobot_states_equal_the_mcap_joint_states(run):
-    os.environ["HF_HUB_OFFLINE"] = "1"
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
     out, summary, recipe = run
-    ds = LeRobotDataset("torchpromp/generated", root=Path(out) / "lerobot")
+    ds, cols, solved = load_run(Path(out))
     assert ds.meta.total_episodes == summary["n_feasible"]
-    rec = read_recording(out / "trajectories.mcap")
-    solved = [r for r in rec.trajectories if r.info["feasible"]]
-    table = ds.hf_dataset.with_format("numpy")
-    ep = np.asarray(table["episode_index"])
-    state = np.stack(table["observation.state"])
-    env = np.stack(table["observation.environment_state"])
+    ep, state = cols["episode_index"], cols["observation.state"]
+    env = cols["observation.environment_state"]
     for e, r in enumerate(solved):
         np.testing.assert_array_equal(state[ep == e][:, :7], r.q.numpy().astype(np.float32))
         assert env.shape[1] == recipe.env_dim  # targets, bottles, radii, xi

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import load_run
 
 from torchpromp.io import read_recording
 from torchpromp.jobs.cli import main
@@ -62,20 +63,12 @@ def test_every_trajectory_keeps_its_clearance_or_is_marked_infeasible(run, recip
 
 
 def test_lerobot_dataset_loads_offline_and_matches_the_mcap(run, recipe):
-    os.environ["HF_HUB_OFFLINE"] = "1"
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
     out, summary = run
-    ds = LeRobotDataset("torchpromp/generated", root=out / "lerobot")
+    ds, cols, feasible = load_run(out)
     assert ds.meta.total_episodes == summary["n_feasible"] > 0
     assert ds.fps == recipe.fps
-    rec = read_recording(out / "trajectories.mcap")
-    feasible = [r for r in rec.trajectories if r.info["feasible"]]
-    table = ds.hf_dataset.with_format("numpy")
-    ep_index = np.asarray(table["episode_index"])
-    ts = np.asarray(table["timestamp"])
-    frame = np.asarray(table["frame_index"])
-    state = np.stack(table["observation.state"])
+    ep_index, ts, frame = cols["episode_index"], cols["timestamp"], cols["frame_index"]
+    state = cols["observation.state"]
     for e, r in enumerate(feasible):
         rows = ep_index == e
         assert rows.sum() == recipe.n_frames
