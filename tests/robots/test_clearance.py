@@ -7,7 +7,7 @@ import torch
 from hypothesis import given
 from hypothesis import strategies as st
 
-from torchpromp.robots.clearance import obstacle_distance
+from torchpromp.robots.clearance import obstacle_distance, obstacle_distance_grad
 from torchpromp.robots.wam import WAM7_LINK_RADII, wam7_arm_points
 
 F64 = torch.float64
@@ -68,3 +68,28 @@ def test_arm_points_spheres_cover_each_links_cylinder():
     assert float(pts.offsets[-1, 2]) == pytest.approx(0.06 + 0.1)  # flange + tool
     with pytest.raises(ValueError, match="link_radii"):
         wam7_arm_points((0.1, 0.1))
+
+
+@pytest.mark.parametrize("shape", ["sphere", "cylinder"])
+def test_distance_gradient_matches_autograd_away_from_the_kinks(shape):
+    gen = torch.Generator().manual_seed(3)
+    pts = (torch.rand(4, 300, 3, dtype=F64, generator=gen) - 0.5) * torch.tensor(
+        [0.4, 0.4, 0.6], dtype=F64)  # inside, beside, above and below the solids
+    centres = (torch.rand(4, 2, 3, dtype=F64, generator=gen) - 0.5) * 0.1
+    radii = torch.tensor([0.05, 0.08], dtype=F64).expand(4, 2)
+    d, g = obstacle_distance_grad(pts, centres, radii, shape, -0.1, 0.15)
+    x = pts.clone().requires_grad_(True)
+    ref = obstacle_distance(x, centres, radii, shape, -0.1, 0.15)
+    torch.testing.assert_close(d, ref.detach(), atol=0, rtol=0)
+    auto = torch.stack([torch.autograd.grad(ref[..., o].sum(), x, retain_graph=True)[0]
+                        for o in range(2)], -2)  # (4, 300, 2, 3)
+    if shape == "cylinder":  # the rim and the inside's medial surfaces are kinks
+        diff = pts[:, :, None] - centres[:, None]
+        dh = diff[..., :2].norm(dim=-1) - radii[:, None]
+        dz = torch.maximum(-0.1 - diff[..., 2], diff[..., 2] - 0.15)
+        below = -0.1 - diff[..., 2]
+        smooth = ((dh - dz).abs() > 1e-9) & ((below - (diff[..., 2] - 0.15)).abs() > 1e-9)
+        assert smooth.float().mean() > 0.99
+        g, auto = g[smooth], auto[smooth]
+    torch.testing.assert_close(g, auto, atol=1e-12, rtol=0)
+    torch.testing.assert_close(g.norm(dim=-1), torch.ones_like(g[..., 0]), atol=1e-12, rtol=0)

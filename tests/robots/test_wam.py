@@ -218,6 +218,22 @@ def test_point_jacobians_match_autograd_and_finite_differences(kin):
     assert (jac[:4, :, 3:] == 0).all()  # upper arm (wam_link3): joints 4..7 do nothing
 
 
+def test_jacobian_transpose_is_the_sum_of_jt_f_and_matches_autograd(kin):
+    pts = wam7_link_points(3, 3, 1) + LinkPoints.at(("wam_link5", (0.02, -0.01, 0.05)))
+    q = random_q(2 * 3, seed=8).reshape(2, 3, 7)
+    forces = torch.randn(2, 3, len(pts), 3, dtype=torch.float64,
+                         generator=torch.Generator().manual_seed(9))
+    frames = kin.frames(q)
+    tau = frames.jacobian_transpose(pts, forces)  # (2, 3, 7)
+    _, jac = frames.point_jacobians(pts)  # (2, 3, P, 3, 7)
+    torch.testing.assert_close(tau, torch.einsum("btpcj,btpc->btj", jac, forces),
+                               atol=1e-14, rtol=0)
+    qq = q.clone().requires_grad_(True)
+    (auto,) = torch.autograd.grad((kin.points(qq, pts) * forces).sum(), qq)
+    torch.testing.assert_close(tau, auto, atol=1e-13, rtol=0)
+    torch.testing.assert_close(frames.points(pts), kin.points(q, pts), atol=0, rtol=0)
+
+
 def test_second_derivatives_through_fk_with_autograd_graph():
     kin = Kinematics(wam7(), analytical_grad=False)
     q = random_q(1, seed=6)[0].requires_grad_(True)

@@ -42,8 +42,9 @@ class ShardResult:
 AVOID_INTERVALS = 40
 CLEARANCE_SAFETY = 1.02
 # A lifted recipe's flange keeps this much more than the hand's radius in the plane:
-# the lower forearm leans a few centimetres from the flange's vertical.
-LIFT_MARGIN = 0.03
+# the lower forearm leans a few centimetres from the flange's vertical (3 cm: 95.2 % of
+# 520 reaches solved over five seeds; 4.5 cm: 96.7 %; 6 cm starts to miss targets).
+LIFT_MARGIN = 0.045
 # A lifted reach must pass its exploration targets (its end point) within this (m).
 TARGET_TOL = 0.01
 # Joint steps above this per frame (rad) mean the lift changed branch: not solved.

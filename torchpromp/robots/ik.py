@@ -87,7 +87,7 @@ def lift_plane(kin, xy: Tensor, height: float, q_home: Tensor, *, points=None,
     xy ``(*B, T, 2)``; obstacles ``(*B, O, 3)``, obstacle_radii ``(*B, O)``;
     q_home ``(7,)`` or one posture per path ``(*B, 7)``. Returns :class:`PlaneLift`.
     """
-    from .clearance import obstacle_distance
+    from .clearance import obstacle_distance, obstacle_distance_grad
     from .kinematics import LinkPoints
 
     if xy.ndim < 2 or xy.shape[-1] != 2:
@@ -105,31 +105,32 @@ def lift_plane(kin, xy: Tensor, height: float, q_home: Tensor, *, points=None,
     tool = LinkPoints.origins(kin.end_frame) + LinkPoints.at((kin.end_frame, (0.0, 0.0, 0.1)))
     use_obs = obstacles is not None and points is not None and obstacles.shape[-2] > 0
     if use_obs:
-        tool = tool + points
         obs = obstacles.reshape(n, -1, 3)
         o_rad = obstacle_radii.reshape(n, -1)
         need = point_radii.to(xy)[:, None] + clearance  # (P, 1)
+        lift_w = rise.to(xy) if rise is not None else None
 
-    def evaluate(q: Tensor, x: Tensor, secondary: bool):
-        """Task error (N, 5), task Jacobian (N, 5, 7), margins (N, P, O), push (N, 7)."""
-        pos, jac = kin.point_jacobians(q, tool)
+    def evaluate(q: Tensor, x: Tensor, secondary: bool, margins: bool = False):
+        """Task error (N, 5), task Jacobian (N, 5, 7), margins (N, P, O) where asked,
+        clearance push (N, 7) on secondary steps."""
+        frames = kin.frames(q)
+        pos, jac = frames.point_jacobians(tool)
         err = torch.cat([x - pos[:, 0], pos[:, 0, :2] - pos[:, 1, :2]], -1)
         jt = torch.cat([jac[:, 0], (jac[:, 1] - jac[:, 0])[:, :2]], -2)
-        if not use_obs:
+        if not use_obs or not (secondary or margins):
             return err, jt, None, None
-        with torch.enable_grad():
-            p = pos[:, 2:].detach().requires_grad_(secondary)
-            dist = obstacle_distance(p, obs, o_rad, shape, bottom, top)
-            m = dist - need
-            g = None
-            if secondary:
-                deficit = (buffer - m).clamp_min(0).detach()
-                obj = (dist * deficit).sum()
-                if rise is not None:  # points that may also escape over a standing obstacle
-                    obj = obj + (p[..., 2] * (deficit.sum(-1) * rise)).sum()
-                (dp,) = torch.autograd.grad(obj, p)
-                g = torch.einsum("npc,npcj->nj", dp, jac[:, 2:])
-        return err, jt, m.detach(), g
+        p = frames.points(points)  # (N, P, 3)
+        if not secondary:
+            return err, jt, obstacle_distance(p, obs, o_rad, shape, bottom, top) - need, None
+        dist, grad = obstacle_distance_grad(p, obs, o_rad, shape, bottom, top)
+        m = dist - need
+        # the push is the gradient of sum(deficit * distance) (+ the points' height,
+        # weighted by rise) with the deficit held fixed, mapped to the joints by J^T
+        deficit = (buffer - m).clamp_min(0)  # (N, P, O)
+        force = (deficit.unsqueeze(-1) * grad).sum(-2)  # (N, P, 3)
+        if lift_w is not None:  # points that may also escape over a standing obstacle
+            force[..., 2] += deficit.sum(-1) * lift_w
+        return err, jt, m, frames.jacobian_transpose(points, force)
 
     def step(q: Tensor, x: Tensor, secondary: bool) -> Tensor:
         err, jt, _, g = evaluate(q, x, secondary)
@@ -148,7 +149,7 @@ def lift_plane(kin, xy: Tensor, height: float, q_home: Tensor, *, points=None,
     for k in range(n_t):  # time steps, each batched over the trajectories
         for it in range(iters):
             q = step(q, target[:, k], it < iters - 2)
-        err, _, m, _ = evaluate(q, target[:, k], False)
+        err, _, m, _ = evaluate(q, target[:, k], False, margins=True)
         out.append(q)
         p_err.append(err[:, :3].norm(dim=-1))
         a_err.append(torch.arctan(err[:, 3:].norm(dim=-1) / 0.1))

@@ -25,7 +25,7 @@ from torch import Tensor
 
 from .._linalg import check_finite
 
-__all__ = ["Kinematics", "LinkPoints"]
+__all__ = ["Frames", "Kinematics", "LinkPoints"]
 
 
 @dataclass(frozen=True)
@@ -242,6 +242,12 @@ class Kinematics:
         of link points, from one FK pass."""
         return self._points(q, points, enforce_limits, jacobian=True)
 
+    def frames(self, q: Tensor, enforce_limits: bool | None = None) -> Frames:
+        """One FK pass of ``q (*batch, n)``, queried for several point sets (positions,
+        Jacobians, Jacobian-transpose products) without recomputing it."""
+        q = self._validate(q, "q", enforce_limits)
+        return Frames(self, self._transforms(q), q)
+
     def _axes(self, tf: Tensor, q: Tensor) -> tuple[Tensor, Tensor]:
         """Joint axes ``z_j`` and origins ``o_j`` in the base frame, ``(n, N, 3)`` each."""
         chain = self._chain_for(q)
@@ -251,26 +257,66 @@ class Kinematics:
         return z, tj[..., :3, 3]
 
     def _points(self, q, points: LinkPoints, enforce_limits, jacobian: bool):
+        frames = self.frames(q, enforce_limits)
+        return frames.point_jacobians(points) if jacobian else (frames.points(points), None)
+
+
+class Frames:
+    """The frame poses of one FK pass (:meth:`Kinematics.frames`) and what follows
+    from them for points on the links. ``q (*batch, n)``; outputs keep ``*batch``."""
+
+    def __init__(self, kin: Kinematics, tf: Tensor, q: Tensor) -> None:
+        self.kin, self.tf, self.q = kin, tf, q  # tf (F, N, 4, 4), N = prod(batch)
+        self._axes: tuple[Tensor, Tensor] | None = None
+
+    def _flat_points(self, points: LinkPoints) -> tuple[Tensor, Tensor]:
+        """Frame indices ``(P,)`` and base-frame positions ``(P, N, 3)``."""
         if not isinstance(points, LinkPoints):
             raise TypeError(f"points must be LinkPoints, got {type(points).__name__}")
-        q = self._validate(q, "q", enforce_limits)
-        fidx = self._frame_index(points.links).to(q.device)
-        tf = self._transforms(q)
-        tp_ = tf[fidx]  # (P, N, 4, 4)
-        off = points.offsets.to(q)  # (P, 3)
-        # (P, N, 3, 3), (P, 3) -> (P, N, 3)
-        pos = torch.einsum("pnab,pb->pna", tp_[..., :3, :3], off) + tp_[..., :3, 3]
-        batch = q.shape[:-1]
-        pos_out = pos.movedim(0, 1).reshape(*batch, len(points), 3)
-        if not jacobian:
-            return pos_out, None
-        z, o = self._axes(tf, q)  # (n, N, 3)
+        fidx = self.kin._frame_index(points.links).to(self.q.device)
+        tp_ = self.tf[fidx]  # (P, N, 4, 4)
+        pos = torch.einsum("pnab,pb->pna", tp_[..., :3, :3], points.offsets.to(self.q)) \
+            + tp_[..., :3, 3]
+        return fidx, pos
+
+    def _joint_axes(self) -> tuple[Tensor, Tensor]:
+        if self._axes is None:
+            self._axes = self.kin._axes(self.tf, self.q)
+        return self._axes
+
+    def points(self, points: LinkPoints) -> Tensor:
+        """Base-frame positions ``(*batch, P, 3)``."""
+        _, pos = self._flat_points(points)
+        return pos.movedim(0, 1).reshape(*self.q.shape[:-1], len(points), 3)
+
+    def point_jacobians(self, points: LinkPoints) -> tuple[Tensor, Tensor]:
+        """Positions ``(*batch, P, 3)`` and position Jacobians ``(*batch, P, 3, n)``."""
+        kin, batch = self.kin, self.q.shape[:-1]
+        fidx, pos = self._flat_points(points)
+        z, o = self._joint_axes()  # (n, N, 3)
         # (1, n, N, 3) x (P, 1, N, 3) -> (P, n, N, 3)
         lin = torch.cross(z.unsqueeze(0).expand(len(points), -1, -1, -1),
                           pos.unsqueeze(1) - o.unsqueeze(0), dim=-1)
-        lin = torch.where(self._revolute.to(q.device)[None, :, None, None], lin, z.unsqueeze(0))
-        moves = self._moves.to(q.device)[fidx]  # (P, n)
-        lin = lin * moves[:, :, None, None].to(lin.dtype)
+        lin = torch.where(kin._revolute.to(self.q.device)[None, :, None, None], lin,
+                          z.unsqueeze(0))
+        lin = lin * kin._moves.to(self.q.device)[fidx][:, :, None, None].to(lin.dtype)
         # (P, n, N, 3) -> (N, P, 3, n)
-        jac = lin.permute(2, 0, 3, 1).reshape(*batch, len(points), 3, self.n_joints)
-        return pos_out, jac
+        jac = lin.permute(2, 0, 3, 1).reshape(*batch, len(points), 3, kin.n_joints)
+        return pos.movedim(0, 1).reshape(*batch, len(points), 3), jac
+
+    def jacobian_transpose(self, points: LinkPoints, forces: Tensor) -> Tensor:
+        """``sum_p J_p^T f_p``: forces ``(*batch, P, 3)`` on the points -> ``(*batch, n)``
+        joint torques, without forming the Jacobians. For a revolute joint
+        ``f . (z x (p - o)) = z . (p x f - o x f)``, so only the sums of ``p x f`` and
+        ``f`` over the points each joint moves are needed."""
+        kin, batch = self.kin, self.q.shape[:-1]
+        fidx, pos = self._flat_points(points)  # (P, N, 3)
+        f = forces.reshape(-1, len(points), 3).movedim(1, 0)  # (P, N, 3)
+        moves = kin._moves.to(self.q.device)[fidx].to(f.dtype)  # (P, n)
+        sum_f = torch.einsum("pj,pnc->jnc", moves, f)  # (n, N, 3)
+        sum_m = torch.einsum("pj,pnc->jnc", moves, torch.cross(pos, f, dim=-1))
+        z, o = self._joint_axes()
+        rev = kin._revolute.to(self.q.device)[:, None]
+        tau = torch.where(rev, (z * (sum_m - torch.cross(o, sum_f, dim=-1))).sum(-1),
+                          (z * sum_f).sum(-1))  # (n, N)
+        return tau.mT.reshape(*batch, kin.n_joints)
