@@ -61,7 +61,7 @@ def lift_plane(kin, xy: Tensor, height: float, q_home: Tensor, *, points=None,
                point_radii: Tensor | None = None, obstacles: Tensor | None = None,
                obstacle_radii: Tensor | None = None, shape: str = "sphere",
                bottom: float = 0.0, top: float = 0.0, clearance: float = 0.0,
-               first_iters: int = 100, iters: int = 5, damping: float = 1e-3,
+               first_iters: int = 100, iters: int = 4, damping: float = 1e-3,
                posture: float = 0.05, push: float = 20.0, buffer: float = 0.05,
                rise: Tensor | None = None, limit_band: float = 0.15,
                limit_push: float = 1.0) -> PlaneLift:
