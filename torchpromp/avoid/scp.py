@@ -130,7 +130,7 @@ def _solve_batch(promp, obstacles, clearance, m, b, t, points_fn, q_min, q_max, 
         else torch.ones_like(sq)
 
     # Between grid points: 3 more times per interval where clearance is checked, and
-    # enforced too wherever it falls short by more than 1% of D. Without it a
+    # enforced too wherever an iterate falls short by more than 1% of D. Without it a
     # trajectory pinned inside an obstacle (a hard via-point there) could dodge the
     # grid by oscillating between its points.
     frac = torch.tensor([0.25, 0.5, 0.75], dtype=dt, device=dev)
@@ -471,6 +471,14 @@ class _Engine:
             merit[acc] = merit_n[accept]
             rho[acc] = torch.clamp(2 * rho[acc], max=1e3 * self.tr)
             n_acc[acc] += 1
+            # the check rows that the mean violated steady the first step; after it only
+            # those the iterate itself violates stay (kept, they held the solution to
+            # D at points where 0.99 D is the contract, and were most of the rows)
+            fresh = acc[n_acc[acc] == 1]
+            if fresh.numel():
+                act[fresh, self.T:] = f[fresh, self.T:] < 0.99 * dd[fresh]
+                merit[fresh] = (self.wv_of(pid[fresh]) * u[fresh]).square().sum(-1) + \
+                    pen[fresh] * self.violation(pid[fresh], q[fresh], f[fresh], act[fresh])
             acc_hist[acc] = torch.cat([acc_hist[acc][:, 1:], merit_n[accept][:, None]], -1)
             hist[acc, iters[acc]] = merit_n[accept]
             small = (step[accept] <= self.tol * (1 + un[accept].norm(dim=-1))) | (
