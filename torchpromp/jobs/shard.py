@@ -41,6 +41,9 @@ class ShardResult:
 # then checked against the true distance (see clearance_margin).
 AVOID_INTERVALS = 40
 CLEARANCE_SAFETY = 1.02
+# SCP iterations per start: twice avoid()'s default, the long tail of the default
+# recipe's reaches (5 of 400 NOT_CONVERGED at 30, none at 60, for 5 % more time).
+SCP_MAX_ITER = 60
 # A lifted recipe's flange keeps this much more than the hand's radius in the plane:
 # the lower forearm leans a few centimetres from the flange's vertical (3 cm: 95.2 % of
 # 520 reaches solved over five seeds; 4.5 cm: 96.7 %; 6 cm starts to miss targets).
@@ -104,7 +107,7 @@ def _avoid(model: Model, dist: ProMP, obs: Tensor, radii: Tensor, t: Tensor):
         # batch's size), so that a shard's answer never depends on where it ran
         res = avoid(dist, obs, clear[:, None, :], metric=v, metric_norm=o.metric_norm,
                     mahalanobis=o.mahalanobis, mode="trajectory", t=t, objective=o.objective,
-                    solver="batched")
+                    solver="batched", max_iter=SCP_MAX_ITER)
         return res.weights, res.status_names()
     # avoid_task takes one clearance for the batch: one call per trajectory
     results = [solve(i) for i in range(dist.batch_shape[0])]
