@@ -46,3 +46,24 @@ def test_null_space_push_raises_the_arms_margin():
     pushed = lift_plane(kin, xy, -0.3, Q_HOME, **kw)
     assert float(pushed.plane_error.max()) < 1e-6  # the task still holds
     assert float(pushed.margin.min()) >= float(plain.margin.min())
+
+
+def test_joints_near_their_limits_are_pulled_back_in_the_null_space():
+    # a posture with the shoulder and wrist pitch inside the 0.15 rad band of their
+    # upper limits (2.0 and 1.6), holding its own flange point: the band's pull moves
+    # them out while the flange stays put; without it the posture pull keeps them in
+    kin = Kinematics(wam7())
+    home = torch.tensor([-0.57, 1.95, 0.816, 2.505, -2.314, 1.55, 0.0], dtype=F64)
+    x = kin.flange_position(home)
+    xy = x[:2].expand(1, 30, 2).clone()
+
+    def depth(band: float) -> torch.Tensor:
+        res = lift_plane(kin, xy, float(x[2]), home, limit_band=band)
+        assert float(res.plane_error.max()) < 1e-8 and float(res.axis_error.max()) < 1e-8
+        q = res.q[0, -1]
+        return torch.maximum(kin.lower + 0.15 - q, q - kin.upper + 0.15).clamp_min(0)
+
+    free, banded = depth(0.0), depth(0.15)
+    assert float(free[1]) > 0.1 and float(free[5]) > 0.05
+    assert float(banded[5]) == 0.0 and float(banded[1]) < 0.5 * float(free[1])
+    assert float(banded.sum()) < 0.5 * float(free.sum())
