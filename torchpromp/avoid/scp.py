@@ -336,7 +336,7 @@ class _Engine:
         r = pid.numel()
         flat = act.flatten(1)
         cnt = flat.sum(-1)
-        mmax = _row_bucket(int(cnt.max()) if r else 0)  # few shapes (Clarabel's cache)
+        mmax = _row_bucket(int(cnt.max()) if r else 0, few=self.qp is not solve_qp)
         ri, ci = flat.nonzero(as_tuple=True)
         n_p, n_o = act.shape[-2:]
         ti, rest = ci // (n_p * n_o), ci % (n_p * n_o)
@@ -541,9 +541,13 @@ class _Engine:
         return code
 
 
-def _row_bucket(k: int) -> int:
-    """Row capacity of the padded subproblems: a power of two ``>= k`` (at least 16)."""
-    return max(16, 1 << max(k - 1, 0).bit_length())
+def _row_bucket(k: int, few: bool = True) -> int:
+    """Row capacity of the padded subproblems (at least 16): a power of two ``>= k``
+    where few shapes matter (Clarabel's solvers are cached per shape), else the next
+    multiple of 16 (the batched solver's work grows with the padding)."""
+    if few:
+        return max(16, 1 << max(k - 1, 0).bit_length())
+    return max(16, -(-k // 16) * 16)
 
 
 def _limits(promp: ProMP, q_min, q_max, n_t: int) -> tuple[Tensor | None, Tensor | None]:
