@@ -21,6 +21,7 @@ from pathlib import Path
 import pytest
 
 from torchpromp.io import Recorder, RecordingError, read_recording, recover_recording
+from torchpromp.jobs import export as export_mod
 from torchpromp.jobs import generate as gen_mod
 from torchpromp.jobs import outdir
 from torchpromp.jobs.cli import main
@@ -303,7 +304,7 @@ def test_permission_denied_names_the_path(reference, recipe_file, tmp_path, capf
     def denied(*args, **kwargs):
         raise PermissionError(errno.EACCES, "Permission denied", str(target))
 
-    monkeypatch.setattr(gen_mod, "merge_recordings", denied)
+    monkeypatch.setattr(export_mod, "merge_recordings", denied)
     code, err = _cli(capfd, "generate", recipe_file, "--out", out, "--quiet", "--resume")
     assert code == 2 and len(err) == 1
     assert err[0].startswith(f"torchpromp generate: error: {target}: Permission denied")
@@ -422,7 +423,7 @@ def test_ctrl_c_is_one_line_with_the_resume_hint_in_every_stage(
         _drop_lerobot(out)
     target = {"building the model": (gen_mod, "build_model"),
               "generating the shards": (Recorder, "write_trajectory"),
-              "merging the shards": (gen_mod, "merge_recordings"),
+              "merging the shards": (export_mod, "merge_recordings"),
               "exporting the LeRobot dataset": (LeRobotWriter, "add_episode"),
               "plotting": (gen_mod, "plot_run")}[stage]
     monkeypatch.setattr(*target, _interrupt)

@@ -12,7 +12,7 @@ episodes, byte for byte.
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +22,7 @@ from .lerobot_export import DEFAULT_REPO_ID, _lerobot_utils, _Sink, feature_stat
 __all__ = ["merge_lerobot"]
 
 
-def merge_lerobot(shards: Sequence[str | Path], root: str | Path,
+def merge_lerobot(shards: Iterable[str | Path], root: str | Path,
                   repo_id: str = DEFAULT_REPO_ID) -> int:
     """Merge finished shard datasets (same fps and features) into one at ``root``, in the
     order given; returns the episode count.
@@ -32,28 +32,34 @@ def merge_lerobot(shards: Sequence[str | Path], root: str | Path,
     as :class:`LeRobotWriter`, so memory does not grow with the number of episodes and
     the result equals, byte for byte, a direct export of the same episodes in the same
     order (shards written by :class:`LeRobotWriter`; per-episode stats are copied, not
-    recomputed). ``repo_id`` is only a label.
+    recomputed). ``repo_id`` is only a label. A sequence of shards is checked whole
+    before anything is written; an iterator (e.g. shards still being generated) is
+    read lazily, each shard checked when it comes.
     """
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     utils, _ = _lerobot_utils()
-    roots = [Path(s) for s in shards]
-    if not roots:
-        raise ValueError("shards is empty: nothing to merge")
-    infos = []
+    if isinstance(shards, (str, Path)):
+        raise TypeError("shards must be a sequence of dataset folders, not one path")
+    if isinstance(shards, Sequence):  # everything checked before anything is written
+        roots = [Path(s) for s in shards]
+        if not roots:
+            raise ValueError("shards is empty: nothing to merge")
+        for r in roots:
+            _shard_info(r)
+    else:  # an iterator (shards that are still being made): each checked as it comes
+        roots = (Path(s) for s in shards)
+    sink = first_root = first = None
     for r in roots:
-        if not (r / "meta" / "info.json").is_file():
-            raise FileNotFoundError(f"shard {r} is not a LeRobot dataset (no meta/info.json)")
-        infos.append(json.loads((r / "meta" / "info.json").read_text()))
-    first = infos[0]
-    for r, info in zip(roots, infos, strict=True):
-        if info["fps"] != first["fps"] or info["features"] != first["features"]:
-            raise ValueError(f"shard {r} has other fps or features than shard {roots[0]}")
-    own = {k: {**v, "shape": tuple(v["shape"])} for k, v in first["features"].items()
-           if k not in utils.DEFAULT_FEATURES}
-    sink = _Sink(Path(root), first["fps"], own, first.get("robot_type"))
-    for r in roots:
+        info = _shard_info(r)
+        if first is None:
+            first_root, first = r, info
+            own = {k: {**v, "shape": tuple(v["shape"])} for k, v in first["features"].items()
+                   if k not in utils.DEFAULT_FEATURES}
+            sink = _Sink(Path(root), first["fps"], own, first.get("robot_type"))
+        elif info["fps"] != first["fps"] or info["features"] != first["features"]:
+            raise ValueError(f"shard {r} has other fps or features than shard {first_root}")
         tasks = pq.read_table(r / utils.DEFAULT_TASKS_PATH).to_pandas()
         remap = np.zeros(len(tasks), dtype=np.int64)
         for name, ti in zip(tasks.index, tasks["task_index"], strict=True):
@@ -64,8 +70,16 @@ def merge_lerobot(shards: Sequence[str | Path], root: str | Path,
             for g in range(meta.num_row_groups):
                 for row in meta.read_row_group(g).to_pylist():
                     _merge_one(sink, pa, frames.take(row), row, remap)
+    if sink is None:
+        raise ValueError("shards is empty: nothing to merge")
     sink.close()
     return sink.n_episodes
+
+
+def _shard_info(root: Path) -> dict:
+    if not (root / "meta" / "info.json").is_file():
+        raise FileNotFoundError(f"shard {root} is not a LeRobot dataset (no meta/info.json)")
+    return json.loads((root / "meta" / "info.json").read_text())
 
 
 class _ShardFrames:

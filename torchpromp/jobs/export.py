@@ -3,7 +3,11 @@ shard (memory bounded by one shard)."""
 
 from __future__ import annotations
 
+import itertools
 import json
+import threading
+import time
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import torch
@@ -42,7 +46,7 @@ def export_lerobot_from_shards(paths: list[Path], root: Path, model: Model) -> i
         return writer.num_episodes
 
 
-def merge_recordings(paths: list[Path], out: Path, metadata: dict[str, str],
+def merge_recordings(paths: Iterable[Path], out: Path, metadata: dict[str, str],
                      **recorder_options) -> int:
     """Concatenate shard recordings into one MCAP file, bit-exact; returns the count.
     ``recorder_options`` go to :class:`Recorder` (joint names, robot description)."""
@@ -84,3 +88,112 @@ def shard_episodes(model: Model, shard_dir: Path) -> int:
             done["episodes"] and not (shard_dir / "lerobot").is_dir()):
         return export_shard_lerobot(model, shard_dir)
     return done["episodes"]
+
+
+class _Aborted(Exception):
+    """The run stopped before every shard was done: the merges stop too."""
+
+
+class OrderedMerge:
+    """The driver's two merges (the shards' MCAP recordings into ``mcap_out``, their
+    LeRobot datasets into ``lerobot_out``), fed shard by shard in shard order: shard
+    ``i`` is merged once shards ``0..i`` are all done, so the output is the same as
+    merging after the last shard. With :meth:`start` both run in threads while the
+    shards are still being generated (their time hides behind the workers'; nothing
+    waits at the end but the last shards' merge); without it :meth:`finish` runs them
+    in the calling thread.
+
+    After :meth:`finish`: ``n_trajectories``, ``n_episodes`` (0: no LeRobot dataset
+    was written) and ``seconds`` (each merge's CPU time, waits excluded); where one
+    failed, ``failed`` names it (``"merge"`` or ``"lerobot"``)."""
+
+    def __init__(self, model: Model, shard_dirs: list[Path], mcap_out: Path,
+                 lerobot_out: Path, metadata: dict[str, str], recorder_options: dict):
+        self.model, self.dirs = model, list(shard_dirs)
+        self.mcap_out, self.lerobot_out = mcap_out, lerobot_out
+        self.metadata, self.recorder_options = metadata, recorder_options
+        self.n_trajectories = self.n_episodes = 0
+        self.seconds = {"merge": 0.0, "lerobot": 0.0}
+        self._done = [False] * len(self.dirs)
+        self._aborted = False
+        self._cond = threading.Condition()
+        self._threads: list[threading.Thread] = []
+        self._errors: list[BaseException] = []
+        self.failed: str | None = None
+
+    def shard_done(self, index: int) -> None:
+        with self._cond:
+            self._done[index] = True
+            self._cond.notify_all()
+
+    def start(self) -> None:
+        for name, fn in (("merge", self._merge_mcap), ("lerobot", self._merge_lerobot)):
+            th = threading.Thread(target=self._guarded, args=(name, fn), daemon=True,
+                                  name=f"torchpromp-{name}")
+            th.start()
+            self._threads.append(th)
+
+    def finish(self) -> None:
+        """Wait for both merges (or run them here); re-raise the first one's error."""
+        if not self._threads:
+            for name, fn in (("merge", self._merge_mcap), ("lerobot", self._merge_lerobot)):
+                self._timed(name, fn)
+            return
+        for th in self._threads:
+            th.join()
+        if self._errors:
+            raise self._errors[0]
+
+    def abort(self) -> None:
+        """Stop the merges at the next shard (the partial outputs stay partial)."""
+        with self._cond:
+            self._aborted = True
+            self._cond.notify_all()
+        for th in self._threads:
+            th.join()
+
+    # -------------------------------------------------------------- internals
+    def _in_order(self) -> Iterator[Path]:
+        for i, shard_dir in enumerate(self.dirs):
+            with self._cond:
+                while not (self._done[i] or self._aborted):
+                    self._cond.wait()
+                if self._aborted:
+                    raise _Aborted
+            yield shard_dir
+
+    def _timed(self, name: str, fn) -> None:
+        t0 = time.thread_time()
+        try:
+            fn()
+        except _Aborted:
+            raise
+        except BaseException:
+            self.failed = self.failed or name
+            raise
+        finally:
+            self.seconds[name] += time.thread_time() - t0
+
+    def _guarded(self, name: str, fn) -> None:
+        try:
+            self._timed(name, fn)
+        except _Aborted:
+            pass
+        except BaseException as exc:  # re-raised by finish() in the driver's thread
+            self._errors.append(exc)
+
+    def _merge_mcap(self) -> None:
+        self.n_trajectories = merge_recordings(
+            (d / "trajectories.mcap" for d in self._in_order()), self.mcap_out,
+            self.metadata, **self.recorder_options)
+
+    def _merge_lerobot(self) -> None:
+        roots = (d / "lerobot" for d in self._in_order() if shard_episodes(self.model, d))
+        first = next(roots, None)
+        if first is None:  # a dataset without episodes cannot be loaded: write none
+            return
+        from ..io.lerobot_merge import merge_lerobot  # lerobot is heavy: load on use
+
+        # streams the shards' datasets, one row group at a time: byte-identical to one
+        # export of all episodes, memory flat in n
+        self.n_episodes = merge_lerobot(itertools.chain([first], roots), self.lerobot_out)

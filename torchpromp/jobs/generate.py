@@ -48,7 +48,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from ..io import RecordingError
-from .export import export_shard_lerobot, merge_recordings, shard_episodes
+from .export import OrderedMerge, export_shard_lerobot
 from .model import Model, build_model
 from .outdir import (
     API_NAMES,
@@ -205,6 +205,17 @@ def _generate(model: Model, seeds: list[int], sizes: list[int], out: Path, progr
     rss = {"contextual_fit": peak_rss_mb()}
     stage.name = "generating the shards"
     shards_dir = out / "shards"
+    shard_dirs = [shards_dir / f"shard_{i:04d}" for i in range(len(seeds))]
+    mcap, lerobot = out / "trajectories.mcap", out / "lerobot"
+    partial_mcap, partial_lerobot = out / "trajectories.mcap.partial", out / "lerobot.partial"
+    for stale in (out / "summary.json", mcap, partial_mcap, lerobot, partial_lerobot):
+        remove_path(stale)
+    # outputs are written under a .partial name and renamed when complete: a folder
+    # never holds a half-written trajectories.mcap or lerobot/
+    meta = {"recipe": recipe.source, "seed": str(recipe.seed), "name": recipe.name,
+            "shards": str(len(seeds))}
+    merge = OrderedMerge(model, shard_dirs, partial_mcap, partial_lerobot, meta,
+                         _recorder_options(model))
     results: list[ShardResult] = []
     runs: list[ShardRun] = []
     bar = tqdm(total=recipe.n_trajectories, desc="trajectories", unit="traj",
@@ -213,10 +224,11 @@ def _generate(model: Model, seeds: list[int], sizes: list[int], out: Path, progr
     try:
         tasks = []
         for i, (s, k) in enumerate(zip(seeds, sizes, strict=True)):
-            shard_dir = shards_dir / f"shard_{i:04d}"
+            shard_dir = shard_dirs[i]
             done = _load_done(shard_dir)
             if done is not None:
                 results.append(done)
+                merge.shard_done(i)
                 bar.update(done.n)
                 continue
             if shard_dir.exists():  # an interrupted shard: redo it from its seed
@@ -228,13 +240,17 @@ def _generate(model: Model, seeds: list[int], sizes: list[int], out: Path, progr
         # each worker exports its shard's LeRobot episodes too; the driver only merges
         executor = make_executor(model, workers if ray else max(1, min(workers, len(tasks))), ray,
                                  shard_export=export_shard_lerobot)
+        if executor.name != "in-process":  # the driver merges while the workers work
+            merge.start()
         with executor:
             for run in executor.imap(tasks, bar):
                 results.append(run.result)
                 runs.append(run)
+                merge.shard_done(run.result.index)
                 _show_counts(bar, results)
-    except KeyboardInterrupt:
+    except BaseException:
         bar.close()
+        merge.abort()
         raise
     bar.close()
     shards_s = time.perf_counter() - t_shards
@@ -242,35 +258,20 @@ def _generate(model: Model, seeds: list[int], sizes: list[int], out: Path, progr
 
     stage.name = "merging the shards"
     t_merge = time.perf_counter()
-    shard_paths = [shards_dir / f"shard_{i:04d}" / "trajectories.mcap"
-                   for i in range(len(seeds))]
-    meta = {"recipe": recipe.source, "seed": str(recipe.seed), "name": recipe.name,
-            "shards": str(len(seeds))}
-    mcap, lerobot = out / "trajectories.mcap", out / "lerobot"
-    partial_mcap, partial_lerobot = out / "trajectories.mcap.partial", out / "lerobot.partial"
-    for stale in (out / "summary.json", mcap, partial_mcap, lerobot, partial_lerobot):
-        remove_path(stale)
-    # outputs are written under a .partial name and renamed when complete: a folder
-    # never holds a half-written trajectories.mcap or lerobot/
-    n_mcap = merge_recordings(shard_paths, partial_mcap, meta, **_recorder_options(model))
+    try:
+        merge.finish()
+    except BaseException:
+        if merge.failed == "lerobot":
+            stage.name = "exporting the LeRobot dataset"
+        merge.abort()
+        raise
+    n_mcap, n_episodes = merge.n_trajectories, merge.n_episodes
     os.replace(partial_mcap, mcap)
-    rss["merge"] = peak_rss_mb()
-    n_feasible = sum(r.feasible for r in results)
-    t_lerobot = time.perf_counter()
-    n_episodes = 0
-    if n_feasible:  # a dataset without episodes cannot be loaded: write none
-        stage.name = "exporting the LeRobot dataset"
-        from ..io.lerobot_merge import merge_lerobot  # lerobot is heavy: load on use
-
-        roots = [path.parent / "lerobot" for path in shard_paths
-                 if shard_episodes(model, path.parent)]
-        # streams the shards' datasets, one row group at a time: byte-identical to one
-        # export of all episodes, memory flat in n
-        n_episodes = merge_lerobot(roots, partial_lerobot)
+    if n_episodes:
         os.replace(partial_lerobot, lerobot)
-    lerobot_s = time.perf_counter() - t_lerobot
-    rss["lerobot"] = peak_rss_mb()
-    merge_s = time.perf_counter() - t_merge - lerobot_s
+    merge_wait_s = time.perf_counter() - t_merge
+    rss["merge"] = rss["lerobot"] = peak_rss_mb()
+    n_feasible = sum(r.feasible for r in results)
 
     stage.name = "writing the summary"
     status = sum((r.status for r in results), Counter())
@@ -287,8 +288,11 @@ def _generate(model: Model, seeds: list[int], sizes: list[int], out: Path, progr
         "contextual_psd_repaired": model.info["psd_repaired"],
         # whole-arm (or flange / point) clearance margin of every trajectory, metres
         "min_margin": [m for r in results for m in r.min_margin],
-        "seconds": {"contextual_fit": model.fit_seconds, **dict(stages), "merge": merge_s,
-                    "lerobot": lerobot_s,
+        # merge / lerobot: the driver's CPU seconds in each merge (with workers they run
+        # while the shards do); merge_wait: what the run waited for them after the shards
+        "seconds": {"contextual_fit": model.fit_seconds, **dict(stages),
+                    "merge": merge.seconds["merge"], "lerobot": merge.seconds["lerobot"],
+                    "merge_wait": merge_wait_s,
                     "shards_wall": shards_s,  # the stages above sum over the shards
                     "total": time.perf_counter() - t_start},
         # the driver's peak RSS at the end of each stage; the workers' own below
