@@ -196,3 +196,39 @@ def test_workers_start_with_one_thread_pools_and_the_driver_env_is_restored(monk
         got = list(ex.imap(["OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OMP_NUM_THREADS"]))
     assert got == ["1", "1", "1"]
     assert os.environ["OPENBLAS_NUM_THREADS"] == "7" and "MKL_NUM_THREADS" not in os.environ
+
+
+def test_the_threaded_merge_is_the_sequential_one_whatever_order_shards_finish(tmp_path):
+    from torchpromp.jobs.export import OrderedMerge
+    from torchpromp.jobs.generate import generate
+    from torchpromp.jobs.model import build_model
+    from torchpromp.jobs.recipe import load_recipe
+    from torchpromp.jobs.shard import _recorder_options
+
+    recipe = load_recipe(DATASETS / "planar_2dof.toml").with_overrides(
+        n_trajectories=6, shard_size=2, n_samples=200)
+    run = tmp_path / "run"
+    generate(recipe, run, progress=False, plots=False)  # one process: merged after the shards
+    model = build_model(recipe)
+    dirs = sorted((run / "shards").glob("shard_*"))
+    meta = {"recipe": recipe.source, "seed": str(recipe.seed), "name": recipe.name,
+            "shards": str(len(dirs))}
+    out = tmp_path / "again"
+    merge = OrderedMerge(model, dirs, out / "trajectories.mcap", out / "lerobot", meta,
+                         _recorder_options(model))
+    out.mkdir()
+    merge.start()
+    for i in reversed(range(len(dirs))):  # the last shard finishes first
+        time.sleep(0.05)
+        merge.shard_done(i)
+    merge.finish()
+    summary = json.loads((run / "summary.json").read_text())
+    assert merge.n_trajectories == 6 and merge.n_episodes == summary["lerobot_episodes"] > 0
+    assert _outputs(out) == _outputs(run)
+
+    stopped = OrderedMerge(model, dirs, tmp_path / "x.mcap", tmp_path / "x", meta,
+                           _recorder_options(model))
+    stopped.start()
+    stopped.shard_done(1)  # shard 0 never finishes: the merges wait, then stop
+    stopped.abort()
+    assert stopped.n_trajectories == 0 and stopped.failed is None
