@@ -83,6 +83,17 @@ def _chol_solver(k: Tensor):
     return solve
 
 
+def _cholesky_shifted(k: Tensor) -> Tensor:
+    """Batched Cholesky factor of ``k``; where any factorisation fails, every matrix
+    gets a relative diagonal shift of 1e-10 (in place) and is factored again."""
+    chol, info = torch.linalg.cholesky_ex(k)
+    if bool((info > 0).any()):
+        k.diagonal(dim1=-2, dim2=-1).add_(
+            1e-10 * (1 + k.diagonal(dim1=-2, dim2=-1).abs().amax(-1, keepdim=True)))
+        chol, _ = torch.linalg.cholesky_ex(k)
+    return chol
+
+
 class _StructHess:
     """The subproblem's own structure: ``P = diag(D) + V V^T`` on ``u`` (zero on the
     elastic slacks), blocks in :func:`solve_qp`'s order (clearance, bounds, cones).
@@ -183,11 +194,7 @@ class _StructHess:
             fd = ff / dg[..., None]
             cap = torch.matmul(ff.transpose(-1, -2), fd)
             cap.diagonal(dim1=-2, dim2=-1).add_(sinv)
-            chol, info = torch.linalg.cholesky_ex(cap)
-            if bool((info > 0).any()):
-                cap.diagonal(dim1=-2, dim2=-1).add_(
-                    1e-10 * (1 + cap.diagonal(dim1=-2, dim2=-1).abs().amax(-1, keepdim=True)))
-                chol, _ = torch.linalg.cholesky_ex(cap)
+            chol = _cholesky_shifted(cap)
 
             def usolve(r):
                 y = r / dg
@@ -202,11 +209,7 @@ class _StructHess:
             if box is not None:
                 a, sa = box
                 kd = kd + torch.matmul(a.transpose(-1, -2) * sa[:, None, :], a)
-            chol, info = torch.linalg.cholesky_ex(kd)
-            if bool((info > 0).any()):
-                kd.diagonal(dim1=-2, dim2=-1).add_(
-                    1e-10 * (1 + kd.diagonal(dim1=-2, dim2=-1).abs().amax(-1, keepdim=True)))
-                chol, _ = torch.linalg.cholesky_ex(kd)
+            chol = _cholesky_shifted(kd)
 
             def usolve(r):
                 return torch.cholesky_solve(r[..., None], chol).squeeze(-1)

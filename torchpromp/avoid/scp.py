@@ -311,6 +311,10 @@ class _Engine:
                 .flatten(1).sum(-1)
         return viol
 
+    def merit(self, pid, u, q, f, act, pen) -> Tensor:
+        """The objective ``||wv u||^2`` plus ``pen`` times the violation."""
+        return (self.wv_of(pid) * u).square().sum(-1) + pen * self.violation(pid, q, f, act)
+
     def feasible(self, pid, q, f, act, u) -> tuple[Tensor, Tensor]:
         sf = self.shortfall(pid, f, act).flatten(1).amax(-1)
         ok = sf <= 1e-7 * self.dd[pid].flatten(1).amax(-1)
@@ -455,8 +459,7 @@ class _Engine:
             grow[:, :self.T] |= any_missed[:, None, None, None] & (fn[:, :self.T] <
                                                                    reach[s])
             act[s] |= grow
-            obj_n = (self.wv_of(ps) * un).square().sum(-1)
-            merit_n = obj_n + pen[s] * self.violation(ps, qn, fn, act[s])
+            merit_n = self.merit(ps, un, qn, fn, act[s], pen[s])
             step = (un - u[s]).norm(dim=-1)
             gain = merit[s] - merit_n
             if self.linear:  # every iterate keeps the clearance: take it, unless rows were
@@ -477,8 +480,8 @@ class _Engine:
             fresh = acc[n_acc[acc] == 1]
             if fresh.numel():
                 act[fresh, self.T:] = f[fresh, self.T:] < 0.99 * dd[fresh]
-                merit[fresh] = (self.wv_of(pid[fresh]) * u[fresh]).square().sum(-1) + \
-                    pen[fresh] * self.violation(pid[fresh], q[fresh], f[fresh], act[fresh])
+                merit[fresh] = self.merit(pid[fresh], u[fresh], q[fresh], f[fresh], act[fresh],
+                                          pen[fresh])
             acc_hist[acc] = torch.cat([acc_hist[acc][:, 1:], merit_n[accept][:, None]], -1)
             hist[acc, iters[acc]] = merit_n[accept]
             small = (step[accept] <= self.tol * (1 + un[accept].norm(dim=-1))) | (

@@ -12,7 +12,7 @@ episodes, byte for byte.
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -42,24 +42,15 @@ def merge_lerobot(shards: Iterable[str | Path], root: str | Path,
     utils, _ = _lerobot_utils()
     if isinstance(shards, (str, Path)):
         raise TypeError("shards must be a sequence of dataset folders, not one path")
+    checked = _checked(shards)
     if isinstance(shards, Sequence):  # everything checked before anything is written
-        roots = [Path(s) for s in shards]
-        if not roots:
-            raise ValueError("shards is empty: nothing to merge")
-        for r in roots:
-            _shard_info(r)
-    else:  # an iterator (shards that are still being made): each checked as it comes
-        roots = (Path(s) for s in shards)
-    sink = first_root = first = None
-    for r in roots:
-        info = _shard_info(r)
-        if first is None:
-            first_root, first = r, info
-            own = {k: {**v, "shape": tuple(v["shape"])} for k, v in first["features"].items()
+        checked = list(checked)
+    sink = None
+    for r, info in checked:
+        if sink is None:
+            own = {k: {**v, "shape": tuple(v["shape"])} for k, v in info["features"].items()
                    if k not in utils.DEFAULT_FEATURES}
-            sink = _Sink(Path(root), first["fps"], own, first.get("robot_type"))
-        elif info["fps"] != first["fps"] or info["features"] != first["features"]:
-            raise ValueError(f"shard {r} has other fps or features than shard {first_root}")
+            sink = _Sink(Path(root), info["fps"], own, info.get("robot_type"))
         tasks = pq.read_table(r / utils.DEFAULT_TASKS_PATH).to_pandas()
         remap = np.zeros(len(tasks), dtype=np.int64)
         for name, ti in zip(tasks.index, tasks["task_index"], strict=True):
@@ -76,10 +67,20 @@ def merge_lerobot(shards: Iterable[str | Path], root: str | Path,
     return sink.n_episodes
 
 
-def _shard_info(root: Path) -> dict:
-    if not (root / "meta" / "info.json").is_file():
-        raise FileNotFoundError(f"shard {root} is not a LeRobot dataset (no meta/info.json)")
-    return json.loads((root / "meta" / "info.json").read_text())
+def _checked(shards: Iterable[str | Path]) -> Iterator[tuple[Path, dict]]:
+    """``(root, meta/info.json)`` of each shard, checked against the first one's fps and
+    features as it is reached."""
+    first: tuple[Path, dict] | None = None
+    for s in shards:
+        root = Path(s)
+        if not (root / "meta" / "info.json").is_file():
+            raise FileNotFoundError(f"shard {root} is not a LeRobot dataset (no meta/info.json)")
+        info = json.loads((root / "meta" / "info.json").read_text())
+        if first is None:
+            first = (root, info)
+        elif info["fps"] != first[1]["fps"] or info["features"] != first[1]["features"]:
+            raise ValueError(f"shard {root} has other fps or features than shard {first[0]}")
+        yield root, info
 
 
 class _ShardFrames:

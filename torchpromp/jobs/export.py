@@ -118,8 +118,9 @@ class OrderedMerge:
         self._aborted = False
         self._cond = threading.Condition()
         self._threads: list[threading.Thread] = []
-        self._errors: list[BaseException] = []
+        self._error: BaseException | None = None  # a thread's, for finish() to raise
         self.failed: str | None = None
+        self._merges = (("merge", self._merge_mcap), ("lerobot", self._merge_lerobot))
 
     def shard_done(self, index: int) -> None:
         with self._cond:
@@ -127,7 +128,7 @@ class OrderedMerge:
             self._cond.notify_all()
 
     def start(self) -> None:
-        for name, fn in (("merge", self._merge_mcap), ("lerobot", self._merge_lerobot)):
+        for name, fn in self._merges:
             th = threading.Thread(target=self._guarded, args=(name, fn), daemon=True,
                                   name=f"torchpromp-{name}")
             th.start()
@@ -136,13 +137,13 @@ class OrderedMerge:
     def finish(self) -> None:
         """Wait for both merges (or run them here); re-raise the first one's error."""
         if not self._threads:
-            for name, fn in (("merge", self._merge_mcap), ("lerobot", self._merge_lerobot)):
+            for name, fn in self._merges:
                 self._timed(name, fn)
             return
         for th in self._threads:
             th.join()
-        if self._errors:
-            raise self._errors[0]
+        if self._error is not None:
+            raise self._error
 
     def abort(self) -> None:
         """Stop the merges at the next shard (the partial outputs stay partial)."""
@@ -180,7 +181,7 @@ class OrderedMerge:
         except _Aborted:
             pass
         except BaseException as exc:  # re-raised by finish() in the driver's thread
-            self._errors.append(exc)
+            self._error = self._error or exc
 
     def _merge_mcap(self) -> None:
         self.n_trajectories = merge_recordings(

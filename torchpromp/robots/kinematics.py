@@ -213,7 +213,7 @@ class Kinematics:
     def points(self, q: Tensor, points: LinkPoints,
                enforce_limits: bool | None = None) -> Tensor:
         """Base-frame positions ``(*batch, P, 3)`` of link points."""
-        return self._points(q, points, enforce_limits, jacobian=False)[0]
+        return self.frames(q, enforce_limits).points(points)
 
     # -------------------------------------------------------------- Jacobians
     def jacobian(self, q: Tensor, enforce_limits: bool | None = None,
@@ -240,7 +240,7 @@ class Kinematics:
                         enforce_limits: bool | None = None) -> tuple[Tensor, Tensor]:
         """Positions ``(*batch, P, 3)`` and position Jacobians ``(*batch, P, 3, n)``
         of link points, from one FK pass."""
-        return self._points(q, points, enforce_limits, jacobian=True)
+        return self.frames(q, enforce_limits).point_jacobians(points)
 
     def frames(self, q: Tensor, enforce_limits: bool | None = None) -> Frames:
         """One FK pass of ``q (*batch, n)``, queried for several point sets (positions,
@@ -256,10 +256,6 @@ class Kinematics:
         z = torch.einsum("jnab,jb->jna", tj[..., :3, :3], chain.axes)
         return z, tj[..., :3, 3]
 
-    def _points(self, q, points: LinkPoints, enforce_limits, jacobian: bool):
-        frames = self.frames(q, enforce_limits)
-        return frames.point_jacobians(points) if jacobian else (frames.points(points), None)
-
 
 class Frames:
     """The frame poses of one FK pass (:meth:`Kinematics.frames`) and what follows
@@ -268,15 +264,22 @@ class Frames:
     def __init__(self, kin: Kinematics, tf: Tensor, q: Tensor) -> None:
         self.kin, self.tf, self.q = kin, tf, q  # tf (F, N, 4, 4), N = prod(batch)
         self._axes: tuple[Tensor, Tensor] | None = None
+        # per point set asked for (kept alive with it): frame indices, positions
+        self._placed: dict[int, tuple[LinkPoints, Tensor, Tensor]] = {}
 
     def _flat_points(self, points: LinkPoints) -> tuple[Tensor, Tensor]:
-        """Frame indices ``(P,)`` and base-frame positions ``(P, N, 3)``."""
+        """Frame indices ``(P,)`` and base-frame positions ``(P, N, 3)``, computed once
+        per point set (positions, then a Jacobian product, reuse them)."""
+        hit = self._placed.get(id(points))
+        if hit is not None and hit[0] is points:
+            return hit[1], hit[2]
         if not isinstance(points, LinkPoints):
             raise TypeError(f"points must be LinkPoints, got {type(points).__name__}")
         fidx = self.kin._frame_index(points.links).to(self.q.device)
         tp_ = self.tf[fidx]  # (P, N, 4, 4)
         pos = torch.einsum("pnab,pb->pna", tp_[..., :3, :3], points.offsets.to(self.q)) \
             + tp_[..., :3, 3]
+        self._placed[id(points)] = (points, fidx, pos)
         return fidx, pos
 
     def _joint_axes(self) -> tuple[Tensor, Tensor]:
