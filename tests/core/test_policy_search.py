@@ -139,10 +139,14 @@ def test_update_with_pinned_via_point_keeps_the_context_origin():
     step = reps.update(y, w, reward)
     assert (step.origin_shift.abs() < 3 * sd).all()
     assert step.kl == pytest.approx(0.5, rel=1e-4)
-    # ESS = 1 / sum p^2, and the Renyi-2 entropy log ESS is at most the Shannon entropy
-    # log N - KL: ESS <= N exp(-KL) (36.4 for N = 60, KL = 0.5)
+    # ESS = 1 / sum p^2, and the reported KL is that of the weights to the uniform
+    # sampling distribution, recomputed here in numpy (the bound ESS <= N exp(-KL)
+    # would follow from these two by Renyi <= Shannon, so it checks nothing more)
     assert step.ess == pytest.approx(1 / float(step.weights.square().sum()), rel=1e-9)
-    assert 1 < step.ess <= 60 * math.exp(-step.kl) * (1 + 1e-9)
+    p = step.weights.numpy()
+    assert p.sum() == pytest.approx(1.0, rel=1e-12) and (p > 0).all()
+    assert step.kl == pytest.approx(float(np.sum(p * np.log(len(p) * p))), rel=1e-9)
+    assert 1 < step.ess < len(p)
     # the policy still passes through the context at the exploration time
     m = model(y).mean_trajectory(model.explore_t)
     assert ((m - y).abs().amax(0) < miss + 3 * sd).all()
