@@ -67,3 +67,24 @@ def test_lerobot_states_equal_the_mcap_joint_states(run):
     for e, r in enumerate(solved):
         np.testing.assert_array_equal(state[ep == e][:, :7], r.q.numpy().astype(np.float32))
         assert env.shape[1] == recipe.env_dim  # targets, bottles, radii, xi
+
+
+@pytest.mark.parametrize("retries", ["all", "other side only"])
+def test_the_issue_check_seed_11_solves_every_reach(tmp_path, monkeypatch, retries):
+    # `torchpromp generate --n 40 --seed 11` is one shard of 40. Its reach 23, lifted with
+    # the default posture weight and then from the elbow's other side, keeps the forearm
+    # 0.4 mm inside a bottle's clearance near t = 7 s; the stiff-posture retry clears it
+    from torchpromp.jobs import shard as shard_mod
+    from torchpromp.jobs.generate import _prepare
+
+    if retries != "all":
+        monkeypatch.setattr(shard_mod, "RETRIES", shard_mod.RETRIES[:1])
+    recipe = load_recipe(DEFAULT_RECIPE).with_overrides(n_trajectories=40, seed=11)
+    model, seeds, sizes = _prepare(recipe)
+    assert sizes == [40]
+    res = shard_mod.run_shard(model, 0, 40, seeds[0], tmp_path)
+    if retries == "all":
+        assert res.status == {"solved": 40} and min(res.min_margin) >= -1e-6
+    else:
+        assert res.status == {"solved": 39, "clearance_violated": 1}
+        assert -1e-3 < res.min_margin[23] < -1e-6

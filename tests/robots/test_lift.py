@@ -67,3 +67,23 @@ def test_joints_near_their_limits_are_pulled_back_in_the_null_space():
     assert float(free[1]) > 0.1 and float(free[5]) > 0.05
     assert float(banded[5]) == 0.0 and float(banded[1]) < 0.5 * float(free[1])
     assert float(banded.sum()) < 0.5 * float(free.sum())
+
+
+def test_per_path_posture_and_buffer_equal_separate_lifts():
+    # variants of one path in one call: the same joints as one call per variant
+    kin = Kinematics(wam7())
+    xy = _paths()[:1].expand(3, -1, -1)
+    pts, radii = wam7_arm_points()
+    obs = torch.tensor([[0.5, 0.12, -0.3]], dtype=F64).expand(3, 1, 3)
+    kw = dict(points=pts, point_radii=radii, obstacles=obs,
+              obstacle_radii=torch.full((3, 1), 0.03, dtype=F64), shape="cylinder",
+              bottom=-0.05, top=0.2, clearance=0.01)
+    posture = torch.tensor([0.05, 1.0, 0.3], dtype=F64)
+    buffer = torch.tensor([0.05, 0.05, 0.1], dtype=F64)
+    together = lift_plane(kin, xy, -0.3, Q_HOME, posture=posture, buffer=buffer, **kw)
+    for i in range(3):
+        one = {**kw, "obstacles": obs[i:i + 1], "obstacle_radii": kw["obstacle_radii"][i:i + 1]}
+        alone = lift_plane(kin, xy[i:i + 1], -0.3, Q_HOME, posture=float(posture[i]),
+                           buffer=float(buffer[i]), **one)
+        torch.testing.assert_close(together.q[i], alone.q[0], rtol=0, atol=1e-10)
+    assert float((together.q[1] - together.q[0]).abs().max()) > 1e-3  # the weight acts

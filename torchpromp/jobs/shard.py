@@ -143,18 +143,29 @@ def arm_margin(model: Model, q: Tensor, obs3: Tensor, radii: Tensor) -> Tensor:
     return (d - model.arm_radii[:, None] - o.clearance).amin((-2, -1))
 
 
-def _lift(model: Model, xy: Tensor, obs3: Tensor, radii: Tensor, other_side: bool = False):
+# A lift that fails (IK lost, or a link inside a clearance) is tried again from each of
+# these variants of its null-space goals, all in one batched lift, and keeps the best:
+# the elbow started on the obstacles' other side, or held to its start posture's swivel
+# 20 times harder (lift_plane's posture; too stiff for every reach: 98.0 % of 1,100
+# default-recipe reaches solved with it, against 98.6 %, but it clears 10 of the 15
+# that the default posture leaves inside a clearance).
+RETRIES = ({"other_side": True}, {"posture": 1.0})
+
+
+def _lift(model: Model, xy: Tensor, obs3: Tensor, radii: Tensor,
+          other_side: bool | Tensor = False, posture: float | Tensor | None = None):
     """Plane paths ``(n, T, 2)`` -> joints ``(n, T, 7)`` by differential IK, the arm kept
     clear in the null space; returns the :class:`~torchpromp.robots.ik.PlaneLift`.
-    ``other_side``: start from the posture with the elbow on the other side."""
+    ``other_side`` (a bool or one per path ``(n,)``): start from the posture with the
+    elbow on the other side; ``posture``: lift_plane's posture weight (or one per path)."""
     from ..robots.ik import lift_plane
     from ..robots.wam import wam7_mirror_posture
 
     o, ts = model.recipe.obstacles, model.recipe.task_space
-    kw = {}
+    kw = {} if posture is None else {"posture": posture}
     home = model.q_home.expand(xy.shape[0], -1)
     if model.arm_points is not None and o.count:
-        kw = dict(points=model.arm_points, point_radii=model.arm_radii, obstacles=obs3,
+        kw.update(points=model.arm_points, point_radii=model.arm_radii, obstacles=obs3,
                   obstacle_radii=radii, shape=o.shape, bottom=o.bottom, top=o.top,
                   clearance=o.clearance)
         if o.shape == "cylinder":  # the upper arm can rise over a bottle's top
@@ -169,26 +180,37 @@ def _lift(model: Model, xy: Tensor, obs3: Tensor, radii: Tensor, other_side: boo
         side = xy[rows, frame, 1] - obs3[rows, which, 1]  # > 0: flange passes at +y
         elbow_y = float(model.kin.points(model.q_home, model.arm_points)[
             model.arm_points.links.index("wam_link4"), 1])
-        flip = ((side * elbow_y) < 0) != other_side
+        flip = ((side * elbow_y) < 0) != torch.as_tensor(other_side)
         home = torch.where(flip[:, None], wam7_mirror_posture(home), home)
     return lift_plane(model.kin, xy, ts.height, home, **kw)
 
 
-def _retry_other_side(model: Model, plane: Tensor, obs3: Tensor, radii: Tensor, q: Tensor,
-                      lost: Tensor, feasible: Tensor) -> tuple[Tensor, Tensor]:
-    """A lift that failed (IK lost) or leaves a link inside a clearance, from the
-    elbow-away posture, gets one more try from its mirror image (the arm then passes
-    on the obstacles' other side); the retry is kept where it is better."""
+def _retry_lift(model: Model, plane: Tensor, obs3: Tensor, radii: Tensor, q: Tensor,
+                lost: Tensor, feasible: Tensor) -> tuple[Tensor, Tensor]:
+    """A lift that failed (IK lost) or leaves a link inside a clearance is lifted again
+    from every variant in :data:`RETRIES` (one batched call); it keeps the variant with
+    the largest whole-arm margin where that is better than its own."""
     margin = arm_margin(model, q, obs3, radii).amin(-1)  # (n,) the true geometry
     redo = (feasible & (lost | (margin < -1e-6))).nonzero().squeeze(-1)
     if redo.numel() == 0:
         return q, lost
-    again = _lift(model, plane[redo], obs3[redo], radii[redo], other_side=True)
-    again_lost = _lift_lost(again)
-    again_margin = arm_margin(model, again.q, obs3[redo], radii[redo]).amin(-1)
-    better = ~again_lost & (lost[redo] | (again_margin > margin[redo]))
+    from ..robots.ik import POSTURE
+
+    k, default = len(RETRIES), {"other_side": 0.0, "posture": POSTURE}
+    rows = redo.repeat(k)  # variant-major: (k * r,)
+    per = {name: torch.tensor([float(v.get(name, default[name])) for v in RETRIES],
+                              dtype=plane.dtype).repeat_interleave(redo.numel())
+           for name in default}
+    again = _lift(model, plane[rows], obs3[rows], radii[rows],
+                  other_side=per["other_side"] > 0, posture=per["posture"])
+    score = torch.where(_lift_lost(again), -math.inf,
+                        arm_margin(model, again.q, obs3[rows], radii[rows]).amin(-1))
+    best_score, best = score.view(k, -1).max(0)  # per failed lift, over the variants
+    own = torch.where(lost[redo], -math.inf, margin[redo])
+    better = best_score > own
+    pick = (best * redo.numel() + torch.arange(redo.numel()))[better]
     q, lost = q.clone(), lost.clone()
-    q[redo[better]] = again.q[better]
+    q[redo[better]] = again.q.view(-1, *q.shape[1:])[pick]
     lost[redo[better]] = False
     return q, lost
 
@@ -254,7 +276,7 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
         lifted = _lift(model, plane, obs3, radii)
         q, lost = lifted.q, _lift_lost(lifted)
         if recipe.obstacles.count and model.arm_points is not None:
-            q, lost = _retry_other_side(model, plane, obs3, radii, q, lost, feasible)
+            q, lost = _retry_lift(model, plane, obs3, radii, q, lost, feasible)
         qd = torch.gradient(q, spacing=1.0 / recipe.fps, dim=1, edge_order=2)[0]
         status = ["IK_FAILED" if b and f else s for s, b, f in
                   zip(status, lost.tolist(), feasible.tolist(), strict=True)]

@@ -40,6 +40,10 @@ def solve_ik(kin, x: Tensor, q_home: Tensor, iters: int = 200, damping: float = 
 
 
 
+#: lift_plane's default weight of the pull towards q_home in the null space.
+POSTURE = 0.05
+
+
 @dataclass
 class PlaneLift:
     """Result of :func:`lift_plane`.
@@ -62,7 +66,8 @@ def lift_plane(kin, xy: Tensor, height: float, q_home: Tensor, *, points=None,
                obstacle_radii: Tensor | None = None, shape: str = "sphere",
                bottom: float = 0.0, top: float = 0.0, clearance: float = 0.0,
                first_iters: int = 100, iters: int = 4, damping: float = 1e-3,
-               posture: float = 0.05, push: float = 20.0, buffer: float = 0.05,
+               posture: float | Tensor = POSTURE, push: float = 20.0,
+               buffer: float | Tensor = 0.05,
                rise: Tensor | None = None, limit_band: float = 0.15,
                limit_push: float = 1.0) -> PlaneLift:
     """Differential IK of plane paths: the flange on ``xy`` at ``z = height`` with the
@@ -90,7 +95,9 @@ def lift_plane(kin, xy: Tensor, height: float, q_home: Tensor, *, points=None,
     clamped to the limits at every step.
 
     xy ``(*B, T, 2)``; obstacles ``(*B, O, 3)``, obstacle_radii ``(*B, O)``;
-    q_home ``(7,)`` or one posture per path ``(*B, 7)``. Returns :class:`PlaneLift`.
+    q_home ``(7,)`` or one posture per path ``(*B, 7)``; ``posture`` and ``buffer`` a
+    float or one per path ``(*B,)`` (several variants of one path in one call).
+    Returns :class:`PlaneLift`.
     """
     from .clearance import obstacle_distance, obstacle_distance_grad
     from .kinematics import LinkPoints
@@ -104,6 +111,10 @@ def lift_plane(kin, xy: Tensor, height: float, q_home: Tensor, *, points=None,
     n = flat.shape[0]
     target = torch.cat([flat, torch.full_like(flat[..., :1], float(height))], -1)  # (N, T, 3)
     home = q_home.to(xy).expand(*batch, q_home.shape[-1]).reshape(n, -1)
+    posture = torch.as_tensor(posture, dtype=xy.dtype, device=xy.device).expand(batch) \
+        .reshape(n, 1)
+    buffer = torch.as_tensor(buffer, dtype=xy.dtype, device=xy.device).expand(batch) \
+        .reshape(n, 1, 1)
     lo, hi = kin.lower.to(xy), kin.upper.to(xy)
     eye5 = torch.eye(5, dtype=xy.dtype, device=xy.device)
     eye7 = torch.eye(home.shape[-1], dtype=xy.dtype, device=xy.device)
