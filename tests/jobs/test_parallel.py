@@ -232,3 +232,24 @@ def test_the_threaded_merge_is_the_sequential_one_whatever_order_shards_finish(t
     stopped.shard_done(1)  # shard 0 never finishes: the merges wait, then stop
     stopped.abort()
     assert stopped.n_trajectories == 0 and stopped.failed is None
+
+
+def test_a_prestarted_fork_server_gives_workers_one_thread_pools(tmp_path):
+    # a fresh interpreter, so that no fork server runs yet: the one started early (while
+    # the model is built) must carry the one-thread environment to the workers it forks
+    code = (
+        "import os\n"
+        "from torchpromp.jobs.parallel import LocalProcesses, prestart_workers\n"
+        "if __name__ == '__main__':\n"
+        "    os.environ['OMP_NUM_THREADS'] = '7'\n"
+        "    prestart_workers()\n"
+        "    assert os.environ['OMP_NUM_THREADS'] == '7'\n"
+        "    os.environ['MKL_NUM_THREADS'] = '5'\n"  # after the fork server started
+        "    with LocalProcesses(None, 1, fn=os.getenv) as ex:\n"
+        "        print(list(ex.imap(['OMP_NUM_THREADS', 'MKL_NUM_THREADS'])))\n")
+    script = tmp_path / "prestart.py"
+    script.write_text(code)
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                         timeout=120, env={**os.environ, "HF_HUB_OFFLINE": "1"})
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "['1', '1']"

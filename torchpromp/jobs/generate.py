@@ -70,6 +70,7 @@ from .parallel import (
     default_workers,
     make_executor,
     one_thread,
+    prestart_workers,
     ray_available,
     worker_stats,
 )
@@ -150,6 +151,8 @@ def _run_job_one_thread(recipe, out, n, seed, overwrite, resume, progress, plots
         recipe = dataclasses.replace(recipe, source=held.get("recipe_source", recipe.source))
     stage = _Stage()
     ours = resume  # the folder's manifest describes this run
+    if workers > 1 and ray is None:  # the workers' fork server starts while the model is built
+        prestart_workers()
     try:
         model, seeds, sizes = _prepare(recipe)
         with RunFolder(out, recipe, overwrite, resume, names) as folder:

@@ -50,7 +50,7 @@ from .shard import SHARD_DONE, ShardResult, peak_rss_mb, run_shard
 
 __all__ = ["ONE_THREAD_ENV", "RAY_INSTALL", "InProcess", "LocalProcesses", "RayTasks",
            "ShardRun", "ShardTask", "check_executor", "default_workers", "make_executor",
-           "one_thread", "ray_available", "run_task", "worker_stats"]
+           "one_thread", "prestart_workers", "ray_available", "run_task", "worker_stats"]
 
 RAY_INSTALL = "--ray needs Ray, an optional extra: pip install 'torchpromp[ray]'"
 
@@ -173,6 +173,18 @@ def _context():
     ctx = multiprocessing.get_context("forkserver")
     ctx.set_forkserver_preload([__name__])
     return ctx
+
+
+def prestart_workers() -> None:
+    """Start the fork server of :class:`LocalProcesses` now (it imports torch and
+    torchpromp, ~1.8 s), so that it is ready when the shards are: call it before
+    building the model. A no-op where workers are spawned, or it already runs."""
+    ctx = _context()
+    if ctx.get_start_method() == "forkserver":
+        from multiprocessing import forkserver
+
+        with _environ(ONE_THREAD_ENV):  # what the fork server's children inherit
+            forkserver.ensure_running()
 
 
 class LocalProcesses:
