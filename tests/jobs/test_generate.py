@@ -129,3 +129,34 @@ def test_bad_recipe_gets_a_clear_cli_error(tmp_path, capsys):
     code = main(["generate", str(bad), "--out", str(tmp_path / "o"), "--quiet"])
     assert code == 2
     assert "n_basis" in capsys.readouterr().err
+
+
+def test_the_bar_names_each_shard_stage_while_its_trajectories_are_not_done(recipe,
+                                                                             tmp_path):
+    # a shard's trajectories finish together (the stages are batched): until they do,
+    # the in-process bar's description says which stage runs, then it is reset
+    from torchpromp.jobs.export import export_shard_lerobot
+    from torchpromp.jobs.model import build_model
+    from torchpromp.jobs.parallel import ShardTask, run_task
+    from torchpromp.jobs.shard import PROGRESS_DESC
+
+    class Bar:
+        def __init__(self):
+            self.seen, self.n = [], 0
+
+        def set_description_str(self, text):
+            if not self.seen or self.seen[-1] != text:
+                self.seen.append(text)
+
+        def update(self, k):
+            self.n += k
+
+    small = recipe.with_overrides(n_trajectories=3, shard_size=3)
+    bar = Bar()
+    run_task(build_model(small), ShardTask(0, 3, 5, tmp_path / "s"), progress=bar,
+             shard_export=export_shard_lerobot)
+    stages = ["sampling the contexts", "conditioning", "avoiding the obstacles",
+              "checking the frames", "recording"]
+    assert bar.seen == [f"shard 0: {s}" for s in stages] + [PROGRESS_DESC, "shard 0: exporting",
+                                                          PROGRESS_DESC]
+    assert bar.n == 3

@@ -76,7 +76,7 @@ from .parallel import (
 )
 from .plots import plot_run
 from .recipe import Recipe, RecipeError, load_recipe
-from .shard import ShardResult, _load_done, _recorder_options, peak_rss_mb
+from .shard import PROGRESS_DESC, ShardResult, _load_done, _recorder_options, peak_rss_mb
 
 __all__ = ["JobInterrupted", "generate"]
 
@@ -221,7 +221,7 @@ def _generate(model: Model, seeds: list[int], sizes: list[int], out: Path, progr
                          _recorder_options(model))
     results: list[ShardResult] = []
     runs: list[ShardRun] = []
-    bar = tqdm(total=recipe.n_trajectories, desc="trajectories", unit="traj",
+    bar = tqdm(total=recipe.n_trajectories, desc=PROGRESS_DESC, unit="traj",
                disable=not progress)
     t_shards = time.perf_counter()
     try:

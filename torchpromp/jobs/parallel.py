@@ -46,7 +46,7 @@ from tqdm import tqdm
 
 from .._linalg import one_thread
 from .model import Model
-from .shard import SHARD_DONE, ShardResult, peak_rss_mb, run_shard
+from .shard import PROGRESS_DESC, SHARD_DONE, ShardResult, peak_rss_mb, run_shard
 
 __all__ = ["ONE_THREAD_ENV", "RAY_INSTALL", "InProcess", "LocalProcesses", "RayTasks",
            "ShardRun", "ShardTask", "check_executor", "default_workers", "make_executor",
@@ -122,7 +122,11 @@ def run_task(model: Model, task: ShardTask, shard_dir: Path | None = None,
     with one_thread():
         result = run_shard(model, task.index, task.n, task.seed, shard_dir, progress)
         if shard_export is not None:
+            if progress is not None:
+                progress.set_description_str(f"shard {task.index}: exporting")
             shard_export(model, shard_dir)
+            if progress is not None:
+                progress.set_description_str(PROGRESS_DESC)
     return ShardRun(result, f"{socket.gethostname()}:{os.getpid()}", time.perf_counter() - wall,
                     time.process_time() - cpu, peak_rss_mb())
 

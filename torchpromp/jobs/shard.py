@@ -23,6 +23,8 @@ from .outdir import atomic_write_text, read_json
 from .recipe import Recipe
 
 SHARD_DONE = "done.json"
+#: the progress bar's description between shards
+PROGRESS_DESC = "trajectories"
 
 
 @dataclass
@@ -230,13 +232,18 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
     rss: dict[str, float] = {}
     clock = time.perf_counter()
 
-    def lap(stage: str) -> None:
+    def lap(stage: str, next_stage: str | None = None) -> None:
         nonlocal clock
         now = time.perf_counter()
         secs[stage] += now - clock
         rss[stage] = peak_rss_mb()
         clock = now
+        if progress is not None:  # a shard's trajectories finish together: say what runs
+            progress.set_description_str(f"shard {index}: {next_stage}" if next_stage
+                                         else PROGRESS_DESC)
 
+    if progress is not None:
+        progress.set_description_str(f"shard {index}: sampling the contexts")
     gen = torch.Generator().manual_seed(seed)
     t = recipe.times(F64)
     targets = sample_targets(recipe, n, prior=model.prior, generator=gen)  # (n, P, k)
@@ -246,7 +253,7 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
     if lo != hi:  # each trajectory's confidence in its exploration points (Eq. 13)
         xi = lo + (hi - lo) * torch.rand(n, len(recipe.explore), dtype=F64, generator=gen)
     y = _targets_to_primitive(model, targets)
-    lap("context")
+    lap("context", "conditioning")
     # the contextual ProMP of every context in one call (Eq. 11); a shared xi shares
     # Eq. 13's covariance, which the model computed once
     means = model.ctx.mean_of(y)
@@ -256,12 +263,12 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
         cov = model.ctx(y, xi if xi is not None else torch.full(
             (n, len(recipe.explore)), lo, dtype=F64)).cov
     dist = ProMP(means, cov, model.prior.basis, model.prior.duration, validate=False)
-    lap("conditioning")
+    lap("conditioning", "avoiding the obstacles")
     if recipe.obstacles.count:
         weights, status = _avoid(model, dist, obs, radii, t)
     else:
         weights, status = means, ["NO_OBSTACLES"] * n
-    lap("avoidance")
+    lap("avoidance", "lifting to the joints" if recipe.lifted else "checking the frames")
     feasible = torch.isfinite(weights).all(-1)
     # an infeasible problem keeps the unavoided mean, marked as such
     weights = torch.where(feasible[:, None], weights, means)
@@ -321,7 +328,7 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
         status = ["CLEARANCE_VIOLATED" if v else s for s, v in zip(status, violated.tolist(),
                                                                    strict=True)]
         feasible = feasible & ~violated
-    lap("kinematics")
+    lap("kinematics", "recording")
 
     shard_dir.mkdir(parents=True, exist_ok=True)
     meta = {"recipe": recipe.source, "seed": str(recipe.seed), "shard": str(index),
