@@ -7,7 +7,8 @@ properties the default job must have: the solved fraction (>= 98 %), every solve
 trajectory's whole arm clear of every bottle at every frame (recomputed here from the
 recorded joints by forward kinematics and the cylinders' exact distance), the flange
 within 1 cm of the plane at every frame, and the LeRobot states equal to the MCAP's
-joint states.
+joint states. The JSON also has the largest joint speed (frame to frame) of the solved
+trajectories.
 """
 
 from __future__ import annotations
@@ -45,8 +46,9 @@ def main() -> None:
     o, h = recipe.obstacles, recipe.task_space.height
     rec = read_recording(out / "trajectories.mcap")
     solved = [r for r in rec.trajectories if r.info["feasible"]]
-    margins, plane, target = [], [], []
+    margins, plane, target, speed = [], [], [], []
     for r in solved:
+        speed.append(float(r.q.diff(dim=0).abs().max()) * recipe.fps)  # rad/s
         target.append(float((r.context["plane_path"][-1] - r.context["targets"][-1]).norm()))
         pts = model.kin.points(r.q, model.arm_points)  # (T, P, 3)
         obs3 = torch.cat([r.obstacles, torch.full_like(r.obstacles[:, :1], h)], -1)
@@ -67,6 +69,7 @@ def main() -> None:
         "min_whole_arm_margin_m": min(margins) if margins else None,
         "max_flange_plane_error_m": max(plane) if plane else None,
         "max_end_point_error_m": max(target) if target else None,
+        "max_joint_speed_rad_s": max(speed) if speed else None,  # frame to frame
         "lerobot_states_equal_mcap": bool(equal) and ds.meta.total_episodes == len(solved),
         "seconds_total": summary["seconds"]["total"],
     }

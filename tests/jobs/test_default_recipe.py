@@ -73,7 +73,7 @@ def test_lerobot_states_equal_the_mcap_joint_states(run):
 def test_the_issue_check_seed_11_solves_every_reach(tmp_path, monkeypatch, retries):
     # `torchpromp generate --n 40 --seed 11` is one shard of 40. Its reach 23, lifted with
     # the default posture weight and then from the elbow's other side, keeps the forearm
-    # 0.4 mm inside a bottle's clearance near t = 7 s; the stiff-posture retry clears it
+    # about 1 mm inside a bottle's clearance near t = 7 s; the stiff-posture retry clears it
     from torchpromp.jobs import shard as shard_mod
     from torchpromp.jobs.generate import _prepare
 
@@ -85,6 +85,10 @@ def test_the_issue_check_seed_11_solves_every_reach(tmp_path, monkeypatch, retri
     res = shard_mod.run_shard(model, 0, 40, seeds[0], tmp_path)
     if retries == "all":
         assert res.status == {"solved": 40} and min(res.min_margin) >= -1e-6
+        # no joint swings faster than 1.5 rad/s (lift_plane's max_swing; without it
+        # three of these reaches pass 2 rad/s)
+        for r in read_recording(tmp_path / "trajectories.mcap").trajectories:
+            assert float(r.q.diff(dim=0).abs().max()) * recipe.fps < 1.5
     else:
         assert res.status == {"solved": 39, "clearance_violated": 1}
-        assert -1e-3 < res.min_margin[23] < -1e-6
+        assert -5e-3 < res.min_margin[23] < -1e-6

@@ -87,3 +87,25 @@ def test_per_path_posture_and_buffer_equal_separate_lifts():
                            buffer=float(buffer[i]), **one)
         torch.testing.assert_close(together.q[i], alone.q[0], rtol=0, atol=1e-10)
     assert float((together.q[1] - together.q[0]).abs().max()) > 1e-3  # the weight acts
+
+
+def test_the_swing_cap_bounds_the_null_space_step_and_keeps_the_margin():
+    # a strong push swings the elbow fast when the arm nears the bottle; the cap keeps
+    # each frame's joint step within the task's own step plus two capped steps
+    kin = Kinematics(wam7())
+    xy = _paths(161)  # 20 frames/s
+    pts, radii = wam7_arm_points()
+    obs = torch.tensor([[0.5, 0.12, -0.3]], dtype=F64).expand(2, 1, 3)
+    kw = dict(points=pts, point_radii=radii, obstacles=obs,
+              obstacle_radii=torch.full((2, 1), 0.03, dtype=F64), shape="cylinder",
+              bottom=-0.05, top=0.2, clearance=0.01, push=100.0)
+    free = lift_plane(kin, xy, -0.3, Q_HOME, max_swing=None, **kw)
+    capped = lift_plane(kin, xy, -0.3, Q_HOME, max_swing=0.02, **kw)
+    task = lift_plane(kin, xy, -0.3, Q_HOME, max_swing=None,
+                      **{**kw, "push": 0.0, "posture": 0.0, "limit_band": 0.0})
+    step = {k: float(r.q.diff(dim=1).abs().max()) for k, r in
+            (("free", free), ("capped", capped), ("task", task))}
+    assert step["free"] > 0.1  # the elbow's swing: over 2 rad/s
+    assert step["capped"] <= step["task"] + 2 * 0.02 + 1e-3
+    assert float(capped.margin.min()) >= float(free.margin.min()) - 1e-3
+    assert float(capped.plane_error.max()) <= float(free.plane_error.max()) + 1e-9

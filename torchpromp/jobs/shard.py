@@ -148,9 +148,9 @@ def arm_margin(model: Model, q: Tensor, obs3: Tensor, radii: Tensor) -> Tensor:
 # A lift that fails (IK lost, or a link inside a clearance) is tried again from each of
 # these variants of its null-space goals, all in one batched lift, and keeps the best:
 # the elbow started on the obstacles' other side, or held to its start posture's swivel
-# 20 times harder (lift_plane's posture; too stiff for every reach: 98.0 % of 1,100
-# default-recipe reaches solved with it, against 98.6 %, but it clears 10 of the 15
-# that the default posture leaves inside a clearance).
+# 20 times harder (lift_plane's posture). Over 1,100 default-recipe reaches: 98.6 %
+# solved with the first alone, 98.9 % with the stiff posture for every reach, 99.5 %
+# with it as a retry (it clears 10 of the 15 that the default posture leaves inside).
 RETRIES = ({"other_side": True}, {"posture": 1.0})
 
 
