@@ -1,6 +1,7 @@
 """Differential IK of plane paths: flange in the plane, tool vertical, joints in limits,
 and the arm pushed clear of a bottle in the null space."""
 
+import pytest
 import torch
 
 from torchpromp.prior import min_jerk
@@ -109,3 +110,14 @@ def test_the_swing_cap_bounds_the_null_space_step_and_keeps_the_margin():
     assert step["capped"] <= step["task"] + 2 * 0.02 + 1e-3
     assert float(capped.margin.min()) >= float(free.margin.min()) - 1e-3
     assert float(capped.plane_error.max()) <= float(free.plane_error.max()) + 1e-9
+
+
+def test_bad_per_path_weights_and_swing_cap_are_refused_by_name():
+    kin = Kinematics(wam7())
+    xy = _paths(5)
+    with pytest.raises(ValueError, match=r"posture must be a float or one value per path \(2,\)"):
+        lift_plane(kin, xy, -0.3, Q_HOME, posture=torch.ones(3, dtype=F64))
+    with pytest.raises(ValueError, match="buffer must be finite"):
+        lift_plane(kin, xy, -0.3, Q_HOME, buffer=float("nan"))
+    with pytest.raises(ValueError, match="max_swing must be a positive number"):
+        lift_plane(kin, xy, -0.3, Q_HOME, max_swing=0.0)

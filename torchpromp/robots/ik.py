@@ -114,10 +114,11 @@ def lift_plane(kin, xy: Tensor, height: float, q_home: Tensor, *, points=None,
     n = flat.shape[0]
     target = torch.cat([flat, torch.full_like(flat[..., :1], float(height))], -1)  # (N, T, 3)
     home = q_home.to(xy).expand(*batch, q_home.shape[-1]).reshape(n, -1)
-    posture = torch.as_tensor(posture, dtype=xy.dtype, device=xy.device).expand(batch) \
-        .reshape(n, 1)
-    buffer = torch.as_tensor(buffer, dtype=xy.dtype, device=xy.device).expand(batch) \
-        .reshape(n, 1, 1)
+    posture = _per_path(posture, "posture", batch, xy).reshape(n, 1)
+    buffer = _per_path(buffer, "buffer", batch, xy).reshape(n, 1, 1)
+    if max_swing is not None and not (isinstance(max_swing, int | float) and max_swing > 0):
+        raise ValueError(f"max_swing must be a positive number of radians or None, got "
+                         f"{max_swing!r}")
     lo, hi = kin.lower.to(xy), kin.upper.to(xy)
     eye5 = torch.eye(5, dtype=xy.dtype, device=xy.device)
     eye7 = torch.eye(home.shape[-1], dtype=xy.dtype, device=xy.device)
@@ -185,3 +186,14 @@ def lift_plane(kin, xy: Tensor, height: float, q_home: Tensor, *, points=None,
                      torch.stack(p_err, -1).reshape(shape_bt),
                      torch.stack(a_err, -1).reshape(shape_bt),
                      torch.stack(marg, -1).reshape(shape_bt))
+
+
+def _per_path(value: float | Tensor, name: str, batch: torch.Size, like: Tensor) -> Tensor:
+    """A float, or one value per path ``batch``, as a tensor of shape ``batch``."""
+    v = torch.as_tensor(value, dtype=like.dtype, device=like.device)
+    if v.ndim and v.shape != batch:
+        raise ValueError(f"{name} must be a float or one value per path {tuple(batch)}, got "
+                         f"shape {tuple(v.shape)}")
+    if not bool(torch.isfinite(v).all()):
+        raise ValueError(f"{name} must be finite")
+    return v.expand(batch)
