@@ -17,6 +17,7 @@ from typing import IO, Any
 import numpy as np
 import torch
 from mcap import __version__ as _mcap_version
+from mcap.data_stream import RecordBuilder
 from mcap.writer import Writer
 from torch import Tensor
 
@@ -112,6 +113,7 @@ class _Sink:
         self.writer = Writer(stream, chunk_size=_NO_AUTO_CHUNK,
                              compression=_COMPRESSION[compression],
                              enable_crcs=True, enable_data_crcs=True)
+        _pack_chunk_indexes(self.writer)
         self.writer.start(profile="", library=library)
         for name, data in metadata:
             self.writer.add_metadata(name, data)
@@ -133,6 +135,43 @@ class _Sink:
 
     def finish(self) -> None:
         self.writer.finish()
+
+
+class _PackedChunkIndexes:
+    """Stands in for mcap ``Writer``'s list of chunk indexes, which it keeps until it
+    writes the summary: as ``ChunkIndex`` objects they take ~0.65 KB a chunk (a chunk a
+    trajectory: 65 MB for a merged file of 100,000 trajectories), as their serialized
+    records ~140 B in one buffer. The summary gets the same bytes: ``Writer.finish``
+    iterates the list and writes each entry, and this yields one entry, the buffer."""
+
+    def __init__(self) -> None:
+        self._records = bytearray()
+        self._count = 0
+
+    def append(self, index) -> None:
+        builder = RecordBuilder()
+        index.write(builder)
+        self._records += builder.end()
+        self._count += 1
+
+    def __len__(self) -> int:
+        return self._count
+
+    def __iter__(self):
+        yield self
+
+    def write(self, builder: RecordBuilder) -> None:
+        builder.write(bytes(self._records))
+
+
+def _pack_chunk_indexes(writer: Writer) -> None:
+    """Swap ``writer``'s chunk-index list for :class:`_PackedChunkIndexes` (a private
+    attribute of mcap's ``Writer``; where a version names it otherwise, the list stays
+    and only the memory differs)."""
+    name = "_Writer__chunk_indices"
+    current = getattr(writer, name, None)
+    if isinstance(current, list) and not current:
+        setattr(writer, name, _PackedChunkIndexes())
 
 
 def _library_version() -> str:
