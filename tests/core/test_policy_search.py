@@ -136,6 +136,7 @@ def test_update_with_pinned_via_point_keeps_the_context_origin():
     sd = model(y[:1]).marginals(model.explore_t, noise=False)[1][0, 0].diagonal().sqrt()
     # the polynomial model itself misses the via-point by a little (Eq. 11 is a fit)
     miss = (model(y).mean_trajectory(model.explore_t) - y).abs().amax(0)
+    phi = polynomial_features(model.context(y), reps.baseline_degree).numpy()
     step = reps.update(y, w, reward)
     assert (step.origin_shift.abs() < 3 * sd).all()
     assert step.kl == pytest.approx(0.5, rel=1e-4)
@@ -146,7 +147,13 @@ def test_update_with_pinned_via_point_keeps_the_context_origin():
     p = step.weights.numpy()
     assert p.sum() == pytest.approx(1.0, rel=1e-12) and (p > 0).all()
     assert step.kl == pytest.approx(float(np.sum(p * np.log(len(p) * p))), rel=1e-9)
-    assert 1 < step.ess < len(p)
+    # the weights are the dual's Gibbs distribution exp((R - phi theta) / eta), and at
+    # the dual's optimum in theta they match the contexts' mean features (Kupcsik et
+    # al. 2013, Eq. 5): both recomputed here from the reported eta and theta
+    phi_c = phi - phi.mean(0)
+    gibbs = np.exp((reward.numpy() - phi_c @ step.theta.numpy()) / step.eta)
+    np.testing.assert_allclose(p, gibbs / gibbs.sum(), rtol=1e-8)
+    np.testing.assert_allclose(p @ phi, phi.mean(0), atol=1e-6 * np.abs(phi).max())
     # the policy still passes through the context at the exploration time
     m = model(y).mean_trajectory(model.explore_t)
     assert ((m - y).abs().amax(0) < miss + 3 * sd).all()
