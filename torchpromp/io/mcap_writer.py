@@ -161,7 +161,7 @@ class _PackedChunkIndexes:
         yield self
 
     def write(self, builder: RecordBuilder) -> None:
-        builder.write(bytes(self._records))
+        builder.write(self._records)
 
 
 def _pack_chunk_indexes(writer: Writer) -> None:

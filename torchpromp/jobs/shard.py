@@ -198,21 +198,21 @@ def _retry_lift(model: Model, plane: Tensor, obs3: Tensor, radii: Tensor, q: Ten
         return q, lost
     from ..robots.ik import POSTURE
 
-    k, default = len(RETRIES), {"other_side": 0.0, "posture": POSTURE}
+    k, r = len(RETRIES), redo.numel()
     rows = redo.repeat(k)  # variant-major: (k * r,)
-    per = {name: torch.tensor([float(v.get(name, default[name])) for v in RETRIES],
-                              dtype=plane.dtype).repeat_interleave(redo.numel())
-           for name in default}
+    sides = torch.tensor([bool(v.get("other_side", False)) for v in RETRIES])
+    postures = torch.tensor([float(v.get("posture", POSTURE)) for v in RETRIES],
+                            dtype=plane.dtype)
     again = _lift(model, plane[rows], obs3[rows], radii[rows],
-                  other_side=per["other_side"] > 0, posture=per["posture"])
+                  other_side=sides.repeat_interleave(r), posture=postures.repeat_interleave(r))
     score = torch.where(_lift_lost(again), -math.inf,
                         arm_margin(model, again.q, obs3[rows], radii[rows]).amin(-1))
-    best_score, best = score.view(k, -1).max(0)  # per failed lift, over the variants
+    best_score, best = score.view(k, r).max(0)  # per failed lift, over the variants
     own = torch.where(lost[redo], -math.inf, margin[redo])
     better = best_score > own
-    pick = (best * redo.numel() + torch.arange(redo.numel()))[better]
+    pick = (best * r + torch.arange(r))[better]
     q, lost = q.clone(), lost.clone()
-    q[redo[better]] = again.q.view(-1, *q.shape[1:])[pick]
+    q[redo[better]] = again.q[pick]
     lost[redo[better]] = False
     return q, lost
 
