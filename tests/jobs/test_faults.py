@@ -32,6 +32,7 @@ from torchpromp.jobs.outdir import (
     OutDirBusy,
     OutDirNotEmpty,
     ResumeMismatch,
+    atomic_write_json,
     atomic_write_text,
 )
 from torchpromp.jobs.recipe import RecipeError
@@ -208,18 +209,31 @@ def test_a_folder_in_use_is_refused_naming_the_pid_and_a_stale_lock_is_taken_ove
 
 
 # ------------------------------------------------------ 4. atomic markers
-def test_atomic_write_leaves_the_old_file_when_the_write_fails(tmp_path, monkeypatch):
+@pytest.mark.parametrize("write", [lambda p, d: atomic_write_text(p, json.dumps(d)),
+                                   atomic_write_json], ids=["text", "json"])
+def test_atomic_write_leaves_the_old_file_when_the_write_fails(tmp_path, monkeypatch, write):
     path = tmp_path / "done.json"
-    atomic_write_text(path, '{"old": 1}')
+    write(path, {"old": 1})
 
     def full(*args):
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(outdir.os, "replace", full)
-    with pytest.raises(OSError, match="No space"):
-        atomic_write_text(path, '{"new": 2}')
-    assert path.read_text() == '{"old": 1}'
+    with monkeypatch.context() as m:
+        m.setattr(outdir.os, "replace", full)
+        with pytest.raises(OSError, match="No space"):
+            write(path, {"new": 2})
+    with pytest.raises(TypeError, match="not JSON serializable"):  # fails half-way through
+        write(path, {"new": [2.0] * 1000 + [object()]})
+    assert json.loads(path.read_text()) == {"old": 1}
     assert [p.name for p in tmp_path.iterdir()] == ["done.json"]  # no temporary left
+
+
+def test_atomic_write_json_writes_what_json_dumps_gives(tmp_path):
+    data = {"b": [0.1 * k for k in range(2000)], "a": {"x": None, "y": "é"}, "c": [[]]}
+    atomic_write_json(tmp_path / "s.json", data)
+    assert (tmp_path / "s.json").read_text(encoding="utf-8") == json.dumps(data, indent=2)
+    atomic_write_json(tmp_path / "s.json", data, indent=None)
+    assert (tmp_path / "s.json").read_text(encoding="utf-8") == json.dumps(data)
 
 
 @pytest.mark.parametrize("damage", ["torn", "empty", "not_json_object", "no_recording"])
@@ -477,7 +491,7 @@ _KILL = textwrap.dedent("""
     owner, name = {"record": (Recorder, "write_trajectory"),
                    "marker": (outdir.os, "replace"),
                    "lerobot": (LeRobotWriter, "add_episode"),
-                   "summary": (g, "atomic_write_text")}[stage]
+                   "summary": (g, "atomic_write_json")}[stage]
     orig, calls = getattr(owner, name), [0]
     def killer(*a, **kw):
         calls[0] += 1

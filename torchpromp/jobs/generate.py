@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import shutil
 import sys
@@ -57,7 +56,7 @@ from .outdir import (
     Names,
     OutDirError,
     RunFolder,
-    atomic_write_text,
+    atomic_write_json,
     check_out,
     completed_shards,
     remove_path,
@@ -307,7 +306,7 @@ def _generate(model: Model, seeds: list[int], sizes: list[int], out: Path, progr
         "outputs": {"mcap": "trajectories.mcap", "lerobot": "lerobot" if n_episodes else None,
                     "plots": "plots" if plots else None},
     }
-    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
+    atomic_write_json(out / "summary.json", summary)
     if plots:
         stage.name = "plotting"
         plot_run(mcap, recipe, out / "plots")

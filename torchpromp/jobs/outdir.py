@@ -29,10 +29,10 @@ import json
 import os
 import shutil
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 try:  # POSIX; elsewhere the lock only records the PID (no mutual exclusion)
     import fcntl
@@ -53,6 +53,7 @@ __all__ = [
     "OutDirNotEmpty",
     "ResumeMismatch",
     "RunFolder",
+    "atomic_write_json",
     "atomic_write_text",
     "check_out",
     "completed_shards",
@@ -114,11 +115,22 @@ CLI_NAMES = Names("--out", "--overwrite", "--resume", "--n", "--seed", "output.s
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` to ``path`` so that readers see the old file or the new one:
     a temporary file in the same folder, flushed and fsynced, then renamed."""
+    _atomic_write(path, lambda f: f.write(text))
+
+
+def atomic_write_json(path: str | os.PathLike, data: Any, indent: int | None = 2) -> None:
+    """:func:`atomic_write_text` of ``json.dumps(data, indent=indent)``, encoded into the
+    file piece by piece: a summary listing 10^6 trajectories' margins would otherwise
+    hold its whole text (and ~100 MB of pieces, with ``indent``) in memory at once."""
+    _atomic_write(path, lambda f: json.dump(data, f, indent=indent))
+
+
+def _atomic_write(path: str | os.PathLike, write: Callable[[TextIO], object]) -> None:
     path = Path(path)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         with open(tmp, "w", encoding="utf-8") as f:
-            f.write(text)
+            write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)

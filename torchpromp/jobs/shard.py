@@ -7,6 +7,7 @@ import json
 import math
 import sys
 import time
+from array import array
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,7 +35,8 @@ class ShardResult:
     status: Counter
     seconds: dict[str, float]
     feasible: int
-    min_margin: list[float] = field(default_factory=list)  # whole-arm margin per trajectory
+    # whole-arm margin per trajectory: 8 B each (as Python floats in a list, 32 B)
+    min_margin: array = field(default_factory=lambda: array("d"))
     peak_rss_mb: dict[str, float] = field(default_factory=dict)  # at each stage's end
 
 
@@ -357,9 +359,9 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
             if progress is not None:
                 progress.update(1)
     lap("recording")
-    margins = [float(x) for x in margin] if recipe.obstacles.count else []
+    margins = margin.tolist() if recipe.obstacles.count else []
     result = ShardResult(index, n, Counter(s.lower() for s in status), dict(secs),
-                         int(feasible.sum()), margins, rss)
+                         int(feasible.sum()), array("d", margins), rss)
     atomic_write_text(shard_dir / SHARD_DONE, json.dumps(
         {"index": index, "n": n, "seed": seed, "feasible": result.feasible,
          "status": dict(result.status), "seconds": result.seconds,
@@ -385,7 +387,7 @@ def _load_done(shard_dir: Path) -> ShardResult | None:
     try:
         return ShardResult(int(d["index"]), int(d["n"]), Counter(d["status"]),
                            dict(d["seconds"]), int(d["feasible"]),
-                           [float(x) for x in d.get("min_margin", [])],
+                           array("d", map(float, d.get("min_margin", []))),
                            dict(d.get("peak_rss_mb", {})))
     except (KeyError, TypeError, ValueError):
         return None
