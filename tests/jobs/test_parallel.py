@@ -189,6 +189,14 @@ def test_ray_shard_files_are_written_done_json_last(tmp_path, monkeypatch):
     assert (shard / "lerobot" / "data.parquet").read_bytes() == b"y"
 
 
+def test_workers_start_with_what_their_first_shard_imports_already_imported():
+    # the fork server imports them once for every worker (2 s of lerobot a worker)
+    pytest.importorskip("lerobot")
+    probes = [f"{m!r} in __import__('sys').modules" for m in parallel.WORKER_PRELOAD]
+    with LocalProcesses(None, 1, fn=eval) as ex:
+        assert list(ex.imap(probes)) == [True] * len(probes)
+
+
 def test_workers_start_with_one_thread_pools_and_the_driver_env_is_restored(monkeypatch):
     monkeypatch.setenv("OPENBLAS_NUM_THREADS", "7")
     monkeypatch.delenv("MKL_NUM_THREADS", raising=False)

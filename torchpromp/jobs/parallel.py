@@ -152,6 +152,13 @@ class InProcess:
             yield run_task(self.model, task, progress=progress, shard_export=self.shard_export)
 
 
+# What a worker imports on its first shard beyond this module, imported once by the fork
+# server instead (its children share them): lerobot's dataset side, for the shard's own
+# LeRobot export (2.1 s a worker, measured), and torch's symbolic shapes, which
+# torch.broadcast_shapes imports on its first call. A module that is not installed is
+# skipped (the fork server ignores an ImportError).
+WORKER_PRELOAD = ("lerobot.datasets.lerobot_dataset", "torch.fx.experimental.symbolic_shapes")
+
 # the model and export hook of a local worker process, set once by _init_worker
 _WORKER: dict = {}
 
@@ -175,7 +182,7 @@ def _context():
     if "forkserver" not in multiprocessing.get_all_start_methods():  # Windows
         return multiprocessing.get_context("spawn")
     ctx = multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload([__name__])
+    ctx.set_forkserver_preload([__name__, *WORKER_PRELOAD])
     return ctx
 
 
