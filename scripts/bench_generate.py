@@ -17,6 +17,14 @@ counted); peak RSS of the driver and of the largest worker; seconds per stage
     python scripts/bench_generate.py --n 200 --workers 1 2 --no-ray --json runs/bench.json
     python scripts/bench_generate.py --n 1000 --big 100000   # + one n = 100,000 run (hours)
     python scripts/bench_generate.py --quick                 # n = 40 in 2-trajectory shards
+    python scripts/bench_generate.py --workers 1 --merge-ceiling 40   # + the driver's ceiling
+
+``--merge-ceiling K`` measures what bounds a cluster: the driver merges every shard the
+workers send (the MCAP recording, then the LeRobot dataset, in one process), so the whole
+job cannot go faster than the driver merges, however many workers run the shards. It
+generates two shards once, merges them K times over (K shards) in a fresh process, and
+prints the driver's CPU milliseconds per trajectory in each merge and the ceiling in
+trajectories/s.
 
 ``--baseline CHECKOUT`` also runs another torchpromp checkout (e.g. the commit before
 the avoidance engine: ``git worktree add ../base 6e2ded6``) on its own default recipe
@@ -62,6 +70,34 @@ summary["peak_rss_mb_driver"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxr
 print(json.dumps(summary))
 """
 
+MERGE_CHILD = """
+import json, sys, time
+from pathlib import Path
+from torchpromp.jobs.export import OrderedMerge
+from torchpromp.jobs.generate import generate
+from torchpromp.jobs.model import build_model
+from torchpromp.jobs.parallel import one_thread
+from torchpromp.jobs.recipe import load_recipe
+from torchpromp.jobs.shard import _recorder_options, peak_rss_mb
+recipe, tmp, copies = load_recipe(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3])
+recipe = recipe.with_overrides(n_trajectories=2 * recipe.shard_size)
+generate(recipe, tmp / "run", progress=False, plots=False)
+shards = sorted((tmp / "run" / "shards").iterdir())
+model = build_model(recipe)
+dirs = [shards[i % len(shards)] for i in range(copies)]
+with one_thread():  # both merges in this thread, one after the other: CPU time each
+    merge = OrderedMerge(model, dirs, tmp / "merged.mcap", tmp / "merged_lerobot", {},
+                         _recorder_options(model))
+    for i in range(copies):
+        merge.shard_done(i)
+    wall = time.perf_counter()
+    merge.finish()
+    wall = time.perf_counter() - wall
+print(json.dumps({"shards": copies, "trajectories": merge.n_trajectories,
+                  "episodes": merge.n_episodes, "wall_s": wall, **merge.seconds,
+                  "peak_rss_mb": peak_rss_mb()}))
+"""
+
 STAGES = ("contextual_fit", "context", "conditioning", "avoidance", "kinematics", "recording",
           "merge", "lerobot")
 
@@ -86,6 +122,25 @@ def run_one(recipe: Path, n: int, workers: int, ray: str | None, shard_size: int
             "driver_stage_peak_rss_mb": s["peak_rss_mb"],
             "n_infeasible": s["n_infeasible"], "status": s["status"], "seconds": sec,
             "per_worker": s["workers"]}
+
+
+def merge_ceiling(recipe: Path, copies: int) -> dict:
+    """The driver's merges alone over ``copies`` shards: CPU ms per trajectory, ceiling."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = subprocess.run([sys.executable, "-c", MERGE_CHILD, str(recipe), tmp, str(copies)],
+                             check=True, capture_output=True, text=True,
+                             env={**os.environ, "HF_HUB_OFFLINE": "1"})
+    m = json.loads(out.stdout.strip().splitlines()[-1])
+    n = m["trajectories"]
+    m.update(mcap_ms_per_trajectory=1e3 * m["merge"] / n,
+             lerobot_ms_per_trajectory=1e3 * m["lerobot"] / n,
+             ceiling_trajectories_per_s=n / m["wall_s"])
+    print(f"\ndriver merge alone, {copies} shards ({n} trajectories, {m['episodes']} episodes): "
+          f"MCAP {m['mcap_ms_per_trajectory']:.2f} ms + LeRobot "
+          f"{m['lerobot_ms_per_trajectory']:.2f} ms CPU per trajectory; ceiling "
+          f"{m['ceiling_trajectories_per_s']:.0f} traj/s, whatever the workers; peak RSS "
+          f"{m['peak_rss_mb']:.0f} MB")
+    return m
 
 
 def run_baseline(checkout: Path, n: int) -> dict:
@@ -143,6 +198,8 @@ def main(argv=None) -> int:
     ap.add_argument("--shard-size", type=int, default=0, help="override the recipe's")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--merge-ceiling", type=int, default=None, metavar="K",
+                    help="also merge two shards K times over: the driver's ceiling")
     ap.add_argument("--baseline", type=Path, default=None,
                     help="another torchpromp checkout to compare with (its own default recipe)")
     args = ap.parse_args(argv)
@@ -186,10 +243,12 @@ def main(argv=None) -> int:
         summary = {"n_trajectories": mine["n"], "seconds": mine["seconds"],
                    "n_feasible": mine["n"] - mine["n_infeasible"], "status": mine["status"]}
         comparison = compare(run_baseline(args.baseline.resolve(), mine["n"]), summary)
+    ceiling = merge_ceiling(args.recipe, args.merge_ceiling) if args.merge_ceiling else None
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"recipe": str(args.recipe), "cpu_count": os.cpu_count(),
-                                         "rows": rows, "baseline": comparison}, indent=2))
+                                         "rows": rows, "baseline": comparison,
+                                         "merge_ceiling": ceiling}, indent=2))
     return 0
 
 
