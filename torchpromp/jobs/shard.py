@@ -174,17 +174,17 @@ def _lift(model: Model, xy: Tensor, obs3: Tensor, radii: Tensor,
                   clearance=o.clearance)
         if o.shape == "cylinder":  # the upper arm can rise over a bottle's top
             kw["rise"] = torch.tensor([RISE * (n in RISERS) for n in model.arm_points.links],
-                                      dtype=xy.dtype)
+                                      dtype=xy.dtype, device=xy.device)
         # the elbow swings away from the obstacles: q_home's side (its elbow's y) where
         # the flange passes the nearest obstacle on that side, the mirror image else
         d = (xy[:, :, None, :] - obs3[:, None, :, :2]).norm(dim=-1) - radii[:, None]  # (n,T,O)
         k = d.flatten(1).argmin(1)
         frame, which = k // d.shape[2], k % d.shape[2]
-        rows = torch.arange(xy.shape[0])
+        rows = torch.arange(xy.shape[0], device=xy.device)
         side = xy[rows, frame, 1] - obs3[rows, which, 1]  # > 0: flange passes at +y
         elbow_y = float(model.kin.points(model.q_home, model.arm_points)[
             model.arm_points.links.index("wam_link4"), 1])
-        flip = ((side * elbow_y) < 0) != torch.as_tensor(other_side)
+        flip = ((side * elbow_y) < 0) != torch.as_tensor(other_side, device=xy.device)
         home = torch.where(flip[:, None], wam7_mirror_posture(home), home)
     return lift_plane(model.kin, xy, ts.height, home, **kw)
 
@@ -202,9 +202,10 @@ def _retry_lift(model: Model, plane: Tensor, obs3: Tensor, radii: Tensor, q: Ten
 
     k, r = len(RETRIES), redo.numel()
     rows = redo.repeat(k)  # variant-major: (k * r,)
-    sides = torch.tensor([bool(v.get("other_side", False)) for v in RETRIES])
+    sides = torch.tensor([bool(v.get("other_side", False)) for v in RETRIES],
+                         device=plane.device)
     postures = torch.tensor([float(v.get("posture", POSTURE)) for v in RETRIES],
-                            dtype=plane.dtype)
+                            dtype=plane.dtype, device=plane.device)
     again = _lift(model, plane[rows], obs3[rows], radii[rows],
                   other_side=sides.repeat_interleave(r), posture=postures.repeat_interleave(r))
     score = torch.where(_lift_lost(again), -math.inf,
@@ -212,7 +213,7 @@ def _retry_lift(model: Model, plane: Tensor, obs3: Tensor, radii: Tensor, q: Ten
     best_score, best = score.view(k, r).max(0)  # per failed lift, over the variants
     own = torch.where(lost[redo], -math.inf, margin[redo])
     better = best_score > own
-    pick = (best * r + torch.arange(r))[better]
+    pick = (best * r + torch.arange(r, device=plane.device))[better]
     q, lost = q.clone(), lost.clone()
     q[redo[better]] = again.q[pick]
     lost[redo[better]] = False
