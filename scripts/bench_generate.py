@@ -29,7 +29,12 @@ trajectories/s.
 ``--baseline CHECKOUT`` also runs another torchpromp checkout (e.g. the commit before
 the avoidance engine: ``git worktree add ../base 6e2ded6``) on its own default recipe
 in a fresh process, one worker, at the first n, and prints the per-trajectory stage
-times of both side by side with their ratios (the model build excluded).
+times of both side by side with their ratios (the model build excluded); with
+``--plot PNG`` it also draws them as stacked bars, one bar per checkout.
+
+    python scripts/bench_generate.py --n 250 --workers 1 --no-ray --baseline ../base \
+        --plot runs/stages.png
+    python scripts/bench_generate.py --smoke                # a few trajectories, one worker
 """
 
 from __future__ import annotations
@@ -98,7 +103,7 @@ print(json.dumps({"shards": copies, "trajectories": merge.n_trajectories,
                   "peak_rss_mb": peak_rss_mb()}))
 """
 
-STAGES = ("contextual_fit", "context", "conditioning", "avoidance", "kinematics", "recording",
+STAGES = ("contextual_fit", "context", "conditioning", "avoidance", "lift", "checks", "recording",
           "merge", "lerobot")
 
 
@@ -185,6 +190,51 @@ def compare(base: dict, new: dict) -> dict:
             "baseline_solved": base["n_feasible"], "this_solved": new["n_feasible"]}
 
 
+#: Stage groups of the stacked bars: a checkout's stage names (old and new) -> one bar
+#: segment each; what the stages do not cover of the whole run is "other".
+BAR_GROUPS = (
+    ("contexts and conditioning", ("context", "conditioning")),
+    ("avoidance", ("avoidance",)),
+    ("lift to the joints and checks", ("lift", "checks", "kinematics")),
+    ("recording", ("recording",)),
+    ("LeRobot export and merges", ("export", "merge", "lerobot")),
+)
+
+
+def plot_stages(base: dict, new: dict, path: Path, labels: tuple[str, str]) -> None:
+    """Stacked bars of the per-trajectory milliseconds by stage group, one per run."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 4.8))
+    colours = plt.get_cmap("tab10").colors
+    for x, summary in enumerate((base, new)):
+        per = per_trajectory(summary)
+        bottom = 0.0
+        for i, (name, keys) in enumerate((*BAR_GROUPS, ("other", ()))):
+            ms = 1e3 * (sum(per.get(k, 0.0) for k in keys) if keys else
+                        per["per_trajectory_total"] - sum(per.get(k, 0.0) for _, g in BAR_GROUPS
+                                                          for k in g))
+            ms = max(ms, 0.0)
+            ax.bar(x, ms, bottom=bottom, color=colours[i], width=0.55,
+                   label=name if x == 0 else None)
+            if ms > 0.03 * 1e3 * per_trajectory(base)["per_trajectory_total"]:
+                ax.text(x, bottom + ms / 2, f"{ms:.1f}", ha="center", va="center", fontsize=8)
+            bottom += ms
+        ax.text(x, bottom, f"{bottom:.1f} ms", ha="center", va="bottom", fontsize=9)
+    ax.set_xticks([0, 1], labels)
+    ax.set_ylabel("ms per trajectory (one worker, model build excluded)")
+    ax.set_title(f"torchpromp generate, default recipe, n = {new['n_trajectories']}")
+    ax.legend(fontsize=8, loc="upper right")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    print(f"stacked bars: {path}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("recipe", nargs="?", type=Path, default=DEFAULT_RECIPE)
@@ -202,7 +252,13 @@ def main(argv=None) -> int:
                     help="also merge two shards K times over: the driver's ceiling")
     ap.add_argument("--baseline", type=Path, default=None,
                     help="another torchpromp checkout to compare with (its own default recipe)")
+    ap.add_argument("--plot", type=Path, default=None,
+                    help="with --baseline: stacked bars of the stage times (PNG)")
+    ap.add_argument("--smoke", action="store_true", help="4 trajectories, one worker, no Ray")
     args = ap.parse_args(argv)
+    if args.smoke:
+        args.n, args.workers, args.no_ray, args.quick = [4], [1], True, False
+        args.shard_size = 2
     sizes, shard = ([40], 2) if args.quick else (args.n, args.shard_size)
     ray = not args.no_ray and importlib.util.find_spec("ray") is not None
     if not args.no_ray and not ray:
@@ -242,7 +298,11 @@ def main(argv=None) -> int:
         mine = next(r for r in rows if r["executor"] == "in-process")
         summary = {"n_trajectories": mine["n"], "seconds": mine["seconds"],
                    "n_feasible": mine["n"] - mine["n_infeasible"], "status": mine["status"]}
-        comparison = compare(run_baseline(args.baseline.resolve(), mine["n"]), summary)
+        base_summary = run_baseline(args.baseline.resolve(), mine["n"])
+        comparison = compare(base_summary, summary)
+        if args.plot is not None:
+            plot_stages(base_summary, summary, args.plot,
+                        (f"baseline ({args.baseline.name})", "this checkout"))
     ceiling = merge_ceiling(args.recipe, args.merge_ceiling) if args.merge_ceiling else None
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

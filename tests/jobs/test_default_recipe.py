@@ -69,26 +69,57 @@ def test_lerobot_states_equal_the_mcap_joint_states(run):
         assert env.shape[1] == recipe.env_dim  # targets, bottles, radii, xi
 
 
-@pytest.mark.parametrize("retries", ["all", "other side only"])
-def test_the_issue_check_seed_11_solves_every_reach(tmp_path, monkeypatch, retries):
-    # `torchpromp generate --n 40 --seed 11` is one shard of 40. Its reach 23, lifted with
-    # the default posture weight and then from the elbow's other side, keeps the forearm
-    # about 1 mm inside a bottle's clearance near t = 7 s; the stiff-posture retry clears it
-    from torchpromp.jobs import shard as shard_mod
-    from torchpromp.jobs.generate import _prepare
+def test_the_data_is_what_a_user_checks_first(run):
+    """Issue checks, recomputed from the recording by forward kinematics: two distinct
+    bottles, the start exact and one start posture per branch, rest at both ends, the
+    joints within the WAM's speed and acceleration limits, the branch and swivel
+    recorded."""
+    from torchpromp.robots import WAM7_ACCELERATION_LIMITS, WAM7_VELOCITY_LIMITS
+    from torchpromp.robots.wam_ik import wam7_swivel
 
-    if retries != "all":
-        monkeypatch.setattr(shard_mod, "RETRIES", shard_mod.RETRIES[:1])
-    recipe = load_recipe(DEFAULT_RECIPE).with_overrides(n_trajectories=40, seed=11)
-    model, seeds, sizes = _prepare(recipe)
-    assert sizes == [40]
-    res = shard_mod.run_shard(model, 0, 40, seeds[0], tmp_path)
-    if retries == "all":
-        assert res.status == {"solved": 40} and min(res.min_margin) >= -1e-6
-        # no joint swings faster than 1.5 rad/s (lift_plane's max_swing; without it
-        # three of these reaches pass 2 rad/s)
-        for r in read_recording(tmp_path / "trajectories.mcap").trajectories:
-            assert float(r.q.diff(dim=0).abs().max()) * recipe.fps < 1.5
-    else:
-        assert res.status == {"solved": 39, "clearance_violated": 1}
-        assert -5e-3 < res.min_margin[23] < -1e-6
+    out, _, recipe = run
+    model = build_model(recipe)
+    start = torch.tensor([*recipe.start.centre, recipe.task_space.height], dtype=torch.float64)
+    rec = read_recording(out / "trajectories.mcap")
+    first = {}
+    for r in rec.trajectories:
+        c, rad = r.obstacles, r.obstacle_radii
+        gap = float((c[0] - c[1]).norm() - rad[0] - rad[1])
+        assert gap >= recipe.obstacles.min_gap
+        if not r.info["feasible"]:
+            continue
+        assert float((model.kin.flange_position(r.q[0]) - start).norm()) < 1e-9
+        b = int(r.context["branch"])
+        first.setdefault(b, r.q[0])
+        torch.testing.assert_close(r.q[0], first[b], rtol=0, atol=1e-12)
+        assert float(r.qd[[0, -1]].abs().max()) <= 0.01
+        qdd = torch.gradient(r.qd, spacing=1.0 / recipe.fps, dim=0, edge_order=2)[0]
+        assert bool((r.qd.abs() <= torch.tensor(WAM7_VELOCITY_LIMITS)).all())
+        assert bool((qdd.abs() <= torch.tensor(WAM7_ACCELERATION_LIMITS)).all())
+        # the recorded swivel is the joints' own
+        psi, _ = wam7_swivel(r.q)
+        torch.testing.assert_close(psi, r.context["swivel"], rtol=0, atol=1e-9)
+        assert r.info["max_joint_speed"] == pytest.approx(float(r.qd.abs().max()))
+
+
+def test_a_recipe_whose_bottles_cannot_keep_their_gap_is_refused(tmp_path):
+    from torchpromp.jobs.recipe import RecipeError
+
+    text = Path(DEFAULT_RECIPE).read_text(encoding="utf-8").replace(
+        "min_gap = 0.02", "min_gap = 0.5")
+    path = tmp_path / "tight.toml"
+    path.write_text(text, encoding="utf-8")
+    with pytest.raises(RecipeError, match=r"obstacles\.min_gap"):
+        load_recipe(path)
+
+
+def test_scenes_keep_the_gap_and_depend_on_the_seed_alone():
+    recipe = load_recipe(DEFAULT_RECIPE)
+    o = recipe.obstacles
+    c1, r1 = o.sample(500, torch.Generator().manual_seed(5))
+    c2, r2 = o.sample(500, torch.Generator().manual_seed(5))
+    assert torch.equal(c1, c2) and torch.equal(r1, r2)
+    gap = (c1[:, 0] - c1[:, 1]).norm(dim=-1) - r1.sum(-1)
+    assert float(gap.min()) >= o.min_gap
+    lo, hi = torch.tensor(o.centre.low), torch.tensor(o.centre.high)
+    assert bool(((c1 >= lo) & (c1 <= hi)).all())

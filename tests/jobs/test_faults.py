@@ -366,7 +366,7 @@ _BUILD_ERRORS = {
                        "prior_var"),
     "prior_var_huge": ("planar_2dof.toml", "prior_var = 0.2", "prior_var = 1e300",
                        "prior_var"),
-    "unreachable_goal": ("wam_reach.toml", "low = [0.65, -0.10]\nhigh = [0.75, 0.10]",
+    "unreachable_goal": ("wam_reach.toml", "low = [0.67, -0.10]\nhigh = [0.77, 0.10]",
                          "low = [3.0, -0.10]\nhigh = [3.1, 0.10]", "goal"),
 }
 

@@ -142,14 +142,20 @@ def test_the_bar_names_each_shard_stage_while_its_trajectories_are_not_done(reci
 
     class Bar:
         def __init__(self):
-            self.seen, self.n = [], 0
+            self.seen, self.n, self.at, self.postfix = [], 0, [], ""
 
         def set_description_str(self, text):
             if not self.seen or self.seen[-1] != text:
                 self.seen.append(text)
+                self.at.append(self.n)
 
         def update(self, k):
+            assert k >= 0
             self.n += k
+
+        def set_postfix(self, **counts):
+            self.postfix = ", ".join(f"{k}={v}" for k, v in counts.items())
+            self.counted_at = self.n
 
     small = recipe.with_overrides(n_trajectories=3, shard_size=3)
     bar = Bar()
@@ -160,3 +166,8 @@ def test_the_bar_names_each_shard_stage_while_its_trajectories_are_not_done(reci
     assert bar.seen == [f"shard 0: {s}" for s in stages] + [PROGRESS_DESC, "shard 0: exporting",
                                                           PROGRESS_DESC]
     assert bar.n == 3
+    # the bar moves with the stages (before any trajectory is recorded), and the
+    # shard's solved and unsolved counts are shown once its checks are done
+    assert bar.at[:5] == sorted(bar.at[:5]) and bar.at[4] >= 2
+    solved, unsolved = (int(x.split("=")[1]) for x in bar.postfix.split(", "))
+    assert solved + unsolved == 3 and bar.seen.index("shard 0: recording") == 4

@@ -96,7 +96,7 @@ def test_default_recipe_is_the_papers_planar_reach_with_bottles():
     assert (r.robot, r.space, r.n_dof, r.state_dim, r.lifted) == ("wam7", "task", 2, 7, True)
     assert r.explore_t == (r.duration,) and r.explore[0].box == r.goal
     o = r.obstacles
-    assert (o.count, o.shape, o.bottom, o.top) == (2, "cylinder", -0.05, 0.20)
+    assert (o.count, o.shape, o.bottom, o.top) == (2, "cylinder", -0.05, 0.10)
     assert o.metric_norm == "euclidean" and o.whole_arm and r.obstacle_dim == 2
     assert r.prior == "min_jerk" and r.prior_goal_std == r.goal.std
     assert r.xi[0] < r.xi[1] <= 1.0  # xi is part of every trajectory's context

@@ -51,7 +51,7 @@ def _reaches(n: int, n_t: int = 161, seed: int = 0):
 
 
 def test_the_lift_keeps_the_flange_on_the_path_and_the_tool_down(kin, starts):
-    xy, xy_dot, t = _reaches(20)
+    xy, xy_dot, _ = _reaches(20)
     res = lift_swivel(xy, xy_dot, -0.30, DURATION, starts, torch.arange(20) % 2)
     pose = kin.flange_pose(res.q.reshape(-1, 7))
     target = torch.cat([xy, torch.full_like(xy[..., :1], -0.30)], -1).reshape(-1, 3)

@@ -34,6 +34,8 @@ class Model:
     arm_points: object | None = None  # LinkPoints along the whole arm (wam7, whole_arm)
     arm_radii: Tensor | None = None  # (P,) each point's link radius
     hand_radius: float = 0.0  # the largest radius at the flange's (x, y): hand and tool
+    start_y: Tensor | None = None  # (d,) the fixed start in the primitive's space
+    starts: list | None = None  # lifted recipes: the WamStart of each elbow branch
 
     @property
     def mapped(self) -> bool:
@@ -212,8 +214,7 @@ def build_model(recipe: Recipe) -> Model:
         hand = [r for n, r in zip(arm_points.links, arm_radii.tolist(), strict=True)
                 if n == "wam_link7"]
         hand_radius = max(hand)
-    if recipe.lifted:
-        _check_liftable(kin, recipe, q_home)
+    starts = _lift_starts(recipe, q_home) if recipe.lifted else None
     if recipe.point_dim != recipe.n_dof:
         # plane points -> joints by IK
         y0 = _to_joint(kin, recipe, q_home, torch.tensor(recipe.start.centre, dtype=F64))
@@ -230,27 +231,73 @@ def build_model(recipe: Recipe) -> Model:
     # Generation conditions on hard via-points (xi = 1): one covariance for all.
     shared = ctx(prior.mean_trajectory(ctx.explore_t).unsqueeze(0))
     primitive = ProMP(prior.mean, shared.cov[0], prior.basis, prior.duration, validate=False)
+    start_y = None
+    if recipe.start.is_fixed:
+        start_y = y0 if y0 is not None else torch.tensor(recipe.start.centre, dtype=F64)
     return Model(recipe, prior, ctx, primitive, kin, q_home, time.perf_counter() - t0,
-                 {"psd_repaired": ctx.psd_repairs > 0}, arm_points, arm_radii, hand_radius)
+                 {"psd_repaired": ctx.psd_repairs > 0}, arm_points, arm_radii, hand_radius,
+                 start_y, starts)
 
 
-def _check_liftable(kin, recipe: Recipe, q_home: Tensor) -> None:
-    """The plane's start and the goal range's corners must be reachable with a vertical
-    tool from ``task_space.q_home`` (else the recipe cannot be generated)."""
-    from ..robots.ik import lift_plane
+def pin_ends(model: Model, dist: ProMP) -> ProMP:
+    """The recipe's hard constraints on every trajectory of ``dist`` (batch ``(n,)``): the
+    fixed start (``primitive.pin_start``) and zero velocity at both ends
+    (``primitive.rest``), by exact conditioning with zero noise (Eq. 6 with ``S* = 0``):
+    the posterior has no variance left along them, so no avoidance step can move them.
+    """
+    r = model.recipe
+    d = dist.n_dof
+    like = dist.mean
+    zero = torch.zeros(d, dtype=like.dtype, device=like.device)
+    if r.pin_start and model.start_y is not None:
+        y0 = model.start_y.to(like)
+        obs, y = ("state", torch.cat([y0, zero])) if r.rest else ("position", y0)
+        dist = dist.condition(torch.zeros(1, 1, dtype=like.dtype), y.reshape(1, 1, -1),
+                              observe=obs)
+    elif r.rest:
+        dist = dist.condition(torch.zeros(1, 1, dtype=like.dtype), zero.reshape(1, 1, -1),
+                              observe="velocity")
+    if r.rest:
+        dist = dist.condition(torch.full((1, 1), r.duration, dtype=like.dtype),
+                              zero.reshape(1, 1, -1), observe="velocity")
+    return dist
 
+
+def _lift_starts(recipe: Recipe, q_home: Tensor) -> list:
+    """The two start postures of a lifted recipe, tool down at its start: ``q_home``'s
+    elbow side (branch 0) and its mirror image (branch 1), each with ``q_home``'s swivel
+    (mirrored) and flange heading. The start and the goal range's corners must be in
+    the arm's reach (else the recipe cannot be generated)."""
+    from ..robots.lift import wam7_start
+    from ..robots.wam import wam7_mirror_posture
+    from ..robots.wam_ik import wam7_ik_down, within_limits
+
+    ts = recipe.task_space
+    base = torch.tensor(ts.base_offset, dtype=F64)
     g = recipe.goal
     pts = torch.tensor([recipe.start.centre, g.low, g.high, (g.low[0], g.high[1]),
                         (g.high[0], g.low[1])], dtype=F64)
-    lifted = lift_plane(kin, pts[:, None, :], recipe.task_space.height, q_home)
-    bad = lifted.plane_error[:, 0] > 1e-6
-    if bool(bad.any()):
-        i = int(bad.nonzero()[0])
-        key = "start" if i == 0 else "goal"
-        raise RecipeError(f"{key}: the plane point {pts[i].tolist()} at height "
-                          f"{recipe.task_space.height} is not reachable with a vertical tool "
-                          "from task_space.q_home (IK residual "
-                          f"{lifted.plane_error[i, 0].item():.3g} m)")
+    flange = torch.cat([pts, torch.full_like(pts[:, :1], ts.height)], -1) - base
+    starts = []
+    for ref in (q_home, wam7_mirror_posture(q_home)):
+        try:
+            s = wam7_start(flange[0], ref)
+        except ValueError as err:
+            raise RecipeError(f"start: the plane point {pts[0].tolist()} at height "
+                              f"{ts.height} is out of the arm's reach") from err
+        if not starts:  # q_home's own side must start within the limits
+            if not bool(within_limits(s.posture)):
+                raise RecipeError(f"task_space.q_home: the start posture with q_home's "
+                                  f"swivel leaves the joint limits ({s.posture.tolist()})")
+            _, ok = wam7_ik_down(flange, torch.full((5,), s.swivel, dtype=F64), s.heading,
+                                 s.branch)
+            if not bool(ok[1:].all()):
+                i = int((~ok[1:]).nonzero()[0]) + 1
+                raise RecipeError(f"goal: the plane point {pts[i].tolist()} at height "
+                                  f"{ts.height} is not reachable with a vertical tool "
+                                  "(out of the arm's reach)")
+        starts.append(s)
+    return starts
 
 
 # ---------------------------------------------------------------------------- shards

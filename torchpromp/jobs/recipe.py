@@ -79,6 +79,12 @@ __all__ = [
 ]
 
 
+#: Rounds of redrawing a shard's scenes that break obstacles.min_gap before giving up.
+MAX_SCENE_DRAWS = 1000
+#: Scenes a recipe's obstacle ranges are probed with when it is read.
+PROBE_SCENES = 2000
+
+
 # ----------------------------------------------------------------- dataclasses
 @dataclass(frozen=True)
 class Box:
@@ -153,6 +159,7 @@ class Obstacles:
     whole_arm: bool = True
     metric_norm: str = "euclidean"
     objective: str = "euclidean"
+    min_gap: float = 0.0
 
     def metric_weights(self) -> tuple[float, ...] | None:
         """``w`` of the clearance distance ``sqrt(sum_i w_i d_i^2)``: ``v`` itself
@@ -166,14 +173,38 @@ class Obstacles:
 
     def sample(self, n: int, generator: torch.Generator | None = None,
                dtype: torch.dtype = torch.float64, device=None) -> tuple[Tensor, Tensor]:
-        """Draw ``n`` obstacle sets: centres ``(n, count, k)``, radii ``(n, count)``."""
+        """Draw ``n`` obstacle sets: centres ``(n, count, k)``, radii ``(n, count)``, every
+        pair at least ``min_gap`` apart (surface to surface, in the plane of the first two
+        coordinates: standing cylinders, or spheres of a planar task). A set that breaks
+        it is drawn again, all of them in one batch per round, so the scenes depend on the
+        generator alone."""
         if self.count == 0 or self.centre is None:
             return (torch.zeros(n, 0, 0, dtype=dtype, device=device),
                     torch.zeros(n, 0, dtype=dtype, device=device))
-        c = self.centre.sample(n * self.count, generator, dtype, device)
-        r = Box((self.radius[0],), (self.radius[1],)).sample(n * self.count, generator,
-                                                             dtype, device)
-        return c.reshape(n, self.count, -1), r.reshape(n, self.count)
+        radius = Box((self.radius[0],), (self.radius[1],))
+        c = torch.empty(n, self.count, self.centre.dim, dtype=dtype, device=device)
+        r = torch.empty(n, self.count, dtype=dtype, device=device)
+        todo = torch.arange(n, device=device)
+        for _ in range(MAX_SCENE_DRAWS):
+            m = todo.numel()
+            cc = self.centre.sample(m * self.count, generator, dtype, device)
+            rr = radius.sample(m * self.count, generator, dtype, device)
+            c[todo], r[todo] = cc.reshape(m, self.count, -1), rr.reshape(m, self.count)
+            todo = todo[~self.keeps_gap(c[todo], r[todo])]
+            if todo.numel() == 0:
+                return c, r
+        raise RecipeError(f"obstacles.min_gap: after {MAX_SCENE_DRAWS} draws, {todo.numel()} "
+                          f"of {n} scenes still have two obstacles closer than "
+                          f"{self.min_gap} m: widen obstacles.low/high or lower min_gap")
+
+    def keeps_gap(self, centres: Tensor, radii: Tensor) -> Tensor:
+        """``(n,)``: every pair of obstacles ``(n, O, k)``, ``(n, O)`` keeps ``min_gap``."""
+        if self.count < 2:
+            return torch.ones(centres.shape[0], dtype=torch.bool, device=centres.device)
+        xy = centres[..., :2]
+        gap = (xy[:, :, None] - xy[:, None]).norm(dim=-1) - radii[:, :, None] - radii[:, None]
+        off = ~torch.eye(self.count, dtype=torch.bool, device=centres.device)
+        return (gap[:, off] >= self.min_gap).all(-1)
 
 
 @dataclass(frozen=True)
@@ -226,6 +257,8 @@ class Recipe:
     prior_via_t: tuple[float, ...] = ()
     prior_via_std: tuple[float, ...] | None = None
     xi: tuple[float, float] = (1.0, 1.0)
+    pin_start: bool = True
+    rest: bool = True
     path: str = field(default="", compare=False, repr=False)
 
     # ------------------------------------------------------------- derived
@@ -516,12 +549,13 @@ def _parse(data: dict) -> Recipe:
         shard_size=out["shard_size"], seed=out["seed"],
         task=out["task"] or top["description"] or top["name"], description=top["description"],
         prior=pr["prior"], prior_goal_std=goal_std, prior_via_t=via_t, prior_via_std=via_std,
-        xi=ctx["xi"])
+        xi=ctx["xi"], pin_start=pr["pin_start"], rest=pr["rest"])
     if recipe.prior == "min_jerk" and not any(s > 0 for s in (goal_std or ())) \
             and not via_t:
         raise RecipeError("primitive.prior_goal_std: the min_jerk prior needs a perturbation: "
                           "a goal range, prior_goal_std > 0 or via-points")
     _check_recipe(recipe)
+    _check_scene(recipe.obstacles)
     return recipe
 
 
@@ -546,9 +580,26 @@ def _obstacles(table: dict, k: int) -> Obstacles:
     if v["shape"] == "cylinder" and not v["bottom"] < v["top"]:
         raise RecipeError(f"obstacles.top: a cylinder needs bottom < top, got bottom = "
                           f"{v['bottom']}, top = {v['top']}")
-    return Obstacles(count, centre, radius, clearance, metric, v["mahalanobis"], v["mode"],
-                     v["shape"], v["bottom"], v["top"], v["whole_arm"], v["metric_norm"],
-                     v["objective"])
+    obstacles = Obstacles(count, centre, radius, clearance, metric, v["mahalanobis"],
+                          v["mode"], v["shape"], v["bottom"], v["top"], v["whole_arm"],
+                          v["metric_norm"], v["objective"], v["min_gap"])
+    return obstacles
+
+
+def _check_scene(obstacles: Obstacles) -> None:
+    """A recipe whose obstacle ranges cannot keep ``min_gap`` is refused when it is read,
+    not in a shard: a fixed probe of scenes must hold at least one that keeps it."""
+    count = obstacles.count
+    if count < 2:
+        return
+    probe = torch.Generator().manual_seed(0)
+    c = obstacles.centre.sample(PROBE_SCENES * count, probe).reshape(PROBE_SCENES, count, -1)
+    lo, hi = obstacles.radius
+    r = Box((lo,), (hi,)).sample(PROBE_SCENES * count, probe).reshape(PROBE_SCENES, count)
+    if not bool(obstacles.keeps_gap(c, r).any()):
+        raise RecipeError(f"obstacles.min_gap: none of {PROBE_SCENES} scenes drawn from "
+                          f"obstacles.low/high and radius keeps {obstacles.min_gap} m between "
+                          f"{count} obstacles: widen the range or lower min_gap")
 
 
 def _check_recipe(r: Recipe) -> None:

@@ -106,6 +106,10 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
         K("lam", "num", 1e-2, "lambda of the fixed points, S* = lambda^2 Phi^T Sigma^0 Phi",
           low=0),
         K("basis_margin", "num", 0.0, "basis centres spread over [-margin, 1 + margin]", low=0),
+        K("pin_start", "bool", True, "a fixed start is a hard constraint on every trajectory "
+          "(the robot's start: no avoidance moves it)"),
+        K("rest", "bool", True, "zero velocity at t = 0 and t = duration, hard (at rest at "
+          "both ends)"),
     ),
     "start": _BOX_KEYS,
     "goal": _BOX_KEYS,
@@ -140,6 +144,8 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
         K("radius", "range", doc="radius, fixed or uniform [low, high] (m)", low=0),
         K("clearance", "num", doc="required distance = radius + clearance (+ link radius)",
           low=0),
+        K("min_gap", "num", 0.01, "least gap between two obstacles' surfaces (m): scenes are "
+          "drawn again until every pair keeps it", low=0),
         K("metric", "vec", None, "v of the distance sqrt(sum v_i d_i^2) (default all ones)",
           dim="k"),
         K("metric_norm", "choice", "euclidean", "euclidean: v as given (metres); paper: "

@@ -19,7 +19,7 @@ from tqdm import tqdm
 from ..avoid import avoid
 from ..io import Recorder
 from ..promp import ProMP
-from .model import F64, Model, _targets_to_primitive, sample_targets
+from .model import F64, Model, _targets_to_primitive, pin_ends, sample_targets
 from .outdir import atomic_write_text, read_json
 from .recipe import Recipe
 
@@ -48,20 +48,15 @@ CLEARANCE_SAFETY = 1.02
 # SCP iterations per start: twice avoid()'s default, the long tail of the default
 # recipe's reaches (5 of 400 NOT_CONVERGED at 30, none at 60, for 5 % more time).
 SCP_MAX_ITER = 60
+# The trajectory-mode SCP's subproblem solver, by name (not "auto", whose choice
+# depends on the batch): a shard's answer never depends on where it ran.
+AVOID_SOLVER = "batched"
 # A lifted recipe's flange keeps this much more than the hand's radius in the plane:
 # the lower forearm leans a few centimetres from the flange's vertical (3 cm: 95.2 % of
 # 520 reaches solved over five seeds; 4.5 cm: 96.7 %; 6 cm starts to miss targets).
 LIFT_MARGIN = 0.045
 # A lifted reach must pass its exploration targets (its end point) within this (m).
 TARGET_TOL = 0.01
-# Joint steps above this per frame (rad) mean the lift changed branch: not solved.
-MAX_JOINT_STEP = 0.25
-# Upward push over standing obstacles (lift_plane's rise) for the upper arm: at full
-# reach its elbow hangs low, and rising (the elbow's swivel up) is its way out.
-RISE = 1.0
-RISERS = ("wam_link3",)
-
-
 def _metric_clearance(o, required: Tensor, k: int) -> tuple[Tensor, tuple | None]:
     """The recipe's clearance and metric ``v`` as :func:`torchpromp.avoid.avoid` takes
     them, with ``metric_norm=o.metric_norm`` (Euclidean ``M = diag(v)`` or the paper's
@@ -111,7 +106,7 @@ def _avoid(model: Model, dist: ProMP, obs: Tensor, radii: Tensor, t: Tensor):
         # batch's size), so that a shard's answer never depends on where it ran
         res = avoid(dist, obs, clear[:, None, :], metric=v, metric_norm=o.metric_norm,
                     mahalanobis=o.mahalanobis, mode="trajectory", t=t, objective=o.objective,
-                    solver="batched", max_iter=SCP_MAX_ITER)
+                    solver=AVOID_SOLVER, max_iter=SCP_MAX_ITER)
         return res.weights, res.status_names()
     # avoid_task takes one clearance for the batch: one call per trajectory
     results = [solve(i) for i in range(dist.batch_shape[0])]
@@ -147,83 +142,85 @@ def arm_margin(model: Model, q: Tensor, obs3: Tensor, radii: Tensor) -> Tensor:
     return (d - model.arm_radii[:, None] - o.clearance).amin((-2, -1))
 
 
-# A lift that fails (IK lost, or a link inside a clearance) is tried again from each of
-# these variants of its null-space goals, all in one batched lift, and keeps the best:
-# the elbow started on the obstacles' other side, or held to its start posture's swivel
-# 20 times harder (lift_plane's posture). Over 1,100 default-recipe reaches: 98.6 %
-# solved with the first alone, 98.9 % with the stiff posture for every reach, 99.5 %
-# with it as a retry (it clears 10 of the 15 that the default posture leaves inside).
-RETRIES = ({"other_side": True}, {"posture": 1.0})
+# A lift whose swivel search finds no clear path (or whose smoothed swivel cuts into a
+# clearance) is lifted again from each of these variants and keeps the one with the
+# largest whole-arm margin: the elbow's other side (the mirrored start), a swivel that
+# may turn twice as fast (the joint speed check then says whether the arm can), and
+# the other side with a wider search buffer (room for the smoothing).
+RETRIES = ({"other_side": True}, {"max_rate": 2.0}, {"other_side": True, "buffer": 0.025})
+# The swivel search's clearance buffer (m) on its first try, and its largest swivel rate.
+LIFT_BUFFER = 0.01
+LIFT_MAX_RATE = 1.0
 
 
-def _lift(model: Model, xy: Tensor, obs3: Tensor, radii: Tensor,
-          other_side: bool | Tensor = False, posture: float | Tensor | None = None):
-    """Plane paths ``(n, T, 2)`` -> joints ``(n, T, 7)`` by differential IK, the arm kept
-    clear in the null space; returns the :class:`~torchpromp.robots.ik.PlaneLift`.
-    ``other_side`` (a bool or one per path ``(n,)``): start from the posture with the
-    elbow on the other side; ``posture``: lift_plane's posture weight (or one per path)."""
-    from ..robots.ik import lift_plane
-    from ..robots.wam import wam7_mirror_posture
+def _preferred_branch(model: Model, xy: Tensor, obs3: Tensor, radii: Tensor) -> Tensor:
+    """``(n,)`` start branch per path: the elbow swings away from the obstacles, on
+    ``q_home``'s side (branch 0) where the flange passes the nearest obstacle on that
+    side, the mirrored start (1) else."""
+    if not model.recipe.obstacles.count:
+        return torch.zeros(xy.shape[0], dtype=torch.long, device=xy.device)
+    d = (xy[:, :, None, :] - obs3[:, None, :, :2]).norm(dim=-1) - radii[:, None]  # (n,T,O)
+    k = d.flatten(1).argmin(1)
+    frame, which = k // d.shape[2], k % d.shape[2]
+    rows = torch.arange(xy.shape[0], device=xy.device)
+    side = xy[rows, frame, 1] - obs3[rows, which, 1]  # > 0: the flange passes at +y
+    from ..robots.wam_ik import elbow_points
 
-    o, ts = model.recipe.obstacles, model.recipe.task_space
-    kw = {} if posture is None else {"posture": posture}
-    home = model.q_home.expand(xy.shape[0], -1)
+    elbow_y = float(elbow_points(model.starts[0].posture)[0][1])
+    return ((side * elbow_y) < 0).long()
+
+
+def _lift(model: Model, xy: Tensor, xy_dot: Tensor, obs3: Tensor, radii: Tensor,
+          branch: Tensor, buffer: float = LIFT_BUFFER, max_rate: float = LIFT_MAX_RATE):
+    """Plane paths and their velocities ``(n, T, 2)`` -> the
+    :class:`~torchpromp.robots.lift.SwivelLift` of the closed-form WAM IK, each path
+    from the start of its ``branch (n,)``."""
+    from ..robots.lift import lift_swivel
+
+    o, recipe = model.recipe.obstacles, model.recipe
+    kw = {}
     if model.arm_points is not None and o.count:
-        kw.update(points=model.arm_points, point_radii=model.arm_radii, obstacles=obs3,
+        kw = dict(points=model.arm_points, point_radii=model.arm_radii, obstacles=obs3,
                   obstacle_radii=radii, shape=o.shape, bottom=o.bottom, top=o.top,
                   clearance=o.clearance)
-        if o.shape == "cylinder":  # the upper arm can rise over a bottle's top
-            kw["rise"] = torch.tensor([RISE * (n in RISERS) for n in model.arm_points.links],
-                                      dtype=xy.dtype, device=xy.device)
-        # the elbow swings away from the obstacles: q_home's side (its elbow's y) where
-        # the flange passes the nearest obstacle on that side, the mirror image else
-        d = (xy[:, :, None, :] - obs3[:, None, :, :2]).norm(dim=-1) - radii[:, None]  # (n,T,O)
-        k = d.flatten(1).argmin(1)
-        frame, which = k // d.shape[2], k % d.shape[2]
-        rows = torch.arange(xy.shape[0], device=xy.device)
-        side = xy[rows, frame, 1] - obs3[rows, which, 1]  # > 0: flange passes at +y
-        elbow_y = float(model.kin.points(model.q_home, model.arm_points)[
-            model.arm_points.links.index("wam_link4"), 1])
-        flip = ((side * elbow_y) < 0) != torch.as_tensor(other_side, device=xy.device)
-        home = torch.where(flip[:, None], wam7_mirror_posture(home), home)
-    return lift_plane(model.kin, xy, ts.height, home, **kw)
+    return lift_swivel(xy, xy_dot, recipe.task_space.height, recipe.duration,
+                       model.starts, branch, buffer=buffer, max_rate=max_rate,
+                       base_offset=torch.tensor(recipe.task_space.base_offset, dtype=xy.dtype),
+                       **kw)
 
 
-def _retry_lift(model: Model, plane: Tensor, obs3: Tensor, radii: Tensor, q: Tensor,
-                lost: Tensor, feasible: Tensor) -> tuple[Tensor, Tensor]:
-    """A lift that failed (IK lost) or leaves a link inside a clearance is lifted again
-    from every variant in :data:`RETRIES` (one batched call); it keeps the variant with
-    the largest whole-arm margin where that is better than its own."""
-    margin = arm_margin(model, q, obs3, radii).amin(-1)  # (n,) the true geometry
-    redo = (feasible & (lost | (margin < -1e-6))).nonzero().squeeze(-1)
-    if redo.numel() == 0:
-        return q, lost
-    from ..robots.ik import POSTURE
-
-    k, r = len(RETRIES), redo.numel()
-    rows = redo.repeat(k)  # variant-major: (k * r,)
-    sides = torch.tensor([bool(v.get("other_side", False)) for v in RETRIES],
-                         device=plane.device)
-    postures = torch.tensor([float(v.get("posture", POSTURE)) for v in RETRIES],
-                            dtype=plane.dtype, device=plane.device)
-    again = _lift(model, plane[rows], obs3[rows], radii[rows],
-                  other_side=sides.repeat_interleave(r), posture=postures.repeat_interleave(r))
-    score = torch.where(_lift_lost(again), -math.inf,
-                        arm_margin(model, again.q, obs3[rows], radii[rows]).amin(-1))
-    best_score, best = score.view(k, r).max(0)  # per failed lift, over the variants
-    own = torch.where(lost[redo], -math.inf, margin[redo])
-    better = best_score > own
-    pick = (best * r + torch.arange(r, device=plane.device))[better]
-    q, lost = q.clone(), lost.clone()
-    q[redo[better]] = again.q[pick]
-    lost[redo[better]] = False
-    return q, lost
+def _lift_score(lifted) -> Tensor:
+    """``(n,)``: the smallest whole-arm margin over the frames, ``-inf`` where the lift
+    left the joint limits or the arm's reach (``inf`` margins: no obstacles)."""
+    ok = lifted.in_limits.all(-1) & torch.isfinite(lifted.q).all((-2, -1))
+    return torch.where(ok, lifted.margin.amin(-1), -math.inf)
 
 
-def _lift_lost(lifted) -> Tensor:
-    """``(n,)``: the flange left the plane, or the arm jumped between IK branches."""
-    return (lifted.plane_error.amax(-1) > 1e-3) | \
-        (lifted.q.diff(dim=1).abs().amax((1, 2)) > MAX_JOINT_STEP)
+def _lift_all(model: Model, plane: Tensor, plane_dot: Tensor, obs3: Tensor, radii: Tensor,
+              feasible: Tensor) -> dict[str, Tensor]:
+    """Lift every path (:func:`_lift`), retry the failures with each of :data:`RETRIES`
+    (one batched call each) and keep each one's best. Returns q, qd, swivel ``(n, T)``, branch
+    ``(n,)`` and the score of :func:`_lift_score`."""
+    branch = _preferred_branch(model, plane, obs3, radii)
+    first = _lift(model, plane, plane_dot, obs3, radii, branch)
+    out = {"q": first.q, "qd": first.qd, "swivel": first.swivel, "branch": branch,
+           "score": _lift_score(first)}
+    redo = (feasible & (out["score"] < -1e-6)).nonzero().squeeze(-1)
+    if redo.numel() == 0 or model.arm_points is None:
+        return out
+    out = {key: v.clone() for key, v in out.items()}
+    for variant in RETRIES:  # a few small batches, one per variant
+        again_branch = 1 - branch[redo] if variant.get("other_side") else branch[redo]
+        again = _lift(model, plane[redo], plane_dot[redo], obs3[redo], radii[redo],
+                      again_branch, variant.get("buffer", LIFT_BUFFER),
+                      variant.get("max_rate", LIFT_MAX_RATE))
+        score = _lift_score(again)
+        better = score > out["score"][redo]
+        dst = redo[better]
+        out["q"][dst], out["qd"][dst], out["swivel"][dst] = again.q[better], \
+            again.qd[better], again.swivel[better]
+        out["branch"][dst], out["score"][dst] = again_branch[better], score[better]
+    return out
 
 
 @torch.no_grad()
@@ -235,6 +232,16 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
     rss: dict[str, float] = {}
     clock = time.perf_counter()
 
+    shown = 0  # trajectories' worth of this shard's work the bar has shown
+
+    def advance(fraction: float) -> None:
+        """Move the bar to ``fraction`` of this shard's work (whole trajectories)."""
+        nonlocal shown
+        if progress is not None:
+            now = round(fraction * n)
+            progress.update(now - shown)
+            shown = now
+
     def lap(stage: str, next_stage: str | None = None) -> None:
         nonlocal clock
         now = time.perf_counter()
@@ -242,6 +249,7 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
         rss[stage] = peak_rss_mb()
         clock = now
         if progress is not None:  # a shard's trajectories finish together: say what runs
+            advance(_WORK_DONE_AFTER.get(stage, shown / max(n, 1)))
             progress.set_description_str(f"shard {index}: {next_stage}" if next_stage
                                          else PROGRESS_DESC)
 
@@ -265,7 +273,9 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
     else:
         cov = model.ctx(y, xi if xi is not None else torch.full(
             (n, len(recipe.explore)), lo, dtype=F64)).cov
-    dist = ProMP(means, cov, model.prior.basis, model.prior.duration, validate=False)
+    dist = pin_ends(model, ProMP(means, cov, model.prior.basis, model.prior.duration,
+                                 validate=False))
+    means = dist.mean
     lap("conditioning", "avoiding the obstacles")
     if recipe.obstacles.count:
         weights, status = _avoid(model, dist, obs, radii, t)
@@ -276,21 +286,23 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
     # an infeasible problem keeps the unavoided mean, marked as such
     weights = torch.where(feasible[:, None], weights, means)
     y_path = dist.trajectory(weights, t)
-    ee = tube = plane = None
+    ee = tube = plane = swivel = branch = None
     margin = torch.full((n,), math.inf, dtype=F64)
     if recipe.lifted:
         plane = y_path
         h = recipe.task_space.height
         obs3 = torch.cat([obs, torch.full_like(obs[..., :1], h)], -1) if recipe.obstacles.count \
             else obs
-        lifted = _lift(model, plane, obs3, radii)
-        q, lost = lifted.q, _lift_lost(lifted)
-        if recipe.obstacles.count and model.arm_points is not None:
-            q, lost = _retry_lift(model, plane, obs3, radii, q, lost, feasible)
-        qd = torch.gradient(q, spacing=1.0 / recipe.fps, dim=1, edge_order=2)[0]
+        lifted = _lift_all(model, plane, dist.trajectory(weights, t, observe="velocity"), obs3,
+                           radii, feasible)
+        q, qd, swivel, branch = lifted["q"], lifted["qd"], lifted["swivel"], lifted["branch"]
+        lap("lift", "checking the frames")
+        lost = lifted["score"] == -math.inf  # out of reach or of the joint limits
         status = ["IK_FAILED" if b and f else s for s, b, f in
                   zip(status, lost.tolist(), feasible.tolist(), strict=True)]
         feasible = feasible & ~lost
+        q = torch.where(torch.isfinite(q), q, 0.0)  # recorded, marked IK_FAILED
+        qd = torch.where(torch.isfinite(qd), qd, 0.0)
         # the reach must go where its context says: the plane path at the exploration
         # times within TARGET_TOL of the targets (the avoidance may not move them)
         tp_ = torch.tensor(recipe.explore_t, dtype=F64)
@@ -331,7 +343,12 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
         status = ["CLEARANCE_VIOLATED" if v else s for s, v in zip(status, violated.tolist(),
                                                                    strict=True)]
         feasible = feasible & ~violated
-    lap("kinematics", "recording")
+    speed = accel = None
+    if model.kin is not None:  # the robot's rate limits (robots.WAM7_VELOCITY_LIMITS, ...)
+        speed, accel, status, feasible = _rate_checks(model, qd, status, feasible)
+    lap("checks", "recording")
+    if progress is not None:  # the shard's statuses are known now, before it is recorded
+        _show_shard_counts(progress, int(feasible.sum()), n - int(feasible.sum()))
 
     shard_dir.mkdir(parents=True, exist_ok=True)
     meta = {"recipe": recipe.source, "seed": str(recipe.seed), "shard": str(index),
@@ -345,11 +362,17 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
                 context["xi"] = xi[i]
             if plane is not None:  # the plane primitive's path; q is its lift
                 context["plane_path"] = plane[i]
+            if swivel is not None:  # the elbow's branch (its start) and swivel angle
+                context["branch"] = branch[i]
+                context["swivel"] = swivel[i]
             info = {"shard": index, "feasible": bool(feasible[i])}
             if recipe.obstacles.count:
                 info["min_margin"] = float(margin[i])
             if plane is not None:
                 info["target_error"] = float(miss[i])
+            if speed is not None:
+                info["max_joint_speed"] = float(speed[i])
+                info["max_joint_acceleration"] = float(accel[i])
             rec.write_trajectory(
                 t, q[i], qd[i], primitive=pid, context=context,
                 obstacles=obs[i] if recipe.obstacles.count else None,
@@ -357,8 +380,7 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
                 status=status[i].lower(), ee_path=None if ee is None else ee[i],
                 tube=None if tube is None else (tube[0][i], tube[1][i]),
                 weights=weights[i], mean=means[i], info=info)
-            if progress is not None:
-                progress.update(1)
+            advance(_WORK_DONE_AFTER["checks"] + (1 - _WORK_DONE_AFTER["checks"]) * (i + 1) / n)
     lap("recording")
     margins = margin.tolist() if recipe.obstacles.count else []
     result = ShardResult(index, n, Counter(s.lower() for s in status), dict(secs),
@@ -368,6 +390,44 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
          "status": dict(result.status), "seconds": result.seconds,
          "min_margin": margins, "peak_rss_mb": rss}, indent=1))
     return result
+
+
+#: The fraction of a shard's work done after each stage (its share of the default
+#: recipe's time per trajectory): the progress bar moves with each stage, not only
+#: while the shard's trajectories are recorded.
+_WORK_DONE_AFTER = {"context": 0.02, "conditioning": 0.05, "avoidance": 0.45, "lift": 0.75,
+                    "checks": 0.85}
+
+
+def _show_shard_counts(progress: tqdm, solved: int, unsolved: int) -> None:
+    """Add a shard's counts to the bar's ``solved=..., unsolved=...`` (the finished
+    shards' totals, which the driver writes)."""
+    import re
+
+    shown = getattr(progress, "postfix", None) or ""
+    before = dict(re.findall(r"\b(solved|unsolved)=(\d+)", shown))
+    progress.set_postfix(solved=int(before.get("solved", 0)) + solved,
+                         unsolved=int(before.get("unsolved", 0)) + unsolved)
+
+
+def _rate_checks(model: Model, qd: Tensor, status: list[str], feasible: Tensor
+                 ) -> tuple[Tensor, Tensor, list[str], Tensor]:
+    """Joint speed and acceleration against the robot's limits: the largest ``|qd|``
+    (rad/s) and ``|qdd|`` (rad/s^2) per trajectory ``(n,)`` over joints and frames; a
+    solved trajectory with a joint above its limit is marked ``SPEED_LIMIT_EXCEEDED``
+    or ``ACCELERATION_LIMIT_EXCEEDED``."""
+    from ..robots.wam import WAM7_ACCELERATION_LIMITS, WAM7_VELOCITY_LIMITS
+
+    fps = model.recipe.fps
+    qdd = torch.gradient(qd, spacing=1.0 / fps, dim=1, edge_order=2)[0]
+    vmax = torch.tensor(WAM7_VELOCITY_LIMITS, dtype=qd.dtype)
+    amax = torch.tensor(WAM7_ACCELERATION_LIMITS, dtype=qd.dtype)
+    fast = feasible & (qd.abs() > vmax).any(-1).any(-1)
+    jerky = feasible & (qdd.abs() > amax).any(-1).any(-1)
+    status = ["SPEED_LIMIT_EXCEEDED" if f else "ACCELERATION_LIMIT_EXCEEDED" if j else s
+              for s, f, j in zip(status, fast.tolist(), jerky.tolist(), strict=True)]
+    return (qd.abs().amax((1, 2)), qdd.abs().amax((1, 2)), status,
+            feasible & ~fast & ~jerky)
 
 
 def _recorder_options(model: Model) -> dict:

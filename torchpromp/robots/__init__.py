@@ -4,11 +4,13 @@ marginals, conditioning and avoidance, and inverse kinematics."""
 from .ik import solve_ik
 from .kinematics import Kinematics, LinkPoints
 from .wam import (
+    WAM7_ACCELERATION_LIMITS,
     WAM7_D7_LIBBARRETT,
     WAM7_D7_MANUAL,
     WAM7_DH,
     WAM7_JOINT_LIMITS,
     WAM7_LINK_RADII,
+    WAM7_VELOCITY_LIMITS,
     WAM_PEDESTAL_HEIGHT,
     load_serial_chain,
     wam7,
@@ -20,11 +22,13 @@ from .wam import (
 )
 
 __all__ = [
+    "WAM7_ACCELERATION_LIMITS",
     "WAM7_D7_LIBBARRETT",
     "WAM7_D7_MANUAL",
     "WAM7_DH",
     "WAM7_JOINT_LIMITS",
     "WAM7_LINK_RADII",
+    "WAM7_VELOCITY_LIMITS",
     "WAM_PEDESTAL_HEIGHT",
     "Kinematics",
     "LinkPoints",

@@ -257,7 +257,9 @@ def lift_swivel(xy: Tensor, xy_dot: Tensor, height: float, duration: float,
                                               heading[rows].to(f32)[:, None, None],
                                               start.branch, d7)  # (m, K, G, ...)
             ok = ok & within_limits(q, limit_margin)
-            c = dist_home.expand(ok.shape)
+            # a cost for the wrist near its singularity (q6 = 0: joints 5 and 7 aligned,
+            # where following the tool axis spins them)
+            c = dist_home + WRIST_COST * (WRIST_BAND - q[..., 5].abs()).clamp_min(0).square()
             if use_obs:
                 wrist = f + d7 * _UP.to(f)  # (m, K, 1, 3)
                 o = obs[rows].to(f32)[:, None, None]  # (m, 1, 1, O, 3)
@@ -315,7 +317,11 @@ _UP = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
 #: The search's cost per metre that a grid posture cuts into the clearance buffer (the
 #: smoothness costs are ~1 per rad^2/s: a centimetre outweighs any swivel motion).
 VIOLATION_COST = 1e4
-#: Time step (s) of the central difference that gives the joint velocities.
+#: The search's cost per rad^2 that the wrist (|q6|) comes within WRIST_BAND of its
+#: singularity at q6 = 0.
+WRIST_COST = 10.0
+WRIST_BAND = 0.6
+#: Time step (s) of the difference that gives the joint velocities.
 EPS = 1e-7
 
 

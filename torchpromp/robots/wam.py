@@ -28,11 +28,13 @@ from torch import Tensor
 from .kinematics import Kinematics, LinkPoints
 
 __all__ = [
+    "WAM7_ACCELERATION_LIMITS",
     "WAM7_D7_LIBBARRETT",
     "WAM7_D7_MANUAL",
     "WAM7_DH",
     "WAM7_JOINT_LIMITS",
     "WAM7_LINK_RADII",
+    "WAM7_VELOCITY_LIMITS",
     "WAM_PEDESTAL_HEIGHT",
     "load_serial_chain",
     "wam7",
@@ -66,6 +68,20 @@ WAM7_JOINT_LIMITS: tuple[tuple[float, float], ...] = (
     (-1.6, 1.6),
     (-3.0, 3.0),
 )
+
+#: Joint speed limits (rad/s), joints 1-7: the OWD driver's defaults for real WAMs, as
+#: the Personal Robotics Lab's HERB description records them (herb_description,
+#: config/wam_params.urdf.xacro, "the default values used in OWD as of 7/15/2013").
+#: Barrett publishes no per-joint speed limit (its manual gives position limits; its
+#: safety module limits Cartesian speed, 1 m/s at the elbow and end point by default),
+#: so these are software operating defaults, not hardware ratings.
+WAM7_VELOCITY_LIMITS: tuple[float, ...] = (0.75, 0.75, 2.0, 2.0, 2.5, 2.5, 2.5)
+#: Joint acceleration limits (rad/s^2), joints 1-7. Nobody publishes per-joint
+#: acceleration limits for the WAM (the only ones around are planners' defaults, e.g.
+#: MoveIt's 1 rad/s^2 for every joint of its WAM configuration, which a plain 8 s reach
+#: round two bottles already meets on joint 1). These are ours, by a stated rule: each
+#: joint reaches its speed limit (:data:`WAM7_VELOCITY_LIMITS`) from rest in 0.5 s.
+WAM7_ACCELERATION_LIMITS: tuple[float, ...] = tuple(v / 0.5 for v in WAM7_VELOCITY_LIMITS)
 
 #: Radii (m) of the cylinders that enclose the WAM's links around the skeleton of
 #: :func:`wam7_link_points`: upper arm (shoulder -> elbow), forearm (elbow -> wrist
