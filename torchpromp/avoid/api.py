@@ -33,10 +33,11 @@ Two modes behind one function, :func:`avoid`:
     optional position bounds. Solved by sequential convex programming: the
     clearance is replaced by the tangent half-space of the (convex) metric
     distance, an inner approximation, and the points map by its Jacobian. All
-    problems of a batch advance together and their convex subproblems are solved
-    in one batched interior-point solve (``solver="batched"``), or one at a time by
-    Clarabel (``solver="clarabel"``, the reference); stalled problems are
-    restarted from each obstacle's own solution.
+    problems of a batch advance together (batched linearisation in torch); their
+    convex subproblems are solved one at a time by DAQP (``solver="daqp"``, the CPU
+    default), in one batched interior-point solve (``solver="batched"``, the CUDA
+    default), or one at a time by Clarabel (``solver="clarabel"``, the reference);
+    stalled problems are restarted from each obstacle's own solution.
 """
 
 from __future__ import annotations
@@ -142,14 +143,16 @@ def avoid(
         solver's feasibility tolerance cannot leave the answer just below ``D``.
     solver:
         Trajectory mode, how the SCP's subproblems are solved (the SCP itself is
-        batched either way): ``"batched"``: all unfinished problems' subproblems in
-        one call of :func:`torchpromp.avoid.qp.solve_qp` (CPU or CUDA);
-        ``"clarabel"``: Clarabel on one subproblem at a time
+        batched either way): ``"daqp"``: DAQP (a dual active-set method in C) on one
+        subproblem at a time with its real rows, float64 on the CPU
+        (:mod:`torchpromp.avoid.daqp_qp`; the Mahalanobis bound by a search on its
+        multiplier, and with ``points_fn`` the trust region as the box
+        ``|u - u_k|_inf <= rho``); ``"batched"``: all unfinished problems'
+        subproblems in one call of :func:`torchpromp.avoid.qp.solve_qp` (CPU or
+        CUDA); ``"clarabel"``: Clarabel on one subproblem at a time
         (:mod:`torchpromp.avoid.clarabel_qp`, the reference); ``"auto"`` (default):
-        batched on CUDA, for at least 512 subproblems at once, for at least 64
-        weights (e.g. 7 DoF x 20), or with position bounds (joint limits); Clarabel
-        otherwise (measured on CPU: the batched solver only catches up with
-        Clarabel per problem at such sizes).
+        DAQP on CPU, batched on CUDA. Code whose output must not depend on where it
+        runs names one.
 
     Returns
     -------

@@ -4,18 +4,22 @@ distance, an inner approximation; link points through their Jacobian), for a who
 batch of problems at once.
 
 All problems of a batch advance together: one evaluation of the points (and their
-Jacobians) for every unfinished problem, one linearisation, one batched solve of
-all subproblems (:func:`~torchpromp.avoid.qp.solve_qp`, or Clarabel one problem at
-a time, :mod:`~torchpromp.avoid.clarabel_qp`), then per-problem acceptance, trust
-regions and convergence; finished problems leave the active set. Problems whose
-SCP stalls are restarted from each obstacle's own solution (multi-start) and the
-best feasible answer is kept.
+Jacobians) for every unfinished problem, one linearisation in torch, then the
+subproblems: one at a time by DAQP with each problem's real rows handed over as
+numpy arrays and warm-started from its previous step
+(:mod:`~torchpromp.avoid.daqp_qp`, the CPU default), all at once padded
+(:func:`~torchpromp.avoid.qp.solve_qp`), or one at a time by Clarabel
+(:mod:`~torchpromp.avoid.clarabel_qp`); then per-problem acceptance, trust regions
+and convergence; finished problems leave the active set. Problems whose SCP stalls
+are restarted from each obstacle's own solution (multi-start) and the best feasible
+answer is kept.
 """
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -51,32 +55,25 @@ def _shared_cov(cov: Tensor, batch, n: int) -> Tensor | None:
     return None
 
 
-#: on CPU, ``solver="auto"`` hands a set of subproblems to the batched solver from
-#: this many on, for large ones, or with position-bound rows (then Clarabel's sparse
-#: factorisations per problem cost more than the batched dense ones); below it
-#: Clarabel, one at a time, is as fast or faster (measured, scripts/bench_qp.py)
-_AUTO_MIN_BATCH = 512
-#: ... or from this many variables (the 7-DoF x 20 WAM problem: 3.4x faster batched)
-_AUTO_MIN_N = 64
+_SOLVERS = ("auto", "daqp", "batched", "clarabel")
 
 
-def _qp_solver(solver: str | None):
-    if solver not in (None, "auto", "batched", "clarabel"):
-        raise ValueError(f"solver must be 'auto', 'batched' or 'clarabel', got {solver!r}")
+def _qp_solver(solver: str | None, device: torch.device):
+    """The subproblem solver by name: ``solve_qp`` (batched), ``solve_qp_clarabel``, or
+    None for DAQP (the engine hands it one problem at a time, its real rows). ``"auto"``:
+    DAQP on CPU, the batched interior point on CUDA."""
+    if solver is not None and solver not in _SOLVERS:
+        raise ValueError(f"solver must be one of {', '.join(map(repr, _SOLVERS))}, "
+                         f"got {solver!r}")
+    if solver in (None, "auto"):
+        solver = "batched" if device.type == "cuda" else "daqp"
     if solver == "batched":
         return solve_qp
-    from .clarabel_qp import solve_qp_clarabel  # its persistent solvers, one per shape
-
     if solver == "clarabel":
-        return solve_qp_clarabel
+        from .clarabel_qp import solve_qp_clarabel  # its persistent solvers, one per shape
 
-    def auto(diag, c, *args, **kw):
-        if (c.is_cuda or c.shape[0] >= _AUTO_MIN_BATCH or c.shape[1] >= _AUTO_MIN_N
-                or kw.get("A") is not None):
-            return solve_qp(diag, c, *args, **kw)
-        kw.pop("tol", None)
-        return solve_qp_clarabel(diag, c, *args, **kw)
-    return auto
+        return solve_qp_clarabel
+    return None
 
 
 def _avoid_trajectory(promp, obstacles, clearance, m, b, t, points_fn, q_min, q_max,
@@ -88,7 +85,7 @@ def _avoid_trajectory(promp, obstacles, clearance, m, b, t, points_fn, q_min, q_
         raise ValueError(f"trust_radius must be positive, got {trust_radius}")
     if b is not None and b.ndim:
         raise ValueError("mahalanobis must be a scalar in trajectory mode")
-    qp = _qp_solver(solver)
+    qp = _qp_solver(solver, promp.device)
     with one_thread(), torch.no_grad():
         return _solve_batch(promp, obstacles, clearance, m, b, t, points_fn, q_min, q_max,
                             objective, max_iter, tol, margin, trust_radius, qp, n)
@@ -227,6 +224,7 @@ class _Engine:
         self.points_fn = _identity_points if self.linear else points_fn
         self.max_iter, self.tol, self.margin, self.tr = max_iter, tol, margin, trust_radius
         self.qp = qp
+        self._ell_np = None
         self.nf = phi.shape[-1]
         self.n = ell.shape[-1]
         self.dd = None
@@ -338,15 +336,31 @@ class _Engine:
         all of its rows (it pushes a whole stretch of the path aside, where the
         rows' own normals ask to stretch it around a close obstacle)."""
         r = pid.numel()
+        ri, _, cnt, pi, oi, fr, cw = self.row_terms(jac, diff, f, act, common)
+        mmax = _row_bucket(int(cnt.max()) if r else 0, few=self.qp is not solve_qp)
+        start = torch.cumsum(cnt, 0) - cnt
+        slot = torch.arange(ri.numel(), device=ri.device) - start[ri]
+        gw = u.new_zeros(r, mmax, self.n)
+        gw[ri, slot] = cw
+        g = gw @ self.ell[0] if self.shared else torch.bmm(gw, self.ell[pid])
+        h = u.new_full((r, mmax), -1.0)
+        mask = torch.zeros(r, mmax, dtype=torch.bool, device=u.device)
+        mask[ri, slot] = True
+        gu = (g * u[:, None, :]).sum(-1)
+        h[ri, slot] = (self.dd[pid][ri, pi, oi] * (1 + self.margin) - fr + gu[ri, slot])
+        return g, h, mask
+
+    def row_terms(self, jac, diff, f, act, common: bool = False):
+        """The rows of :meth:`rows` in weight space, flat: problem ``ri (Q,)``, flat
+        index ``ci`` into ``act[r]``, counts ``(R,)``, point and obstacle indexes, the
+        distances ``fr (Q,)`` and the coefficients on ``w``, ``cw (Q, n)`` (the row
+        on ``u`` is ``cw L``)."""
         flat = act.flatten(1)
         cnt = flat.sum(-1)
-        mmax = _row_bucket(int(cnt.max()) if r else 0, few=self.qp is not solve_qp)
         ri, ci = flat.nonzero(as_tuple=True)
         n_p, n_o = act.shape[-2:]
         ti, rest = ci // (n_p * n_o), ci % (n_p * n_o)
         pi, oi = rest // n_o, rest % n_o
-        start = torch.cumsum(cnt, 0) - cnt
-        slot = torch.arange(ri.numel(), device=ri.device) - start[ri]
         fr = f[ri, ti, pi, oi]
         dv = diff[ri, ti, pi, oi]  # (Q, k)
         nrm = self.m * dv / fr.clamp_min(1e-12)[:, None]
@@ -368,15 +382,64 @@ class _Engine:
         cj = torch.einsum("qk,qkd->qd", nrm, jac[ri, ti, pi])  # (Q, d)
         # G_row = (c (x) phi_t)^T L: coefficient on the weights, then through L
         cw = (cj[:, :, None] * self.phi[ti][:, None, :]).reshape(-1, self.n)
-        gw = u.new_zeros(r, mmax, self.n)
-        gw[ri, slot] = cw
-        g = gw @ self.ell[0] if self.shared else torch.bmm(gw, self.ell[pid])
-        h = u.new_full((r, mmax), -1.0)
-        mask = torch.zeros(r, mmax, dtype=torch.bool, device=u.device)
-        mask[ri, slot] = True
-        gu = (g * u[:, None, :]).sum(-1)
-        h[ri, slot] = (self.dd[pid][ri, pi, oi] * (1 + self.margin) - fr + gu[ri, slot])
-        return g, h, mask
+        return ri, ci, cnt, pi, oi, fr, cw
+
+    def solve_daqp(self, pid, u, jac, diff, f, act, common, d2, rho, pen, loc, warm):
+        """The subproblems of problems ``pid`` solved by DAQP one at a time with their
+        real rows (:func:`~torchpromp.avoid.daqp_qp.solve_one`): the rows are
+        linearised in torch for all problems at once, then handed over per problem
+        as numpy arrays (``G_i = cw_i L_i``). ``loc (R,)`` are the problems' indexes
+        in this run; ``warm`` maps them to their last rows' flat indexes and DAQP
+        multipliers (and the ball's), the next solve's warm start. The trust region
+        is the box ``|u - u_k| <= rho`` on this path (DAQP's own bounds).
+        Returns ``status (R,)``, ``u (R, n)``."""
+        from .daqp_qp import solve_one
+
+        ri, ci, cnt, pi, oi, fr, cw = self.row_terms(jac, diff, f, act, common)
+        base = self.dd[pid][ri, pi, oi] * (1 + self.margin) - fr
+        cpu = _np  # torch -> numpy once per step (a view on CPU)
+        cw_n, base_n, ci_n, u_n, d_n = cpu(cw), cpu(base), cpu(ci), cpu(u), cpu(d2)
+        off = np.concatenate([[0], np.cumsum(cpu(cnt))])
+        pid_n, loc_n = cpu(pid), cpu(loc)
+        ell = self._ell_np if self._ell_np is not None else self._numpy_factors()
+        b = None if self.b is None else float(self.b)
+        lin = self.linear
+        rho_n, pen_n = cpu(rho), cpu(pen)
+        if self.lo is not None:
+            q0g = cpu(self.q0[pid, :self.T].reshape(pid.numel(), -1))
+            lo_n, hi_n = cpu(self.lo.reshape(-1)) - q0g, cpu(self.hi.reshape(-1)) - q0g
+        r = pid.numel()
+        out_u = np.zeros((r, self.n))
+        status = np.zeros(r, dtype=np.int64)
+        zero = np.zeros(self.n)
+        for i in range(r):  # per problem: its own rows, no padding
+            e0, e1 = off[i], off[i + 1]
+            ell_i = ell[0] if self.shared else ell[pid_n[i]]
+            g = cw_n[e0:e1] @ ell_i
+            ui = u_n[i]
+            h = base_n[e0:e1] + g @ ui
+            idx = ci_n[e0:e1]
+            key = int(loc_n[i])
+            lam0, nu0 = _warm_start(warm.get(key), idx)
+            kw = {}
+            if self.lo is not None:
+                kw.update(A=self._amat_np[0 if self.shared else pid_n[i]], lo=lo_n[i],
+                          hi=hi_n[i])
+            if not lin:
+                kw.update(lb=ui - rho_n[i], ub=ui + rho_n[i], penalty=float(pen_n[i]))
+            res = solve_one(d_n[i], zero, g, h, ball=b, lam0=lam0, nu0=nu0, **kw)
+            status[i] = res.status
+            out_u[i] = res.u
+            if res.status == int(QPStatus.SOLVED):
+                warm[key] = (idx, res)
+        return (torch.as_tensor(status, device=u.device),
+                torch.as_tensor(out_u, dtype=u.dtype, device=u.device))
+
+    def _numpy_factors(self):
+        """float64 numpy copies of ``L`` and the bound rows for the DAQP path."""
+        self._ell_np = _np(self.ell).astype(np.float64)
+        self._amat_np = None if self.lo is None else _np(self.amat).astype(np.float64)
+        return self._ell_np
 
     def run(self, pid: Tensor, u0: Tensor, on: Tensor, from_mean: bool,
             common_first: bool = False) -> dict:
@@ -412,6 +475,7 @@ class _Engine:
         n_acc = torch.zeros(r, dtype=torch.long, device=dev)
         acc_hist = torch.full((r, _STALL_STEPS + 1), math.inf, dtype=dt, device=dev)
         acc_hist[:, -1] = merit
+        warm: dict = {}  # DAQP: per problem of this run, its last rows and multipliers
         for step_i in range(self.max_iter):
             a = (~done).nonzero().squeeze(-1)
             if a.numel() == 0:
@@ -419,20 +483,24 @@ class _Engine:
             iters[a] += 1
             pa = pid[a]
             ua = u[a]
-            g, h, mask = self.rows(pa, ua, jac[a], diff[a], f[a], act[a],
-                                   common=common_first and step_i == 0)
             d2 = 2 * self.wv_of(pa).square()
-            kw: dict = {}
-            if self.lo is not None:
-                q0g = self.q0[pa, :self.T].reshape(a.numel(), -1)
-                kw.update(A=self.amat[0] if self.shared else self.amat[pa],
-                          lo=self.lo.reshape(-1) - q0g, hi=self.hi.reshape(-1) - q0g)
-            if self.b is not None:
-                kw["ball"] = float(self.b)
-            if not self.linear:
-                kw.update(trust_center=ua, trust_radius=rho[a], penalty=pen[a])
-            sol = self.qp(d2, torch.zeros_like(ua), g, h, mask, **kw)
-            st = sol.status
+            common = common_first and step_i == 0
+            if self.qp is None:
+                st, sol_u = self.solve_daqp(pa, ua, jac[a], diff[a], f[a], act[a], common,
+                                            d2, rho[a], pen[a], a, warm)
+            else:
+                g, h, mask = self.rows(pa, ua, jac[a], diff[a], f[a], act[a], common=common)
+                kw: dict = {}
+                if self.lo is not None:
+                    q0g = self.q0[pa, :self.T].reshape(a.numel(), -1)
+                    kw.update(A=self.amat[0] if self.shared else self.amat[pa],
+                              lo=self.lo.reshape(-1) - q0g, hi=self.hi.reshape(-1) - q0g)
+                if self.b is not None:
+                    kw["ball"] = float(self.b)
+                if not self.linear:
+                    kw.update(trust_center=ua, trust_radius=rho[a], penalty=pen[a])
+                sol = self.qp(d2, torch.zeros_like(ua), g, h, mask, **kw)
+                st, sol_u = sol.status, sol.u
             # infeasible subproblem: widen the trust region (bounds out of its reach), or stop
             inf = st == int(QPStatus.INFEASIBLE)
             widen = inf & (not self.linear) & (rho[a] < 1e3 * self.tr)
@@ -447,7 +515,7 @@ class _Engine:
             s = a[ok]
             if s.numel() == 0:
                 continue
-            un = sol.u[ok]
+            un = sol_u[ok]
             ps = pid[s]
             qn, jn, dn, fn = self.evaluate(ps, un, on[s])
             dds = dd[s]
@@ -542,6 +610,26 @@ class _Engine:
             ball_in = (far < dd * (1 - 1e-9)).flatten(1).any(-1) & (code == 0)
             code[ball_in] = 2
         return code
+
+
+def _np(x: Tensor) -> np.ndarray:
+    return x.detach().cpu().numpy()
+
+
+def _warm_start(prev, idx: np.ndarray):
+    """DAQP multipliers ``(box, rows, bound rows)`` for rows ``idx`` (flat indexes into
+    the activity mask) from a problem's last solve ``(idx, DaqpResult)``: rows it had
+    keep their multipliers, new rows start inactive, the box and the bound rows keep
+    theirs; and its ball multiplier. ``(None, 0.0)`` without one."""
+    if prev is None:
+        return None, 0.0
+    p_idx, res = prev
+    rows = np.zeros(idx.shape[0])
+    if p_idx.shape[0] and idx.shape[0]:
+        pos = np.minimum(np.searchsorted(p_idx, idx), p_idx.shape[0] - 1)
+        hit = p_idx[pos] == idx
+        rows[hit] = res.lam_rows[pos[hit]]
+    return (res.lam_box, rows, res.lam_bounds), res.nu
 
 
 def _row_bucket(k: int, few: bool = True) -> int:

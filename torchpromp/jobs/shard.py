@@ -111,7 +111,7 @@ def _avoid(model: Model, dist: ProMP, obs: Tensor, radii: Tensor, t: Tensor):
         # batch's size), so that a shard's answer never depends on where it ran
         res = avoid(dist, obs, clear[:, None, :], metric=v, metric_norm=o.metric_norm,
                     mahalanobis=o.mahalanobis, mode="trajectory", t=t, objective=o.objective,
-                    solver="batched", max_iter=SCP_MAX_ITER)
+                    solver="daqp", max_iter=SCP_MAX_ITER)
         return res.weights, res.status_names()
     # avoid_task takes one clearance for the batch: one call per trajectory
     results = [solve(i) for i in range(dist.batch_shape[0])]
