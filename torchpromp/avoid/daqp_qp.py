@@ -46,7 +46,7 @@ PRIMAL_TOL = 1e-10
 BALL_TOL = 1e-9
 #: QPs per ball search at most (a bracket and a secant/bisection sequence)
 MAX_QPS = 80
-#: curvature of the elastic slacks relative to the largest of ``D`` (DAQP needs a
+#: curvature of the elastic slacks relative to the largest penalty (DAQP needs a
 #: positive definite Hessian; DAQP's own soft rows missed Clarabel's L1 optimum by up
 #: to 5e-2 relative on SCP subproblems with penalties ~1e7, these agree to 1e-8)
 _EPS_SLACK = 1e-8
@@ -73,7 +73,7 @@ class DaqpResult:
 
 class _Problem:
     """The stacked QP of one problem, ``x = (u, e)`` (``e`` the elastic slacks, with a
-    curvature ``_EPS_SLACK`` times the largest of ``D`` so that DAQP's Hessian is
+    curvature ``_EPS_SLACK`` times the largest penalty so that DAQP's Hessian is
     positive definite: ``pen e + eps e^2 / 2`` is the L1 penalty to ``eps e^2``),
     and the QPs of its ball search. Constraint order (DAQP's): simple bounds on ``x``
     (the box, ``e >= 0``) when there are any, the rows, the bound rows."""
@@ -86,7 +86,7 @@ class _Problem:
         self.diag, self.c, self.n, self.m, self.tol = diag, c, n, m, tol
         me = m if penalty is not None else 0
         self.me, self.nx = me, n + me
-        self.eps = _EPS_SLACK * (1.0 if penalty is None else float(penalty))
+        self.eps = _EPS_SLACK * (1.0 if penalty is None or not m else float(penalty.max()))
         rows = [np.concatenate([G, np.eye(m)], 1) if me else G]
         upper, lower = [np.full(m, np.inf)], [h]
         self.r = 0 if A is None else A.shape[0]
@@ -102,7 +102,7 @@ class _Problem:
                                             np.zeros(me)]))
         self.A = np.ascontiguousarray(np.concatenate(rows, 0))
         self.bu, self.bl = np.concatenate(upper), np.concatenate(lower)
-        self.f = np.concatenate([c, np.full(me, 0.0 if penalty is None else penalty)])
+        self.f = c if penalty is None else np.concatenate([c, penalty])
         self.lam = None
         if lam0 is not None:  # (box, rows, bounds) -> DAQP's order
             box, lr, lbd = lam0
@@ -175,6 +175,30 @@ def solve_one(diag: np.ndarray, c: np.ndarray, G: np.ndarray, h: np.ndarray, *,
     if G.ndim != 2 or G.shape[1] != c.shape[0] or h.shape != (G.shape[0],):
         raise ValueError(f"G must have shape (m, {c.shape[0]}) and h (m,), got "
                          f"{G.shape} and {h.shape}")
+    # rows are handed over at unit norm: DAQP takes a row whose norm (in its metric)
+    # is below its zero tolerance for an empty one and calls the problem infeasible,
+    # which the SCP's rows at nearly fixed times (hard via-points) can be; rows that
+    # really vanish are vacuous when met and prove infeasibility when not
+    nrm = np.sqrt((G * G).sum(-1))
+    live = nrm > 1e-12 * (1.0 + (nrm.max() if nrm.size else 0.0))
+    if penalty is None and bool((h[~live] > 0).any()):
+        return DaqpResult(np.zeros_like(c), np.zeros_like(c), np.zeros(h.shape[0]),
+                          np.zeros(0 if A is None else A.shape[0]), int(QPStatus.INFEASIBLE),
+                          0, 0, 0.0)
+    sc = nrm[live]
+    G, h = G[live] / sc[:, None], h[live] / sc
+    pen = None if penalty is None else penalty * sc  # the slack of a scaled row, scaled
+    if lam0 is not None:
+        lam0 = (lam0[0], lam0[1][live] * sc, lam0[2])
+    res = _solve(diag, c, G, h, A, lo, hi, lb, ub, ball, pen, lam0, nu0, tol)
+    rows = np.zeros(live.shape[0])
+    rows[live] = res.lam_rows / sc
+    res.lam_rows = rows
+    return res
+
+
+def _solve(diag, c, G, h, A, lo, hi, lb, ub, ball, penalty, lam0, nu0, tol) -> DaqpResult:
+    """:func:`solve_one` on rows of unit norm (``penalty`` per row)."""
     pb = _Problem(diag, c, G, h, A, lo, hi, lb, ub, penalty, lam0, tol)
     # a known multiplier (the last SCP step's) is tried first: most steps keep the ball
     # active, and then u(0) is never needed
