@@ -23,7 +23,11 @@ F64 = torch.float64
 
 def clarabel_one(diag, c, g, h, *, A=None, lo=None, hi=None, lb=None, ub=None, ball=None,
                  penalty=None, **_):
-    """The same problem for Clarabel: the box becomes two-sided bound rows ``I u``."""
+    """The same problem for Clarabel: the box becomes two-sided bound rows ``I u``; a
+    penalty per row (the SCP's unit rows) is a scalar one on rows scaled by it."""
+    if penalty is not None and np.ndim(penalty):
+        top = float(penalty.max())
+        g, h, penalty = g * (penalty / top)[:, None], h * (penalty / top), top
     if lb is not None:
         eye = np.eye(c.shape[0])
         A = eye if A is None else np.concatenate([A, eye])
@@ -41,7 +45,7 @@ def objective(diag, c, g, h, u, penalty=None):
     """The subproblem's objective at ``u``, the L1 penalty from ``u`` itself."""
     o = 0.5 * u @ (diag * u) + c @ u
     if penalty is not None:
-        o += penalty * np.maximum(h - g @ u, 0).sum()
+        o += (penalty * np.maximum(h - g @ u, 0)).sum()
     return o
 
 
@@ -83,19 +87,20 @@ def test_daqp_matches_clarabel_on_random_problems(seed, n, m, ball, bounds, box,
 
 
 def capture(fn):
-    """Run ``fn`` with :func:`daqp_qp.solve_one` recorded: its result and the calls."""
+    """Run ``fn`` with the SCP's calls of DAQP (:func:`daqp_qp.solve_unit_rows`)
+    recorded: its result and the calls."""
     calls = []
-    orig = D.solve_one
+    orig = D.solve_unit_rows
 
     def spy(*args, **kw):
         res = orig(*args, **kw)
         calls.append((args, kw, res))
         return res
-    D.solve_one = spy
+    D.solve_unit_rows = spy
     try:
         return fn(), calls
     finally:
-        D.solve_one = orig
+        D.solve_unit_rows = orig
 
 
 @pytest.fixture(scope="module")
@@ -137,8 +142,8 @@ def test_captured_scp_subproblems_match_clarabel(fig4_like, bound):
         assert abs(o - o_ref) <= 1e-7 * (1 + abs(o_ref))
         if kw.get("lam0") is not None:
             warm += 1
-            cold = D.solve_one(*args, **{k: v for k, v in kw.items()
-                                         if k not in ("lam0", "nu0")})
+            cold = D.solve_unit_rows(*args, **{k: v for k, v in kw.items()
+                                               if k not in ("lam0", "nu0")})
             assert abs(objective(*args, cold.u) - o) <= 1e-9 * (1 + abs(o))
     assert warm > 0
     if bound == 0.8:
@@ -161,7 +166,8 @@ def test_captured_elastic_subproblems_with_a_box_match_clarabel(fig4_like):
                                        points_fn=two_link, objective="mahalanobis",
                                        mahalanobis=30.0, max_iter=60, solver="daqp"))
     assert bool(res.feasible), res.status_names()
-    assert any(kw.get("lb") is not None and kw.get("penalty") for _, kw, _ in calls)
+    assert any(kw.get("lb") is not None and kw.get("penalty") is not None
+               for _, kw, _ in calls)
     for args, kw, got in calls:
         ref_st, ref_u = clarabel_one(*args, **kw)
         assert got.status == ref_st == QPStatus.SOLVED

@@ -37,7 +37,7 @@ import torch
 
 from .qp import QPSolution, QPStatus
 
-__all__ = ["DaqpResult", "solve_one", "solve_qp_daqp"]
+__all__ = ["DaqpResult", "solve_one", "solve_qp_daqp", "solve_unit_rows"]
 
 #: DAQP's primal feasibility tolerance (in its normalised rows): the SCP asks rows for
 #: ``D (1 + 1e-7)``, so they must hold far tighter than DAQP's default ``1e-6``
@@ -190,15 +190,21 @@ def solve_one(diag: np.ndarray, c: np.ndarray, G: np.ndarray, h: np.ndarray, *,
     pen = None if penalty is None else penalty * sc  # the slack of a scaled row, scaled
     if lam0 is not None:
         lam0 = (lam0[0], lam0[1][live] * sc, lam0[2])
-    res = _solve(diag, c, G, h, A, lo, hi, lb, ub, ball, pen, lam0, nu0, tol)
+    res = solve_unit_rows(diag, c, G, h, A=A, lo=lo, hi=hi, lb=lb, ub=ub, ball=ball,
+                          penalty=pen, lam0=lam0, nu0=nu0, tol=tol)
     rows = np.zeros(live.shape[0])
     rows[live] = res.lam_rows / sc
     res.lam_rows = rows
     return res
 
 
-def _solve(diag, c, G, h, A, lo, hi, lb, ub, ball, penalty, lam0, nu0, tol) -> DaqpResult:
-    """:func:`solve_one` on rows of unit norm (``penalty`` per row)."""
+def solve_unit_rows(diag: np.ndarray, c: np.ndarray, G: np.ndarray, h: np.ndarray, *,
+                    A=None, lo=None, hi=None, lb=None, ub=None, ball: float | None = None,
+                    penalty: np.ndarray | None = None, lam0=None, nu0: float = 0.0,
+                    tol: float = PRIMAL_TOL) -> DaqpResult:
+    """:func:`solve_one` for rows ``G`` already of unit norm, none vanishing; the
+    elastic ``penalty`` per row ``(m,)`` (that of the row before it was scaled, times
+    its norm). The SCP builds its rows so, for all problems at once."""
     pb = _Problem(diag, c, G, h, A, lo, hi, lb, ub, penalty, lam0, tol)
     # a known multiplier (the last SCP step's) is tried first: most steps keep the ball
     # active, and then u(0) is never needed

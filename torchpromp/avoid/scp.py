@@ -224,7 +224,7 @@ class _Engine:
         self.points_fn = _identity_points if self.linear else points_fn
         self.max_iter, self.tol, self.margin, self.tr = max_iter, tol, margin, trust_radius
         self.qp = qp
-        self._ell_np = None
+        self._apt = self._amat_np = None
         self.nf = phi.shape[-1]
         self.n = ell.shape[-1]
         self.dd = None
@@ -336,7 +336,9 @@ class _Engine:
         all of its rows (it pushes a whole stretch of the path aside, where the
         rows' own normals ask to stretch it around a close obstacle)."""
         r = pid.numel()
-        ri, _, cnt, pi, oi, fr, cw = self.row_terms(jac, diff, f, act, common)
+        ri, _, cnt, ti, pi, oi, fr, cj = self.row_terms(jac, diff, f, act, common)
+        # G_row = (c (x) phi_t)^T L: coefficient on the weights, then through L
+        cw = (cj[:, :, None] * self.phi[ti][:, None, :]).reshape(-1, self.n)
         mmax = _row_bucket(int(cnt.max()) if r else 0, few=self.qp is not solve_qp)
         start = torch.cumsum(cnt, 0) - cnt
         slot = torch.arange(ri.numel(), device=ri.device) - start[ri]
@@ -351,10 +353,11 @@ class _Engine:
         return g, h, mask
 
     def row_terms(self, jac, diff, f, act, common: bool = False):
-        """The rows of :meth:`rows` in weight space, flat: problem ``ri (Q,)``, flat
-        index ``ci`` into ``act[r]``, counts ``(R,)``, point and obstacle indexes, the
-        distances ``fr (Q,)`` and the coefficients on ``w``, ``cw (Q, n)`` (the row
-        on ``u`` is ``cw L``)."""
+        """The rows of :meth:`rows`, flat: problem ``ri (Q,)``, flat index ``ci`` into
+        ``act[r]``, counts ``(R,)``, time, point and obstacle indexes, the distances
+        ``fr (Q,)`` and the coefficients on the joint position at the row's time,
+        ``cj (Q, d)`` (the row on ``w`` is ``cj (x) phi_t``, on ``u`` that times
+        ``L``)."""
         flat = act.flatten(1)
         cnt = flat.sum(-1)
         ri, ci = flat.nonzero(as_tuple=True)
@@ -380,66 +383,88 @@ class _Engine:
             ok = (fmin >= 1e-12)[ri, oi]
             nrm = torch.where(ok[:, None], nco[ri, oi], nrm)
         cj = torch.einsum("qk,qkd->qd", nrm, jac[ri, ti, pi])  # (Q, d)
-        # G_row = (c (x) phi_t)^T L: coefficient on the weights, then through L
-        cw = (cj[:, :, None] * self.phi[ti][:, None, :]).reshape(-1, self.n)
-        return ri, ci, cnt, pi, oi, fr, cw
+        return ri, ci, cnt, ti, pi, oi, fr, cj
 
     def solve_daqp(self, pid, u, jac, diff, f, act, common, d2, rho, pen, loc, warm):
         """The subproblems of problems ``pid`` solved by DAQP one at a time with their
-        real rows (:func:`~torchpromp.avoid.daqp_qp.solve_one`): the rows are
-        linearised in torch for all problems at once, then handed over per problem
-        as numpy arrays (``G_i = cw_i L_i``). ``loc (R,)`` are the problems' indexes
-        in this run; ``warm`` maps them to their last rows' flat indexes and DAQP
-        multipliers (and the ball's), the next solve's warm start. The trust region
-        is the box ``|u - u_k| <= rho`` on this path (DAQP's own bounds).
+        real rows (:func:`~torchpromp.avoid.daqp_qp.solve_unit_rows`): the rows are
+        built in torch for all problems at once (``G = cj A_t`` with
+        ``A_t = (I_d (x) phi_t^T) L`` per problem and time, at unit norm), then handed
+        over per problem as slices of numpy arrays. ``loc (R,)`` are the problems'
+        indexes in this run; ``warm`` maps them to their last rows' flat indexes and
+        DAQP's answer, the next solve's warm start. The trust region is the box
+        ``|u - u_k| <= rho`` on this path (DAQP's own bounds).
         Returns ``status (R,)``, ``u (R, n)``."""
-        from .daqp_qp import solve_one
+        from .daqp_qp import solve_unit_rows
 
-        ri, ci, cnt, pi, oi, fr, cw = self.row_terms(jac, diff, f, act, common)
-        base = self.dd[pid][ri, pi, oi] * (1 + self.margin) - fr
-        cpu = _np  # torch -> numpy once per step (a view on CPU)
-        cw_n, base_n, ci_n, u_n, d_n = cpu(cw), cpu(base), cpu(ci), cpu(u), cpu(d2)
-        off = np.concatenate([[0], np.cumsum(cpu(cnt))])
-        pid_n, loc_n = cpu(pid), cpu(loc)
-        ell = self._ell_np if self._ell_np is not None else self._numpy_factors()
-        b = None if self.b is None else float(self.b)
-        lin = self.linear
-        rho_n, pen_n = cpu(rho), cpu(pen)
-        if self.lo is not None:
-            q0g = cpu(self.q0[pid, :self.T].reshape(pid.numel(), -1))
-            lo_n, hi_n = cpu(self.lo.reshape(-1)) - q0g, cpu(self.hi.reshape(-1)) - q0g
+        ri, ci, cnt, ti, pi, oi, fr, cj = self.row_terms(jac, diff, f, act, common)
         r = pid.numel()
+        f64 = torch.float64
+        apt = self._time_rows()  # (E, Ta, d, n)
+        at = apt[0, ti] if self.shared else apt[pid[ri], ti]  # (Q, d, n)
+        g = torch.bmm(cj.to(f64).unsqueeze(1), at).squeeze(1)  # (Q, n)
+        h = (self.dd[pid][ri, pi, oi] * (1 + self.margin) - fr).to(f64) + \
+            (g * u.to(f64)[ri]).sum(-1)
+        # unit rows; a vanishing row (the path cannot move there) is vacuous when met
+        # and proves the subproblem infeasible when not (hard rows)
+        nrm = g.norm(dim=-1)
+        top = torch.zeros(r, dtype=f64, device=g.device).scatter_reduce(0, ri, nrm, "amax")
+        live = nrm > 1e-12 * (1 + top[ri])
+        dead = torch.zeros(r, dtype=torch.bool, device=g.device)
+        if self.linear:
+            dead[ri[~live & (h > 0)]] = True
+        g, h, nrm, ci = g[live] / nrm[live, None], h[live] / nrm[live], nrm[live], ci[live]
+        cnt = torch.bincount(ri[live], minlength=r)
+        cpu = _np  # torch -> numpy once per step (a view on CPU)
+        g_n, h_n, nrm_n, ci_n = cpu(g), cpu(h), cpu(nrm), cpu(ci)
+        u_n, d_n = cpu(u.to(f64)), cpu(d2.to(f64))
+        off = np.concatenate([[0], np.cumsum(cpu(cnt))])
+        pid_n, loc_n, dead_n = cpu(pid), cpu(loc), cpu(dead)
+        b = None if self.b is None else float(self.b)
+        rho_n, pen_n = cpu(rho.to(f64)), cpu(pen.to(f64))
+        if self.lo is not None:
+            amat = self._amat_np if self._amat_np is not None else self._numpy_bounds()
+            q0g = cpu(self.q0[pid, :self.T].reshape(r, -1).to(f64))
+            lo_n, hi_n = cpu(self.lo.reshape(-1).to(f64)) - q0g, \
+                cpu(self.hi.reshape(-1).to(f64)) - q0g
         out_u = np.zeros((r, self.n))
-        status = np.zeros(r, dtype=np.int64)
+        status = np.full(r, int(QPStatus.INFEASIBLE), dtype=np.int64)
         zero = np.zeros(self.n)
         for i in range(r):  # per problem: its own rows, no padding
+            if dead_n[i]:
+                continue
             e0, e1 = off[i], off[i + 1]
-            ell_i = ell[0] if self.shared else ell[pid_n[i]]
-            g = cw_n[e0:e1] @ ell_i
-            ui = u_n[i]
-            h = base_n[e0:e1] + g @ ui
             idx = ci_n[e0:e1]
             key = int(loc_n[i])
             lam0, nu0 = _warm_start(warm.get(key), idx)
             kw = {}
             if self.lo is not None:
-                kw.update(A=self._amat_np[0 if self.shared else pid_n[i]], lo=lo_n[i],
-                          hi=hi_n[i])
-            if not lin:
-                kw.update(lb=ui - rho_n[i], ub=ui + rho_n[i], penalty=float(pen_n[i]))
-            res = solve_one(d_n[i], zero, g, h, ball=b, lam0=lam0, nu0=nu0, **kw)
+                kw.update(A=amat[0 if self.shared else pid_n[i]], lo=lo_n[i], hi=hi_n[i])
+            if not self.linear:
+                ui = u_n[i]
+                kw.update(lb=ui - rho_n[i], ub=ui + rho_n[i], penalty=pen_n[i] * nrm_n[e0:e1])
+            res = solve_unit_rows(d_n[i], zero, g_n[e0:e1], h_n[e0:e1], ball=b, lam0=lam0,
+                                  nu0=nu0, **kw)
             status[i] = res.status
             out_u[i] = res.u
             if res.status == int(QPStatus.SOLVED):
                 warm[key] = (idx, res)
         return (torch.as_tensor(status, device=u.device),
-                torch.as_tensor(out_u, dtype=u.dtype, device=u.device))
+                torch.as_tensor(out_u, device=u.device).to(u.dtype))
 
-    def _numpy_factors(self):
-        """float64 numpy copies of ``L`` and the bound rows for the DAQP path."""
-        self._ell_np = _np(self.ell).astype(np.float64)
-        self._amat_np = None if self.lo is None else _np(self.amat).astype(np.float64)
-        return self._ell_np
+    def _time_rows(self) -> Tensor:
+        """``A_t = (I_d (x) phi_t^T) L`` for every time of ``phi``: ``(E, Ta, d, n)``
+        float64, made once (a row at time ``t`` on ``u`` is ``cj A_t``)."""
+        if self._apt is None:
+            ell = self.ell.to(torch.float64).unflatten(1, (self.d, self.nf))
+            # [Ta, Nf], [E, d, Nf, n] -> [E, Ta, d, n]
+            self._apt = torch.einsum("tf,ejfn->etjn", self.phi.to(torch.float64), ell)
+        return self._apt
+
+    def _numpy_bounds(self) -> np.ndarray:
+        """float64 numpy copies of the bound rows for the DAQP path."""
+        self._amat_np = _np(self.amat.to(torch.float64))
+        return self._amat_np
 
     def run(self, pid: Tensor, u0: Tensor, on: Tensor, from_mean: bool,
             common_first: bool = False) -> dict:
