@@ -7,16 +7,17 @@
    Mahalanobis inequality, started at the mean (a local method: the table also
    says how often it ends at a worse stationary point or disagrees on
    feasibility). The peer runs on a subset; throughput is per problem.
-2. Trajectory mode (SCP), solver="batched" (all problems in one call, batched
-   subproblem solves) against solver="clarabel" (the same SCP, Clarabel on one
-   subproblem at a time): 256 Fig. 4 problems (two obstacles each, b = 3, 100
-   time steps), and a 7-DoF x 20 WAM joint-space ProMP with whole-arm link
-   points (avoid_task). Problems/s by wall clock and by process CPU time (the
-   machine may be shared), verdicts and objectives compared; solver="auto" too.
+2. Trajectory mode (SCP) with its default solver (on CPU: DAQP, one subproblem at
+   a time with its real rows) against solver="clarabel" (the same SCP, Clarabel
+   on one subproblem at a time, the reference), in the same process: 256 Fig. 4
+   problems (two obstacles each, b = 3, 100 time steps), and a 7-DoF x 20 WAM
+   joint-space ProMP with whole-arm link points (avoid_task). Problems/s by wall
+   clock and by process CPU time (the machine may be shared), verdicts and
+   objectives compared; ``--batched`` times solver="batched" too.
    WAM: 40 time steps, clearance 5 cm around bottles 7 cm from a random link
    point of the mean.
 
-Usage: python scripts/bench_avoid.py [--quick] [--json PATH] [--threads N]
+Usage: python scripts/bench_avoid.py [--quick | --smoke] [--batched] [--json PATH] [--threads N]
 """
 
 from __future__ import annotations
@@ -119,41 +120,46 @@ def seven_dof() -> tp.ProMP:
     return tp.from_endpoints(y0, y_t, basis, prior_var=0.05, fixed_t=[0.0, 1.0])
 
 
-def _compare(name: str, run, n: int, n_ref: int) -> dict:
-    """``run(solver, k)`` solves the first ``k`` problems; batched on all ``n``, the
-    Clarabel reference on the first ``n_ref``; verdicts and objectives compared there."""
-    run("batched", min(n, 4))  # warm-up (imports, caches)
+def _timed(run, solver, k):
     t0, c0 = time.perf_counter(), time.process_time()
-    bat = run("batched", n)
-    wall_b, cpu_b = time.perf_counter() - t0, time.process_time() - c0
-    t0, c0 = time.perf_counter(), time.process_time()
-    ref = run("clarabel", n_ref)
-    wall_r, cpu_r = time.perf_counter() - t0, time.process_time() - c0
-    t0, c0 = time.perf_counter(), time.process_time()
-    auto = run("auto", n)
-    wall_a, cpu_a = time.perf_counter() - t0, time.process_time() - c0
-    sb, sr = bat.status.reshape(-1)[:n_ref], ref.status.reshape(-1)
-    fb, fr = bat.feasible.reshape(-1)[:n_ref], ref.feasible.reshape(-1)
-    both = fb & fr
-    ob, orf = bat.objective.reshape(-1)[:n_ref][both], ref.objective.reshape(-1)[both]
-    rel = ((ob - orf).abs() / orf.abs().clamp_min(1e-12))
-    counts = {s.name: int((bat.status == int(s)).sum()) for s in AvoidStatus
-              if int((bat.status == int(s)).sum())}
-    return {"case": name, "problems": n, "ref_problems": n_ref,
-            "batched_per_s": n / wall_b, "batched_cpu_per_s": n / max(cpu_b, 1e-9),
-            "clarabel_per_s": n_ref / wall_r, "clarabel_cpu_per_s": n_ref / max(cpu_r, 1e-9),
-            "auto_per_s": n / wall_a, "auto_cpu_per_s": n / max(cpu_a, 1e-9),
-            "auto_status_identical": float((auto.status.reshape(-1)[:n_ref] == sr).float()
-                                           .mean()),
-            "speedup_wall": (n / wall_b) / (n_ref / wall_r),
-            "speedup_cpu": (n / max(cpu_b, 1e-9)) / (n_ref / max(cpu_r, 1e-9)),
-            "status_identical": float((sb == sr).float().mean()),
-            "feasible_identical": float((fb == fr).float().mean()),
-            "objective_rel_max": float(rel.max()) if rel.numel() else math.nan,
-            "objective_within_1e-3": float((rel <= 1e-3).float().mean()) if rel.numel()
-            else math.nan,
-            "status_counts": counts,
-            "iterations_mean": float(bat.iterations.float().mean())}
+    res = run(solver, k)
+    return res, time.perf_counter() - t0, time.process_time() - c0
+
+
+def _compare(name: str, run, n: int, n_ref: int, batched: bool = False) -> dict:
+    """``run(solver, k)`` solves the first ``k`` problems; the default solver
+    (``solver=None``: DAQP on CPU) on all ``n``, the Clarabel reference on the first
+    ``n_ref``; verdicts and objectives compared there. ``batched``: the batched IPM
+    too."""
+    run(None, min(n, 4))  # warm-up (imports, caches)
+    run("clarabel", min(n_ref, 2))
+    ours, wall_o, cpu_o = _timed(run, None, n)
+    ref, wall_r, cpu_r = _timed(run, "clarabel", n_ref)
+    so, sr = ours.status.reshape(-1)[:n_ref], ref.status.reshape(-1)
+    fo, fr = ours.feasible.reshape(-1)[:n_ref], ref.feasible.reshape(-1)
+    both = fo & fr
+    oo, orf = ours.objective.reshape(-1)[:n_ref][both], ref.objective.reshape(-1)[both]
+    rel = ((oo - orf).abs() / orf.abs().clamp_min(1e-12))
+    counts = {s.name: int((ours.status == int(s)).sum()) for s in AvoidStatus
+              if int((ours.status == int(s)).sum())}
+    row = {"case": name, "problems": n, "ref_problems": n_ref,
+           "default_per_s": n / wall_o, "default_cpu_per_s": n / max(cpu_o, 1e-9),
+           "clarabel_per_s": n_ref / wall_r, "clarabel_cpu_per_s": n_ref / max(cpu_r, 1e-9),
+           "speedup_wall": (n / wall_o) / (n_ref / wall_r),
+           "speedup_cpu": (n / max(cpu_o, 1e-9)) / (n_ref / max(cpu_r, 1e-9)),
+           "status_identical": float((so == sr).float().mean()),
+           "feasible_identical": float((fo == fr).float().mean()),
+           "objective_rel_max": float(rel.max()) if rel.numel() else math.nan,
+           "objective_within_1e-3": float((rel <= 1e-3).float().mean()) if rel.numel()
+           else math.nan,
+           "status_counts": counts,
+           "iterations_mean": float(ours.iterations.float().mean())}
+    if batched:
+        bat, wall_b, cpu_b = _timed(run, "batched", n)
+        row.update(batched_per_s=n / wall_b, batched_cpu_per_s=n / max(cpu_b, 1e-9),
+                   batched_status_identical=float((bat.status.reshape(-1)[:n_ref] == sr)
+                                                  .float().mean()))
+    return row
 
 
 def fig4_problems(n: int, seed: int):
@@ -166,17 +172,17 @@ def fig4_problems(n: int, seed: int):
     return p, obs
 
 
-def bench_fig4(n: int, n_ref: int) -> dict:
+def bench_fig4(n: int, n_ref: int, batched: bool = False) -> dict:
     p, obs = fig4_problems(n, seed=3)
     t = torch.linspace(0, 1, 100, dtype=F64)
     radii = torch.tensor([0.06, 0.04], dtype=F64)
 
     def run(solver, k):
         return avoid(p, obs[:k], radii, mode="trajectory", t=t, mahalanobis=3.0, solver=solver)
-    return _compare("Fig. 4 ProMP, 2 obstacles, b=3", run, n, n_ref)
+    return _compare("Fig. 4 ProMP, 2 obstacles, b=3", run, n, n_ref, batched)
 
 
-def bench_wam(n: int, n_ref: int) -> dict:
+def bench_wam(n: int, n_ref: int, batched: bool = False) -> dict:
     """7-DoF x 20 joint-space ProMP, whole-arm link points, Cartesian obstacles."""
     from torchpromp.robots import wam7, wam7_link_points
     from torchpromp.robots.taskspace import avoid_task
@@ -197,7 +203,7 @@ def bench_wam(n: int, n_ref: int) -> dict:
     def run(solver, k):
         return avoid_task(p, kin, obs[:k], 0.05, points=pts, t=t, mahalanobis=3.0,
                           solver=solver)
-    row = _compare(f"WAM 7x20, {len(pts)} link points, 2 obst.", run, n, n_ref)
+    row = _compare(f"WAM 7x20, {len(pts)} link points, 2 obst.", run, n, n_ref, batched)
     row["link_points"] = len(pts)
     return row
 
@@ -210,12 +216,16 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1,
                     help="torch intra-op threads (default 1: these are small problems)")
     ap.add_argument("--trajectory-only", action="store_true", help="skip paper mode")
+    ap.add_argument("--smoke", action="store_true",
+                    help="a few seconds: a handful of problems, trajectory mode only")
+    ap.add_argument("--batched", action="store_true",
+                    help="also time solver='batched' (the batched IPM) on every problem")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     n, n_peer, reps = (1000, 100, 2) if args.quick else (10_000, 1000, 3)
 
     paper = None
-    if not args.trajectory_only:
+    if not (args.trajectory_only or args.smoke):
         paper = bench_paper(n, n_peer, reps)
         print(f"\nPaper mode (Eq. 16, Fig. 4 ProMP, v=(8,1), b=2), threads={args.threads}")
         print(f"{'solver':<36}{'problems':>10}{'seconds':>10}{'problems/s':>14}")
@@ -231,23 +241,27 @@ def main() -> None:
               f"misses a feasible problem {paper['slsqp_misses_feasible']}, feasible where we say "
               f"infeasible {paper['slsqp_feasible_we_call_infeasible']}")
 
-    rows = [bench_fig4(*((64, 16) if args.quick else (256, 256))),
-            bench_wam(*((4, 2) if args.quick else (16, 8)))]
-    print(f"\nTrajectory mode (SCP), threads={args.threads}: solver='batched' vs 'clarabel' "
-          "(problems/s, wall; CPU-time rate in brackets)")
-    print(f"{'case':<40}{'batched':>16}{'clarabel':>16}{'x wall':>7}{'x cpu':>7}"
+    # Clarabel takes tens of CPU seconds on some WAM problems: few of them as reference
+    sizes = ((256, 256), (16, 4)) if not args.quick else ((64, 16), (4, 2))
+    rows = [bench_fig4(*((8, 4) if args.smoke else sizes[0]), args.batched)]
+    if not args.smoke:
+        rows.append(bench_wam(*sizes[1], args.batched))
+    print(f"\nTrajectory mode (SCP), threads={args.threads}: the default solver (on CPU: DAQP) "
+          "vs solver='clarabel' (problems/s, wall; CPU-time rate in brackets)")
+    print(f"{'case':<40}{'default':>16}{'clarabel':>16}{'x wall':>7}{'x cpu':>7}"
           f"{'status=':>8}{'feas=':>7}{'obj<=1e-3':>10}")
     for r in rows:
-        print(f"{r['case']:<40}{r['batched_per_s']:>7.1f} ({r['batched_cpu_per_s']:>6.1f})"
+        print(f"{r['case']:<40}{r['default_per_s']:>7.1f} ({r['default_cpu_per_s']:>6.1f})"
               f"{r['clarabel_per_s']:>7.1f} ({r['clarabel_cpu_per_s']:>6.1f})"
               f"{r['speedup_wall']:>7.1f}{r['speedup_cpu']:>7.1f}{r['status_identical']:>8.3f}"
               f"{r['feasible_identical']:>7.3f}{r['objective_within_1e-3']:>10.3f}")
-        print(f"    solver='auto' (on CPU: Clarabel for small batches of small problems): "
-              f"{r['auto_per_s']:.1f} ({r['auto_cpu_per_s']:.1f}) problems/s, statuses "
-              f"identical to 'clarabel' on {r['auto_status_identical']:.3f}")
-        print(f"    batched statuses {r['status_counts']}, mean SCP iterations "
+        if "batched_per_s" in r:
+            print(f"    solver='batched': {r['batched_per_s']:.1f} ({r['batched_cpu_per_s']:.1f}) "
+                  f"problems/s, statuses identical to 'clarabel' on "
+                  f"{r['batched_status_identical']:.3f}")
+        print(f"    default statuses {r['status_counts']}, mean SCP iterations "
               f"{r['iterations_mean']:.1f}, max objective rel. diff "
-              f"{r['objective_rel_max']:.1e} ({r['problems']} batched, {r['ref_problems']} ref)")
+              f"{r['objective_rel_max']:.1e} ({r['problems']} default, {r['ref_problems']} ref)")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump({"paper": paper, "trajectory": rows, "threads": args.threads,
