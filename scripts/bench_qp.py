@@ -1,4 +1,6 @@
-"""Benchmark the batched SCP-subproblem solver (torchpromp.avoid.qp) against Clarabel.
+"""Benchmark the batched SCP-subproblem solver (torchpromp.avoid.qp) and DAQP one at a time
+(torchpromp.avoid.daqp_qp, on the kinds without a trust region: its trust region is a box)
+against Clarabel.
 
 Random subproblems of the two sizes the SCP produces (feasible by construction:
 a point inside every constraint is planted; the Hessian diagonal log-uniform in
@@ -18,7 +20,7 @@ Clarabel (direct API, one persistent solver per shape updated in place) runs on
 the first ``--ref`` problems of each batch; throughput is per problem. Agreement:
 same status, objective relative error, same clear-cut active set.
 
-Usage: python scripts/bench_qp.py [--quick] [--json PATH] [--threads N] [--device cuda]
+Usage: python scripts/bench_qp.py [--quick | --smoke] [--json PATH] [--threads N] [--device cuda]
 """
 
 from __future__ import annotations
@@ -120,6 +122,17 @@ def bench_kind(kind: str, sizes: list[int], n_ref: int, device: str, peers: bool
     row["obj_rel_max"] = float(rel.max()) if rel.numel() else math.nan
     row["active_agree"] = float(((ao == ar) | ~dec).all(-1)[both].float().mean())
     row["rows_active_mean"] = float(ar.sum(-1).float().mean())
+    if "trust_radius" not in k:  # DAQP's trust region is a box: the same problem only without
+        from torchpromp.avoid.daqp_qp import solve_qp_daqp
+
+        t0, c0 = time.perf_counter(), time.process_time()
+        dq = solve_qp_daqp(*a, **k)
+        row["daqp_per_s"] = n_ref / (time.perf_counter() - t0)
+        row["daqp_cpu_per_s"] = n_ref / max(time.process_time() - c0, 1e-9)
+        both = (dq.status == 0) & (ref.status == 0)
+        rel = ((dq.objective - ref.objective).abs() / (1 + ref.objective.abs()))[both]
+        row["daqp_status_agree"] = float((dq.status == ref.status).float().mean())
+        row["daqp_obj_rel_max"] = float(rel.max()) if rel.numel() else math.nan
     if kind == "qp" and peers:
         row.update(bench_peers(a, k, ref))
     return row
@@ -180,12 +193,14 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--no-peers", action="store_true")
+    ap.add_argument("--smoke", action="store_true", help="a few seconds: tiny batches")
     opt = ap.parse_args()
     torch.set_num_threads(opt.threads)
-    sizes = [64, 256] if opt.quick else [256, 1024]
-    n_ref = 32 if opt.quick else 128
-    kinds = ["fig4", "fig4-trust", "wam", "wam-limits", "qp"]
-    rows = [bench_kind(kd, sizes, n_ref, opt.device, not opt.no_peers) for kd in kinds]
+    sizes = [8] if opt.smoke else [64, 256] if opt.quick else [256, 1024]
+    n_ref = 4 if opt.smoke else 32 if opt.quick else 128
+    kinds = ["fig4", "qp"] if opt.smoke else ["fig4", "fig4-trust", "wam", "wam-limits", "qp"]
+    peers = not (opt.no_peers or opt.smoke)
+    rows = [bench_kind(kd, sizes, n_ref, opt.device, peers) for kd in kinds]
     big = sizes[-1]
     print(f"device={opt.device} threads={opt.threads}; problems/s (wall; CPU time in brackets)")
     print(f"{'kind':<11} {'batched B=' + str(big):>22} {'clarabel':>18} {'speed-up':>8} "
@@ -197,6 +212,13 @@ def main() -> None:
               f"{r[f'batched_{big}_per_s'] / r['clarabel_per_s']:>8.1f} "
               f"{r[f'batched_{big}_iters']:>5.1f} {r['status_agree']:>7.3f} "
               f"{r['obj_rel_max']:>8.1e} {r['active_agree']:>7.3f} {r['rows_active_mean']:>8.1f}")
+    for r in rows:
+        if "daqp_per_s" in r:
+            ratio = r["daqp_per_s"] / r["clarabel_per_s"]
+            print(f"daqp on '{r['kind']}' (one at a time, B={n_ref}): {r['daqp_per_s']:.0f} "
+                  f"({r['daqp_cpu_per_s']:.0f}) problems/s, {ratio:.1f}x "
+                  f"Clarabel, statuses equal {r['daqp_status_agree']:.3f}, objectives within "
+                  f"{r['daqp_obj_rel_max']:.1e}")
     for r in rows:
         extra = {k: v for k, v in r.items() if k.startswith(("qpth", "proxqp"))}
         if extra:
