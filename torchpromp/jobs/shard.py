@@ -50,7 +50,7 @@ CLEARANCE_SAFETY = 1.02
 SCP_MAX_ITER = 60
 # The trajectory-mode SCP's subproblem solver, by name (not "auto", whose choice
 # depends on the batch): a shard's answer never depends on where it ran.
-AVOID_SOLVER = "batched"
+AVOID_SOLVER = "daqp"
 # A lifted recipe's flange keeps this much more than the hand's radius in the plane:
 # the lower forearm leans a few centimetres from the flange's vertical (3 cm: 95.2 % of
 # 520 reaches solved over five seeds; 4.5 cm: 96.7 %; 6 cm starts to miss targets).
