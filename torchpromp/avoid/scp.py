@@ -35,6 +35,10 @@ _PENALTY = 1e3
 #: a start is abandoned when its merit improved by less than this (relatively) over
 #: the last ``_STALL_STEPS`` accepted steps while it still violates the clearance
 _STALL_GAIN, _STALL_STEPS = 1e-3, 5
+# A first SCP answer with a component of u (standard deviations of the ProMP along an
+# eigen-direction of its covariance) above this is retried from the other starts: on
+# the default recipe the sane answers stay below 10, the far loops above 90.
+_WILD_U = 30.0
 
 
 def _identity_points(q: Tensor) -> tuple[Tensor, Tensor]:
@@ -150,6 +154,16 @@ def _solve_batch(promp, obstacles, clearance, m, b, t, points_fn, q_min, q_max, 
     status = torch.where(proof > 0, int(AvoidStatus.INFEASIBLE), status)
     feas = feas & (proof == 0)
 
+    # a start that ran off along the covariance's near-null directions (a step of tens
+    # of standard deviations: the first linearisation's rows pull the path back and
+    # forth along itself where the mean runs through an obstacle) has a feasible but
+    # absurd answer, a far loop round the obstacles: the other starts run for it as for
+    # an unsolved problem, and it is kept only where none of them solves
+    wild = feas & (u.abs().amax(-1) > _WILD_U)
+    kept = {key: v[wild].clone() for key, v in (("u", u), ("short", short),
+                                                   ("status", status))}
+    feas = feas & ~wild
+
     # multi-start where the SCP did not solve (and no proof says there is nothing to find)
     retry = ~feas & (proof == 0) & (status != int(AvoidStatus.CLEAR))
     retry_ids = retry.nonzero().squeeze(-1)
@@ -187,6 +201,12 @@ def _solve_batch(promp, obstacles, clearance, m, b, t, points_fn, q_min, q_max, 
         best_obj[pick[win]] = best[win]
         iters[pick] += (alone["iterations"] + again["iterations"]).reshape(-1, n_obs).sum(-1)
         starts[pick] += n_obs
+    # a wild first answer that no other start improved on stays (it is feasible)
+    back = wild & ~feas
+    idx = back[wild]
+    u[back], short[back], status[back] = kept["u"][idx], kept["short"][idx], \
+        kept["status"][idx]
+    feas = feas | back
     # every start stalled or failed without a proof: locally infeasible
     lost = ~feas & (proof == 0) & (status != int(AvoidStatus.CLEAR)) & \
         (status != int(AvoidStatus.SOLVER_FAILED))
@@ -336,7 +356,8 @@ class _Engine:
         all of its rows (it pushes a whole stretch of the path aside, where the
         rows' own normals ask to stretch it around a close obstacle)."""
         r = pid.numel()
-        ri, _, cnt, ti, pi, oi, fr, cj = self.row_terms(jac, diff, f, act, common)
+        ri, _, cnt, ti, pi, oi, fr, cj = self.row_terms(jac, diff, f, act,
+                                                        self.dd[pid] if common else None)
         # G_row = (c (x) phi_t)^T L: coefficient on the weights, then through L
         cw = (cj[:, :, None] * self.phi[ti][:, None, :]).reshape(-1, self.n)
         mmax = _row_bucket(int(cnt.max()) if r else 0, few=self.qp is not solve_qp)
@@ -352,12 +373,16 @@ class _Engine:
         h[ri, slot] = (self.dd[pid][ri, pi, oi] * (1 + self.margin) - fr + gu[ri, slot])
         return g, h, mask
 
-    def row_terms(self, jac, diff, f, act, common: bool = False):
+    def row_terms(self, jac, diff, f, act, common: Tensor | None = None):
         """The rows of :meth:`rows`, flat: problem ``ri (Q,)``, flat index ``ci`` into
         ``act[r]``, counts ``(R,)``, time, point and obstacle indexes, the distances
         ``fr (Q,)`` and the coefficients on the joint position at the row's time,
         ``cj (Q, d)`` (the row on ``w`` is ``cj (x) phi_t``, on ``u`` that times
-        ``L``)."""
+        ``L``). ``common``: the problems' required distances ``(R, P, O)``, for the
+        sideways start: rows inside an obstacle's clearance take its one sideways
+        normal (:meth:`_lateral_normals`), the others keep their own (a pinned start
+        or end behind the obstacle could not keep one half-plane for the whole
+        path)."""
         flat = act.flatten(1)
         cnt = flat.sum(-1)
         ri, ci = flat.nonzero(as_tuple=True)
@@ -372,18 +397,36 @@ class _Engine:
             e = torch.zeros_like(self.m)
             e[int(self.m.argmax())] = 1.0 / self.m.max().sqrt()
             nrm = torch.where(degenerate[:, None], self.m * e, nrm)
-        if common:  # per (problem, obstacle): the normal at its closest grid point
-            fo = f[:, :self.T].permute(0, 3, 1, 2).flatten(2)  # (R, O, T P)
-            arg = fo.argmin(-1)  # (R, O)
-            dvo = diff[:, :self.T].permute(0, 3, 1, 2, 4).flatten(2, 3)  # (R, O, T P, k)
-            dvo = torch.gather(dvo, 2, arg[..., None, None].expand(*arg.shape, 1,
-                                                                   dvo.shape[-1]))[:, :, 0]
-            fmin = torch.gather(fo, 2, arg[..., None])[..., 0]
-            nco = self.m * dvo / fmin.clamp_min(1e-12)[..., None]
-            ok = (fmin >= 1e-12)[ri, oi]
-            nrm = torch.where(ok[:, None], nco[ri, oi], nrm)
+        if common is not None:  # per (problem, obstacle): one sideways normal
+            nco, ok = self._lateral_normals(diff, f)
+            inside = ok[ri, oi] & (fr < common[ri, pi, oi])
+            nrm = torch.where(inside[:, None], nco[ri, oi], nrm)
         cj = torch.einsum("qk,qkd->qd", nrm, jac[ri, ti, pi])  # (Q, d)
         return ri, ci, cnt, ti, pi, oi, fr, cj
+
+    def _lateral_normals(self, diff, f) -> tuple[Tensor, Tensor]:
+        """Per (problem, obstacle) one normal ``(R, O, k)`` for all of its rows: at the
+        path's grid point closest to the obstacle, the offset from the centre with its
+        component along the path removed (sideways: a path through an obstacle is pushed
+        round it to the side it already leans to, not stretched back and forth along
+        itself by the radial normals of its points before and after the centre), and
+        ``ok (R, O)`` where that direction exists. Any unit direction gives an inner
+        half-space (:meth:`rows`)."""
+        n_t, n_p = self.T, f.shape[2]
+        fo = f[:, :n_t].permute(0, 3, 1, 2).flatten(2)  # (R, O, T P)
+        arg = fo.argmin(-1)  # (R, O)
+        ti, pi = arg // n_p, arg % n_p
+        r_idx = torch.arange(f.shape[0], device=f.device)[:, None]
+        o_idx = torch.arange(f.shape[3], device=f.device)[None, :]
+        dvo = diff[r_idx, ti, pi, o_idx]  # (R, O, k): the closest point minus the centre
+        ahead = diff[r_idx, (ti + 1).clamp_max(n_t - 1), pi, o_idx]
+        behind = diff[r_idx, (ti - 1).clamp_min(0), pi, o_idx]
+        tangent = ahead - behind  # the path's direction there (the centre cancels)
+        tangent = tangent / tangent.norm(dim=-1, keepdim=True).clamp_min(1e-300)
+        side = dvo - (dvo * tangent).sum(-1, keepdim=True) * tangent
+        size = side.norm(dim=-1)
+        ok = size > 1e-9 * dvo.norm(dim=-1).clamp_min(1e-300)
+        return self.m * side / size.clamp_min(1e-300)[..., None], ok
 
     def solve_daqp(self, pid, u, jac, diff, f, act, common, d2, rho, pen, loc, warm):
         """The subproblems of problems ``pid`` solved by DAQP one at a time with their
@@ -397,7 +440,8 @@ class _Engine:
         Returns ``status (R,)``, ``u (R, n)``."""
         from .daqp_qp import solve_unit_rows
 
-        ri, ci, cnt, ti, pi, oi, fr, cj = self.row_terms(jac, diff, f, act, common)
+        ri, ci, cnt, ti, pi, oi, fr, cj = self.row_terms(jac, diff, f, act,
+                                                         self.dd[pid] if common else None)
         r = pid.numel()
         f64 = torch.float64
         apt = self._time_rows()  # (E, Ta, d, n)
