@@ -8,8 +8,7 @@ import pytest
 import torch
 
 from torchpromp.jobs.generate import DEFAULT_RECIPE, _prepare
-from torchpromp.jobs.model import F64, _targets_to_primitive, build_model, pin_ends, \
-    sample_targets
+from torchpromp.jobs.model import F64, _targets_to_primitive, pin_ends, sample_targets
 from torchpromp.jobs.recipe import load_recipe
 from torchpromp.promp import ProMP
 
