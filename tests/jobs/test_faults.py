@@ -8,6 +8,7 @@ solved, 130 interrupted.
 Disk full and permission errors are injected in-process (OSError(ENOSPC) / EACCES at
 the write layer): the tests run as root here, and root ignores file permissions."""
 
+import contextlib
 import errno
 import json
 import os
@@ -601,3 +602,87 @@ def test_replay_recover_says_damaged_not_truncated_for_a_header_flip(a_recording
         code, err = _cli(capfd, "replay", bad, *extra)
         assert code == 2 and len(err) == 1
         assert "damaged" in err[0] and "truncated" not in err[0].split("not truncated")[0]
+
+
+# ------------------------------------------- 9. workers die with their driver (28.1)
+def _session(sid: int) -> list[int]:
+    """Live (not zombie) processes of session ``sid``, from /proc."""
+    pids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        if int(fields[3]) == sid and fields[0] not in "ZX":  # (state, ppid, pgrp, session)
+            pids.append(int(stat.parent.name))
+    return pids
+
+
+def _files(out: Path) -> dict[str, int]:
+    return {str(p.relative_to(out)): p.stat().st_mtime_ns
+            for p in out.rglob("*") if p.is_file() and not p.is_symlink()}
+
+
+def _driver_with_workers(recipe_file: Path, out: Path) -> subprocess.Popen:
+    """A ``--workers 2`` run of 20 small shards in its own session, returned once its
+    first shard is done (so that the workers are busy with the next ones)."""
+    import time
+
+    p = subprocess.Popen([sys.executable, "-m", "torchpromp.jobs.cli", "generate",
+                          str(recipe_file), "--out", str(out), "--n", "40", "--workers", "2",
+                          "--quiet", "--no-plots"], env=ENV, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.monotonic() + 240
+    while not list(out.glob("shards/shard_*/done.json")):
+        assert p.poll() is None, p.communicate()
+        assert time.monotonic() < deadline, "no shard finished in 240 s"
+        time.sleep(0.05)
+    assert len(_session(p.pid)) >= 4  # the driver, the fork server, two workers
+    return p
+
+
+def _gone(sid: int, timeout: float = 10.0) -> list[int]:
+    """The processes of session ``sid`` still alive after ``timeout`` s (then killed, so
+    that a failing test leaves none behind)."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while (left := _session(sid)) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    for pid in left:
+        with contextlib.suppress(OSError):
+            os.kill(pid, signal.SIGKILL)
+    return left
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc and PR_SET_PDEATHSIG")
+def test_sigkill_of_a_two_worker_run_leaves_no_process_and_writes_nothing_after(
+        recipe_file, tmp_path):
+    import time
+
+    out = tmp_path / "run"
+    p = _driver_with_workers(recipe_file, out)
+    p.kill()
+    p.wait()
+    assert _gone(p.pid) == [], "processes of the killed run survive"
+    time.sleep(0.3)  # what a surviving worker wrote would have a later mtime
+    before = _files(out)
+    time.sleep(3.0)  # a shard takes ~0.5 s here: a live worker would finish one
+    assert _files(out) == before
+    # and the folder is free again: --resume finishes it (no stale worker holds it)
+    r = _cli_subprocess("generate", recipe_file, "--out", out, "--n", "40", "--resume",
+                        "--quiet", "--no-plots", "--workers", "1")
+    assert r.returncode == 0, r.stderr
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc")
+def test_sigterm_of_a_two_worker_run_is_one_line_with_the_resume_hint(recipe_file, tmp_path):
+    out = tmp_path / "run"
+    p = _driver_with_workers(recipe_file, out)
+    p.terminate()
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 143, err
+    line = _one_line(err)
+    assert "terminated (SIGTERM) while generating the shards" in line
+    assert line.endswith(f"--out {out} --resume")
+    assert _gone(p.pid) == []

@@ -2,7 +2,7 @@
 registers itself through ``add_parser(subparsers)``; this file wires them, gives
 every subcommand a plain-text description, and keeps the exit-status promise:
 0 done, 2 bad input or environment (one line on stderr, no traceback), 3 (generate)
-finished without a solved trajectory, 130 interrupted."""
+finished without a solved trajectory, 130 interrupted, 143 (generate) terminated."""
 
 from __future__ import annotations
 
@@ -26,7 +26,8 @@ Run 'torchpromp COMMAND --help' for a command's options."""
 
 EPILOG = """\
 exit status: 0 done; 2 bad input or environment (one line on stderr);
-3 generate finished but solved no trajectory; 130 interrupted (Ctrl-C)."""
+3 generate finished but solved no trajectory; 130 interrupted (Ctrl-C);
+143 generate terminated (SIGTERM)."""
 
 # Plain-text descriptions of the commands whose modules keep developer docstrings
 # (generate and replay write their own).

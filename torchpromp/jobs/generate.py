@@ -35,10 +35,13 @@ and whatever OMP_NUM_THREADS says.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import os
 import shutil
+import signal
 import sys
+import threading
 import time
 from collections import Counter
 from dataclasses import dataclass
@@ -84,11 +87,36 @@ DEFAULT_RECIPE = Path(__file__).resolve().parents[2] / "datasets" / "wam_reach.t
 
 # ------------------------------------------------------------------------ the job
 class JobInterrupted(KeyboardInterrupt):
-    """Ctrl-C during a run; the message says in which stage and how to continue."""
+    """Ctrl-C (or, from the CLI, SIGTERM) during a run; the message says in which stage
+    and how to continue. ``signal``: ``"SIGINT"`` or ``"SIGTERM"``."""
 
-    def __init__(self, message: str, stage: str, out: Path, resumable: bool) -> None:
+    def __init__(self, message: str, stage: str, out: Path, resumable: bool,
+                 signal: str = "SIGINT") -> None:
         super().__init__(message)
-        self.stage, self.out, self.resumable = stage, out, resumable
+        self.stage, self.out, self.resumable, self.signal = stage, out, resumable, signal
+
+
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the main thread is (see :func:`_sigterm_as_interrupt`)."""
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    """Inside the block, SIGTERM stops the job as Ctrl-C does (the workers are stopped,
+    one line, the resume hint); a second SIGTERM ends the process at once."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        raise _Terminated
+
+    old = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL if old is None else old)
 
 
 @dataclass
@@ -160,15 +188,17 @@ def _run_job_one_thread(recipe, out, n, seed, overwrite, resume, progress, plots
                                 workers, ray)
             folder.finish()
         return summary
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         resumable = ours and (out / MANIFEST).is_file()
-        msg = f"interrupted while {stage.name}"
+        term = isinstance(exc, _Terminated)
+        msg = f"{'terminated (SIGTERM)' if term else 'interrupted'} while {stage.name}"
         if resumable:
             msg += (f": {completed_shards(out)} of {recipe.n_shards} shards are complete in "
                     f"{out}; continue with {names.resume}")
         else:
             msg += "; nothing was written"
-        raise JobInterrupted(msg, stage.name, out, resumable) from None
+        raise JobInterrupted(msg, stage.name, out, resumable,
+                             "SIGTERM" if term else "SIGINT") from None
     except OSError as exc:
         if ours and (out / MANIFEST).is_file():
             exc.add_note(f"while {stage.name} in {out}")
@@ -351,7 +381,8 @@ exit status:
   2    bad input or environment (recipe, arguments, --out, disk): one line on stderr
   3    finished, but no trajectory was solved: trajectories.mcap and summary.json
        are written, no LeRobot dataset
-  130  interrupted (Ctrl-C); continue with --resume"""
+  130  interrupted (Ctrl-C); continue with --resume
+  143  terminated (SIGTERM); continue with --resume"""
 
 
 def add_parser(sub, name: str) -> None:
@@ -395,9 +426,10 @@ def run(args) -> int:
         print(f"torchpromp generate: error: {RAY_INSTALL}", file=sys.stderr)
         return 2
     try:
-        s = _run_job(args.recipe, args.out, args.n, args.seed, args.overwrite, args.resume,
-                     progress=not args.quiet, plots=not args.no_plots, names=CLI_NAMES,
-                     workers=args.workers, ray=args.ray)
+        with _sigterm_as_interrupt():
+            s = _run_job(args.recipe, args.out, args.n, args.seed, args.overwrite,
+                         args.resume, progress=not args.quiet, plots=not args.no_plots,
+                         names=CLI_NAMES, workers=args.workers, ray=args.ray)
     except (RecipeError, OutDirError) as exc:
         return _error(str(exc))
     except RecordingError as exc:  # a finished shard's recording damaged since
@@ -406,7 +438,7 @@ def run(args) -> int:
         again = f": torchpromp generate {args.recipe} --out {args.out} --resume" \
             if exc.resumable else ""
         print(f"\ntorchpromp generate: {exc}{again}", file=sys.stderr)
-        return 130
+        return 143 if exc.signal == "SIGTERM" else 130
     except OSError as exc:
         return _error(_describe_os_error(exc, args))
     print(f"{s['n_trajectories']} trajectories ({s['n_infeasible']} infeasible), "

@@ -19,6 +19,12 @@ the workers (measured: pickling a WAM model is 0.7 MB and 15 ms, rebuilding it
 Shards come back in completion order, as :class:`ShardRun` (the shard's result,
 which worker ran it, its wall and CPU time and the worker's peak memory).
 
+Local workers die with their driver, whatever kills it (SIGKILL included): the fork
+server and every worker ask the kernel for a SIGKILL when their parent dies
+(:func:`die_with_parent`, Linux' ``PR_SET_PDEATHSIG``), so no shard is written after
+the driver is gone and no process holds the caller's pipes. Neither takes Ctrl-C: the
+driver alone handles it (and stops the workers).
+
 Seam for a per-worker export: every executor takes ``shard_export``, a picklable
 module-level ``f(model, shard_dir)`` run in the worker right after the shard's
 recording is written (e.g. the shard's own LeRobot episodes into
@@ -29,12 +35,15 @@ driver's shards folder with the recording (with Ray too), for the driver's merge
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import multiprocessing
 import os
 import shutil
 import signal
 import socket
+import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -49,8 +58,9 @@ from .model import Model
 from .shard import PROGRESS_DESC, SHARD_DONE, ShardResult, peak_rss_mb, run_shard
 
 __all__ = ["ONE_THREAD_ENV", "RAY_INSTALL", "InProcess", "LocalProcesses", "RayTasks",
-           "ShardRun", "ShardTask", "check_executor", "default_workers", "make_executor",
-           "one_thread", "prestart_workers", "ray_available", "run_task", "worker_stats"]
+           "ShardRun", "ShardTask", "check_executor", "default_workers", "die_with_parent",
+           "make_executor", "one_thread", "prestart_workers", "ray_available", "run_task",
+           "worker_stats"]
 
 RAY_INSTALL = "--ray needs Ray, an optional extra: pip install 'torchpromp[ray]'"
 
@@ -162,11 +172,43 @@ WORKER_PRELOAD = ("lerobot.datasets.lerobot_dataset", "torch.fx.experimental.sym
 # the model and export hook of a local worker process, set once by _init_worker
 _WORKER: dict = {}
 
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+# the fork server's parent (the driver that started it), in the fork server's environment
+_DRIVER_PID_ENV = "TORCHPROMP_FORKSERVER_PARENT"
+
+
+def die_with_parent(parent: int) -> bool:
+    """Have the kernel SIGKILL this process when its parent dies (Linux'
+    ``prctl(PR_SET_PDEATHSIG)``); if the parent ``parent`` (a PID) is already gone, exit
+    now. Returns False where the platform has no such signal (nothing is done)."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) != 0:
+            return False
+    except (OSError, AttributeError):
+        return False
+    if os.getppid() != parent:  # it died before the prctl: no signal will come
+        os._exit(1)
+    return True
+
+
+# In the fork server (started by prestart_workers / LocalProcesses, which put the driver's
+# PID in its environment), this module is a preload: the server dies with its driver.
+# The server's PID is kept for its forked workers, which die with the server.
+_SERVER_PID: int | None = None
+if os.environ.get(_DRIVER_PID_ENV) == str(os.getppid()):
+    if die_with_parent(os.getppid()):
+        _SERVER_PID = os.getpid()
+
 
 def _init_worker(model: Model, shard_export: ShardExport | None) -> None:
     # Ctrl-C reaches the whole process group: the driver alone handles it (and
     # terminates the workers), so a worker never dies half-way through a reply
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if _SERVER_PID is not None:  # forked by our fork server: die with it (and so the driver)
+        die_with_parent(_SERVER_PID)
     torch.set_num_threads(1)
     _WORKER.update(model=model, shard_export=shard_export)
 
@@ -186,16 +228,33 @@ def _context():
     return ctx
 
 
+def _start_fork_server() -> None:
+    """Start the fork server (a no-op if this process runs one): with the one-thread
+    environment its children inherit, and, started from the main thread, this process's
+    PID (so that it dies with it: the kernel's parent-death signal follows the thread that
+    started it, which for the main thread is the process) and Ctrl-C ignored from its
+    first instruction (a signal ignored at exec stays ignored), so that a Ctrl-C while it
+    imports its preloads prints no traceback of its own."""
+    from multiprocessing import forkserver
+
+    if threading.current_thread() is not threading.main_thread():
+        with _environ(ONE_THREAD_ENV):
+            forkserver.ensure_running()
+        return
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        with _environ({**ONE_THREAD_ENV, _DRIVER_PID_ENV: str(os.getpid())}):
+            forkserver.ensure_running()
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler if old is None else old)
+
+
 def prestart_workers() -> None:
     """Start the fork server of :class:`LocalProcesses` now (it imports torch and
     torchpromp, ~1.8 s), so that it is ready when the shards are: call it before
     building the model. A no-op where workers are spawned, or it already runs."""
-    ctx = _context()
-    if ctx.get_start_method() == "forkserver":
-        from multiprocessing import forkserver
-
-        with _environ(ONE_THREAD_ENV):  # what the fork server's children inherit
-            forkserver.ensure_running()
+    if _context().get_start_method() == "forkserver":
+        _start_fork_server()
 
 
 class LocalProcesses:
@@ -221,9 +280,7 @@ class LocalProcesses:
         self._env = _environ(ONE_THREAD_ENV)
         self._env.__enter__()
         if ctx.get_start_method() == "forkserver":
-            from multiprocessing import forkserver
-
-            forkserver.ensure_running()  # no-op if this process already runs one
+            _start_fork_server()  # no-op if this process already runs one
         self.pool = ProcessPoolExecutor(self.workers, ctx, initializer=_init_worker,
                                         initargs=(self.model, self.shard_export))
         return self
