@@ -160,3 +160,43 @@ def test_the_bar_names_each_shard_stage_while_its_trajectories_are_not_done(reci
     assert bar.seen == [f"shard 0: {s}" for s in stages] + [PROGRESS_DESC, "shard 0: exporting",
                                                           PROGRESS_DESC]
     assert bar.n == 3
+
+
+def _data_fields(summary_path: Path) -> str:
+    """summary.json without the fields that say how the run went, as text."""
+    from torchpromp.jobs.generate import SUMMARY_RUN_FIELDS
+
+    data = json.loads(summary_path.read_text())
+    assert set(SUMMARY_RUN_FIELDS) <= data.keys()
+    return json.dumps({k: v for k, v in data.items() if k not in SUMMARY_RUN_FIELDS}, indent=2)
+
+
+def test_the_summary_is_in_trajectory_order_whatever_order_the_shards_finish_in(
+        run, recipe, tmp_path, monkeypatch):
+    """Shards that finish last-first (as workers may) give the same summary, its margins
+    in the recording's trajectory order."""
+    from torchpromp.jobs import generate as gen_mod
+
+    make = gen_mod.make_executor
+
+    class LastFirst:  # runs every shard in this process, reports them last first
+        def __init__(self, executor):
+            self.executor, self.name, self.workers = executor, "processes", 2
+
+        def __enter__(self):
+            self.executor.__enter__()
+            return self
+
+        def __exit__(self, *exc):
+            return self.executor.__exit__(*exc)
+
+        def imap(self, tasks, progress=None):
+            return reversed(list(self.executor.imap(tasks, progress)))
+
+    monkeypatch.setattr(gen_mod, "make_executor", lambda *a, **k: LastFirst(make(*a, **k)))
+    out = tmp_path / "run"
+    generate(recipe, out, progress=False)
+    assert _data_fields(out / "summary.json") == _data_fields(run[0] / "summary.json")
+    margins = [r.info["min_margin"] for r in read_recording(out / "trajectories.mcap").trajectories]
+    assert json.loads((out / "summary.json").read_text())["min_margin"] == margins
+    assert len(set(margins)) == len(margins) == 8  # so that the order is visible

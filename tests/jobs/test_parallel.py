@@ -44,6 +44,13 @@ def _outputs(folder: Path) -> dict[str, bytes]:
     return {p.relative_to(folder).as_posix(): p.read_bytes() for p in files if p.is_file()}
 
 
+def _summary_data(folder: Path) -> str:
+    """summary.json's text without its timing and worker fields."""
+    data = json.loads((folder / "summary.json").read_text())
+    return json.dumps({k: v for k, v in data.items()
+                       if k not in generate_mod.SUMMARY_RUN_FIELDS}, indent=2)
+
+
 def _generate_in_child(out: Path, threads: int, *specs: str) -> list[dict]:
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": str(threads),
            "MKL_NUM_THREADS": str(threads)}
@@ -67,6 +74,8 @@ def test_same_bytes_for_one_or_two_workers_ray_and_any_thread_count(tmp_path):
         assert got.keys() == reference.keys(), run
         differ = [k for k in reference if got[k] != reference[k]]
         assert not differ, f"{run}: {differ} differ from OMP_NUM_THREADS=1, --workers 1"
+        # the summary too, but for the fields that say how the run went
+        assert _summary_data(tmp_path / run) == _summary_data(tmp_path / "omp1" / "1-"), run
     summary = json.loads((tmp_path / "omp2" / "2-" / "summary.json").read_text())
     stats = summary["workers"]
     assert sum(w["trajectories"] for w in stats.values()) == summary["n_trajectories"] == 8

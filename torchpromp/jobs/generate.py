@@ -80,7 +80,13 @@ from .plots import plot_run
 from .recipe import Recipe, RecipeError, load_recipe
 from .shard import PROGRESS_DESC, ShardResult, _load_done, _recorder_options, peak_rss_mb
 
-__all__ = ["JobInterrupted", "generate"]
+__all__ = ["SUMMARY_RUN_FIELDS", "JobInterrupted", "generate"]
+
+#: The summary's fields that say how and where the run went (timings, memory, the
+#: executor and its workers); every other field, and the order of the fields, is the
+#: same whatever ran the shards (one process, N workers, Ray) and in whatever order
+#: they finished.
+SUMMARY_RUN_FIELDS = ("seconds", "peak_rss_mb", "parallel", "workers")
 
 DEFAULT_RECIPE = Path(__file__).resolve().parents[2] / "datasets" / "wam_reach.toml"
 
@@ -286,6 +292,7 @@ def _generate(model: Model, seeds: list[int], sizes: list[int], out: Path, progr
         raise
     bar.close()
     shards_s = time.perf_counter() - t_shards
+    results.sort(key=lambda r: r.index)  # shard order, not the order they finished in
     rss["shards"] = peak_rss_mb()
 
     stage.name = "merging the shards"
