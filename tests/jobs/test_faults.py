@@ -80,6 +80,7 @@ def _drop_lerobot(out: Path) -> None:
     for shard in (out / "shards").iterdir():
         shutil.rmtree(shard / "lerobot", ignore_errors=True)
         (shard / "lerobot_done.json").unlink(missing_ok=True)
+        outdir.write_checksums(shard)  # as a shard whose worker did not export it
 
 
 def _same_outputs(out: Path, reference: Path) -> None:
@@ -334,16 +335,68 @@ def test_out_under_a_regular_file_is_one_line(recipe_file, tmp_path, capfd):
     assert (tmp_path / "afile").read_text() == "x"
 
 
-def test_a_finished_shard_damaged_since_is_one_line_naming_it(reference, recipe_file,
-                                                               tmp_path, capfd):
+def _flip(path: Path, where: float = 0.5) -> None:
+    data = bytearray(path.read_bytes())
+    data[int(len(data) * where)] ^= 0x10
+    path.write_bytes(bytes(data))
+
+
+def _cut(path: Path) -> None:
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+_PARQUET = Path("lerobot", "data", "chunk-000", "file-000.parquet")
+_SHARD_DAMAGE = {
+    "recording bit flip": lambda s: _flip(s / "trajectories.mcap"),
+    "parquet truncated": lambda s: _cut(s / _PARQUET),
+    "parquet bit flip": lambda s: _flip(s / _PARQUET, 0.3),
+    "info.json edited": lambda s: (s / "lerobot" / "meta" / "info.json").write_text(
+        (s / "lerobot" / "meta" / "info.json").read_text().replace('"fps": 100', '"fps": 50')),
+    "episodes meta removed": lambda s: next((s / "lerobot" / "meta" / "episodes").rglob(
+        "*.parquet")).unlink(),
+    "file added": lambda s: (s / "lerobot" / "data" / "chunk-000" / "file-001.parquet").write_bytes(
+        b"PAR1"),
+    "checksums removed": lambda s: (s / "checksums.json").unlink(),
+    "checksums torn": lambda s: (s / "checksums.json").write_text('{"format": '),
+}
+
+
+@pytest.mark.parametrize("damage", sorted(_SHARD_DAMAGE))
+def test_a_finished_shard_damaged_since_is_run_again_with_one_warning_line(
+        reference, recipe_file, tmp_path, capfd, damage):
+    """Any change to a finished shard's files (its recording, its LeRobot export, its
+    checksums) is found before the merge: the shard runs again, the outputs are those of
+    a clean run, and one line says which shard and why."""
     out = _copy(reference, tmp_path / "run")
-    rec = out / "shards" / "shard_0001" / "trajectories.mcap"
-    data = bytearray(rec.read_bytes())
-    data[len(data) // 2] ^= 0xFF
-    rec.write_bytes(bytes(data))
-    code, err = _cli(capfd, "generate", recipe_file, "--out", out, "--quiet", "--resume")
-    assert code == 2 and len(err) == 1
-    assert "shard_0001" in err[0] and "damaged" in err[0] and "--resume" in err[0]
+    _SHARD_DAMAGE[damage](out / "shards" / "shard_0001")
+    code, err = _cli(capfd, "generate", recipe_file, "--out", out, "--quiet", "--resume",
+                     "--no-plots")
+    assert code == 0 and len(err) == 1, err
+    assert err[0].startswith("torchpromp generate: warning: shard 1 ") and "shard_0001" in err[0]
+    assert "running it again" in err[0]
+    _same_outputs(out, reference)
+    assert outdir.verify_checksums(out / "shards" / "shard_0001") is None
+
+
+def test_checksums_name_what_changed(tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "x.bin").write_bytes(b"123")
+    (tmp_path / "y.txt").write_text("y")
+    assert "missing or damaged" in outdir.verify_checksums(tmp_path)
+    outdir.write_checksums(tmp_path)
+    assert outdir.verify_checksums(tmp_path) is None
+    (tmp_path / ".y.txt.1.tmp").write_text("being written")  # not part of the shard
+    assert outdir.verify_checksums(tmp_path) is None
+    (tmp_path / "a" / "x.bin").write_bytes(b"124")
+    assert outdir.verify_checksums(tmp_path) == "a/x.bin does not match its checksum"
+    (tmp_path / "a" / "x.bin").write_bytes(b"123")
+    (tmp_path / "z").write_text("")
+    assert outdir.verify_checksums(tmp_path) == "z was added since the shard finished"
+    (tmp_path / "z").unlink()
+    (tmp_path / "y.txt").unlink()
+    assert outdir.verify_checksums(tmp_path) == "y.txt is missing"
+    (tmp_path / "y.txt").symlink_to(tmp_path / "a" / "x.bin")
+    assert outdir.verify_checksums(tmp_path) == "y.txt is a symbolic link"
 
 
 # ---------------------------------------------------------- 6. nothing solved
@@ -445,7 +498,10 @@ def test_ctrl_c_is_one_line_with_the_resume_hint_in_every_stage(
     code, err = _cli(capfd, "generate", recipe_file, "--out", out, "--quiet", "--resume")
     assert code == 130 and len(err) == 1, err
     assert f"interrupted while {stage}" in err[0] and err[0].endswith(f"--out {out} --resume")
-    with pytest.raises(JobInterrupted, match=f"while {stage}.*resume=True"):
+    # the driver's export writes into the shards' folders: the shard it was interrupted
+    # in no longer matches its checksums, and the resumed run generates it again
+    again = "generating the shards" if stage == "exporting the LeRobot dataset" else stage
+    with pytest.raises(JobInterrupted, match=f"while {again}.*resume=True"):
         generate(recipe_file, out, resume=True, progress=False)
 
 

@@ -43,6 +43,7 @@ import signal
 import sys
 import threading
 import time
+import warnings
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
@@ -63,6 +64,7 @@ from .outdir import (
     check_out,
     completed_shards,
     remove_path,
+    verify_checksums,
 )
 from .parallel import (
     RAY_INSTALL,
@@ -80,7 +82,7 @@ from .plots import plot_run
 from .recipe import Recipe, RecipeError, load_recipe
 from .shard import PROGRESS_DESC, ShardResult, _load_done, _recorder_options, peak_rss_mb
 
-__all__ = ["SUMMARY_RUN_FIELDS", "JobInterrupted", "generate"]
+__all__ = ["SUMMARY_RUN_FIELDS", "JobInterrupted", "ShardRedone", "generate"]
 
 #: The summary's fields that say how and where the run went (timings, memory, the
 #: executor and its workers); every other field, and the order of the fields, is the
@@ -100,6 +102,11 @@ class JobInterrupted(KeyboardInterrupt):
                  signal: str = "SIGINT") -> None:
         super().__init__(message)
         self.stage, self.out, self.resumable, self.signal = stage, out, resumable, signal
+
+
+class ShardRedone(UserWarning):
+    """A finished shard found damaged (a file changed, missing or added since it
+    finished, see :func:`~torchpromp.jobs.outdir.verify_checksums`) is run again."""
 
 
 class _Terminated(KeyboardInterrupt):
@@ -265,11 +272,15 @@ def _generate(model: Model, seeds: list[int], sizes: list[int], out: Path, progr
             shard_dir = shard_dirs[i]
             done = _load_done(shard_dir)
             if done is not None:
-                results.append(done)
-                merge.shard_done(i)
-                bar.update(done.n)
-                continue
-            if shard_dir.exists():  # an interrupted shard: redo it from its seed
+                damaged = verify_checksums(shard_dir)
+                if damaged is None:
+                    results.append(done)
+                    merge.shard_done(i)
+                    bar.update(done.n)
+                    continue
+                warnings.warn(ShardRedone(f"shard {i} in {shard_dir} is damaged ({damaged}): "
+                                          "running it again"), stacklevel=1)
+            if shard_dir.exists():  # an interrupted or damaged shard: redo it from its seed
                 shutil.rmtree(shard_dir)
             tasks.append(ShardTask(i, k, s, shard_dir))
         _show_counts(bar, results)
@@ -433,7 +444,8 @@ def run(args) -> int:
         print(f"torchpromp generate: error: {RAY_INSTALL}", file=sys.stderr)
         return 2
     try:
-        with _sigterm_as_interrupt():
+        with _sigterm_as_interrupt(), warnings.catch_warnings():
+            warnings.showwarning = _show_warning  # one line each (a shard run again)
             s = _run_job(args.recipe, args.out, args.n, args.seed, args.overwrite,
                          args.resume, progress=not args.quiet, plots=not args.no_plots,
                          names=CLI_NAMES, workers=args.workers, ray=args.ray)
@@ -464,6 +476,10 @@ def run(args) -> int:
               "dataset was written", file=sys.stderr)
         return 3
     return 0
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    print(f"torchpromp generate: warning: {message}", file=sys.stderr)
 
 
 def _describe_os_error(exc: OSError, args) -> str:

@@ -18,6 +18,11 @@ second run names. Markers and summaries are written with :func:`atomic_write_tex
 (a temporary file, fsynced, then renamed): a reader sees the old or the new file,
 never a torn one.
 
+A finished shard's folder holds :data:`CHECKSUMS`, the SHA-256 of each of its files,
+written when the shard (recording and export) is complete (:func:`write_checksums`); a
+shard is merged only when every file still matches (:func:`verify_checksums`), else it
+is run again from its seed: a damaged shard never reaches the merged outputs.
+
 Errors are :class:`OutDirError`; their messages name the caller's arguments through a
 :class:`Names` table (``overwrite=True`` from Python, ``--overwrite`` from the CLI).
 """
@@ -25,6 +30,7 @@ Errors are :class:`OutDirError`; their messages name the caller's arguments thro
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import shutil
@@ -43,6 +49,7 @@ from .recipe import Recipe
 
 __all__ = [
     "API_NAMES",
+    "CHECKSUMS",
     "CLI_NAMES",
     "LOCK",
     "MANIFEST",
@@ -60,9 +67,14 @@ __all__ = [
     "existing_ancestor",
     "read_json",
     "remove_path",
+    "verify_checksums",
+    "write_checksums",
 ]
 
 MANIFEST = "torchpromp-run.json"
+#: A finished shard's checksums: {"format": ..., "sha256": {relative path: hex digest}}.
+CHECKSUMS = "checksums.json"
+_CHECKSUMS_FORMAT = "torchpromp-checksums/1"
 LOCK = ".torchpromp.lock"
 FORMAT = "torchpromp-run/1"
 #: Top-level entries a run writes (``*.partial``: outputs being written, renamed into
@@ -159,6 +171,63 @@ def read_json(path: str | os.PathLike) -> dict | None:
     except (OSError, ValueError):  # JSONDecodeError and UnicodeDecodeError are ValueErrors
         return None
     return data if isinstance(data, dict) else None
+
+
+# ------------------------------------------------------------------- checksums
+def _folder_files(folder: Path) -> list[str]:
+    """The files a checksum covers: every regular file under ``folder`` but the checksum
+    file itself and temporary files being written (``.*.tmp``), as sorted relative paths.
+    A symbolic link counts as a file (so that a link put in place since is a mismatch)."""
+    out = []
+    for p in folder.rglob("*"):
+        rel = p.relative_to(folder).as_posix()
+        if rel == CHECKSUMS or (p.name.startswith(".") and p.name.endswith(".tmp")):
+            continue
+        if p.is_symlink() or p.is_file():
+            out.append(rel)
+    return sorted(out)
+
+
+def _sha256(path: Path) -> str:
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
+
+
+def write_checksums(folder: str | os.PathLike) -> None:
+    """Write :data:`CHECKSUMS` in ``folder``: the SHA-256 of every file in it (see
+    :func:`_folder_files`). Call it when the folder is complete: it is the folder's last
+    write, and :func:`verify_checksums` then tells a later reader whether it is intact."""
+    folder = Path(folder)
+    sums = {rel: _sha256(folder / rel) for rel in _folder_files(folder)}
+    atomic_write_text(folder / CHECKSUMS, json.dumps({"format": _CHECKSUMS_FORMAT,
+                                                      "sha256": sums}, indent=1))
+
+
+def verify_checksums(folder: str | os.PathLike) -> str | None:
+    """None when ``folder`` holds exactly the files its :data:`CHECKSUMS` lists, each with
+    its digest; else one phrase saying what is wrong (the checksums missing or damaged,
+    a file missing, added, a link or changed, naming the file)."""
+    folder = Path(folder)
+    data = read_json(folder / CHECKSUMS)
+    sums = data.get("sha256") if data is not None else None
+    if data is None or data.get("format") != _CHECKSUMS_FORMAT or not isinstance(sums, dict):
+        return f"{CHECKSUMS} is missing or damaged"
+    files = _folder_files(folder)
+    for rel in sorted(set(sums) - set(files)):
+        return f"{rel} is missing"
+    for rel in files:
+        if rel not in sums:
+            return f"{rel} was added since the shard finished"
+        path = folder / rel
+        if path.is_symlink():
+            return f"{rel} is a symbolic link"
+        try:
+            digest = _sha256(path)
+        except OSError as exc:
+            return f"{rel} cannot be read ({exc.strerror})"
+        if digest != sums[rel]:
+            return f"{rel} does not match its checksum"
+    return None
 
 
 # ---------------------------------------------------------------------- manifest

@@ -55,6 +55,7 @@ from tqdm import tqdm
 
 from .._linalg import one_thread
 from .model import Model
+from .outdir import CHECKSUMS, write_checksums
 from .shard import PROGRESS_DESC, SHARD_DONE, ShardResult, peak_rss_mb, run_shard
 
 __all__ = ["ONE_THREAD_ENV", "RAY_INSTALL", "InProcess", "LocalProcesses", "RayTasks",
@@ -126,7 +127,8 @@ def check_executor(workers: int, ray: str | None) -> None:
 
 def run_task(model: Model, task: ShardTask, shard_dir: Path | None = None,
              progress: tqdm | None = None, shard_export: ShardExport | None = None) -> ShardRun:
-    """Run one shard with one torch thread into ``shard_dir`` (default ``task.shard_dir``)."""
+    """Run one shard with one torch thread into ``shard_dir`` (default ``task.shard_dir``);
+    its last write is the checksum of every file it wrote (:func:`write_checksums`)."""
     shard_dir = task.shard_dir if shard_dir is None else shard_dir
     wall, cpu = time.perf_counter(), time.process_time()
     with one_thread():
@@ -137,6 +139,7 @@ def run_task(model: Model, task: ShardTask, shard_dir: Path | None = None,
             shard_export(model, shard_dir)
             if progress is not None:
                 progress.set_description_str(PROGRESS_DESC)
+        write_checksums(shard_dir)
     return ShardRun(result, f"{socket.gethostname()}:{os.getpid()}", time.perf_counter() - wall,
                     time.process_time() - cpu, peak_rss_mb())
 
@@ -333,11 +336,11 @@ def _ray_shard(model: Model, task: ShardTask, shard_export: ShardExport | None
 
 
 def _write_shard_files(shard_dir: Path, files: dict[str, bytes]) -> None:
-    """A Ray shard's files into the driver's shard folder; ``done.json`` last, so an
-    interrupted copy is redone on --resume."""
+    """A Ray shard's files into the driver's shard folder; ``done.json`` and then the
+    checksums last, so an interrupted copy is redone on --resume."""
     if shard_dir.exists():
         shutil.rmtree(shard_dir)
-    for rel in sorted(files, key=lambda r: r == SHARD_DONE):
+    for rel in sorted(files, key=lambda r: (r == CHECKSUMS, r == SHARD_DONE)):
         path = shard_dir / rel
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_bytes(files[rel])
