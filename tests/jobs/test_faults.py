@@ -742,3 +742,115 @@ def test_sigterm_of_a_two_worker_run_is_one_line_with_the_resume_hint(recipe_fil
     assert "terminated (SIGTERM) while generating the shards" in line
     assert line.endswith(f"--out {out} --resume")
     assert _gone(p.pid) == []
+
+
+# ----------------------------------- 10. one line, naming the key or the path (28.3-4)
+def _edit(recipe_file: Path, *pairs: str) -> str:
+    text = recipe_file.read_text()
+    for a, b in zip(pairs[::2], pairs[1::2], strict=True):
+        assert a in text, a
+        text = text.replace(a, b)
+    return text
+
+
+_BAD = {  # case: (recipe bytes or path, extra CLI arguments, what the line must name)
+    "binary": (lambda r, d: b"\xff\xfe\x00\x81garbage", (), "is not UTF-8 text"),
+    "latin-1": (lambda r, d: _edit(r, 'name = "planar_2dof"', 'name = "caf\xe9"').encode(
+        "latin-1"), (), "byte 0xe9"),
+    "duration 1e308": (lambda r, d: _edit(r, "duration = 1.0", "duration = 1e308"), (),
+                       "primitive.duration: expected duration * fps + 1 <= 100000"),
+    "duration 1e5 at 1000 fps": (lambda r, d: _edit(r, "duration = 1.0", "duration = 1e5",
+                                                    "fps = 100", "fps = 1000"), (),
+                                 "primitive.duration"),
+    "a shard too big": (lambda r, d: _edit(r, "duration = 1.0", "duration = 100.0",
+                                           "shard_size = 2", "shard_size = 1000",
+                                           "n_trajectories = 4", "n_trajectories = 1000"),
+                        (), "output.shard_size: expected shard_size * frames <= 1000000"),
+    "start and goal 1e300": (lambda r, d: _edit(r, "value = [0.0, 0.0]", "value = [1e300, 0.0]",
+                                                "value = [0.4, 0.4]", "value = [0.4, -1e300]"),
+                             (), "start.value: expected numbers <= 1e+06, got 1e+300"),
+    "lam 1e300": (lambda r, d: _edit(r, "lam = 0.01", "lam = 1e300"), (), "primitive.lam"),
+    "basis_margin 1e300": (lambda r, d: _edit(r, "lam = 0.01", "lam = 0.01\nbasis_margin = 1e300"),
+                           (), "primitive.basis_margin"),
+    "sigma_lambda 1e300": (lambda r, d: _edit(r, "sigma_lambda = 0.2", "sigma_lambda = 1e300"),
+                           (), "contextual.sigma_lambda"),
+    "missing, no .toml": (lambda r, d: d / "no_such_recipe", (),
+                          "no_such_recipe: No such file or directory"),
+    "a directory": (lambda r, d: d, (), "Is a directory"),
+    "/dev/null": (lambda r, d: Path("/dev/null"), (), "(recipe file /dev/null)"),
+    "--n 0": (lambda r, d: r, ("--n", "0"), "--n: expected a positive integer, got 0"),
+    "--n 10^9": (lambda r, d: r, ("--n", str(10**9)), "--n: expected an integer <= 100000000"),
+    "--ray ''": (lambda r, d: r, ("--ray", ""), "--ray: expected 'local' or a cluster address"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(_BAD))
+def test_a_bad_recipe_or_argument_is_one_line_naming_it_and_writes_nothing(
+        recipe_file, tmp_path, capfd, case):
+    make, extra, expect = _BAD[case]
+    made = make(recipe_file, tmp_path)
+    if isinstance(made, str | bytes):
+        path = tmp_path / "bad.toml"
+        path.write_bytes(made.encode() if isinstance(made, str) else made)
+        made = path
+    out = tmp_path / "run"
+    usage = case in ("--n 0", "--ray ''")  # argparse's: it exits 2 with one line
+    with pytest.raises(SystemExit) if usage else contextlib.nullcontext():
+        code, err = _cli(capfd, "generate", made, "--out", out, "--quiet", *extra)
+    if usage:
+        err = [line for line in capfd.readouterr().err.splitlines() if line.strip()]
+        code = 2
+    assert code == 2 and len(err) == 1, err
+    assert expect in err[0] and "Traceback" not in err[0]
+    assert not out.exists()
+
+
+def test_a_bad_n_from_python_names_the_argument(recipe_file, tmp_path):
+    with pytest.raises(RecipeError, match=r"^n: expected an integer >= 1, got 0"):
+        generate(recipe_file, tmp_path / "run", n=0, progress=False)
+
+
+def test_a_manifest_with_damaged_writes_is_overwritten_removing_only_run_entries(
+        reference, recipe_file, tmp_path, capfd):
+    out = _copy(reference, tmp_path / "run")
+    (out / "mine.txt").write_text("the user's")
+    m = json.loads((out / MANIFEST).read_text())
+    atomic_write_text(out / MANIFEST, json.dumps({**m, "writes": 5}))
+    code, err = _cli(capfd, "generate", recipe_file, "--out", out, "--quiet", "--no-plots",
+                     "--overwrite")
+    assert code == 0, err
+    _same_outputs(out, reference)
+    assert (out / "mine.txt").read_text() == "the user's"
+
+
+@pytest.mark.parametrize("field", ["recipe_source", "recipe", "seed"])
+def test_resume_of_a_manifest_with_a_field_of_the_wrong_type_is_one_line(
+        reference, recipe_file, tmp_path, capfd, field):
+    out = _copy(reference, tmp_path / "run")
+    m = json.loads((out / MANIFEST).read_text())
+    atomic_write_text(out / MANIFEST, json.dumps({**m, field: [5]}))
+    code, err = _cli(capfd, "generate", recipe_file, "--out", out, "--quiet", "--resume")
+    assert code == 2 and len(err) == 1, err
+    assert f"is damaged ({field}: expected" in err[0] and "--overwrite" in err[0]
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc")
+def test_ctrl_c_while_the_fork_server_starts_is_one_line(recipe_file, tmp_path):
+    """Ctrl-C (SIGINT to the process group, as a terminal sends it) while the workers'
+    fork server imports its preloads: the driver's line only, no traceback."""
+    import time
+
+    p = subprocess.Popen([sys.executable, "-m", "torchpromp.jobs.cli", "generate",
+                          str(recipe_file), "--out", str(tmp_path / "run"), "--workers", "2",
+                          "--quiet", "--no-plots"], env=ENV, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.monotonic() + 120
+    while not any("forkserver" in Path(f"/proc/{pid}/cmdline").read_text(errors="replace")
+                  for pid in _session(p.pid) if pid != p.pid):
+        assert p.poll() is None and time.monotonic() < deadline, p.communicate()
+        time.sleep(0.02)
+    os.killpg(p.pid, signal.SIGINT)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err
+    assert "interrupted while" in _one_line(err)
+    assert _gone(p.pid) == []

@@ -182,7 +182,15 @@ def _run_job_one_thread(recipe, out, n, seed, overwrite, resume, progress, plots
     t_start = time.perf_counter()
     if not isinstance(recipe, Recipe):
         recipe = load_recipe(recipe)
-    recipe = recipe.with_overrides(n_trajectories=n, seed=seed)
+    try:
+        recipe = recipe.with_overrides(n_trajectories=n, seed=seed)
+    except RecipeError as exc:  # name the argument that was wrong, not the recipe key
+        msg = str(exc)
+        for value, key, name in ((n, "output.n_trajectories", names.n),
+                                 (seed, "output.seed", names.seed)):
+            if value is not None and msg.startswith(f"{key}:"):
+                raise RecipeError(name + msg.removeprefix(key)) from None
+        raise
     out = Path(out)
     # refusals that need no model come first, and nothing is written before the model
     # is built: a recipe it cannot be built from leaves no folder behind
@@ -410,7 +418,7 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("recipe", nargs="?", default=str(DEFAULT_RECIPE),
                    help="recipe TOML (default: the WAM reach recipe)")
     p.add_argument("--out", required=True, type=Path, help="output folder")
-    p.add_argument("--n", type=int, default=None, help="number of trajectories")
+    p.add_argument("--n", type=_positive_int, default=None, help="number of trajectories")
     p.add_argument("--seed", type=int, default=None, help="seed (overrides the recipe)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace the torchpromp run in --out (only its own files)")
@@ -421,7 +429,7 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("--workers", type=_positive_int, default=default_workers(),
                    help="worker processes (default: the number of cores, here %(default)s); "
                         "with --ray local, the local instance's CPUs")
-    p.add_argument("--ray", metavar="local|ADDRESS", default=None,
+    p.add_argument("--ray", metavar="local|ADDRESS", default=None, type=_ray_address,
                    help="run the shards on Ray: 'local' starts a local instance with "
                         "--workers CPUs, an ADDRESS (HEAD:6379) joins a running cluster; "
                         "needs pip install 'torchpromp[ray]'")
@@ -432,6 +440,13 @@ def _positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
     return value
+
+
+def _ray_address(text: str) -> str:
+    if not text.strip():
+        raise argparse.ArgumentTypeError("expected 'local' or a cluster address (HEAD:6379), "
+                                         "got ''")
+    return text
 
 
 def _error(message: str) -> int:

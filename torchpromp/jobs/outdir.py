@@ -249,6 +249,30 @@ def _manifest(recipe: Recipe, state: str) -> dict:
             "recipe": _content(recipe), "recipe_source": recipe.source}
 
 
+# the manifest's fields a resume reads, and their types
+_MANIFEST_TYPES = {"recipe_source": str, "recipe": dict, "seed": int, "n_trajectories": int,
+                   "shard_size": int}
+
+
+def _damaged_fields(manifest: dict) -> str | None:
+    """The first manifest field a resume reads that is of the wrong type (a missing one is
+    a mismatch, or for ``recipe_source``, the recipe's own text)."""
+    for key, kind in _MANIFEST_TYPES.items():
+        value = manifest.get(key, kind())
+        if not isinstance(value, kind) or isinstance(value, bool):
+            return f"{key}: expected {kind.__name__}, got {type(value).__name__}"
+    return None
+
+
+def _written(manifest: dict) -> list[str]:
+    """The entries ``manifest`` says its run wrote, among :data:`RUN_ENTRIES` (the only
+    ones ever removed); all of them where its list is damaged."""
+    writes = manifest.get("writes")
+    if not isinstance(writes, list):
+        return list(RUN_ENTRIES)
+    return [e for e in writes if isinstance(e, str) and e in RUN_ENTRIES]
+
+
 def _flat(d: Any, prefix: str = "") -> dict[str, Any]:
     if not isinstance(d, dict):
         return {prefix: d}
@@ -313,6 +337,10 @@ def check_out(out: Path, recipe: Recipe, overwrite: bool, resume: bool,
     if not locked:
         _probe_lock(out, names)
     if resume:
+        damaged = _damaged_fields(manifest)
+        if damaged:
+            raise ResumeMismatch(f"cannot resume {out}: its {MANIFEST} is damaged ({damaged}); "
+                                 f"pass {names.overwrite} to start again")
         wrong = _mismatches(manifest, recipe, names)
         if wrong:
             raise ResumeMismatch(f"cannot resume {out}: {'; '.join(wrong)} (pass the same "
@@ -423,9 +451,8 @@ class RunFolder:
                 if tmp.name.startswith((f".{MANIFEST}.", ".summary.json.")):
                     tmp.unlink()
             if old is not None and self.overwrite:
-                for entry in old.get("writes", RUN_ENTRIES):
-                    if entry in RUN_ENTRIES:  # never a path a damaged manifest names
-                        remove_path(self.out / entry)
+                for entry in _written(old):  # never a path a damaged manifest names
+                    remove_path(self.out / entry)
                 with contextlib.suppress(OSError):
                     (self.out / "plots").rmdir()  # only if nothing else is in it
             if old is not None and self.resume:

@@ -49,6 +49,8 @@ from torch import Tensor
 
 from .recipe_schema import (
     AVOIDANCE_MODES,
+    MAX_FRAMES,
+    MAX_SHARD_FRAMES,
     PRIORS,
     ROBOTS,
     SCHEMA,
@@ -339,17 +341,23 @@ def _axis_names(dim: int, joint: bool) -> list[str]:
 
 # --------------------------------------------------------------------- parsing
 def load_recipe(source: str | Path) -> Recipe:
-    """Parse and check a recipe from a path (``str`` ending in ``.toml`` or a
-    :class:`~pathlib.Path`) or from TOML text. Raises :class:`RecipeError`, whose
-    message ends with the recipe file when there is one."""
+    """Parse and check a recipe from a path (a :class:`~pathlib.Path`, or a ``str`` of
+    one line that names an existing file, ends in ``.toml`` or has no ``=``: TOML text
+    always has one) or from TOML text. Raises :class:`RecipeError`, whose message ends
+    with the recipe file when there is one."""
     path = None
     if isinstance(source, Path) or (isinstance(source, str) and "\n" not in source and (
-            source.endswith(".toml") or Path(source).is_file())):
+            source.endswith(".toml") or "=" not in source or Path(source).is_file())):
         path = Path(source)
         try:
-            text = path.read_text(encoding="utf-8")
+            raw = path.read_bytes()
         except OSError as exc:
             raise RecipeError(f"cannot read recipe {path}: {exc.strerror}") from None
+        try:
+            text = raw.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise RecipeError(f"recipe {path} is not UTF-8 text (TOML is): byte "
+                              f"0x{raw[exc.start]:02x} at offset {exc.start}") from None
     elif isinstance(source, str):
         text = source
     else:
@@ -425,6 +433,10 @@ def _parse(data: dict) -> Recipe:
         raise RecipeError("primitive.targets: 'joint' needs space = 'joint' (robot = 'wam7'), "
                           f"got space = {space!r}")
     n_frames = duration * fps
+    if not n_frames + 1 <= MAX_FRAMES:  # inf too
+        raise RecipeError(f"primitive.duration: expected duration * fps + 1 <= {MAX_FRAMES} "
+                          f"frames per trajectory, got {duration:g} * {fps} + 1 = "
+                          f"{n_frames + 1:g}")
     if abs(n_frames - round(n_frames)) > 1e-9 * max(1.0, n_frames):
         raise RecipeError(f"primitive.duration: duration * fps must be a whole number of "
                           f"frames (frames are at k / fps), got {duration} * {fps} = {n_frames}")
@@ -559,6 +571,12 @@ def _check_recipe(r: Recipe) -> None:
                       ("primitive", "prior_var"), ("primitive", "n_basis")):
         key = next(k for k in SCHEMA[sec] if k.name == name)
         _check(key, getattr(r, name), f"{sec}.{name}", {})
+    if r.n_frames * r.shard_size > MAX_SHARD_FRAMES:
+        raise RecipeError(
+            f"output.shard_size: expected shard_size * frames <= {MAX_SHARD_FRAMES} (a shard's "
+            f"arrays are held in memory at once), got {r.shard_size} * {r.n_frames} = "
+            f"{r.shard_size * r.n_frames}: lower shard_size to "
+            f"{max(1, MAX_SHARD_FRAMES // r.n_frames)} or less")
     if r.n_samples < r.n_features:
         raise RecipeError(
             f"contextual.n_samples: expected an integer >= {r.n_features} (the contextual fit "

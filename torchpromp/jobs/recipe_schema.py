@@ -36,6 +36,14 @@ MAX_DEGREE = 9  # context powers s^alpha: higher overflow the least squares' con
 MAX_SAMPLES = 10**6
 MAX_TRAJECTORIES = 10**8  # seeds per shard and counters stay exact
 MAX_OBSTACLES = 16
+MAX_FRAMES = 10**5  # frames per trajectory (duration * fps + 1)
+# frames in one shard (shard_size * frames): a WAM shard holds ~10 KB per trajectory
+# and frame while it runs (its joints, flange path, tube, distances), ~10 GB here
+MAX_SHARD_FRAMES = 10**6
+# |coordinate| of start, goal, exploration and obstacle boxes (m or rad): values far
+# beyond a robot's reach overflow the squared distances and the recorded margins
+MAX_COORDINATE = 1e6
+_COORD_WHY = "positions this large overflow the squared distances"
 
 
 class RecipeError(ValueError):
@@ -68,10 +76,11 @@ class Key:
 
 
 K = Key
+_C = {"low": -MAX_COORDINATE, "high": MAX_COORDINATE, "why": _COORD_WHY}
 _BOX_KEYS = (
-    K("value", "vec", None, "a fixed point (d numbers)"),
-    K("low", "vec", None, "with high: a uniform range, which makes the point a context"),
-    K("high", "vec", None, "upper corner of the range"),
+    K("value", "vec", None, "a fixed point (d numbers)", **_C),
+    K("low", "vec", None, "with high: a uniform range, which makes the point a context", **_C),
+    K("high", "vec", None, "upper corner of the range", **_C),
 )
 #: Every section's keys, in reading order. ``""`` is the top level; ``name[]`` an array
 #: of tables ``[[name]]``.
@@ -104,8 +113,9 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
         K("prior_via_std", "vec", None, "min_jerk: std of the via-point perturbations per DoF",
           low=0, dim="d"),
         K("lam", "num", 1e-2, "lambda of the fixed points, S* = lambda^2 Phi^T Sigma^0 Phi",
-          low=0),
-        K("basis_margin", "num", 0.0, "basis centres spread over [-margin, 1 + margin]", low=0),
+          low=0, high=1e6, why="lambda^2 scales a covariance: far larger overflows"),
+        K("basis_margin", "num", 0.0, "basis centres spread over [-margin, 1 + margin]", low=0,
+          high=10, why="the basis must cover [0, 1]: far larger overflows its features"),
     ),
     "start": _BOX_KEYS,
     "goal": _BOX_KEYS,
@@ -117,12 +127,12 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
         K("t", "time", doc="time of the exploration point, in [0, duration]"),
         K("context", "choice", "prior", "targets from the prior's marginal at t, or uniform "
           "in [low, high]", choices=CONTEXTS),
-        K("low", "vec", None, "box: lower corner (d numbers)", dim="d"),
-        K("high", "vec", None, "box: upper corner (d numbers)", dim="d"),
+        K("low", "vec", None, "box: lower corner (d numbers)", dim="d", **_C),
+        K("high", "vec", None, "box: upper corner (d numbers)", dim="d", **_C),
     ),
     "contextual": (
         K("sigma_lambda", "num", doc="lambda_p ~ U[0, sigma_lambda] of the synthetic data",
-          low=0),
+          low=0, high=1e6, why="lambda_p scales the synthetic covariances: far larger overflows"),
         K("degree", "int", doc="order alpha of the context features", low=1, high=MAX_DEGREE,
           why="higher powers make the least squares ill-conditioned"),
         K("n_samples", "int", doc="N_data synthetic conditionings (>= P * degree * d)",
@@ -135,8 +145,8 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
     ),
     "obstacles": (
         K("count", "int", 0, "obstacles per trajectory (0: none)", low=0, high=MAX_OBSTACLES),
-        K("low", "vec", REQUIRED, "range of centres, obstacle space (k numbers)", dim="k"),
-        K("high", "vec", REQUIRED, "upper corner of the centres' range", dim="k"),
+        K("low", "vec", REQUIRED, "range of centres, obstacle space (k numbers)", dim="k", **_C),
+        K("high", "vec", REQUIRED, "upper corner of the centres' range", dim="k", **_C),
         K("radius", "range", doc="radius, fixed or uniform [low, high] (m)", low=0),
         K("clearance", "num", doc="required distance = radius + clearance (+ link radius)",
           low=0),
