@@ -28,6 +28,8 @@ def _avoid_paper(promp: ProMP, obstacles: Tensor, clearance: Tensor, m: Tensor,
     dd = clearance.expand(*batch, n_obs)
     bb = None if b is None else b.expand(batch)
     mean = promp.mean.expand(*batch, promp.n_weights)
+    if n_obs == 0 or mean.numel() == 0:  # nothing to avoid (or no problem): the mean, CLEAR
+        return _nothing_to_avoid(promp, mean, batch, n_obs)
 
     t_star = _closest_time(promp, mean, obs, t)  # (*B, O)
     phi = promp.basis(t_star / promp.duration)  # (*B, O, Nf)
@@ -128,6 +130,21 @@ def _avoid_paper(promp: ProMP, obstacles: Tensor, clearance: Tensor, m: Tensor,
     clear = torch.where(feasible, clear, nan)
     return AvoidResult(weights, feasible, status, promp, obj, maha, clear,
                        closest_time=t_star, iterations=it_count, info={"reason": reason})
+
+
+def _nothing_to_avoid(promp: ProMP, mean: Tensor, batch: torch.Size, n_obs: int
+                      ) -> AvoidResult:
+    """No obstacle, or an empty batch: every problem keeps its mean, ``CLEAR`` (zero
+    objective and Mahalanobis distance, infinite clearance), as trajectory mode says."""
+    dev, dt = mean.device, mean.dtype
+    zero = mean.new_zeros(batch)
+    return AvoidResult(mean.clone(), torch.ones(batch, dtype=torch.bool, device=dev),
+                       torch.full(batch, int(AvoidStatus.CLEAR), dtype=torch.long, device=dev),
+                       promp, zero, zero.clone(), torch.full(batch, math.inf, dtype=dt,
+                                                             device=dev),
+                       closest_time=mean.new_zeros((*batch, n_obs)),
+                       iterations=torch.zeros(batch, dtype=torch.long, device=dev),
+                       info={"reason": [""] * math.prod(batch)})
 
 
 def _mdist(x: Tensor, m: Tensor) -> Tensor:
