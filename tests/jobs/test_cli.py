@@ -61,3 +61,56 @@ def test_usage_errors_are_one_line_with_exit_code_2(capsys, argv):
     assert info.value.code == 2
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and "error:" in err and "--help" in err
+
+
+_HEAVY = ("torch", "lerobot", "pytorch_kinematics", "mcap", "numpy")
+_PROBE = """
+import runpy, sys
+sys.argv = ["torchpromp", *sys.argv[1:]]
+try:
+    runpy.run_module("torchpromp.jobs.cli", run_name="__main__")
+except SystemExit as exc:
+    code = exc.code
+print("LOADED", *[m for m in {heavy!r} if m in sys.modules], file=sys.stderr)
+sys.exit(code)
+"""
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["--version"], ["generate", "--help"],
+                                  ["generate", "BAD", "--out", "OUT"],
+                                  ["generate", "--out", "OUT", "--n", "0"]])
+def test_help_version_and_a_bad_recipe_load_neither_torch_nor_lerobot(tmp_path, argv):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "x"\nrobot = "nope"\n')
+    argv = [str(bad) if a == "BAD" else str(tmp_path / "out") if a == "OUT" else a
+            for a in argv]
+    r = subprocess.run([sys.executable, "-c", _PROBE.format(heavy=_HEAVY), *argv],
+                       capture_output=True, text=True, env={"PYTHONPATH": str(ROOT)},
+                       timeout=120)
+    assert r.returncode == (0 if "--help" in argv or "--version" in argv else 2), r.stderr
+    loaded = r.stderr.rsplit("LOADED", 1)[1].split()
+    assert loaded == [], f"{argv} loaded {loaded}"
+    if "BAD" in " ".join(argv) or str(bad) in argv:
+        assert "robot: expected one of" in r.stderr and str(bad) in r.stderr
+
+
+def test_the_top_level_help_lists_what_each_command_says_of_itself():
+    from torchpromp.jobs.cli import _HELP
+
+    full = build_parser()._subparsers._group_actions[0]
+    light = build_parser(None)._subparsers._group_actions[0]
+    said = {a.dest: a.help for a in full._choices_actions}
+    assert said == _HELP == {a.dest: a.help for a in light._choices_actions}
+
+
+def test_the_package_loads_its_names_on_first_use():
+    code = ("import sys, torchpromp as tp\n"
+            "assert 'torch' not in sys.modules\n"
+            "import torchpromp.jobs.shard  # loads the avoid subpackage, binding it on tp\n"
+            "from torchpromp import ProMP, avoid\n"
+            "assert tp.avoid is avoid and callable(avoid), tp.avoid\n"
+            "assert sorted(set(tp.__all__) - set(dir(tp))) == []\n"
+            "assert all(getattr(tp, n) is not None for n in tp.__all__)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       env={"PYTHONPATH": str(ROOT), "HF_HUB_OFFLINE": "1"}, timeout=300)
+    assert r.returncode == 0, r.stderr

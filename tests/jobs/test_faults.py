@@ -617,8 +617,10 @@ def test_damaged_shard_recordings_never_give_wrong_data(reference, tmp_path):
             rec = recover_recording(path)
         except RecordingError:
             continue
-        assert len(rec) <= len(source)
-        assert all(map(same, rec.trajectories, source[: len(rec)])), name
+        # what recovery keeps is source trajectories, in order: a prefix, or (a damaged
+        # chunk skipped through the summary's index) the others
+        it = iter(source)
+        assert all(any(same(r, s) for s in it) for r in rec.trajectories), name
 
 
 # --------------------------------------------------------------- 9. replay
@@ -854,3 +856,24 @@ def test_ctrl_c_while_the_fork_server_starts_is_one_line(recipe_file, tmp_path):
     assert p.returncode == 130, err
     assert "interrupted while" in _one_line(err)
     assert _gone(p.pid) == []
+
+
+# --------------------------------------------------- 11. symbolic links (28.9)
+@pytest.mark.parametrize("flag", ["--overwrite", "--resume"])
+@pytest.mark.parametrize("entry", ["plots", "shards"])
+def test_a_symlinked_folder_of_the_run_is_refused_and_the_users_files_are_kept(
+        reference, recipe_file, tmp_path, capfd, flag, entry):
+    out = _copy(reference, tmp_path / "run")
+    users = tmp_path / "users"
+    shutil.copytree(out / entry, users) if (out / entry).exists() else users.mkdir()
+    (users / "trajectories.png").write_bytes(b"the user's own picture")
+    before = {p.relative_to(users): p.read_bytes() for p in users.rglob("*") if p.is_file()}
+    shutil.rmtree(out / entry, ignore_errors=True)
+    (out / entry).symlink_to(users, target_is_directory=True)
+    code, err = _cli(capfd, "generate", recipe_file, "--out", out, "--quiet", flag)
+    assert code == 2 and len(err) == 1, err
+    assert f"{out / entry} is a symbolic link (to {users})" in err[0]
+    assert {p.relative_to(users): p.read_bytes() for p in users.rglob("*") if p.is_file()} \
+        == before
+    assert (out / entry).is_symlink()
+

@@ -270,3 +270,26 @@ def test_a_prestarted_fork_server_gives_workers_one_thread_pools(tmp_path):
                          timeout=120, env={**os.environ, "HF_HUB_OFFLINE": "1"})
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "['1', '1']"
+
+
+def test_auto_workers_runs_small_jobs_in_the_driver_and_big_ones_on_every_core():
+    small = parallel.MIN_TRAJECTORIES_FOR_WORKERS - 1
+    assert parallel.auto_workers(small, 8, cores=4) == 1
+    assert parallel.auto_workers(small + 1, 8, cores=4) == 4
+    assert parallel.auto_workers(10**6, 3, cores=4) == 3  # never more workers than shards
+    assert parallel.auto_workers(10**6, 1, cores=4) == 1
+    assert parallel.auto_workers(10**6, 8, cores=1) == 1
+
+
+def test_the_cli_default_runs_a_small_job_in_process(tmp_path, capsys):
+    text = (DATASETS / "planar_2dof.toml").read_text().replace(
+        "n_samples = 500", "n_samples = 50").replace("shard_size = 100", "shard_size = 2")
+    recipe = tmp_path / "small.toml"
+    recipe.write_text(text)
+    out = tmp_path / "run"
+    # 8 trajectories in 4 shards: workers would be started for them if the default were
+    # the core count (the machine's cores are not consulted below the crossover)
+    assert main(["generate", str(recipe), "--out", str(out), "--n", "8", "--quiet",
+                 "--no-plots"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["parallel"]["executor"] == "in-process" and summary["shards"] == 4

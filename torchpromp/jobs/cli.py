@@ -1,6 +1,8 @@
 """The ``torchpromp`` command line. Each subcommand lives in its own module and
 registers itself through ``add_parser(subparsers)``; this file wires them, gives
-every subcommand a plain-text description, and keeps the exit-status promise:
+every subcommand a plain-text description, loads only the module of the command
+that runs (``torchpromp --help`` and ``--version`` load none, nor torch), and keeps
+the exit-status promise:
 0 done, 2 bad input or environment (one line on stderr, no traceback), 3 (generate)
 finished without a solved trajectory, 130 interrupted, 143 (generate) terminated."""
 
@@ -13,9 +15,17 @@ import sys
 # subcommand -> module providing add_parser(subparsers, name) and run(args) -> int
 _COMMANDS = {
     "demo": "torchpromp.jobs.demo",
-    "generate": "torchpromp.jobs.generate",
+    "generate": "torchpromp.jobs.generate_cli",
     "replay": "torchpromp.jobs.replay",
     "fig4": "torchpromp.jobs.fig4",
+}
+# each command's one-line help, for the list in ``torchpromp --help`` without loading
+# the modules (a test checks that they say what their add_parser says)
+_HELP = {
+    "demo": "build, condition and plot a demonstration-free WAM ProMP",
+    "generate": "generate a trajectory dataset from a recipe",
+    "replay": "summarise (and plot, or recover) an MCAP recording",
+    "fig4": "reproduce the paper's Figure 4 (PNG + JSON)",
 }
 
 DESCRIPTION = """\
@@ -61,13 +71,18 @@ def _version() -> str:
     return f"torchpromp {__version__}"
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = "*") -> argparse.ArgumentParser:
+    """The parser with every command's options (``"*"``), or only ``command``'s (its
+    module alone is loaded; None: none), the others listed by name and help only."""
     parser = _Parser(prog="torchpromp", description=DESCRIPTION, epilog=EPILOG,
                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--version", action="version", version=_version())
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND",
                                 parser_class=_Parser)
     for name, module in _COMMANDS.items():
+        if command not in (name, "*"):
+            sub.add_parser(name, help=_HELP[name])
+            continue
         importlib.import_module(module).add_parser(sub, name)
         if name in _DESCRIPTIONS:
             p = sub.choices[name]
@@ -76,9 +91,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _command(argv: list[str]) -> str | None:
+    """The subcommand ``argv`` names (its first word; the top level has only flags)."""
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
     try:
-        args = build_parser().parse_args(argv)
+        args = build_parser(_command(argv)).parse_args(argv)
         module = importlib.import_module(_COMMANDS[args.command])
         return int(module.run(args) or 0)
     except KeyboardInterrupt:  # the commands report their own; this is the rest

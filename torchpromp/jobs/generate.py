@@ -34,13 +34,11 @@ and whatever OMP_NUM_THREADS says.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
 import os
 import shutil
 import signal
-import sys
 import threading
 import time
 import warnings
@@ -50,15 +48,13 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from ..io import RecordingError
 from .export import OrderedMerge, export_shard_lerobot
+from .generate_cli import DEFAULT_RECIPE, with_overrides
 from .model import Model, build_model
 from .outdir import (
     API_NAMES,
-    CLI_NAMES,
     MANIFEST,
     Names,
-    OutDirError,
     RunFolder,
     atomic_write_json,
     check_out,
@@ -67,22 +63,20 @@ from .outdir import (
     verify_checksums,
 )
 from .parallel import (
-    RAY_INSTALL,
     ShardRun,
     ShardTask,
+    auto_workers,
     check_executor,
-    default_workers,
     make_executor,
     one_thread,
     prestart_workers,
-    ray_available,
     worker_stats,
 )
 from .plots import plot_run
 from .recipe import Recipe, RecipeError, load_recipe
 from .shard import PROGRESS_DESC, ShardResult, _load_done, _recorder_options, peak_rss_mb
 
-__all__ = ["SUMMARY_RUN_FIELDS", "JobInterrupted", "ShardRedone", "generate"]
+__all__ = ["DEFAULT_RECIPE", "SUMMARY_RUN_FIELDS", "JobInterrupted", "ShardRedone", "generate"]
 
 #: The summary's fields that say how and where the run went (timings, memory, the
 #: executor and its workers); every other field, and the order of the fields, is the
@@ -90,7 +84,6 @@ __all__ = ["SUMMARY_RUN_FIELDS", "JobInterrupted", "ShardRedone", "generate"]
 #: they finished.
 SUMMARY_RUN_FIELDS = ("seconds", "peak_rss_mb", "parallel", "workers")
 
-DEFAULT_RECIPE = Path(__file__).resolve().parents[2] / "datasets" / "wam_reach.toml"
 
 
 # ------------------------------------------------------------------------ the job
@@ -151,7 +144,9 @@ def generate(recipe: Recipe | str | Path, out: str | Path, n: int | None = None,
     have the same recipe content, seed, count and shard size). When no trajectory is
     solved, no LeRobot dataset is written (``summary["outputs"]["lerobot"]`` is None).
 
-    ``workers``: shards in that many local processes (1: in this process); ``ray``:
+    ``workers``: shards in that many local processes (1: in this process; None: one per
+    core where the job is big enough to pay for starting them, see
+    :func:`~torchpromp.jobs.parallel.auto_workers`); ``ray``:
     ``"local"`` (a local Ray instance with ``workers`` CPUs) or a Ray cluster's address.
     The outputs are the same bytes either way. Everything runs with one torch thread
     (this process's setting is restored on return); a script that calls this with
@@ -182,15 +177,7 @@ def _run_job_one_thread(recipe, out, n, seed, overwrite, resume, progress, plots
     t_start = time.perf_counter()
     if not isinstance(recipe, Recipe):
         recipe = load_recipe(recipe)
-    try:
-        recipe = recipe.with_overrides(n_trajectories=n, seed=seed)
-    except RecipeError as exc:  # name the argument that was wrong, not the recipe key
-        msg = str(exc)
-        for value, key, name in ((n, "output.n_trajectories", names.n),
-                                 (seed, "output.seed", names.seed)):
-            if value is not None and msg.startswith(f"{key}:"):
-                raise RecipeError(name + msg.removeprefix(key)) from None
-        raise
+    recipe = with_overrides(recipe, n, seed, names)
     out = Path(out)
     # refusals that need no model come first, and nothing is written before the model
     # is built: a recipe it cannot be built from leaves no folder behind
@@ -199,7 +186,10 @@ def _run_job_one_thread(recipe, out, n, seed, overwrite, resume, progress, plots
         recipe = dataclasses.replace(recipe, source=held.get("recipe_source", recipe.source))
     stage = _Stage()
     ours = resume  # the folder's manifest describes this run
-    if workers > 1 and ray is None:  # the workers' fork server starts while the model is built
+    if workers is None and ray is None:  # as many as pay for themselves
+        workers = auto_workers(_pending(out, recipe) if resume else recipe.n_trajectories,
+                               recipe.n_shards)
+    if ray is None and workers > 1:  # the workers' fork server starts while the model is built
         prestart_workers()
     try:
         model, seeds, sizes = _prepare(recipe)
@@ -224,6 +214,14 @@ def _run_job_one_thread(recipe, out, n, seed, overwrite, resume, progress, plots
         if ours and (out / MANIFEST).is_file():
             exc.add_note(f"while {stage.name} in {out}")
         raise
+
+
+def _pending(out: Path, recipe: Recipe) -> int:
+    """Trajectories of the shards of ``out`` without a done marker (an estimate for
+    :func:`auto_workers`: the markers are checked properly when the run starts)."""
+    sizes = recipe.shard_sizes()
+    return sum(k for i, k in enumerate(sizes)
+               if not (out / "shards" / f"shard_{i:04d}" / "done.json").is_file())
 
 
 def _prepare(recipe: Recipe) -> tuple[Model, list[int], list[int]]:
@@ -384,126 +382,3 @@ def _versions() -> dict[str, str]:
         except PackageNotFoundError:
             out[pkg] = "not installed"
     return out
-
-
-# --------------------------------------------------------------------------- CLI
-DESCRIPTION = """\
-Generate a dataset of contextual, obstacle-avoiding trajectories from a recipe.
-
-The job builds the recipe's demonstration-free ProMP, fits the contextual model,
-then, shard by shard, samples contexts and obstacles, avoids the obstacles and
-records every trajectory. It writes into --out:
-  trajectories.mcap   every trajectory with its context, obstacles and status
-  lerobot/            a LeRobot dataset, one episode per solved trajectory
-  summary.json        counts, unsolved cases, timings, versions, seed
-  plots/              a picture of the run
-  shards/             the finished shards (kept, so an interrupted run can resume)
-  torchpromp-run.json what this run is and what it writes (--overwrite removes
-                      only those files; other files in --out are never touched)"""
-
-EXIT_CODES = """\
-exit status:
-  0    done
-  2    bad input or environment (recipe, arguments, --out, disk): one line on stderr
-  3    finished, but no trajectory was solved: trajectories.mcap and summary.json
-       are written, no LeRobot dataset
-  130  interrupted (Ctrl-C); continue with --resume
-  143  terminated (SIGTERM); continue with --resume"""
-
-
-def add_parser(sub, name: str) -> None:
-    p = sub.add_parser(name, help="generate a trajectory dataset from a recipe",
-                       description=DESCRIPTION, epilog=EXIT_CODES,
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("recipe", nargs="?", default=str(DEFAULT_RECIPE),
-                   help="recipe TOML (default: the WAM reach recipe)")
-    p.add_argument("--out", required=True, type=Path, help="output folder")
-    p.add_argument("--n", type=_positive_int, default=None, help="number of trajectories")
-    p.add_argument("--seed", type=int, default=None, help="seed (overrides the recipe)")
-    p.add_argument("--overwrite", action="store_true",
-                   help="replace the torchpromp run in --out (only its own files)")
-    p.add_argument("--resume", action="store_true",
-                   help="continue the interrupted run in --out (same recipe, seed, --n)")
-    p.add_argument("--no-plots", action="store_true", help="do not write plots/")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--workers", type=_positive_int, default=default_workers(),
-                   help="worker processes (default: the number of cores, here %(default)s); "
-                        "with --ray local, the local instance's CPUs")
-    p.add_argument("--ray", metavar="local|ADDRESS", default=None, type=_ray_address,
-                   help="run the shards on Ray: 'local' starts a local instance with "
-                        "--workers CPUs, an ADDRESS (HEAD:6379) joins a running cluster; "
-                        "needs pip install 'torchpromp[ray]'")
-
-
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
-    return value
-
-
-def _ray_address(text: str) -> str:
-    if not text.strip():
-        raise argparse.ArgumentTypeError("expected 'local' or a cluster address (HEAD:6379), "
-                                         "got ''")
-    return text
-
-
-def _error(message: str) -> int:
-    print(f"torchpromp generate: error: {message}", file=sys.stderr)
-    return 2
-
-
-def run(args) -> int:
-    if args.ray is not None and not ray_available():
-        print(f"torchpromp generate: error: {RAY_INSTALL}", file=sys.stderr)
-        return 2
-    try:
-        with _sigterm_as_interrupt(), warnings.catch_warnings():
-            warnings.showwarning = _show_warning  # one line each (a shard run again)
-            s = _run_job(args.recipe, args.out, args.n, args.seed, args.overwrite,
-                         args.resume, progress=not args.quiet, plots=not args.no_plots,
-                         names=CLI_NAMES, workers=args.workers, ray=args.ray)
-    except (RecipeError, OutDirError) as exc:
-        return _error(str(exc))
-    except RecordingError as exc:  # a finished shard's recording damaged since
-        return _error(f"{exc}; remove that shard's folder and continue with --resume")
-    except JobInterrupted as exc:
-        again = f": torchpromp generate {args.recipe} --out {args.out} --resume" \
-            if exc.resumable else ""
-        print(f"\ntorchpromp generate: {exc}{again}", file=sys.stderr)
-        return 143 if exc.signal == "SIGTERM" else 130
-    except OSError as exc:
-        return _error(_describe_os_error(exc, args))
-    print(f"{s['n_trajectories']} trajectories ({s['n_infeasible']} infeasible), "
-          f"{s['lerobot_episodes']} LeRobot episodes, {s['seconds']['total']:.1f} s")
-    outputs = [args.out / "trajectories.mcap", args.out / "summary.json"]
-    outputs += [args.out / v for k, v in s["outputs"].items() if v and k != "mcap"]
-    print("".join(f"  {p}\n" for p in outputs), end="")
-    if len(s["workers"]) > 1:
-        print(f"  {s['parallel']['executor']}, {len(s['workers'])} workers:")
-        for name, w in s["workers"].items():
-            print(f"    {name}: {w['shards']} shards, {w['trajectories']} trajectories, "
-                  f"{w['trajectories_per_s']:.2f} traj/s, peak {w['peak_rss_mb']:.0f} MB")
-    if not s["lerobot_episodes"]:
-        print(f"torchpromp generate: no trajectory was solved ({s['n_infeasible']} of "
-              f"{s['n_trajectories']} unsolved, see {args.out / 'summary.json'}): no LeRobot "
-              "dataset was written", file=sys.stderr)
-        return 3
-    return 0
-
-
-def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
-    print(f"torchpromp generate: warning: {message}", file=sys.stderr)
-
-
-def _describe_os_error(exc: OSError, args) -> str:
-    """One line: the path, the cause, the stage and what to do."""
-    if exc.strerror is None:  # our own messages (NotADirectoryError of --out)
-        return str(exc)
-    path = exc.filename or args.out
-    stage = next((n for n in getattr(exc, "__notes__", ()) if n.startswith("while ")), "")
-    line = f"{path}: {exc.strerror}"
-    if stage:
-        line += f" ({stage}); once fixed, continue with --resume"
-    return line

@@ -38,14 +38,15 @@ import sys
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 try:  # POSIX; elsewhere the lock only records the PID (no mutual exclusion)
     import fcntl
 except ImportError:  # pragma: no cover - not on Linux
     fcntl = None
 
-from .recipe import Recipe
+if TYPE_CHECKING:
+    from .recipe import Recipe
 
 __all__ = [
     "API_NAMES",
@@ -81,6 +82,9 @@ FORMAT = "torchpromp-run/1"
 #: place when complete). Overwrite removes these and nothing else.
 RUN_ENTRIES = ("shards", "trajectories.mcap", "trajectories.mcap.partial", "lerobot",
                "lerobot.partial", "summary.json", "plots/trajectories.png")
+# folders a run writes into (and deletes in): a symbolic link there would take its
+# writes and deletions out of the run folder, so the run refuses to start
+_WRITTEN_INTO = ("shards", "plots")
 # recipe fields compared one by one (with their own message) rather than as content
 _RUN_FIELDS = ("n_trajectories", "seed", "shard_size")
 
@@ -336,6 +340,11 @@ def check_out(out: Path, recipe: Recipe, overwrite: bool, resume: bool,
                              "new or empty folder")
     if not locked:
         _probe_lock(out, names)
+    for name in _WRITTEN_INTO:
+        if (out / name).is_symlink():
+            raise OutDirError(f"{out / name} is a symbolic link (to {os.readlink(out / name)}): "
+                              "a run never deletes or writes through one; nothing was changed: "
+                              "remove the link or choose another folder")
     if resume:
         damaged = _damaged_fields(manifest)
         if damaged:

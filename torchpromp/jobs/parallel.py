@@ -58,10 +58,10 @@ from .model import Model
 from .outdir import CHECKSUMS, write_checksums
 from .shard import PROGRESS_DESC, SHARD_DONE, ShardResult, peak_rss_mb, run_shard
 
-__all__ = ["ONE_THREAD_ENV", "RAY_INSTALL", "InProcess", "LocalProcesses", "RayTasks",
-           "ShardRun", "ShardTask", "check_executor", "default_workers", "die_with_parent",
-           "make_executor", "one_thread", "prestart_workers", "ray_available", "run_task",
-           "worker_stats"]
+__all__ = ["MIN_TRAJECTORIES_FOR_WORKERS", "ONE_THREAD_ENV", "RAY_INSTALL", "InProcess",
+           "LocalProcesses", "RayTasks", "ShardRun", "ShardTask", "auto_workers",
+           "check_executor", "default_workers", "die_with_parent", "make_executor",
+           "one_thread", "prestart_workers", "ray_available", "run_task", "worker_stats"]
 
 RAY_INSTALL = "--ray needs Ray, an optional extra: pip install 'torchpromp[ray]'"
 
@@ -117,10 +117,30 @@ def _environ(values: dict[str, str]):
                 os.environ[k] = v
 
 
-def check_executor(workers: int, ray: str | None) -> None:
-    """Refuse bad ``workers`` / ``ray`` arguments (before any work is done)."""
-    if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
-        raise ValueError(f"workers must be a positive int, got {workers!r}")
+# Below this many trajectories to generate, local workers do not pay for themselves
+# (the fork server's start, each worker's first shard, the merge's threads): ``workers
+# = None`` then runs the shards in the driver. Measured on the cheapest recipe per
+# trajectory (planar_2dof; a WAM trajectory costs more, so its crossover is lower):
+# see auto_workers.
+MIN_TRAJECTORIES_FOR_WORKERS = 800
+
+
+def auto_workers(n_trajectories: int, n_shards: int, cores: int | None = None) -> int:
+    """The number of local workers ``workers=None`` uses for ``n_trajectories`` still
+    to generate in ``n_shards`` shards: one per core (at most one per shard), or 1 (in
+    the driver) where the job is too small for workers to pay for their start."""
+    cores = default_workers() if cores is None else cores
+    if n_trajectories < MIN_TRAJECTORIES_FOR_WORKERS:
+        return 1
+    return max(1, min(cores, n_shards))
+
+
+def check_executor(workers: int | None, ray: str | None) -> None:
+    """Refuse bad ``workers`` / ``ray`` arguments (before any work is done); ``workers``
+    None is :func:`auto_workers`' choice."""
+    if workers is not None and (not isinstance(workers, int) or isinstance(workers, bool)
+                                or workers < 1):
+        raise ValueError(f"workers must be a positive int or None, got {workers!r}")
     if ray is not None and (not isinstance(ray, str) or not ray):
         raise ValueError(f"ray must be 'local' or a cluster address, got {ray!r}")
 

@@ -42,10 +42,7 @@ import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
-
-import torch
-from torch import Tensor
+from typing import TYPE_CHECKING, Any
 
 from .recipe_schema import (
     AVOIDANCE_MODES,
@@ -61,6 +58,10 @@ from .recipe_schema import (
     _read,
     schema_markdown,
 )
+
+if TYPE_CHECKING:  # torch is loaded where a recipe makes tensors: reading one needs none
+    import torch
+    from torch import Tensor
 
 __all__ = [
     "AVOIDANCE_MODES",
@@ -107,8 +108,12 @@ class Box:
         return tuple((b - a) / math.sqrt(12.0) for a, b in zip(self.low, self.high, strict=True))
 
     def sample(self, n: int, generator: torch.Generator | None = None,
-               dtype: torch.dtype = torch.float64, device=None) -> Tensor:
-        """``n`` uniform draws ``(n, k)`` (a fixed box repeats its value)."""
+               dtype: torch.dtype | None = None, device=None) -> Tensor:
+        """``n`` uniform draws ``(n, k)`` (a fixed box repeats its value; float64 unless
+        ``dtype``)."""
+        import torch
+
+        dtype = torch.float64 if dtype is None else dtype
         lo = torch.tensor(self.low, dtype=dtype, device=device)
         hi = torch.tensor(self.high, dtype=dtype, device=device)
         u = torch.rand(n, self.dim, dtype=dtype, device=device, generator=generator)
@@ -167,8 +172,11 @@ class Obstacles:
         return tuple(x / norm for x in self.metric)
 
     def sample(self, n: int, generator: torch.Generator | None = None,
-               dtype: torch.dtype = torch.float64, device=None) -> tuple[Tensor, Tensor]:
+               dtype: torch.dtype | None = None, device=None) -> tuple[Tensor, Tensor]:
         """Draw ``n`` obstacle sets: centres ``(n, count, k)``, radii ``(n, count)``."""
+        import torch
+
+        dtype = torch.float64 if dtype is None else dtype
         if self.count == 0 or self.centre is None:
             return (torch.zeros(n, 0, 0, dtype=dtype, device=device),
                     torch.zeros(n, 0, dtype=dtype, device=device))
@@ -274,13 +282,19 @@ class Recipe:
         """Polynomial context features of the contextual fit (``P * degree * d``)."""
         return len(self.explore) * self.degree * self.n_dof
 
-    def times(self, dtype: torch.dtype = torch.float64, device=None) -> Tensor:
-        """Frame times ``k / fps``, ``k = 0 .. n_frames - 1`` ``(T,)``."""
+    def times(self, dtype: torch.dtype | None = None, device=None) -> Tensor:
+        """Frame times ``k / fps``, ``k = 0 .. n_frames - 1`` ``(T,)`` (float64 unless
+        ``dtype``)."""
+        import torch
+
+        dtype = torch.float64 if dtype is None else dtype
         return torch.arange(self.n_frames, dtype=dtype, device=device) / self.fps
 
     def shard_seeds(self) -> list[int]:
         """One independent seed per shard, derived from ``seed`` only (shards can run
         anywhere, in any order, and merge to the same result)."""
+        import torch
+
         ss = torch.Generator().manual_seed(self.seed)
         return [int(x) for x in torch.randint(0, 2**62, (self.n_shards,), generator=ss)]
 
@@ -306,10 +320,13 @@ class Recipe:
     def env_dim(self) -> int:
         return len(self.env_names())
 
-    def basis(self, dtype: torch.dtype = torch.float64, device=None):
+    def basis(self, dtype: torch.dtype | None = None, device=None):
         """The recipe's :class:`GaussianBasis`."""
+        import torch
+
         from ..basis import GaussianBasis
 
+        dtype = torch.float64 if dtype is None else dtype
         return GaussianBasis(self.n_basis, margin=self.basis_margin, dtype=dtype, device=device)
 
     def with_overrides(self, n_trajectories: int | None = None, seed: int | None = None,
