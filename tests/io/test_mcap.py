@@ -221,7 +221,7 @@ def test_file_passes_mcap_reader_with_crc_validation(recording):
     assert summary.metadata_indexes
 
 
-def test_corrupted_chunk_fails_crc_and_recovery_keeps_the_prefix(tmp_path):
+def test_corrupted_chunk_fails_crc_and_recovery_keeps_every_other_chunk(tmp_path):
     # uncompressed, so that the chunk CRC (not the decompressor) is what notices
     path = tmp_path / "plain.mcap"
     write(path, 6, compression=None)
@@ -235,9 +235,9 @@ def test_corrupted_chunk_fails_crc_and_recovery_keeps_the_prefix(tmp_path):
         list(make_reader(f, validate_crcs=True).iter_messages())
     with pytest.raises(RecordingError):
         read_recording(bad)
-    rec = recover_recording(bad)
-    assert len(rec) == 3
-    for i, r in enumerate(rec.trajectories):
+    rec = recover_recording(bad)  # the summary indexes the chunks after the damaged one
+    assert len(rec) == 5 and rec.dropped > 0
+    for r, i in zip(rec.trajectories, [0, 1, 2, 4, 5], strict=True):
         assert_matches_source(r, i)
 
 
@@ -275,8 +275,12 @@ def test_any_flipped_byte_is_an_error_or_a_correct_prefix(tmp_path_factory, wher
         rec = recover_recording(bad)
     except RecordingError:
         return
-    for i, r in enumerate(rec.trajectories):
-        assert_matches_source(r, i)
+    # source trajectories in order: a prefix, or the others where a damaged chunk was
+    # skipped through the summary's index
+    indexes = [r.index for r in rec.trajectories]
+    assert indexes == sorted(set(indexes))
+    for r in rec.trajectories:
+        assert_matches_source(r, r.index)
 
 
 # ---------------------------------------------------------- ROS 2 and Foxglove

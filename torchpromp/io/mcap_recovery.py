@@ -12,11 +12,14 @@ clean run stopped there writes.
 
 from __future__ import annotations
 
+import io
 import os
+import struct
 from pathlib import Path
 
+from mcap.reader import make_reader
 from mcap.records import Channel as McapChannel
-from mcap.records import Chunk, Footer, Header, Message, Metadata
+from mcap.records import Chunk, ChunkIndex, Footer, Header, Message, MessageIndex, Metadata
 from mcap.records import Schema as McapSchema
 from mcap.stream_reader import StreamReader, breakup_chunk
 
@@ -35,10 +38,13 @@ def recover_recording(path: str | os.PathLike,
                       out_path: str | os.PathLike | None = None) -> Recording:
     """Recover an unfinished or truncated recording by scanning it in file order.
 
-    Records are read until the first one that is truncated or fails its CRC. A
-    trajectory counts when its commit record (``/torchpromp/trajectory``, the last
-    message of its chunk) was read intact; messages of an uncommitted trailing
-    trajectory are dropped (counted in ``Recording.dropped``). With ``out_path``, the
+    Records are read until the first one that is truncated or fails its CRC; where the
+    file's summary (a complete file's chunk index) is intact, every chunk after that one
+    is then read at the offset the index gives, and a damaged chunk is skipped (its
+    messages, as the index counts them, added to ``Recording.dropped``). A trajectory
+    counts when its commit record (``/torchpromp/trajectory``, the last message of its
+    chunk) was read intact; messages of an uncommitted trailing trajectory are dropped
+    (counted in ``Recording.dropped``) too. With ``out_path``, the
     recovered content is rewritten as a valid, indexed MCAP file (same layout and
     compression as the original; a killed run rewritten this way equals, byte for byte,
     the file a clean run that stopped at the same trajectory writes).
@@ -56,8 +62,41 @@ def recover_recording(path: str | os.PathLike,
     committed: list[list[tuple[str, Message]]] = []  # per chunk: (topic, message)
     compression: str | bool | None = False  # False: not seen yet
     complete = False
-    pending = 0
+    pending = skipped = 0  # messages dropped; damaged chunks skipped
     size = path.stat().st_size
+
+    def take(rec: Chunk) -> None:
+        """One intact chunk's messages, up to its last commit record."""
+        nonlocal compression, pending
+        inner = breakup_chunk(rec, validate_crc=True)  # raises on damage
+        if compression is False:
+            compression = _CHUNK_COMPRESSION.get(rec.compression)
+        group: list[tuple[str, Message]] = []
+        for r in inner:
+            if isinstance(r, McapSchema):
+                schemas[r.id] = r
+            elif isinstance(r, McapChannel):
+                col.channels[r.id] = r
+                channel_order.append(r)
+            elif isinstance(r, Message):
+                ch = col.channels.get(r.channel_id)
+                if ch is None:
+                    raise RecordingError(f"message on unknown channel {r.channel_id}")
+                group.append((ch.topic, r))
+        # Commit up to the last trajectory record of the chunk (a chunk is written whole,
+        # so this is all of it, unless a chunk of standalone messages (primitives, robot
+        # description) closed the file).
+        keep = 1 + max((i for i, (tp, _) in enumerate(group) if tp == TOPIC_TRAJECTORY),
+                       default=-1)
+        if all(tp in _STANDALONE_TOPICS for tp, _ in group[keep:]):
+            keep = len(group)
+        for _, m in group[:keep]:
+            col.message(m)
+        pending += len(group) - keep
+        if keep:
+            committed.append(group[:keep])
+        col.chunks += 1
+
     with open(path, "rb") as f:
         reader = StreamReader(f, emit_chunks=True, record_size_limit=size)
         try:
@@ -68,35 +107,7 @@ def recover_recording(path: str | os.PathLike,
                     col.metadata[rec.name] = dict(rec.metadata)
                     metadata_order.append((rec.name, dict(rec.metadata)))
                 elif isinstance(rec, Chunk):
-                    inner = breakup_chunk(rec, validate_crc=True)  # raises on damage
-                    if compression is False:
-                        compression = _CHUNK_COMPRESSION.get(rec.compression)
-                    group: list[tuple[str, Message]] = []
-                    for r in inner:
-                        if isinstance(r, McapSchema):
-                            schemas[r.id] = r
-                        elif isinstance(r, McapChannel):
-                            col.channels[r.id] = r
-                            channel_order.append(r)
-                        elif isinstance(r, Message):
-                            ch = col.channels.get(r.channel_id)
-                            if ch is None:
-                                raise RecordingError(f"message on unknown channel "
-                                                     f"{r.channel_id}")
-                            group.append((ch.topic, r))
-                    # Commit up to the last trajectory record of the chunk (a chunk is
-                    # written whole, so this is all of it, unless a chunk of standalone
-                    # messages (primitives, robot description) closed the file).
-                    keep = 1 + max((i for i, (tp, _) in enumerate(group)
-                                    if tp == TOPIC_TRAJECTORY), default=-1)
-                    if all(tp in _STANDALONE_TOPICS for tp, _ in group[keep:]):
-                        keep = len(group)
-                    for _, m in group[:keep]:
-                        col.message(m)
-                    pending += len(group) - keep
-                    if keep:
-                        committed.append(group[:keep])
-                    col.chunks += 1
+                    take(rec)
                 elif isinstance(rec, Footer):
                     complete = True
                     break
@@ -104,6 +115,27 @@ def recover_recording(path: str | os.PathLike,
             raise
         except _PARSE_ERRORS:
             pass  # the intact prefix is what we keep
+        if not complete and header is not None:
+            # the scan stopped at damage: where the file's summary still indexes the
+            # chunks after it, each is read at its own offset and a damaged one skipped
+            summary = _summary(f)
+            indexes = [] if summary is None else sorted(summary.chunk_indexes,
+                                                        key=lambda c: c.chunk_start_offset)
+            if indexes:  # a damaged chunk may have defined the channels later ones use
+                for sid, sch in sorted(summary.schemas.items()):
+                    schemas.setdefault(sid, sch)
+                for cid, ch in sorted(summary.channels.items()):
+                    if cid not in col.channels:
+                        col.channels[cid] = ch
+                        channel_order.append(ch)
+            for ci in indexes[col.chunks + skipped:]:
+                try:
+                    take(_record_at(f, ci.chunk_start_offset, ci.chunk_length, size))
+                except RecordingError:
+                    raise
+                except _PARSE_ERRORS:
+                    skipped += 1
+                    pending += _indexed_messages(f, ci, size)
     if header is None:
         raise RecordingError(f"{path} is truncated beyond recovery (no MCAP header)")
     if not complete and "torchpromp.format" not in col.metadata:
@@ -116,6 +148,43 @@ def recover_recording(path: str | os.PathLike,
         _rewrite(Path(out_path), header, metadata_order, schemas, channel_order, committed,
                  compression)
     return recording
+
+
+def _summary(f):
+    """The file's summary (schemas, channels, chunk index); None where the footer or the
+    summary is damaged (nothing beyond the scan can be located then)."""
+    try:
+        f.seek(0)  # the reader checks the magic where the stream stands
+        return make_reader(f).get_summary()
+    except _PARSE_ERRORS:
+        return None
+
+
+def _record_at(f, offset: int, length: int, size: int):
+    """The one record at ``offset`` (``length`` bytes), parsed by mcap's stream reader."""
+    if not 0 < offset < size or not 0 < length <= size - offset:
+        raise ValueError(f"record at {offset} (+{length}) lies outside the file")
+    f.seek(offset)
+    data = f.read(length)
+    records = StreamReader(io.BytesIO(data), skip_magic=True, emit_chunks=True,
+                           record_size_limit=length).records
+    return next(records)
+
+
+def _indexed_messages(f, ci: ChunkIndex, size: int) -> int:
+    """How many messages a chunk held, from its message index records (written after the
+    chunk, so usually intact when the chunk is not); 0 where they are damaged too."""
+    n = 0
+    for offset in ci.message_index_offsets.values():
+        try:
+            f.seek(offset)
+            _, length = struct.unpack("<BQ", f.read(9))  # opcode, content length
+            rec = _record_at(f, offset, 9 + length, size)
+        except _PARSE_ERRORS:
+            continue
+        if isinstance(rec, MessageIndex):
+            n += len(rec.records)
+    return n
 
 
 def _normalise_compression(name: str | None) -> str | None:
