@@ -10,6 +10,7 @@ the write layer): the tests run as root here, and root ignores file permissions.
 
 import contextlib
 import errno
+import io
 import json
 import os
 import shutil
@@ -877,3 +878,64 @@ def test_a_symlinked_folder_of_the_run_is_refused_and_the_users_files_are_kept(
         == before
     assert (out / entry).is_symlink()
 
+
+# ------------------------------------------ 12. recovery past a damaged chunk (28.6)
+def test_recovery_skips_a_damaged_chunk_the_summary_indexes_and_counts_its_messages(
+        reference, tmp_path):
+    import torch
+    from mcap.reader import make_reader
+    from mcap.records import Message
+    from mcap.stream_reader import StreamReader, breakup_chunk
+
+    clean_path = reference / "trajectories.mcap"
+    clean = read_recording(clean_path).trajectories
+    data = clean_path.read_bytes()
+    with open(clean_path, "rb") as f:
+        chunks = sorted(make_reader(f).get_summary().chunk_indexes,
+                        key=lambda c: c.chunk_start_offset)
+    with_trajectories = 0
+    for k, ci in enumerate(chunks):
+        raw = data[ci.chunk_start_offset: ci.chunk_start_offset + ci.chunk_length]
+        chunk = next(StreamReader(io.BytesIO(raw), skip_magic=True, emit_chunks=True).records)
+        n_messages = sum(isinstance(r, Message) for r in breakup_chunk(chunk))
+        damaged = bytearray(data)
+        damaged[ci.chunk_start_offset + ci.chunk_length // 2] ^= 0x01
+        path = tmp_path / f"chunk{k}.mcap"
+        path.write_bytes(bytes(damaged))
+        got = recover_recording(path, tmp_path / f"chunk{k}_recovered.mcap")
+        assert got.dropped == n_messages > 0, k
+        lost = len(clean) - len(got.trajectories)
+        assert lost <= 1, k  # at most the damaged chunk's trajectory
+        with_trajectories += lost
+        kept = [r for r in clean if any(torch.equal(r.q, g.q) for g in got.trajectories)]
+        assert len(kept) == len(got.trajectories), k
+        again = read_recording(tmp_path / f"chunk{k}_recovered.mcap").trajectories
+        assert [r.q.tolist() for r in again] == [r.q.tolist() for r in got.trajectories]
+    assert with_trajectories == len(clean)  # every trajectory lives in one chunk
+
+
+# ------------------------------------------------- 13. the LeRobot readers (28.7)
+_LEROBOT_DAMAGE = {
+    "data parquet truncated": lambda r: _cut(r / "data" / "chunk-000" / "file-000.parquet"),
+    "data parquet emptied": lambda r: (r / "data" / "chunk-000" / "file-000.parquet").write_bytes(
+        b""),
+    "episodes meta removed": lambda r: next((r / "meta" / "episodes").rglob("*.parquet")).unlink(),
+    "tasks meta removed": lambda r: (r / "meta" / "tasks.parquet").unlink(),
+    "episodes meta truncated": lambda r: _cut(next((r / "meta" / "episodes").rglob("*.parquet"))),
+}
+
+
+@pytest.mark.parametrize("damage", sorted(_LEROBOT_DAMAGE))
+def test_the_lerobot_readers_name_the_dataset_and_never_go_to_the_hub(reference, tmp_path,
+                                                                       damage):
+    from torchpromp.io.lerobot import count_episodes, load_episodes
+
+    root = tmp_path / "lerobot"
+    shutil.copytree(reference / "lerobot", root)
+    assert count_episodes(root) == len(load_episodes(root)) > 0  # intact first
+    _LEROBOT_DAMAGE[damage](root)
+    assert count_episodes(root) is None
+    with pytest.raises((FileNotFoundError, ValueError)) as info:
+        load_episodes(root)
+    msg = str(info.value)
+    assert str(root) in msg and "\n" not in msg and "huggingface" not in msg.lower(), msg

@@ -79,7 +79,7 @@ def count_episodes(root: str | Path, repo_id: str = DEFAULT_REPO_ID) -> int | No
     ones to redo."""
     try:
         ds = _open(root, repo_id)
-    except (OSError, ValueError, KeyError):  # missing files; pyarrow.ArrowInvalid
+    except (OSError, ValueError, KeyError):  # missing or damaged files (_open says which)
         return None
     return ds.meta.total_episodes
 
@@ -94,9 +94,24 @@ def _open(root: str | Path, repo_id: str, episodes: Sequence[int] | None = None)
     if not any((root / "data").glob("*/*.parquet")):
         raise FileNotFoundError(f"the LeRobot dataset at {root} has no episodes (no "
                                 "data/*/*.parquet)")
+    # lerobot fetches a missing meta file from the Hub (OfflineModeIsEnabled offline)
+    for rel in ("meta/tasks.parquet", "meta/episodes/*/*.parquet"):
+        if not any(root.glob(rel)):
+            raise FileNotFoundError(f"the LeRobot dataset at {root} is incomplete ({rel} is "
+                                    "missing)")
     lerobot_dataset = _lerobot_dataset()
-    return lerobot_dataset(repo_id, root=root, episodes=None if episodes is None else
-                           list(episodes), video_backend=_VIDEO_BACKEND)
+    try:
+        return lerobot_dataset(repo_id, root=root, episodes=None if episodes is None else
+                               list(episodes), video_backend=_VIDEO_BACKEND)
+    except (FileNotFoundError, KeyError, TypeError):
+        raise
+    except Exception as exc:  # datasets' and pyarrow's errors name no path: say it
+        inner = exc  # the root cause (datasets wraps pyarrow's ArrowInvalid)
+        for _ in range(5):
+            inner = inner.__cause__ or inner.__context__ or inner
+        cause = (str(inner).strip().splitlines() or [type(inner).__name__])[0][:160]
+        raise ValueError(f"the LeRobot dataset at {root} cannot be read (damaged or "
+                         f"truncated: {type(inner).__name__}: {cause})") from exc
 
 
 def _column(table, key: str) -> np.ndarray:
