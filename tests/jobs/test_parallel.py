@@ -94,7 +94,7 @@ def test_ray_missing_gets_a_one_line_install_hint(monkeypatch):
 
 
 def test_cli_without_ray_prints_how_to_install_it(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(generate_mod, "ray_available", lambda: False)
+    monkeypatch.setattr(parallel, "ray_available", lambda: False)  # read when the CLI runs
     code = main(["generate", str(DATASETS / "planar_2dof.toml"), "--out", str(tmp_path / "o"),
                  "--ray", "local", "--quiet"])
     err = capsys.readouterr().err
