@@ -8,7 +8,9 @@ solved, 130 interrupted.
 Disk full and permission errors are injected in-process (OSError(ENOSPC) / EACCES at
 the write layer): the tests run as root here, and root ignores file permissions."""
 
+import contextlib
 import errno
+import io
 import json
 import os
 import shutil
@@ -79,6 +81,7 @@ def _drop_lerobot(out: Path) -> None:
     for shard in (out / "shards").iterdir():
         shutil.rmtree(shard / "lerobot", ignore_errors=True)
         (shard / "lerobot_done.json").unlink(missing_ok=True)
+        outdir.write_checksums(shard)  # as a shard whose worker did not export it
 
 
 def _same_outputs(out: Path, reference: Path) -> None:
@@ -333,16 +336,68 @@ def test_out_under_a_regular_file_is_one_line(recipe_file, tmp_path, capfd):
     assert (tmp_path / "afile").read_text() == "x"
 
 
-def test_a_finished_shard_damaged_since_is_one_line_naming_it(reference, recipe_file,
-                                                               tmp_path, capfd):
+def _flip(path: Path, where: float = 0.5) -> None:
+    data = bytearray(path.read_bytes())
+    data[int(len(data) * where)] ^= 0x10
+    path.write_bytes(bytes(data))
+
+
+def _cut(path: Path) -> None:
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+_PARQUET = Path("lerobot", "data", "chunk-000", "file-000.parquet")
+_SHARD_DAMAGE = {
+    "recording bit flip": lambda s: _flip(s / "trajectories.mcap"),
+    "parquet truncated": lambda s: _cut(s / _PARQUET),
+    "parquet bit flip": lambda s: _flip(s / _PARQUET, 0.3),
+    "info.json edited": lambda s: (s / "lerobot" / "meta" / "info.json").write_text(
+        (s / "lerobot" / "meta" / "info.json").read_text().replace('"fps": 100', '"fps": 50')),
+    "episodes meta removed": lambda s: next((s / "lerobot" / "meta" / "episodes").rglob(
+        "*.parquet")).unlink(),
+    "file added": lambda s: (s / "lerobot" / "data" / "chunk-000" / "file-001.parquet").write_bytes(
+        b"PAR1"),
+    "checksums removed": lambda s: (s / "checksums.json").unlink(),
+    "checksums torn": lambda s: (s / "checksums.json").write_text('{"format": '),
+}
+
+
+@pytest.mark.parametrize("damage", sorted(_SHARD_DAMAGE))
+def test_a_finished_shard_damaged_since_is_run_again_with_one_warning_line(
+        reference, recipe_file, tmp_path, capfd, damage):
+    """Any change to a finished shard's files (its recording, its LeRobot export, its
+    checksums) is found before the merge: the shard runs again, the outputs are those of
+    a clean run, and one line says which shard and why."""
     out = _copy(reference, tmp_path / "run")
-    rec = out / "shards" / "shard_0001" / "trajectories.mcap"
-    data = bytearray(rec.read_bytes())
-    data[len(data) // 2] ^= 0xFF
-    rec.write_bytes(bytes(data))
-    code, err = _cli(capfd, "generate", recipe_file, "--out", out, "--quiet", "--resume")
-    assert code == 2 and len(err) == 1
-    assert "shard_0001" in err[0] and "damaged" in err[0] and "--resume" in err[0]
+    _SHARD_DAMAGE[damage](out / "shards" / "shard_0001")
+    code, err = _cli(capfd, "generate", recipe_file, "--out", out, "--quiet", "--resume",
+                     "--no-plots")
+    assert code == 0 and len(err) == 1, err
+    assert err[0].startswith("torchpromp generate: warning: shard 1 ") and "shard_0001" in err[0]
+    assert "running it again" in err[0]
+    _same_outputs(out, reference)
+    assert outdir.verify_checksums(out / "shards" / "shard_0001") is None
+
+
+def test_checksums_name_what_changed(tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "x.bin").write_bytes(b"123")
+    (tmp_path / "y.txt").write_text("y")
+    assert "missing or damaged" in outdir.verify_checksums(tmp_path)
+    outdir.write_checksums(tmp_path)
+    assert outdir.verify_checksums(tmp_path) is None
+    (tmp_path / ".y.txt.1.tmp").write_text("being written")  # not part of the shard
+    assert outdir.verify_checksums(tmp_path) is None
+    (tmp_path / "a" / "x.bin").write_bytes(b"124")
+    assert outdir.verify_checksums(tmp_path) == "a/x.bin does not match its checksum"
+    (tmp_path / "a" / "x.bin").write_bytes(b"123")
+    (tmp_path / "z").write_text("")
+    assert outdir.verify_checksums(tmp_path) == "z was added since the shard finished"
+    (tmp_path / "z").unlink()
+    (tmp_path / "y.txt").unlink()
+    assert outdir.verify_checksums(tmp_path) == "y.txt is missing"
+    (tmp_path / "y.txt").symlink_to(tmp_path / "a" / "x.bin")
+    assert outdir.verify_checksums(tmp_path) == "y.txt is a symbolic link"
 
 
 # ---------------------------------------------------------- 6. nothing solved
@@ -444,7 +499,10 @@ def test_ctrl_c_is_one_line_with_the_resume_hint_in_every_stage(
     code, err = _cli(capfd, "generate", recipe_file, "--out", out, "--quiet", "--resume")
     assert code == 130 and len(err) == 1, err
     assert f"interrupted while {stage}" in err[0] and err[0].endswith(f"--out {out} --resume")
-    with pytest.raises(JobInterrupted, match=f"while {stage}.*resume=True"):
+    # the driver's export writes into the shards' folders: the shard it was interrupted
+    # in no longer matches its checksums, and the resumed run generates it again
+    again = "generating the shards" if stage == "exporting the LeRobot dataset" else stage
+    with pytest.raises(JobInterrupted, match=f"while {again}.*resume=True"):
         generate(recipe_file, out, resume=True, progress=False)
 
 
@@ -560,8 +618,10 @@ def test_damaged_shard_recordings_never_give_wrong_data(reference, tmp_path):
             rec = recover_recording(path)
         except RecordingError:
             continue
-        assert len(rec) <= len(source)
-        assert all(map(same, rec.trajectories, source[: len(rec)])), name
+        # what recovery keeps is source trajectories, in order: a prefix, or (a damaged
+        # chunk skipped through the summary's index) the others
+        it = iter(source)
+        assert all(any(same(r, s) for s in it) for r in rec.trajectories), name
 
 
 # --------------------------------------------------------------- 9. replay
@@ -601,3 +661,281 @@ def test_replay_recover_says_damaged_not_truncated_for_a_header_flip(a_recording
         code, err = _cli(capfd, "replay", bad, *extra)
         assert code == 2 and len(err) == 1
         assert "damaged" in err[0] and "truncated" not in err[0].split("not truncated")[0]
+
+
+# ------------------------------------------- 9. workers die with their driver (28.1)
+def _session(sid: int) -> list[int]:
+    """Live (not zombie) processes of session ``sid``, from /proc."""
+    pids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        if int(fields[3]) == sid and fields[0] not in "ZX":  # (state, ppid, pgrp, session)
+            pids.append(int(stat.parent.name))
+    return pids
+
+
+def _files(out: Path) -> dict[str, int]:
+    return {str(p.relative_to(out)): p.stat().st_mtime_ns
+            for p in out.rglob("*") if p.is_file() and not p.is_symlink()}
+
+
+def _driver_with_workers(recipe_file: Path, out: Path) -> subprocess.Popen:
+    """A ``--workers 2`` run of 20 small shards in its own session, returned once its
+    first shard is done (so that the workers are busy with the next ones)."""
+    import time
+
+    p = subprocess.Popen([sys.executable, "-m", "torchpromp.jobs.cli", "generate",
+                          str(recipe_file), "--out", str(out), "--n", "40", "--workers", "2",
+                          "--quiet", "--no-plots"], env=ENV, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.monotonic() + 240
+    while not list(out.glob("shards/shard_*/done.json")):
+        assert p.poll() is None, p.communicate()
+        assert time.monotonic() < deadline, "no shard finished in 240 s"
+        time.sleep(0.05)
+    assert len(_session(p.pid)) >= 4  # the driver, the fork server, two workers
+    return p
+
+
+def _gone(sid: int, timeout: float = 10.0) -> list[int]:
+    """The processes of session ``sid`` still alive after ``timeout`` s (then killed, so
+    that a failing test leaves none behind)."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while (left := _session(sid)) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    for pid in left:
+        with contextlib.suppress(OSError):
+            os.kill(pid, signal.SIGKILL)
+    return left
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc and PR_SET_PDEATHSIG")
+def test_sigkill_of_a_two_worker_run_leaves_no_process_and_writes_nothing_after(
+        recipe_file, tmp_path):
+    import time
+
+    out = tmp_path / "run"
+    p = _driver_with_workers(recipe_file, out)
+    p.kill()
+    p.wait()
+    assert _gone(p.pid) == [], "processes of the killed run survive"
+    time.sleep(0.3)  # what a surviving worker wrote would have a later mtime
+    before = _files(out)
+    time.sleep(3.0)  # a shard takes ~0.5 s here: a live worker would finish one
+    assert _files(out) == before
+    # and the folder is free again: --resume finishes it (no stale worker holds it)
+    r = _cli_subprocess("generate", recipe_file, "--out", out, "--n", "40", "--resume",
+                        "--quiet", "--no-plots", "--workers", "1")
+    assert r.returncode == 0, r.stderr
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc")
+def test_sigterm_of_a_two_worker_run_is_one_line_with_the_resume_hint(recipe_file, tmp_path):
+    out = tmp_path / "run"
+    p = _driver_with_workers(recipe_file, out)
+    p.terminate()
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 143, err
+    line = _one_line(err)
+    assert "terminated (SIGTERM) while generating the shards" in line
+    assert line.endswith(f"--out {out} --resume")
+    assert _gone(p.pid) == []
+
+
+# ----------------------------------- 10. one line, naming the key or the path (28.3-4)
+def _edit(recipe_file: Path, *pairs: str) -> str:
+    text = recipe_file.read_text()
+    for a, b in zip(pairs[::2], pairs[1::2], strict=True):
+        assert a in text, a
+        text = text.replace(a, b)
+    return text
+
+
+_BAD = {  # case: (recipe bytes or path, extra CLI arguments, what the line must name)
+    "binary": (lambda r, d: b"\xff\xfe\x00\x81garbage", (), "is not UTF-8 text"),
+    "latin-1": (lambda r, d: _edit(r, 'name = "planar_2dof"', 'name = "caf\xe9"').encode(
+        "latin-1"), (), "byte 0xe9"),
+    "duration 1e308": (lambda r, d: _edit(r, "duration = 1.0", "duration = 1e308"), (),
+                       "primitive.duration: expected duration * fps + 1 <= 100000"),
+    "duration 1e5 at 1000 fps": (lambda r, d: _edit(r, "duration = 1.0", "duration = 1e5",
+                                                    "fps = 100", "fps = 1000"), (),
+                                 "primitive.duration"),
+    "a shard too big": (lambda r, d: _edit(r, "duration = 1.0", "duration = 100.0",
+                                           "shard_size = 2", "shard_size = 1000",
+                                           "n_trajectories = 4", "n_trajectories = 1000"),
+                        (), "output.shard_size: expected shard_size * frames <= 1000000"),
+    "start and goal 1e300": (lambda r, d: _edit(r, "value = [0.0, 0.0]", "value = [1e300, 0.0]",
+                                                "value = [0.4, 0.4]", "value = [0.4, -1e300]"),
+                             (), "start.value: expected numbers <= 1e+06, got 1e+300"),
+    "lam 1e300": (lambda r, d: _edit(r, "lam = 0.01", "lam = 1e300"), (), "primitive.lam"),
+    "basis_margin 1e300": (lambda r, d: _edit(r, "lam = 0.01", "lam = 0.01\nbasis_margin = 1e300"),
+                           (), "primitive.basis_margin"),
+    "sigma_lambda 1e300": (lambda r, d: _edit(r, "sigma_lambda = 0.2", "sigma_lambda = 1e300"),
+                           (), "contextual.sigma_lambda"),
+    "missing, no .toml": (lambda r, d: d / "no_such_recipe", (),
+                          "no_such_recipe: No such file or directory"),
+    "a directory": (lambda r, d: d, (), "Is a directory"),
+    "/dev/null": (lambda r, d: Path("/dev/null"), (), "(recipe file /dev/null)"),
+    "--n 0": (lambda r, d: r, ("--n", "0"), "--n: expected a positive integer, got 0"),
+    "--n 10^9": (lambda r, d: r, ("--n", str(10**9)), "--n: expected an integer <= 100000000"),
+    "--ray ''": (lambda r, d: r, ("--ray", ""), "--ray: expected 'local' or a cluster address"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(_BAD))
+def test_a_bad_recipe_or_argument_is_one_line_naming_it_and_writes_nothing(
+        recipe_file, tmp_path, capfd, case):
+    make, extra, expect = _BAD[case]
+    made = make(recipe_file, tmp_path)
+    if isinstance(made, str | bytes):
+        path = tmp_path / "bad.toml"
+        path.write_bytes(made.encode() if isinstance(made, str) else made)
+        made = path
+    out = tmp_path / "run"
+    usage = case in ("--n 0", "--ray ''")  # argparse's: it exits 2 with one line
+    with pytest.raises(SystemExit) if usage else contextlib.nullcontext():
+        code, err = _cli(capfd, "generate", made, "--out", out, "--quiet", *extra)
+    if usage:
+        err = [line for line in capfd.readouterr().err.splitlines() if line.strip()]
+        code = 2
+    assert code == 2 and len(err) == 1, err
+    assert expect in err[0] and "Traceback" not in err[0]
+    assert not out.exists()
+
+
+def test_a_bad_n_from_python_names_the_argument(recipe_file, tmp_path):
+    with pytest.raises(RecipeError, match=r"^n: expected an integer >= 1, got 0"):
+        generate(recipe_file, tmp_path / "run", n=0, progress=False)
+
+
+def test_a_manifest_with_damaged_writes_is_overwritten_removing_only_run_entries(
+        reference, recipe_file, tmp_path, capfd):
+    out = _copy(reference, tmp_path / "run")
+    (out / "mine.txt").write_text("the user's")
+    m = json.loads((out / MANIFEST).read_text())
+    atomic_write_text(out / MANIFEST, json.dumps({**m, "writes": 5}))
+    code, err = _cli(capfd, "generate", recipe_file, "--out", out, "--quiet", "--no-plots",
+                     "--overwrite")
+    assert code == 0, err
+    _same_outputs(out, reference)
+    assert (out / "mine.txt").read_text() == "the user's"
+
+
+@pytest.mark.parametrize("field", ["recipe_source", "recipe", "seed"])
+def test_resume_of_a_manifest_with_a_field_of_the_wrong_type_is_one_line(
+        reference, recipe_file, tmp_path, capfd, field):
+    out = _copy(reference, tmp_path / "run")
+    m = json.loads((out / MANIFEST).read_text())
+    atomic_write_text(out / MANIFEST, json.dumps({**m, field: [5]}))
+    code, err = _cli(capfd, "generate", recipe_file, "--out", out, "--quiet", "--resume")
+    assert code == 2 and len(err) == 1, err
+    assert f"is damaged ({field}: expected" in err[0] and "--overwrite" in err[0]
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc")
+def test_ctrl_c_while_the_fork_server_starts_is_one_line(recipe_file, tmp_path):
+    """Ctrl-C (SIGINT to the process group, as a terminal sends it) while the workers'
+    fork server imports its preloads: the driver's line only, no traceback."""
+    import time
+
+    p = subprocess.Popen([sys.executable, "-m", "torchpromp.jobs.cli", "generate",
+                          str(recipe_file), "--out", str(tmp_path / "run"), "--workers", "2",
+                          "--quiet", "--no-plots"], env=ENV, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.monotonic() + 120
+    while not any("forkserver" in Path(f"/proc/{pid}/cmdline").read_text(errors="replace")
+                  for pid in _session(p.pid) if pid != p.pid):
+        assert p.poll() is None and time.monotonic() < deadline, p.communicate()
+        time.sleep(0.02)
+    os.killpg(p.pid, signal.SIGINT)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err
+    assert "interrupted while" in _one_line(err)
+    assert _gone(p.pid) == []
+
+
+# --------------------------------------------------- 11. symbolic links (28.9)
+@pytest.mark.parametrize("flag", ["--overwrite", "--resume"])
+@pytest.mark.parametrize("entry", ["plots", "shards"])
+def test_a_symlinked_folder_of_the_run_is_refused_and_the_users_files_are_kept(
+        reference, recipe_file, tmp_path, capfd, flag, entry):
+    out = _copy(reference, tmp_path / "run")
+    users = tmp_path / "users"
+    shutil.copytree(out / entry, users) if (out / entry).exists() else users.mkdir()
+    (users / "trajectories.png").write_bytes(b"the user's own picture")
+    before = {p.relative_to(users): p.read_bytes() for p in users.rglob("*") if p.is_file()}
+    shutil.rmtree(out / entry, ignore_errors=True)
+    (out / entry).symlink_to(users, target_is_directory=True)
+    code, err = _cli(capfd, "generate", recipe_file, "--out", out, "--quiet", flag)
+    assert code == 2 and len(err) == 1, err
+    assert f"{out / entry} is a symbolic link (to {users})" in err[0]
+    assert {p.relative_to(users): p.read_bytes() for p in users.rglob("*") if p.is_file()} \
+        == before
+    assert (out / entry).is_symlink()
+
+
+# ------------------------------------------ 12. recovery past a damaged chunk (28.6)
+def test_recovery_skips_a_damaged_chunk_the_summary_indexes_and_counts_its_messages(
+        reference, tmp_path):
+    import torch
+    from mcap.reader import make_reader
+    from mcap.records import Message
+    from mcap.stream_reader import StreamReader, breakup_chunk
+
+    clean_path = reference / "trajectories.mcap"
+    clean = read_recording(clean_path).trajectories
+    data = clean_path.read_bytes()
+    with open(clean_path, "rb") as f:
+        chunks = sorted(make_reader(f).get_summary().chunk_indexes,
+                        key=lambda c: c.chunk_start_offset)
+    with_trajectories = 0
+    for k, ci in enumerate(chunks):
+        raw = data[ci.chunk_start_offset: ci.chunk_start_offset + ci.chunk_length]
+        chunk = next(StreamReader(io.BytesIO(raw), skip_magic=True, emit_chunks=True).records)
+        n_messages = sum(isinstance(r, Message) for r in breakup_chunk(chunk))
+        damaged = bytearray(data)
+        damaged[ci.chunk_start_offset + ci.chunk_length // 2] ^= 0x01
+        path = tmp_path / f"chunk{k}.mcap"
+        path.write_bytes(bytes(damaged))
+        got = recover_recording(path, tmp_path / f"chunk{k}_recovered.mcap")
+        assert got.dropped == n_messages > 0, k
+        lost = len(clean) - len(got.trajectories)
+        assert lost <= 1, k  # at most the damaged chunk's trajectory
+        with_trajectories += lost
+        kept = [r for r in clean if any(torch.equal(r.q, g.q) for g in got.trajectories)]
+        assert len(kept) == len(got.trajectories), k
+        again = read_recording(tmp_path / f"chunk{k}_recovered.mcap").trajectories
+        assert [r.q.tolist() for r in again] == [r.q.tolist() for r in got.trajectories]
+    assert with_trajectories == len(clean)  # every trajectory lives in one chunk
+
+
+# ------------------------------------------------- 13. the LeRobot readers (28.7)
+_LEROBOT_DAMAGE = {
+    "data parquet truncated": lambda r: _cut(r / "data" / "chunk-000" / "file-000.parquet"),
+    "data parquet emptied": lambda r: (r / "data" / "chunk-000" / "file-000.parquet").write_bytes(
+        b""),
+    "episodes meta removed": lambda r: next((r / "meta" / "episodes").rglob("*.parquet")).unlink(),
+    "tasks meta removed": lambda r: (r / "meta" / "tasks.parquet").unlink(),
+    "episodes meta truncated": lambda r: _cut(next((r / "meta" / "episodes").rglob("*.parquet"))),
+}
+
+
+@pytest.mark.parametrize("damage", sorted(_LEROBOT_DAMAGE))
+def test_the_lerobot_readers_name_the_dataset_and_never_go_to_the_hub(reference, tmp_path,
+                                                                       damage):
+    from torchpromp.io.lerobot import count_episodes, load_episodes
+
+    root = tmp_path / "lerobot"
+    shutil.copytree(reference / "lerobot", root)
+    assert count_episodes(root) == len(load_episodes(root)) > 0  # intact first
+    _LEROBOT_DAMAGE[damage](root)
+    assert count_episodes(root) is None
+    with pytest.raises((FileNotFoundError, ValueError)) as info:
+        load_episodes(root)
+    msg = str(info.value)
+    assert str(root) in msg and "\n" not in msg and "huggingface" not in msg.lower(), msg

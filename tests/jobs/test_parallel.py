@@ -44,6 +44,13 @@ def _outputs(folder: Path) -> dict[str, bytes]:
     return {p.relative_to(folder).as_posix(): p.read_bytes() for p in files if p.is_file()}
 
 
+def _summary_data(folder: Path) -> str:
+    """summary.json's text without its timing and worker fields."""
+    data = json.loads((folder / "summary.json").read_text())
+    return json.dumps({k: v for k, v in data.items()
+                       if k not in generate_mod.SUMMARY_RUN_FIELDS}, indent=2)
+
+
 def _generate_in_child(out: Path, threads: int, *specs: str) -> list[dict]:
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": str(threads),
            "MKL_NUM_THREADS": str(threads)}
@@ -67,6 +74,8 @@ def test_same_bytes_for_one_or_two_workers_ray_and_any_thread_count(tmp_path):
         assert got.keys() == reference.keys(), run
         differ = [k for k in reference if got[k] != reference[k]]
         assert not differ, f"{run}: {differ} differ from OMP_NUM_THREADS=1, --workers 1"
+        # the summary too, but for the fields that say how the run went
+        assert _summary_data(tmp_path / run) == _summary_data(tmp_path / "omp1" / "1-"), run
     summary = json.loads((tmp_path / "omp2" / "2-" / "summary.json").read_text())
     stats = summary["workers"]
     assert sum(w["trajectories"] for w in stats.values()) == summary["n_trajectories"] == 8
@@ -85,7 +94,7 @@ def test_ray_missing_gets_a_one_line_install_hint(monkeypatch):
 
 
 def test_cli_without_ray_prints_how_to_install_it(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(generate_mod, "ray_available", lambda: False)
+    monkeypatch.setattr(parallel, "ray_available", lambda: False)  # read when the CLI runs
     code = main(["generate", str(DATASETS / "planar_2dof.toml"), "--out", str(tmp_path / "o"),
                  "--ray", "local", "--quiet"])
     err = capsys.readouterr().err
@@ -261,3 +270,26 @@ def test_a_prestarted_fork_server_gives_workers_one_thread_pools(tmp_path):
                          timeout=120, env={**os.environ, "HF_HUB_OFFLINE": "1"})
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "['1', '1']"
+
+
+def test_auto_workers_runs_small_jobs_in_the_driver_and_big_ones_on_every_core():
+    small = parallel.MIN_TRAJECTORIES_FOR_WORKERS - 1
+    assert parallel.auto_workers(small, 8, cores=4) == 1
+    assert parallel.auto_workers(small + 1, 8, cores=4) == 4
+    assert parallel.auto_workers(10**6, 3, cores=4) == 3  # never more workers than shards
+    assert parallel.auto_workers(10**6, 1, cores=4) == 1
+    assert parallel.auto_workers(10**6, 8, cores=1) == 1
+
+
+def test_the_cli_default_runs_a_small_job_in_process(tmp_path, capsys):
+    text = (DATASETS / "planar_2dof.toml").read_text().replace(
+        "n_samples = 500", "n_samples = 50").replace("shard_size = 100", "shard_size = 2")
+    recipe = tmp_path / "small.toml"
+    recipe.write_text(text)
+    out = tmp_path / "run"
+    # 8 trajectories in 4 shards: workers would be started for them if the default were
+    # the core count (the machine's cores are not consulted below the crossover)
+    assert main(["generate", str(recipe), "--out", str(out), "--n", "8", "--quiet",
+                 "--no-plots"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["parallel"]["executor"] == "in-process" and summary["shards"] == 4

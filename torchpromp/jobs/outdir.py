@@ -18,6 +18,11 @@ second run names. Markers and summaries are written with :func:`atomic_write_tex
 (a temporary file, fsynced, then renamed): a reader sees the old or the new file,
 never a torn one.
 
+A finished shard's folder holds :data:`CHECKSUMS`, the SHA-256 of each of its files,
+written when the shard (recording and export) is complete (:func:`write_checksums`); a
+shard is merged only when every file still matches (:func:`verify_checksums`), else it
+is run again from its seed: a damaged shard never reaches the merged outputs.
+
 Errors are :class:`OutDirError`; their messages name the caller's arguments through a
 :class:`Names` table (``overwrite=True`` from Python, ``--overwrite`` from the CLI).
 """
@@ -25,6 +30,7 @@ Errors are :class:`OutDirError`; their messages name the caller's arguments thro
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import shutil
@@ -32,17 +38,19 @@ import sys
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 try:  # POSIX; elsewhere the lock only records the PID (no mutual exclusion)
     import fcntl
 except ImportError:  # pragma: no cover - not on Linux
     fcntl = None
 
-from .recipe import Recipe
+if TYPE_CHECKING:
+    from .recipe import Recipe
 
 __all__ = [
     "API_NAMES",
+    "CHECKSUMS",
     "CLI_NAMES",
     "LOCK",
     "MANIFEST",
@@ -60,15 +68,23 @@ __all__ = [
     "existing_ancestor",
     "read_json",
     "remove_path",
+    "verify_checksums",
+    "write_checksums",
 ]
 
 MANIFEST = "torchpromp-run.json"
+#: A finished shard's checksums: {"format": ..., "sha256": {relative path: hex digest}}.
+CHECKSUMS = "checksums.json"
+_CHECKSUMS_FORMAT = "torchpromp-checksums/1"
 LOCK = ".torchpromp.lock"
 FORMAT = "torchpromp-run/1"
 #: Top-level entries a run writes (``*.partial``: outputs being written, renamed into
 #: place when complete). Overwrite removes these and nothing else.
 RUN_ENTRIES = ("shards", "trajectories.mcap", "trajectories.mcap.partial", "lerobot",
                "lerobot.partial", "summary.json", "plots/trajectories.png")
+# folders a run writes into (and deletes in): a symbolic link there would take its
+# writes and deletions out of the run folder, so the run refuses to start
+_WRITTEN_INTO = ("shards", "plots")
 # recipe fields compared one by one (with their own message) rather than as content
 _RUN_FIELDS = ("n_trajectories", "seed", "shard_size")
 
@@ -161,6 +177,63 @@ def read_json(path: str | os.PathLike) -> dict | None:
     return data if isinstance(data, dict) else None
 
 
+# ------------------------------------------------------------------- checksums
+def _folder_files(folder: Path) -> list[str]:
+    """The files a checksum covers: every regular file under ``folder`` but the checksum
+    file itself and temporary files being written (``.*.tmp``), as sorted relative paths.
+    A symbolic link counts as a file (so that a link put in place since is a mismatch)."""
+    out = []
+    for p in folder.rglob("*"):
+        rel = p.relative_to(folder).as_posix()
+        if rel == CHECKSUMS or (p.name.startswith(".") and p.name.endswith(".tmp")):
+            continue
+        if p.is_symlink() or p.is_file():
+            out.append(rel)
+    return sorted(out)
+
+
+def _sha256(path: Path) -> str:
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
+
+
+def write_checksums(folder: str | os.PathLike) -> None:
+    """Write :data:`CHECKSUMS` in ``folder``: the SHA-256 of every file in it (see
+    :func:`_folder_files`). Call it when the folder is complete: it is the folder's last
+    write, and :func:`verify_checksums` then tells a later reader whether it is intact."""
+    folder = Path(folder)
+    sums = {rel: _sha256(folder / rel) for rel in _folder_files(folder)}
+    atomic_write_text(folder / CHECKSUMS, json.dumps({"format": _CHECKSUMS_FORMAT,
+                                                      "sha256": sums}, indent=1))
+
+
+def verify_checksums(folder: str | os.PathLike) -> str | None:
+    """None when ``folder`` holds exactly the files its :data:`CHECKSUMS` lists, each with
+    its digest; else one phrase saying what is wrong (the checksums missing or damaged,
+    a file missing, added, a link or changed, naming the file)."""
+    folder = Path(folder)
+    data = read_json(folder / CHECKSUMS)
+    sums = data.get("sha256") if data is not None else None
+    if data is None or data.get("format") != _CHECKSUMS_FORMAT or not isinstance(sums, dict):
+        return f"{CHECKSUMS} is missing or damaged"
+    files = _folder_files(folder)
+    for rel in sorted(set(sums) - set(files)):
+        return f"{rel} is missing"
+    for rel in files:
+        if rel not in sums:
+            return f"{rel} was added since the shard finished"
+        path = folder / rel
+        if path.is_symlink():
+            return f"{rel} is a symbolic link"
+        try:
+            digest = _sha256(path)
+        except OSError as exc:
+            return f"{rel} cannot be read ({exc.strerror})"
+        if digest != sums[rel]:
+            return f"{rel} does not match its checksum"
+    return None
+
+
 # ---------------------------------------------------------------------- manifest
 def _content(recipe: Recipe) -> dict:
     """The recipe's content as plain JSON data, without the run fields."""
@@ -178,6 +251,30 @@ def _manifest(recipe: Recipe, state: str) -> dict:
             **{k: getattr(recipe, k) for k in _RUN_FIELDS},
             "n_shards": recipe.n_shards, "writes": list(RUN_ENTRIES),
             "recipe": _content(recipe), "recipe_source": recipe.source}
+
+
+# the manifest's fields a resume reads, and their types
+_MANIFEST_TYPES = {"recipe_source": str, "recipe": dict, "seed": int, "n_trajectories": int,
+                   "shard_size": int}
+
+
+def _damaged_fields(manifest: dict) -> str | None:
+    """The first manifest field a resume reads that is of the wrong type (a missing one is
+    a mismatch, or for ``recipe_source``, the recipe's own text)."""
+    for key, kind in _MANIFEST_TYPES.items():
+        value = manifest.get(key, kind())
+        if not isinstance(value, kind) or isinstance(value, bool):
+            return f"{key}: expected {kind.__name__}, got {type(value).__name__}"
+    return None
+
+
+def _written(manifest: dict) -> list[str]:
+    """The entries ``manifest`` says its run wrote, among :data:`RUN_ENTRIES` (the only
+    ones ever removed); all of them where its list is damaged."""
+    writes = manifest.get("writes")
+    if not isinstance(writes, list):
+        return list(RUN_ENTRIES)
+    return [e for e in writes if isinstance(e, str) and e in RUN_ENTRIES]
 
 
 def _flat(d: Any, prefix: str = "") -> dict[str, Any]:
@@ -243,7 +340,16 @@ def check_out(out: Path, recipe: Recipe, overwrite: bool, resume: bool,
                              "new or empty folder")
     if not locked:
         _probe_lock(out, names)
+    for name in _WRITTEN_INTO:
+        if (out / name).is_symlink():
+            raise OutDirError(f"{out / name} is a symbolic link (to {os.readlink(out / name)}): "
+                              "a run never deletes or writes through one; nothing was changed: "
+                              "remove the link or choose another folder")
     if resume:
+        damaged = _damaged_fields(manifest)
+        if damaged:
+            raise ResumeMismatch(f"cannot resume {out}: its {MANIFEST} is damaged ({damaged}); "
+                                 f"pass {names.overwrite} to start again")
         wrong = _mismatches(manifest, recipe, names)
         if wrong:
             raise ResumeMismatch(f"cannot resume {out}: {'; '.join(wrong)} (pass the same "
@@ -354,9 +460,8 @@ class RunFolder:
                 if tmp.name.startswith((f".{MANIFEST}.", ".summary.json.")):
                     tmp.unlink()
             if old is not None and self.overwrite:
-                for entry in old.get("writes", RUN_ENTRIES):
-                    if entry in RUN_ENTRIES:  # never a path a damaged manifest names
-                        remove_path(self.out / entry)
+                for entry in _written(old):  # never a path a damaged manifest names
+                    remove_path(self.out / entry)
                 with contextlib.suppress(OSError):
                     (self.out / "plots").rmdir()  # only if nothing else is in it
             if old is not None and self.resume:

@@ -38,17 +38,17 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import random
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
-
-import torch
-from torch import Tensor
+from typing import TYPE_CHECKING, Any
 
 from .recipe_schema import (
     AVOIDANCE_MODES,
+    MAX_FRAMES,
+    MAX_SHARD_FRAMES,
     PRIORS,
     ROBOTS,
     SCHEMA,
@@ -59,6 +59,10 @@ from .recipe_schema import (
     _read,
     schema_markdown,
 )
+
+if TYPE_CHECKING:  # torch is loaded where a recipe makes tensors: reading one needs none
+    import torch
+    from torch import Tensor
 
 __all__ = [
     "AVOIDANCE_MODES",
@@ -111,8 +115,12 @@ class Box:
         return tuple((b - a) / math.sqrt(12.0) for a, b in zip(self.low, self.high, strict=True))
 
     def sample(self, n: int, generator: torch.Generator | None = None,
-               dtype: torch.dtype = torch.float64, device=None) -> Tensor:
-        """``n`` uniform draws ``(n, k)`` (a fixed box repeats its value)."""
+               dtype: torch.dtype | None = None, device=None) -> Tensor:
+        """``n`` uniform draws ``(n, k)`` (a fixed box repeats its value; float64 unless
+        ``dtype``)."""
+        import torch
+
+        dtype = torch.float64 if dtype is None else dtype
         lo = torch.tensor(self.low, dtype=dtype, device=device)
         hi = torch.tensor(self.high, dtype=dtype, device=device)
         u = torch.rand(n, self.dim, dtype=dtype, device=device, generator=generator)
@@ -172,12 +180,15 @@ class Obstacles:
         return tuple(x / norm for x in self.metric)
 
     def sample(self, n: int, generator: torch.Generator | None = None,
-               dtype: torch.dtype = torch.float64, device=None) -> tuple[Tensor, Tensor]:
+               dtype: torch.dtype | None = None, device=None) -> tuple[Tensor, Tensor]:
         """Draw ``n`` obstacle sets: centres ``(n, count, k)``, radii ``(n, count)``, every
         pair at least ``min_gap`` apart (surface to surface, in the plane of the first two
         coordinates: standing cylinders, or spheres of a planar task). A set that breaks
         it is drawn again, all of them in one batch per round, so the scenes depend on the
         generator alone."""
+        import torch
+
+        dtype = torch.float64 if dtype is None else dtype
         if self.count == 0 or self.centre is None:
             return (torch.zeros(n, 0, 0, dtype=dtype, device=device),
                     torch.zeros(n, 0, dtype=dtype, device=device))
@@ -199,6 +210,8 @@ class Obstacles:
 
     def keeps_gap(self, centres: Tensor, radii: Tensor) -> Tensor:
         """``(n,)``: every pair of obstacles ``(n, O, k)``, ``(n, O)`` keeps ``min_gap``."""
+        import torch
+
         if self.count < 2:
             return torch.ones(centres.shape[0], dtype=torch.bool, device=centres.device)
         xy = centres[..., :2]
@@ -305,13 +318,19 @@ class Recipe:
         """Polynomial context features of the contextual fit (``P * degree * d``)."""
         return len(self.explore) * self.degree * self.n_dof
 
-    def times(self, dtype: torch.dtype = torch.float64, device=None) -> Tensor:
-        """Frame times ``k / fps``, ``k = 0 .. n_frames - 1`` ``(T,)``."""
+    def times(self, dtype: torch.dtype | None = None, device=None) -> Tensor:
+        """Frame times ``k / fps``, ``k = 0 .. n_frames - 1`` ``(T,)`` (float64 unless
+        ``dtype``)."""
+        import torch
+
+        dtype = torch.float64 if dtype is None else dtype
         return torch.arange(self.n_frames, dtype=dtype, device=device) / self.fps
 
     def shard_seeds(self) -> list[int]:
         """One independent seed per shard, derived from ``seed`` only (shards can run
         anywhere, in any order, and merge to the same result)."""
+        import torch
+
         ss = torch.Generator().manual_seed(self.seed)
         return [int(x) for x in torch.randint(0, 2**62, (self.n_shards,), generator=ss)]
 
@@ -337,10 +356,13 @@ class Recipe:
     def env_dim(self) -> int:
         return len(self.env_names())
 
-    def basis(self, dtype: torch.dtype = torch.float64, device=None):
+    def basis(self, dtype: torch.dtype | None = None, device=None):
         """The recipe's :class:`GaussianBasis`."""
+        import torch
+
         from ..basis import GaussianBasis
 
+        dtype = torch.float64 if dtype is None else dtype
         return GaussianBasis(self.n_basis, margin=self.basis_margin, dtype=dtype, device=device)
 
     def with_overrides(self, n_trajectories: int | None = None, seed: int | None = None,
@@ -372,17 +394,23 @@ def _axis_names(dim: int, joint: bool) -> list[str]:
 
 # --------------------------------------------------------------------- parsing
 def load_recipe(source: str | Path) -> Recipe:
-    """Parse and check a recipe from a path (``str`` ending in ``.toml`` or a
-    :class:`~pathlib.Path`) or from TOML text. Raises :class:`RecipeError`, whose
-    message ends with the recipe file when there is one."""
+    """Parse and check a recipe from a path (a :class:`~pathlib.Path`, or a ``str`` of
+    one line that names an existing file, ends in ``.toml`` or has no ``=``: TOML text
+    always has one) or from TOML text. Raises :class:`RecipeError`, whose message ends
+    with the recipe file when there is one."""
     path = None
     if isinstance(source, Path) or (isinstance(source, str) and "\n" not in source and (
-            source.endswith(".toml") or Path(source).is_file())):
+            source.endswith(".toml") or "=" not in source or Path(source).is_file())):
         path = Path(source)
         try:
-            text = path.read_text(encoding="utf-8")
+            raw = path.read_bytes()
         except OSError as exc:
             raise RecipeError(f"cannot read recipe {path}: {exc.strerror}") from None
+        try:
+            text = raw.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise RecipeError(f"recipe {path} is not UTF-8 text (TOML is): byte "
+                              f"0x{raw[exc.start]:02x} at offset {exc.start}") from None
     elif isinstance(source, str):
         text = source
     else:
@@ -458,6 +486,10 @@ def _parse(data: dict) -> Recipe:
         raise RecipeError("primitive.targets: 'joint' needs space = 'joint' (robot = 'wam7'), "
                           f"got space = {space!r}")
     n_frames = duration * fps
+    if not n_frames + 1 <= MAX_FRAMES:  # inf too
+        raise RecipeError(f"primitive.duration: expected duration * fps + 1 <= {MAX_FRAMES} "
+                          f"frames per trajectory, got {duration:g} * {fps} + 1 = "
+                          f"{n_frames + 1:g}")
     if abs(n_frames - round(n_frames)) > 1e-9 * max(1.0, n_frames):
         raise RecipeError(f"primitive.duration: duration * fps must be a whole number of "
                           f"frames (frames are at k / fps), got {duration} * {fps} = {n_frames}")
@@ -588,18 +620,22 @@ def _obstacles(table: dict, k: int) -> Obstacles:
 
 def _check_scene(obstacles: Obstacles) -> None:
     """A recipe whose obstacle ranges cannot keep ``min_gap`` is refused when it is read,
-    not in a shard: a fixed probe of scenes must hold at least one that keeps it."""
+    not in a shard: a fixed probe of scenes (plain Python: reading a recipe needs no
+    torch) must hold at least one that keeps it."""
     count = obstacles.count
     if count < 2:
         return
-    probe = torch.Generator().manual_seed(0)
-    c = obstacles.centre.sample(PROBE_SCENES * count, probe).reshape(PROBE_SCENES, count, -1)
-    lo, hi = obstacles.radius
-    r = Box((lo,), (hi,)).sample(PROBE_SCENES * count, probe).reshape(PROBE_SCENES, count)
-    if not bool(obstacles.keeps_gap(c, r).any()):
-        raise RecipeError(f"obstacles.min_gap: none of {PROBE_SCENES} scenes drawn from "
-                          f"obstacles.low/high and radius keeps {obstacles.min_gap} m between "
-                          f"{count} obstacles: widen the range or lower min_gap")
+    rng = random.Random(0)
+    lo, hi = obstacles.centre.low[:2], obstacles.centre.high[:2]
+    for _ in range(PROBE_SCENES):
+        c = [[rng.uniform(a, b) for a, b in zip(lo, hi, strict=True)] for _ in range(count)]
+        r = [rng.uniform(*obstacles.radius) for _ in range(count)]
+        if all(math.dist(c[i], c[j]) - r[i] - r[j] >= obstacles.min_gap
+               for i in range(count) for j in range(i + 1, count)):
+            return
+    raise RecipeError(f"obstacles.min_gap: none of {PROBE_SCENES} scenes drawn from "
+                      f"obstacles.low/high and radius keeps {obstacles.min_gap} m between "
+                      f"{count} obstacles: widen the range or lower min_gap")
 
 
 def _check_recipe(r: Recipe) -> None:
@@ -610,6 +646,12 @@ def _check_recipe(r: Recipe) -> None:
                       ("primitive", "prior_var"), ("primitive", "n_basis")):
         key = next(k for k in SCHEMA[sec] if k.name == name)
         _check(key, getattr(r, name), f"{sec}.{name}", {})
+    if r.n_frames * r.shard_size > MAX_SHARD_FRAMES:
+        raise RecipeError(
+            f"output.shard_size: expected shard_size * frames <= {MAX_SHARD_FRAMES} (a shard's "
+            f"arrays are held in memory at once), got {r.shard_size} * {r.n_frames} = "
+            f"{r.shard_size * r.n_frames}: lower shard_size to "
+            f"{max(1, MAX_SHARD_FRAMES // r.n_frames)} or less")
     if r.n_samples < r.n_features:
         raise RecipeError(
             f"contextual.n_samples: expected an integer >= {r.n_features} (the contextual fit "
