@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+from pathlib import Path
 
 import matplotlib.image
 import pytest
@@ -67,4 +68,68 @@ def test_demo_prints_where_the_files_went(demo_run):
 
 def test_demo_parser_defaults():
     args = build_parser().parse_args(["demo"])
-    assert str(args.out) == "runs/demo" and args.seed == 0
+    # its own folder: runs/demo is where `make demo` generates its dataset
+    assert str(args.out) == "runs/torchpromp-demo" and args.seed == 0 and not args.overwrite
+    assert args.out != Path("runs/demo")
+
+
+def _run_demo(out, *extra):
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        rc = main(["demo", "--out", str(out), *extra])
+    return rc, err.getvalue()
+
+
+def _snapshot(folder):
+    return {p.relative_to(folder): p.read_bytes() for p in sorted(folder.rglob("*"))
+            if p.is_file()}
+
+
+def test_demo_never_writes_into_a_generate_run(tmp_path):
+    """A generate run's folder is refused with and without --overwrite, untouched."""
+    from torchpromp.jobs.generate import generate
+    from torchpromp.jobs.recipe import load_recipe
+
+    recipe = load_recipe("datasets/planar_2dof.toml").with_overrides(n_trajectories=4,
+                                                                      shard_size=4)
+    run = tmp_path / "run"
+    generate(recipe, run, progress=False, plots=False)
+    before = _snapshot(run)
+    for extra in ((), ("--overwrite",)):
+        rc, err = _run_demo(run, *extra)
+        assert rc == 2 and "generate run" in err and "--overwrite" in err
+        assert err.count("\n") == 1  # one line, no traceback
+        assert _snapshot(run) == before
+
+
+def test_demo_refuses_a_foreign_folder_and_needs_overwrite_for_its_own(tmp_path):
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    for extra in ((), ("--overwrite",)):
+        rc, err = _run_demo(foreign, *extra)
+        assert rc == 2 and "not a torchpromp demo folder" in err
+    assert sorted(p.name for p in foreign.iterdir()) == ["notes.txt"]
+
+    own = tmp_path / "own"
+    assert _run_demo(own, "--seed", "1")[0] == 0
+    first = json.loads((own / "summary.json").read_text())
+    (own / "keep.txt").write_text("not the demo's")
+    rc, err = _run_demo(own, "--seed", "2")
+    assert rc == 2 and "--overwrite" in err
+    assert json.loads((own / "summary.json").read_text()) == first  # untouched
+    assert _run_demo(own, "--seed", "2", "--overwrite")[0] == 0
+    again = json.loads((own / "summary.json").read_text())
+    assert again["seed"] == 2 and again["via_points"] != first["via_points"]
+    assert (own / "keep.txt").read_text() == "not the demo's"  # only its own files replaced
+    assert json.loads((own / "torchpromp-demo.json").read_text())["writes"] == [
+        "prior.png", "conditioned.png", "summary.json"]
+
+
+def test_demo_takes_an_empty_folder_and_refuses_a_file(tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert _run_demo(empty)[0] == 0
+    (tmp_path / "file").write_text("x")
+    rc, err = _run_demo(tmp_path / "file" / "sub")
+    assert rc == 2 and "not a folder" in err

@@ -10,12 +10,19 @@ What it does, in seconds:
    Eqs. 7-8, is reported beside it);
 3. conditions it on a batch of random single via-points in one call;
 4. writes ``prior.png``, ``conditioned.png`` and ``summary.json`` into ``--out``.
+
+The folder is kept as safe as ``generate`` keeps its own (:mod:`torchpromp.jobs.outdir`):
+the demo claims it with its own manifest, ``torchpromp-demo.json``, before writing; it
+refuses a non-empty folder that is not a demo's (without touching it), replaces a demo's
+files only with ``--overwrite``, and never writes into a ``generate`` run, whatever the
+flags.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -25,8 +32,20 @@ from ..basis import GaussianBasis
 from ..conditioning import apply_observation, observation_rows
 from ..prior import from_endpoints
 from ..promp import ProMP
+from .outdir import CLI_NAMES as _NAMES
+from .outdir import (
+    LOCK,
+    MANIFEST,
+    OutDirError,
+    OutDirNotEmpty,
+    _locked,
+    atomic_write_text,
+    existing_ancestor,
+    read_json,
+    remove_path,
+)
 
-__all__ = ["add_parser", "build_prior", "run"]
+__all__ = ["DEFAULT_OUT", "add_parser", "build_prior", "check_demo_out", "run"]
 
 F64 = torch.float64
 # Start and goal postures (rad), inside the WAM's joint limits.
@@ -39,6 +58,11 @@ LAM = 1e-2  # fixed points conditioned at lam^2 Phi^T Sigma Phi (Algorithm 2)
 VIA_T = (0.6, 1.4)  # s
 N_BATCH = 1000  # random single via-point queries conditioned in one call
 N_SAMPLES = 5
+DEFAULT_OUT = Path("runs/torchpromp-demo")  # not runs/demo: `make demo`'s generate run
+DEMO_MANIFEST = "torchpromp-demo.json"
+DEMO_FORMAT = "torchpromp-demo/1"
+#: What a demo writes; --overwrite removes these and nothing else.
+DEMO_ENTRIES = ("prior.png", "conditioned.png", "summary.json")
 
 
 def add_parser(subparsers: argparse._SubParsersAction, name: str) -> argparse.ArgumentParser:
@@ -46,8 +70,11 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> argparse.Ar
     p = subparsers.add_parser(
         name, help="build, condition and plot a demonstration-free WAM ProMP",
         description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", type=Path, default=Path("runs/demo"),
-                   help="output folder (default: runs/demo)")
+    p.add_argument("--out", type=Path, default=DEFAULT_OUT,
+                   help=f"output folder (default: {DEFAULT_OUT}); a new or empty folder, or "
+                        "an earlier demo's with --overwrite; never a generate run")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the files of an earlier demo in --out (only those)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
     return p
 
@@ -68,11 +95,56 @@ def _draw_targets(p: ProMP, t: torch.Tensor, gen: torch.Generator) -> torch.Tens
     return mean + (torch.linalg.cholesky(cov) @ eps).squeeze(-1)
 
 
+def check_demo_out(out: Path, overwrite: bool) -> bool:
+    """Whether the demo may write into ``out`` (True: it holds an earlier demo, which
+    ``overwrite`` replaces); raises :class:`~torchpromp.jobs.outdir.OutDirError` in one
+    line, without changing anything, for a generate run (always), a non-empty folder
+    that is not a demo's, or an earlier demo without ``overwrite``."""
+    base = existing_ancestor(out)
+    if not base.is_dir():
+        raise NotADirectoryError(f"--out {out}: not a folder ({base} is a file)")
+    if base != out:
+        return False
+    entries = sorted(p.name for p in out.iterdir()
+                     if p.name != LOCK and not (p.name.startswith(".") and p.name.endswith(".tmp")))
+    if not entries:
+        return False
+    if MANIFEST in entries:
+        raise OutDirNotEmpty(f"--out {out} holds a torchpromp generate run ({MANIFEST}); the "
+                             "demo never writes into one, even with --overwrite: choose "
+                             f"another folder (default: {DEFAULT_OUT})")
+    manifest = read_json(out / DEMO_MANIFEST)
+    if manifest is None or manifest.get("format") != DEMO_FORMAT:
+        raise OutDirNotEmpty(f"--out {out} is not empty and is not a torchpromp demo folder "
+                             f"(it has no valid {DEMO_MANIFEST}); nothing in it was changed: "
+                             "choose a new or empty folder")
+    if not overwrite:
+        raise OutDirNotEmpty(f"--out {out} holds an earlier torchpromp demo: pass --overwrite "
+                             "to replace its files")
+    return True
+
+
 def run(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    overwrite = bool(getattr(args, "overwrite", False))
+    try:
+        check_demo_out(out, overwrite)  # before creating anything
+        out.mkdir(parents=True, exist_ok=True)
+        with _locked(out, _NAMES):  # a generate run (or demo) working here holds it
+            if check_demo_out(out, overwrite):  # again, under the lock
+                for name in DEMO_ENTRIES:
+                    remove_path(out / name)
+            atomic_write_text(out / DEMO_MANIFEST, json.dumps(
+                {"format": DEMO_FORMAT, "writes": list(DEMO_ENTRIES)}, indent=1))
+            return _run(args, out)
+    except (OutDirError, NotADirectoryError) as exc:
+        print(f"torchpromp demo: {exc}", file=sys.stderr)
+        return 2
+
+
+def _run(args: argparse.Namespace, out: Path) -> int:
     from .. import plotting  # matplotlib only when plotting
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     gen = torch.Generator().manual_seed(int(args.seed))
     t0 = time.perf_counter()
 
