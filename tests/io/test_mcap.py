@@ -36,9 +36,9 @@ from torchpromp.io import (
     read_recording,
     recover_recording,
 )
-from torchpromp.io.mcap_writer import _JointStateEncoder
+from torchpromp.io.cdr import JOINT_STATE_MSGDEF
+from torchpromp.io.cdr import JointStateEncoder as _JointStateEncoder
 from torchpromp.io.schemas import (
-    JOINT_STATE_MSGDEF,
     TOPIC_EE_PATH,
     TOPIC_JOINT_STATES,
     TOPIC_SCENE,
@@ -691,35 +691,21 @@ def test_cuda_and_float32_tensors_are_recorded_exactly(tmp_path):
     assert_same_bits(r.primitives[pid].mean, p.mean.cpu())
 
 
-def test_packed_chunk_indexes_write_the_same_file_and_hold_bytes_only(tmp_path, monkeypatch):
-    # mcap's Writer keeps a ChunkIndex object a chunk (a trajectory) until the summary;
-    # the Recorder swaps in serialized records: the file must be the same to the byte
+def test_the_writer_holds_bytes_only_per_trajectory(tmp_path):
+    # the chunk indexes are kept as serialized records until the summary (mcap's Writer
+    # keeps a ~0.65 KB object a chunk: 65 MB for a merged file of 10^5 trajectories)
     import tracemalloc
-
-    from torchpromp.io import mcap_writer
 
     t = torch.linspace(0, 1, 5, dtype=torch.float64)
     q = torch.zeros(5, 3, dtype=torch.float64)
-
-    def write(path: Path, n: int) -> int:
-        with Recorder(path, {"run": "x"}) as rec:
-            assert isinstance(rec._sink.writer._Writer__chunk_indices,
-                              mcap_writer._PackedChunkIndexes) == packed
-            for _ in range(20):
-                rec.write_trajectory(t, q, q)
-            tracemalloc.start()
-            before = tracemalloc.get_traced_memory()[0]
-            for _ in range(n):
-                rec.write_trajectory(t, q + 1, q)
-            grown = tracemalloc.get_traced_memory()[0] - before
-            tracemalloc.stop()
-        return grown
-
-    packed = True
-    small = write(tmp_path / "packed.mcap", 2000)
-    packed = False
-    monkeypatch.setattr(mcap_writer, "_pack_chunk_indexes", lambda writer: None)
-    large = write(tmp_path / "plain.mcap", 2000)
-    assert (tmp_path / "packed.mcap").read_bytes() == (tmp_path / "plain.mcap").read_bytes()
-    assert small < 200 * 2000 < large  # bytes held per trajectory: ~115 against ~650
-    assert len(read_recording(tmp_path / "packed.mcap")) == 2020
+    with Recorder(tmp_path / "a.mcap", {"run": "x"}) as rec:
+        for _ in range(20):
+            rec.write_trajectory(t, q, q)
+        tracemalloc.start()
+        before = tracemalloc.get_traced_memory()[0]
+        for _ in range(2000):
+            rec.write_trajectory(t, q + 1, q)
+        grown = tracemalloc.get_traced_memory()[0] - before
+        tracemalloc.stop()
+    assert grown < 200 * 2000
+    assert len(read_recording(tmp_path / "a.mcap")) == 2020

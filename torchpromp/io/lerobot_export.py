@@ -49,6 +49,8 @@ DEFAULT_REPO_ID = "torchpromp/generated"
 STATE_KEY = "observation.state"
 ACTION_KEY = "action"
 ENV_KEY = "observation.environment_state"
+BRANCH_KEY = "observation.branch"  # the lift's elbow branch, constant per episode
+SWIVEL_KEY = "observation.swivel"  # the elbow's swivel angle per frame (rad)
 # Episodes per parquet row group (data and episodes metadata); part of the layout, so a
 # merge must use the same value as the direct export it is to equal.
 EPISODES_PER_GROUP = 64
@@ -87,8 +89,12 @@ class Episode:
 
 
 def lerobot_features(n_dof: int, env_dim: int = 0, dof_names: Sequence[str] | None = None,
-                     env_names: Sequence[str] | None = None) -> dict[str, dict]:
-    """The lerobot feature spec of an exported dataset (shapes are tuples, float32)."""
+                     env_names: Sequence[str] | None = None, branch: bool = False,
+                     swivel: bool = False) -> dict[str, dict]:
+    """The lerobot feature spec of an exported dataset (shapes are tuples, float32), with
+    ``observation.branch`` ((1,) int64: 0 the recipe's home elbow side, 1 the mirrored
+    elbow) and ``observation.swivel`` ((1,) float32, rad) when asked for: scalar columns,
+    as lerobot stores every (1,) feature."""
     # lerobot 0.4.4 maps shape-(1,) features to scalar columns; its reader and stats then
     # see (T,) arrays where these datasets have vectors: refuse early.
     if isinstance(n_dof, bool) or not isinstance(n_dof, int) or n_dof < 2:
@@ -110,6 +116,10 @@ def lerobot_features(n_dof: int, env_dim: int = 0, dof_names: Sequence[str] | No
             raise ValueError(f"env_names must have {env_dim} entries, got {len(env_names)}")
         features[ENV_KEY] = {"dtype": "float32", "shape": (env_dim,),
                              "names": list(env_names) if env_names is not None else None}
+    if branch:
+        features[BRANCH_KEY] = {"dtype": "int64", "shape": (1,), "names": ["branch"]}
+    if swivel:
+        features[SWIVEL_KEY] = {"dtype": "float32", "shape": (1,), "names": ["swivel"]}
     return features
 
 
@@ -321,6 +331,9 @@ class LeRobotWriter:
         Default task string for episodes added without one.
     robot_type, dof_names, env_names:
         Stored in the dataset's metadata.
+    branch, swivel:
+        Also write ``observation.branch`` / ``observation.swivel`` (then every episode
+        must give them to :meth:`add_episode`).
 
     Episodes are buffered per row group (``EPISODES_PER_GROUP``); use as a context
     manager, or call :meth:`close`, which writes the parquet footers and the metadata:
@@ -330,12 +343,14 @@ class LeRobotWriter:
     def __init__(self, root: str | Path, fps: int, n_dof: int, env_dim: int = 0, *,
                  repo_id: str = DEFAULT_REPO_ID, task: str = "reach",
                  robot_type: str | None = None, dof_names: Sequence[str] | None = None,
-                 env_names: Sequence[str] | None = None) -> None:
+                 env_names: Sequence[str] | None = None, branch: bool = False,
+                 swivel: bool = False) -> None:
         if isinstance(fps, bool) or not isinstance(fps, int) or fps < 1:
             raise ValueError(f"fps must be a positive int, got {fps!r}")
         if not isinstance(task, str) or not task:
             raise ValueError(f"task must be a non-empty string, got {task!r}")
-        features = lerobot_features(n_dof, env_dim, dof_names, env_names)
+        features = lerobot_features(n_dof, env_dim, dof_names, env_names, branch, swivel)
+        self.branch, self.swivel = bool(branch), bool(swivel)
         self.root = Path(root)
         self.repo_id = repo_id
         self.fps, self.n_dof, self.env_dim, self.task = fps, n_dof, env_dim, task
@@ -347,11 +362,13 @@ class LeRobotWriter:
         """Episodes added so far."""
         return self._sink.n_episodes
 
-    def add_episode(self, t, q, qd, env=None, task: str | None = None) -> None:
+    def add_episode(self, t, q, qd, env=None, task: str | None = None, branch=None,
+                    swivel=None) -> None:
         """Write one trajectory as one episode.
 
         t ``(T,)`` or None, q ``(T, d)``, qd ``(T, d)``, env ``(e,)`` or ``(T, e)``
-        (tensors of any float dtype and device, or arrays). ``t`` is checked against
+        (tensors of any float dtype and device, or arrays), branch an int (0 or 1) or
+        a tensor of shape ``()``, swivel ``(T,)``. ``t`` is checked against
         ``k / fps`` (to ``1e-6 T`` of a frame, which lets float32 grids through) and
         the frames are stored at exactly ``k / fps``.
         """
@@ -388,6 +405,21 @@ class LeRobotWriter:
             columns[ENV_KEY] = np.ascontiguousarray(env)
         elif env is not None and np.size(env):
             raise ValueError("env given but the dataset has env_dim=0")
+        for key, flag, value in ((BRANCH_KEY, self.branch, branch),
+                                 (SWIVEL_KEY, self.swivel, swivel)):
+            if flag != (value is not None):
+                raise ValueError(f"{key.split('.')[1]} must be given exactly when the writer "
+                                 f"was made with {key.split('.')[1]}=True")
+        if self.branch:
+            b = np.asarray(branch.detach().cpu() if isinstance(branch, Tensor) else branch)
+            if b.shape != () or not np.issubdtype(b.dtype, np.integer) or int(b) not in (0, 1):
+                raise ValueError(f"branch must be an integer 0 or 1 of shape (), got {branch!r}")
+            columns[BRANCH_KEY] = np.full(n_t, int(b), dtype=np.int64)
+        if self.swivel:
+            sw = _as_f32(swivel, "swivel")
+            if sw.shape != (n_t,):
+                raise ValueError(f"swivel must have shape ({n_t},), got {sw.shape}")
+            columns[SWIVEL_KEY] = sw
         task = self.task if task is None else task
         if not isinstance(task, str) or not task:
             raise ValueError(f"task must be a non-empty string, got {task!r}")
@@ -430,7 +462,8 @@ class LeRobotWriter:
                  "episode_index": np.full(n_t, ep, dtype=np.int64),
                  "index": np.arange(start, start + n_t, dtype=np.int64),
                  "task_index": np.full(n_t, task_idx, dtype=np.int64)}
-        arrays = [pa.FixedSizeListArray.from_arrays(pa.array(x.reshape(-1)), x.shape[1])
+        arrays = [pa.array(x) if x.ndim == 1 else  # (1,) features: scalar columns
+                  pa.FixedSizeListArray.from_arrays(pa.array(x.reshape(-1)), x.shape[1])
                   for x in columns.values()]
         arrays.append(pa.array(ts.astype(np.float32)))
         arrays += [pa.array(extra[k]) for k in ("frame_index", "episode_index", "index",

@@ -22,6 +22,7 @@ import struct
 import zlib
 from collections import Counter
 from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
@@ -34,6 +35,7 @@ from mcap.records import Chunk, ChunkIndex, Message, MessageIndex, Statistics
 from mcap.stream_reader import StreamReader, breakup_chunk, get_chunk_data_stream
 
 from .schemas import (
+    _STANDALONE_TOPICS,
     MCAP_MAGIC,
     TOPIC_JOINT_STATES,
     TOPIC_PRIMITIVE,
@@ -284,6 +286,79 @@ def _check_data_crc(f: IO[bytes], path: Path, summary_start: int) -> None:
         raise RecordingError(f"{path}: data-section CRC mismatch (expected {crc}, got "
                              f"{calc}); the file is damaged; recover_recording() keeps the "
                              "intact prefix")
+
+
+@dataclass
+class CopyPlan:
+    """What :meth:`Recorder.append_recording` copies from a recording: its primitives
+    ``(id, message data)``, its trajectory chunks (in file order) with their messages
+    per channel, the trajectory count and the last message's log time."""
+
+    primitives: list[tuple[str, bytes]]
+    chunks: list[ChunkIndex]
+    counts: dict[int, int]
+    n_trajectories: int
+    end_ns: int
+
+
+def copyable_chunks(path: str | os.PathLike, sink, count: int, clock_ns: int | None,
+                    gap_ns: int) -> CopyPlan | None:
+    """How the recording at ``path`` can be appended as bytes to the file ``sink``
+    writes (holding ``count`` trajectories, its timeline at ``clock_ns``, None before
+    the first), or None where it cannot: other schemas or channels, chunks that mix
+    standalone and trajectory messages, or a timeline that does not continue the
+    file's. Both CRCs of the file are checked first (:class:`RecordingError` if it is
+    damaged or unfinished)."""
+    path = Path(path)
+    _check_magic(path)
+    with open(path, "rb") as f:
+        try:
+            summary = make_reader(f, validate_crcs=True).get_summary()
+        except (*_PARSE_ERRORS, OSError):
+            return None  # read_recording says what is wrong with it
+        if summary is None or summary.statistics is None:
+            return None
+        _check_data_crc(f, path, _check_summary_crc(f, path))
+        same = [(s.name, s.encoding, s.data) for s in sink.schemas] == [
+            (s.name, s.encoding, s.data) for _, s in sorted(summary.schemas.items())] and [
+            (c.id, c.topic, c.message_encoding, c.schema_id) for c in sink.channels] == [
+            (c.id, c.topic, c.message_encoding, c.schema_id)
+            for _, c in sorted(summary.channels.items())]
+        if not same:
+            return None
+        standalone = {c.id for c in sink.channels if c.topic in _STANDALONE_TOPICS}
+        primitive = sink.channel_ids[TOPIC_PRIMITIVE]
+        chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+        head = 0
+        while head < len(chunks) and set(chunks[head].message_index_offsets) <= standalone:
+            head += 1
+        traj = chunks[head:]
+        if any(set(c.message_index_offsets) & standalone for c in traj):
+            return None
+        counts = Counter(summary.statistics.channel_message_counts)
+        primitives = []
+        size = f.seek(0, os.SEEK_END)
+        for ci in chunks[:head]:
+            for r in breakup_chunk(_record_at(f, ci.chunk_start_offset, Chunk, size),
+                                   validate_crc=True):
+                if isinstance(r, Message):
+                    counts[r.channel_id] -= 1
+                    if r.channel_id == primitive:
+                        primitives.append((json.loads(r.data)["id"], bytes(r.data)))
+    expected, end = clock_ns, 0
+    for i, ci in enumerate(traj):
+        if expected is None:
+            expected = count * (ci.message_end_time - ci.message_start_time + gap_ns)
+        if ci.message_start_time != expected or (i and ci.chunk_start_offset != (
+                traj[i - 1].chunk_start_offset + traj[i - 1].chunk_length
+                + traj[i - 1].message_index_length)):
+            return None
+        end = ci.message_end_time
+        expected = end + gap_ns
+    n = counts.get(sink.channel_ids[TOPIC_TRAJECTORY], 0)
+    if n != len(traj):
+        return None
+    return CopyPlan(primitives, traj, {k: v for k, v in counts.items() if v}, n, end)
 
 
 def iter_joint_states(path: str | os.PathLike) -> Iterator[tuple[int, Any]]:

@@ -3,7 +3,7 @@ cannot do, since its reader needs a footer.
 
 ``mcap``'s own: the scan in file order (``StreamReader``, record parsing), chunk
 decompression and the chunk CRC (``breakup_chunk(validate_crc=True)``), and the writing
-of the recovered file (``mcap.writer.Writer``, through the same sink as
+of the recovered file (:class:`~torchpromp.io.mcap_sink.McapSink`, the same sink as
 :class:`~torchpromp.io.mcap_writer.Recorder`). Written here: where to stop (the first
 record that is truncated or fails its CRC), which messages count (those up to each
 chunk's commit record) and the rewrite's layout, so that the result equals the file a
@@ -21,7 +21,7 @@ from mcap.records import Schema as McapSchema
 from mcap.stream_reader import StreamReader, breakup_chunk
 
 from .mcap_reader import _PARSE_ERRORS, _check_magic, _Collector
-from .mcap_writer import _Sink
+from .mcap_sink import McapSink
 from .schemas import (
     _CHUNK_COMPRESSION,
     _STANDALONE_TOPICS,
@@ -132,13 +132,12 @@ def _rewrite(out: Path, header: Header, metadata: list[tuple[str, dict[str, str]
     if [s.id for s in ordered] != list(range(1, len(ordered) + 1)):
         raise RecordingError("cannot rewrite: schema ids are not 1..n")
     with open(out, "wb") as f:
-        sink = _Sink(f, compression, header.library, metadata,
+        sink = McapSink(f, compression, header.library, metadata,
                      [(s.name, s.encoding, s.data) for s in ordered],
                      [(c.topic, c.message_encoding, c.schema_id, dict(c.metadata))
                       for c in channels])
         for group in groups:
             for topic, m in group:
-                sink.writer.add_message(sink.channel_ids[topic], m.log_time, m.data,
-                                        m.publish_time, m.sequence)
+                sink.add(topic, m.log_time, m.data, m.sequence)
             sink.commit()
         sink.finish()

@@ -1,6 +1,13 @@
-"""Writing recordings: :class:`Recorder` and the low-level MCAP sink it shares with
-recovery. Chunking, compression, indexes and CRCs are ``mcap``'s own writer; the
-JointState CDR encoder is vectorised here (one numpy pass per trajectory).
+"""Writing recordings: :class:`Recorder`. The file's records are written by
+:class:`~torchpromp.io.mcap_sink.McapSink` (from whole arrays; chunks of finished
+recordings are copied as bytes by :meth:`Recorder.append_recording`), the per-frame
+ROS 2 messages by the vectorised encoders of :mod:`torchpromp.io.cdr`.
+
+Layout: header, the two metadata records, a chunk of the standalone messages
+(primitives, robot description; the first chunk also carries schemas and channels),
+then one chunk per trajectory on a timeline that depends on the trajectory's index
+only (``index * (span + gap)``), so that a shard recorded with ``first_index`` holds
+the very chunks the run's merged file holds, and the merge copies them.
 """
 
 from __future__ import annotations
@@ -12,26 +19,28 @@ import os
 import struct
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
 import torch
 from mcap import __version__ as _mcap_version
-from mcap.data_stream import RecordBuilder
-from mcap.writer import Writer
 from torch import Tensor
 
 from ..promp import ProMP
+from .cdr import JointStateEncoder, TFMessageEncoder
+from .mcap_sink import McapSink
 from .schemas import (
     _CHANNELS,
     _COMPRESSION,
-    _NO_AUTO_CHUNK,
     FORMAT_VERSION,
+    SCHEMA_STRING,
+    SCHEMA_TF,
     TOPIC_EE_PATH,
     TOPIC_JOINT_STATES,
     TOPIC_PRIMITIVE,
     TOPIC_ROBOT_DESCRIPTION,
     TOPIC_SCENE,
+    TOPIC_TF,
     TOPIC_TRAJECTORY,
     _as_tensor,
     _default_schemas,
@@ -39,139 +48,6 @@ from .schemas import (
     _json_bytes,
     _opt,
 )
-
-
-# ----------------------------------------------------------------- JointState encoding
-class _JointStateEncoder:
-    """Vectorised CDR (little-endian) encoder of ``sensor_msgs/msg/JointState`` messages
-    with fixed joint names and empty ``effort``: T messages from ``q, qd (T, d)`` in one
-    numpy pass (mcap-ros2-support's per-message encoder costs ~20 us a message).
-
-    Layout (offsets after the 4-byte encapsulation header; CDR aligns each primitive to
-    its size): stamp.sec int32, stamp.nanosec uint32, frame_id string, name sequence,
-    position (uint32 count, pad to 8, float64 data), velocity (same), effort (count 0).
-    """
-
-    def __init__(self, names: Sequence[str], frame_id: str = "") -> None:
-        self.n_dof = len(names)
-        body = bytearray(8)  # stamp, filled per message
-
-        def align(k: int) -> None:
-            body.extend(b"\0" * (-len(body) % k))
-
-        def string(s: str) -> None:
-            align(4)
-            raw = s.encode() + b"\0"
-            body.extend(struct.pack("<I", len(raw)) + raw)
-
-        string(frame_id)
-        align(4)
-        body.extend(struct.pack("<I", len(names)))
-        for n in names:
-            string(n)
-        self._offsets = []
-        for _ in range(2):  # position, velocity
-            align(4)
-            body.extend(struct.pack("<I", self.n_dof))
-            align(8)
-            self._offsets.append(4 + len(body))
-            body.extend(b"\0" * (8 * self.n_dof))
-        align(4)
-        body.extend(struct.pack("<I", 0))  # effort: empty
-        self._template = np.frombuffer(b"\x00\x01\x00\x00" + bytes(body), dtype=np.uint8)
-        self.size = self._template.size
-
-    def encode(self, stamps_ns: np.ndarray, q: np.ndarray, qd: np.ndarray) -> bytes:
-        """``stamps_ns (T,) int64``, ``q, qd (T, d) float64`` -> T messages concatenated
-        (each ``self.size`` bytes)."""
-        n = stamps_ns.shape[0]
-        buf = np.empty((n, self.size), dtype=np.uint8)
-        buf[:] = self._template
-        stamp = np.empty((n, 2), dtype="<u4")
-        stamp[:, 0] = stamps_ns // 1_000_000_000
-        stamp[:, 1] = stamps_ns % 1_000_000_000
-        buf[:, 4:12] = stamp.view(np.uint8).reshape(n, 8)
-        for off, x in zip(self._offsets, (q, qd), strict=True):
-            buf[:, off:off + 8 * self.n_dof] = (
-                np.ascontiguousarray(x, dtype="<f8").view(np.uint8).reshape(n, -1))
-        return buf.tobytes()
-
-
-
-
-class _Sink:
-    """The MCAP writer both :class:`Recorder` and recovery use, so that a recovered file
-    is laid out exactly as a clean one: header, the two metadata records, then one chunk
-    per trajectory (the first also carrying schemas and channels), then the summary with
-    chunk and message indexes, statistics and CRCs."""
-
-    def __init__(self, stream: IO[bytes], compression: str | None, library: str,
-                 metadata: Sequence[tuple[str, dict[str, str]]],
-                 schemas: Sequence[tuple[str, str, bytes]],
-                 channels: Sequence[tuple[str, str, int, dict[str, str]]]) -> None:
-        self.stream = stream
-        self.writer = Writer(stream, chunk_size=_NO_AUTO_CHUNK,
-                             compression=_COMPRESSION[compression],
-                             enable_crcs=True, enable_data_crcs=True)
-        _pack_chunk_indexes(self.writer)
-        self.writer.start(profile="", library=library)
-        for name, data in metadata:
-            self.writer.add_metadata(name, data)
-        for name, encoding, data in schemas:
-            self.writer.register_schema(name, encoding, data)
-        self.channel_ids = {}
-        for topic, encoding, schema_id, meta in channels:
-            self.channel_ids[topic] = self.writer.register_channel(topic, encoding, schema_id,
-                                                                   meta)
-
-    def add(self, topic: str, log_time: int, data: bytes, sequence: int = 0) -> None:
-        self.writer.add_message(self.channel_ids[topic], log_time, data, log_time, sequence)
-
-    def commit(self, fsync: bool = False) -> None:
-        """End the chunk and push it to the OS (and to disk with ``fsync``)."""
-        self.writer.flush()
-        if fsync:
-            os.fsync(self.stream.fileno())
-
-    def finish(self) -> None:
-        self.writer.finish()
-
-
-class _PackedChunkIndexes:
-    """Stands in for mcap ``Writer``'s list of chunk indexes, which it keeps until it
-    writes the summary: as ``ChunkIndex`` objects they take ~0.65 KB a chunk (a chunk a
-    trajectory: 65 MB for a merged file of 100,000 trajectories), as their serialized
-    records ~140 B in one buffer. The summary gets the same bytes: ``Writer.finish``
-    iterates the list and writes each entry, and this yields one entry, the buffer."""
-
-    def __init__(self) -> None:
-        self._records = bytearray()
-        self._count = 0
-
-    def append(self, index) -> None:
-        builder = RecordBuilder()
-        index.write(builder)
-        self._records += builder.end()
-        self._count += 1
-
-    def __len__(self) -> int:
-        return self._count
-
-    def __iter__(self):
-        yield self
-
-    def write(self, builder: RecordBuilder) -> None:
-        builder.write(self._records)
-
-
-def _pack_chunk_indexes(writer: Writer) -> None:
-    """Swap ``writer``'s chunk-index list for :class:`_PackedChunkIndexes` (a private
-    attribute of mcap's ``Writer``; where a version names it otherwise, the list stays
-    and only the memory differs)."""
-    name = "_Writer__chunk_indices"
-    current = getattr(writer, name, None)
-    if isinstance(current, list) and not current:
-        setattr(writer, name, _PackedChunkIndexes())
 
 
 def _library_version() -> str:
@@ -212,13 +88,34 @@ class Recorder:
     robot_description:
         URDF text to publish once on ``/robot_description`` (ROS 2 ``std_msgs/msg/String``,
         log time 0), so that Foxglove's URDF layer (source: topic) needs no other file.
+    kinematics:
+        A :class:`~torchpromp.robots.Kinematics` (its frames are the URDF's links, root
+        first): each frame of a trajectory then carries ``/tf`` (``tf2_msgs/msg/TFMessage``,
+        every link in its parent's frame, as robot_state_publisher would publish them),
+        from the ``link_poses`` given to :meth:`write_trajectory` or, without them, from
+        ``q`` by one batched forward-kinematics call. Foxglove then moves the URDF with no
+        ROS running.
+    obstacle_shape, obstacle_height, obstacle_extent:
+        How ``/scene`` draws the obstacles: ``"sphere"`` (default) of the given radius,
+        or ``"cylinder"``, vertical, from ``centre z + bottom`` to ``centre z + top``
+        with ``obstacle_extent = (bottom, top)``. ``obstacle_height`` is the ``z`` of
+        2-D centres (a planar task's plane in ``frame_id``; default 0).
+    first_index:
+        Index of the first trajectory written (default 0). A trajectory's index and its
+        start on the timeline (``index * (span + gap)`` for equal spans) depend on it
+        only, so a shard of a run recorded with its first index holds the chunks of the
+        run's merged file (see :meth:`append_recording`).
     """
 
     def __init__(self, path: str | os.PathLike, metadata: Mapping[str, str] | None = None,
                  compression: str | None = "zstd",
                  robot_joint_names: Sequence[str] | None = None,
                  frame_id: str = "world", gap: float = 0.5, fsync: bool = False,
-                 view_every: int = 1, robot_description: str | None = None) -> None:
+                 view_every: int = 1, robot_description: str | None = None,
+                 kinematics=None, obstacle_shape: str = "sphere",
+                 obstacle_height: float = 0.0,
+                 obstacle_extent: tuple[float, float] | None = None,
+                 first_index: int = 0) -> None:
         if compression not in _COMPRESSION:
             raise ValueError(f"compression must be 'zstd', 'lz4' or None, got {compression!r}")
         metadata = dict(metadata or {})
@@ -237,25 +134,44 @@ class Recorder:
             robot_joint_names = [str(n) for n in robot_joint_names]
             if not robot_joint_names:
                 raise ValueError("robot_joint_names must not be empty")
+        if obstacle_shape not in ("sphere", "cylinder"):
+            raise ValueError(f"obstacle_shape must be 'sphere' or 'cylinder', got "
+                             f"{obstacle_shape!r}")
+        if obstacle_shape == "cylinder" and not (
+                isinstance(obstacle_extent, tuple | list) and len(obstacle_extent) == 2
+                and all(math.isfinite(float(v)) for v in obstacle_extent)
+                and float(obstacle_extent[0]) < float(obstacle_extent[1])):
+            raise ValueError(f"obstacle_extent must be (bottom, top) with bottom < top for "
+                             f"cylinders, got {obstacle_extent!r}")
+        if not math.isfinite(float(obstacle_height)):
+            raise ValueError(f"obstacle_height must be finite, got {obstacle_height!r}")
+        if isinstance(first_index, bool) or not isinstance(first_index, int) or first_index < 0:
+            raise ValueError(f"first_index must be an int >= 0, got {first_index!r}")
+        self._obstacle_view = (obstacle_shape, float(obstacle_height),
+                               None if obstacle_extent is None
+                               else tuple(float(v) for v in obstacle_extent))
+        self._kin = kinematics
+        self._tf = None if kinematics is None else TFMessageEncoder(kinematics.frame_names)
         self.path = Path(path)
         self.frame_id = str(frame_id)
         self._gap_ns = round(gap * 1e9)
         self._fsync = fsync
         self._names = robot_joint_names
-        self._encoder = None if robot_joint_names is None else _JointStateEncoder(
+        self._encoder = None if robot_joint_names is None else JointStateEncoder(
             robot_joint_names)
         fmt = {"format": "torchpromp-recording", "format_version": FORMAT_VERSION,
                "torchpromp_version": _library_version(), "mcap_version": _mcap_version,
                "compression": compression or "none"}
         self._file = open(self.path, "wb")  # closed in close()
-        self._sink = _Sink(
+        self._sink = McapSink(
             self._file, None if compression == "none" else compression,
             library=f"torchpromp/{fmt['torchpromp_version']} mcap-python/{_mcap_version}",
             metadata=[("torchpromp.format", fmt), ("torchpromp.run", metadata)],
             schemas=_default_schemas(),
             channels=[(topic, enc, sid, {}) for topic, enc, sid in _CHANNELS]
-            + ([(TOPIC_ROBOT_DESCRIPTION, "cdr", 6, {})] if robot_description is not None
-               else []))
+            + ([(TOPIC_ROBOT_DESCRIPTION, "cdr", SCHEMA_STRING, {})]
+               if robot_description is not None else [])
+            + ([(TOPIC_TF, "cdr", SCHEMA_TF, {})] if self._tf is not None else []))
         self._file.flush()  # header and metadata reach the OS before any trajectory
         self._primitives: set[str] = set()
         # standalone messages (topic, data) waiting for the next chunk
@@ -264,8 +180,9 @@ class Recorder:
             raw = robot_description.encode() + b"\0"  # CDR string: u32 length incl. NUL
             self._pending.append((TOPIC_ROBOT_DESCRIPTION,
                                   b"\x00\x01\x00\x00" + struct.pack("<I", len(raw)) + raw))
-        self._count = 0
-        self._clock_ns = 0
+        self._first = first_index
+        self._count = first_index
+        self._clock_ns: int | None = None  # set by the first trajectory (first_index)
         self._closed = False
 
     # ------------------------------------------------------------------ lifecycle
@@ -283,20 +200,25 @@ class Recorder:
         self._closed = True
         try:
             if self._pending:  # e.g. primitives added after the last trajectory
-                self._write_pending(self._clock_ns)
-                self._sink.commit(self._fsync)
+                self._write_pending(self._clock_ns or 0)
             self._sink.finish()
         finally:
             self._file.close()
 
     def _write_pending(self, log_time: int) -> None:
+        """The standalone messages as a chunk of their own (trajectory chunks hold one
+        trajectory each, so a merge can copy them)."""
+        if not self._pending:
+            return
         for topic, data in self._pending:
             self._sink.add(topic, 0 if topic == TOPIC_ROBOT_DESCRIPTION else log_time, data)
         self._pending.clear()
+        self._sink.commit(self._fsync)
 
     @property
     def n_trajectories(self) -> int:
-        return self._count
+        """Trajectories written (copied ones included)."""
+        return self._count - self._first
 
     def _check_open(self) -> None:
         if self._closed:
@@ -348,6 +270,7 @@ class Recorder:
         mean: Tensor | None = None,
         cov_factor: Tensor | None = None,
         info: Mapping[str, Any] | None = None,
+        link_poses: Tensor | None = None,
     ) -> int:
         """Record one trajectory as one chunk, flushed to the OS; returns its index.
 
@@ -360,10 +283,15 @@ class Recorder:
         primitive:
             Id from :meth:`add_primitive` of the primitive it came from, or None.
         context:
-            Named tensors (via-points, ``xi``, ...), stored exactly.
+            Named tensors (via-points, ``xi``, ...), stored exactly. Two names are the
+            lift's and are checked: ``"branch"``, an integer tensor of shape ``()``
+            (0: the recipe's home elbow side, 1: the mirrored elbow; also written to the
+            record's ``info["branch"]``), and ``"swivel"``, the elbow's swivel angle per
+            frame ``(T,)`` in radians.
         obstacles, obstacle_radii:
-            Obstacle centres ``(O, c)`` and radii ``(O,)``; shown in Foxglove as spheres
-            when ``c`` is 2 or 3 (``z = 0`` for planar tasks).
+            Obstacle centres ``(O, c)`` and radii ``(O,)``; drawn in Foxglove when ``c``
+            is 2 or 3 as the recorder's ``obstacle_shape`` says (2-D centres at
+            ``obstacle_height``).
         status:
             Solver status (``"solved"``, ``"infeasible"``, ...).
         ee_path:
@@ -382,6 +310,10 @@ class Recorder:
             ``primitive``; see :meth:`Recording.distribution`.
         info:
             Extra JSON-serialisable values (numbers, strings, booleans).
+        link_poses:
+            Root-frame poses ``(T, F, 4, 4)`` of the recorder's ``kinematics`` frames (what
+            ``Kinematics.frame_poses(q)`` returns; a batch of trajectories can be computed
+            in one call): the ``/tf`` messages. Computed from ``q`` when omitted.
         """
         self._check_open()
         t = _as_tensor(t, "t")
@@ -403,7 +335,7 @@ class Recorder:
         d = q.shape[1]
         if self._encoder is None:
             self._names = [f"joint_{i + 1}" for i in range(d)]
-            self._encoder = _JointStateEncoder(self._names)
+            self._encoder = JointStateEncoder(self._names)
         if d != self._encoder.n_dof:
             raise ValueError(f"q has {d} DoF but the recording has {self._encoder.n_dof} "
                              f"joints ({self._names})")
@@ -417,6 +349,15 @@ class Recorder:
             if not isinstance(k, str):
                 raise TypeError(f"context keys must be str, got {k!r}")
             ctx[k] = _as_tensor(v, f"context[{k!r}]")
+        branch = ctx.get("branch")
+        if branch is not None and (branch.shape != () or branch.dtype not in (
+                torch.int64, torch.int32) or int(branch) not in (0, 1)):
+            raise ValueError(f"context['branch'] must be an integer tensor of shape () that is "
+                             f"0 or 1, got {tuple(branch.shape)} {branch.dtype}")
+        swivel = ctx.get("swivel")
+        if swivel is not None and (swivel.shape != (n_t,) or not swivel.is_floating_point()):
+            raise ValueError(f"context['swivel'] must be a floating-point tensor (T={n_t},), "
+                             f"got {tuple(swivel.shape)} {swivel.dtype}")
         obs = None if obstacles is None else _as_tensor(obstacles, "obstacles")
         if obs is not None and (obs.ndim != 2 or not obs.is_floating_point()):
             raise ValueError(f"obstacles must be a floating-point tensor (O, c), got "
@@ -452,15 +393,31 @@ class Recorder:
             if x is not None and not bool(torch.isfinite(x).all()):
                 raise ValueError(f"{name} must be finite (it contains NaN or inf)")
         info = dict(info or {})
+        if branch is not None:
+            info["branch"] = int(branch)
         for k, v in info.items():
             if not isinstance(k, str) or not (v is None or isinstance(v, str | bool | int)
                                               or (isinstance(v, float) and math.isfinite(v))):
                 raise TypeError(f"info must map str to str, bool, int, finite float or None; "
                                 f"got {k!r}: {type(v).__name__}")
 
-        # Timeline: this trajectory starts where the previous one ended plus the gap.
+        poses = None
+        if self._tf is not None:
+            poses = (self._kin.frame_poses(q.to(torch.float64)) if link_poses is None
+                     else _as_tensor(link_poses, "link_poses"))
+            n_f = len(self._tf.frames)
+            if poses.shape != (n_t, n_f, 4, 4) or not poses.is_floating_point():
+                raise ValueError(f"link_poses must have shape (T={n_t}, {n_f}, 4, 4) (the "
+                                 f"kinematics' frames {self._tf.frames}), got "
+                                 f"{tuple(poses.shape)}")
+
+        # Timeline: this trajectory starts where the previous one ended plus the gap; the
+        # first one at first_index * (its span + gap), where a run's merged file has it.
+        rel = np.rint((t64 - t64[0]).numpy() * 1e9).astype(np.int64)
+        if self._clock_ns is None:
+            self._clock_ns = self._first * (int(rel[-1]) + self._gap_ns)
         start = self._clock_ns
-        stamps = start + np.rint((t64 - t64[0]).numpy() * 1e9).astype(np.int64)
+        stamps = start + rel
         index = self._count
         record = _json_bytes({
             "index": index, "start_ns": start, "primitive": primitive, "status": status,
@@ -477,6 +434,8 @@ class Recorder:
             steps = np.append(steps, n_t - 1)
         joints = self._encoder.encode(stamps[steps], q.to(torch.float64).numpy()[steps],
                                       qd.to(torch.float64).numpy()[steps])
+        tf = None if poses is None else self._tf.encode(
+            stamps[steps], poses.to(torch.float64).numpy()[steps])
         sel = torch.from_numpy(steps)
         ee_msg = None if ee is None else self._poses_message(start, ee[sel])
         scene_msg = self._scene_message(start, index, obs, radii, None if tube_t is None
@@ -485,9 +444,9 @@ class Recorder:
         # Every payload is built: from here on nothing can fail half-way through.
         sink = self._sink
         self._write_pending(start)
-        size = self._encoder.size
-        for j, k in enumerate(steps.tolist()):
-            sink.add(TOPIC_JOINT_STATES, int(stamps[k]), joints[j * size:(j + 1) * size], k)
+        sink.add_batch(TOPIC_JOINT_STATES, stamps[steps], steps, joints)
+        if tf is not None:
+            sink.add_batch(TOPIC_TF, stamps[steps], steps, tf)
         if ee_msg is not None:
             sink.add(TOPIC_EE_PATH, start, ee_msg, index)
         sink.add(TOPIC_SCENE, start, scene_msg, index)
@@ -496,6 +455,44 @@ class Recorder:
         self._count += 1
         self._clock_ns = int(stamps[-1]) + self._gap_ns
         return index
+
+    # ------------------------------------------------------------------ merging
+    def append_recording(self, path: str | os.PathLike) -> int:
+        """Append the trajectories of a finished recording; returns how many.
+
+        Where ``path`` was written with this recorder's options and continues its
+        timeline (a shard recorded with ``first_index`` = this file's count, as
+        ``torchpromp generate`` writes them), its trajectory chunks are copied as bytes
+        after both of the file's CRCs are checked, and only its primitives are decoded.
+        Otherwise each trajectory is read back and written again, with the same result
+        as writing it here in the first place (``/tf`` recomputed from ``q``)."""
+        from .mcap_reader import copyable_chunks, read_recording
+
+        self._check_open()
+        plan = copyable_chunks(path, self._sink, self._count, self._clock_ns, self._gap_ns)
+        if plan is None:
+            shard = read_recording(path)
+            ids = {pid: self.add_primitive(p.promp(), p.name)
+                   for pid, p in shard.primitives.items()}
+            for r in shard.trajectories:
+                self.write_trajectory(
+                    r.t, r.q, r.qd, primitive=ids.get(r.primitive), context=r.context,
+                    obstacles=r.obstacles, obstacle_radii=r.obstacle_radii, status=r.status,
+                    ee_path=r.ee_path, tube=r.tube, weights=r.weights, mean=r.mean,
+                    cov_factor=r.cov_factor, info=r.info)
+            return len(shard.trajectories)
+        for pid, data in plan.primitives:
+            if pid not in self._primitives:
+                self._primitives.add(pid)
+                self._pending.append((TOPIC_PRIMITIVE, data))
+        if plan.chunks:
+            self._write_pending(plan.chunks[0].message_start_time)
+            with open(path, "rb") as f:
+                self._sink.copy_chunks(f, plan.chunks, plan.counts)
+            self._sink.commit(self._fsync)
+            self._count += plan.n_trajectories
+            self._clock_ns = plan.end_ns + self._gap_ns
+        return plan.n_trajectories
 
     # ------------------------------------------------------------- Foxglove views
     # These messages are for looking at, built from string templates (json.dumps of a
@@ -512,13 +509,11 @@ class Recorder:
         head = (f'"timestamp":{stamp},"frame_id":{json.dumps(self.frame_id)},'
                 '"lifetime":{"sec":0,"nsec":0},"frame_locked":false,'
                 f'"metadata":[{{"key":"trajectory","value":"{index}"}}],'
-                '"arrows":[],"cubes":[],"cylinders":[],"triangles":[],"texts":[],"models":[]')
+                '"arrows":[],"cubes":[],"triangles":[],"texts":[],"models":[]')
         entities = []
         if obs is not None and obs.shape[1] in (2, 3) and obs.shape[0] > 0:
-            r = [0.02] * obs.shape[0] if radii is None else radii.to(torch.float64).tolist()
-            spheres = ",".join(_SPHERE_TPL % (*c, 2 * ri, 2 * ri, 2 * ri, *_OBSTACLE_RGBA)
-                               for c, ri in zip(_rows3(obs), r, strict=True))
-            entities.append(f'{{{head},"id":"obstacles","spheres":[{spheres}],"lines":[]}}')
+            entities.append(f'{{{head},"id":"obstacles",{self._obstacles_json(obs, radii)},'
+                            '"lines":[]}')
         if tube is not None:
             mean = _rows3(tube[0])
             size = [tuple(4.0 * abs(v) for v in s) for s in _rows3(tube[1])]  # +/- 2 std
@@ -528,9 +523,30 @@ class Recorder:
             line = ('{"type":0,"pose":' + _IDENTITY_POSE + ',"thickness":0.005,'
                     '"scale_invariant":false,"points":[' + points + '],'
                     '"color":{"r":0.1,"g":0.2,"b":0.8,"a":1},"colors":[],"indices":[]}')
-            entities.append(f'{{{head},"id":"tube","spheres":[{spheres}],"lines":[{line}]}}')
+            entities.append(f'{{{head},"id":"tube","spheres":[{spheres}],"cylinders":[],'
+                            f'"lines":[{line}]}}')
         return (f'{{"deletions":[{{"timestamp":{stamp},"type":1,"id":""}}],'
                 f'"entities":[{",".join(entities)}]}}').encode()
+
+
+    def _obstacles_json(self, obs: Tensor, radii: Tensor | None) -> str:
+        """The ``spheres`` and ``cylinders`` fields of the obstacles entity: a vertical
+        cylinder stands from ``z + bottom`` to ``z + top`` (its pose is its centre)."""
+        shape, height, extent = self._obstacle_view
+        centres = obs.to(torch.float64).numpy()
+        if centres.shape[1] == 2:
+            centres = np.concatenate([centres, np.full((centres.shape[0], 1), height)], 1)
+        r = np.full(centres.shape[0], 0.02) if radii is None else \
+            radii.to(torch.float64).numpy()
+        if shape == "sphere":
+            items = ",".join(_SPHERE_TPL % (*c, 2 * ri, 2 * ri, 2 * ri, *_OBSTACLE_RGBA)
+                             for c, ri in zip(centres.tolist(), r.tolist(), strict=True))
+            return f'"spheres":[{items}],"cylinders":[]'
+        bottom, top = extent
+        items = ",".join(_CYLINDER_TPL % (x, y, z + (bottom + top) / 2, 2 * ri, 2 * ri,
+                                          top - bottom, *_OBSTACLE_RGBA)
+                         for (x, y, z), ri in zip(centres.tolist(), r.tolist(), strict=True))
+        return f'"spheres":[],"cylinders":[{items}]'
 
 
 _XYZ_TPL = '{"x":%.6g,"y":%.6g,"z":%.6g}'
@@ -538,6 +554,11 @@ _IDENTITY_POSE = '{"position":{"x":0,"y":0,"z":0},"orientation":{"x":0,"y":0,"z"
 _POSE_TPL = '{"position":' + _XYZ_TPL + ',"orientation":{"x":0,"y":0,"z":0,"w":1}}'
 _SPHERE_TPL = ('{"pose":{"position":' + _XYZ_TPL + ',"orientation":{"x":0,"y":0,"z":0,"w":1}},'
                '"size":' + _XYZ_TPL + ',"color":{"r":%.3g,"g":%.3g,"b":%.3g,"a":%.3g}}')
+# obstacles to 1e-9 m: few numbers, and a test reads them back against the recipe
+_CYLINDER_TPL = ('{"pose":{"position":{"x":%.12g,"y":%.12g,"z":%.12g},'
+                 '"orientation":{"x":0,"y":0,"z":0,"w":1}},'
+                 '"size":{"x":%.12g,"y":%.12g,"z":%.12g},"bottom_scale":1,"top_scale":1,'
+                 '"color":{"r":%.3g,"g":%.3g,"b":%.3g,"a":%.3g}}')
 _OBSTACLE_RGBA = (0.85, 0.2, 0.2, 0.8)
 _TUBE_RGBA = (0.2, 0.4, 0.9, 0.15)
 

@@ -20,6 +20,7 @@ from torch import Tensor
 
 from ..basis import GaussianBasis
 from ..promp import ProMP
+from .cdr import JOINT_STATE_MSGDEF, TF_MESSAGE_MSGDEF
 
 FORMAT_VERSION = "1"
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -28,14 +29,13 @@ TOPIC_JOINT_STATES = "/joint_states"
 TOPIC_EE_PATH = "/ee_path"
 TOPIC_SCENE = "/scene"
 TOPIC_ROBOT_DESCRIPTION = "/robot_description"
+TOPIC_TF = "/tf"
 TOPIC_PRIMITIVE = "/torchpromp/primitive"
 TOPIC_TRAJECTORY = "/torchpromp/trajectory"
 
 _COMPRESSION = {None: CompressionType.NONE, "none": CompressionType.NONE,
                 "lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD}
 _CHUNK_COMPRESSION = {"": None, "lz4": "lz4", "zstd": "zstd"}
-# Chunks end only where a trajectory ends (Recorder flushes), never by size.
-_NO_AUTO_CHUNK = 1 << 62
 
 
 class RecordingError(ValueError):
@@ -43,24 +43,6 @@ class RecordingError(ValueError):
 
 
 # ---------------------------------------------------------------------------- schemas
-# ROS 2 message definition of sensor_msgs/msg/JointState with its dependencies, in the
-# concatenated form MCAP's ``ros2msg`` schema encoding uses.
-JOINT_STATE_MSGDEF = """std_msgs/Header header
-string[] name
-float64[] position
-float64[] velocity
-float64[] effort
-================================================================================
-MSG: std_msgs/Header
-builtin_interfaces/Time stamp
-string frame_id
-================================================================================
-MSG: builtin_interfaces/Time
-int32 sec
-uint32 nanosec
-"""
-
-
 def _obj(title: str | None, props: dict, required: Sequence[str] | None = None) -> dict:
     out: dict[str, Any] = {"type": "object", "properties": props,
                            "required": list(props) if required is None else list(required)}
@@ -96,9 +78,13 @@ def _poses_in_frame_schema() -> dict:
 
 def _scene_update_schema() -> dict:
     """JSON Schema of ``foxglove.SceneUpdate``: Foxglove's fields; the primitive kinds this
-    recorder writes (spheres, lines) are spelled out, the others are declared arrays."""
+    recorder writes (spheres, cylinders, lines) are spelled out, the others are declared
+    arrays."""
     sphere = _obj("foxglove.SpherePrimitive", {"pose": _POSE, "size": _xyz("foxglove.Vector3"),
                                                "color": _COLOR})
+    cylinder = _obj("foxglove.CylinderPrimitive", {
+        "pose": _POSE, "size": _xyz("foxglove.Vector3"), "bottom_scale": _num(),
+        "top_scale": _num(), "color": _COLOR})
     line = _obj("foxglove.LinePrimitive", {
         "type": {"title": "foxglove.LineType", "oneOf": [
             {"title": "LINE_STRIP", "const": 0}, {"title": "LINE_LOOP", "const": 1},
@@ -114,7 +100,8 @@ def _scene_update_schema() -> dict:
         "metadata": {"type": "array", "items": _obj("foxglove.KeyValuePair", {
             "key": {"type": "string"}, "value": {"type": "string"}})},
         "arrows": other, "cubes": other, "spheres": {"type": "array", "items": sphere},
-        "cylinders": other, "lines": {"type": "array", "items": line},
+        "cylinders": {"type": "array", "items": cylinder},
+        "lines": {"type": "array", "items": line},
         "triangles": other, "texts": other, "models": other})
     deletion = _obj("foxglove.SceneEntityDeletion", {
         "timestamp": _TIME,
@@ -238,6 +225,8 @@ _CHANNELS: list[tuple[str, str, int]] = [  # (topic, message encoding, schema in
     (TOPIC_EE_PATH, "json", 4),
     (TOPIC_SCENE, "json", 5),
 ]
+# schema ids (1-based positions in _default_schemas) of the optional channels
+SCHEMA_STRING, SCHEMA_TF = 6, 7
 # Messages that stand alone (not part of a trajectory): kept by recovery without a commit.
 _STANDALONE_TOPICS = (TOPIC_PRIMITIVE, TOPIC_ROBOT_DESCRIPTION)
 
@@ -251,6 +240,7 @@ def _default_schemas() -> list[tuple[str, str, bytes]]:
             ("foxglove.PosesInFrame", "jsonschema", _json_bytes(_poses_in_frame_schema())),
             ("foxglove.SceneUpdate", "jsonschema", _json_bytes(_scene_update_schema())),
             ("std_msgs/msg/String", "ros2msg", b"string data"),
+            ("tf2_msgs/msg/TFMessage", "ros2msg", TF_MESSAGE_MSGDEF.encode()),
         ])
     return _SCHEMAS
 

@@ -20,62 +20,128 @@ from .outdir import atomic_write_text, read_json, remove_path
 LEROBOT_DONE = "lerobot_done.json"
 
 
+def recorder_options(model: Model) -> dict:
+    """The :class:`~torchpromp.io.Recorder` options of a run's recordings (every shard's
+    and the merged file's: the merge copies chunks only between equal layouts). WAM
+    recipes: joint names and URDF for Foxglove's URDF layer, ``/tf`` from the arm's
+    kinematics, everything in the arm's base frame; the obstacles as the recipe states
+    them (vertical cylinders from ``bottom`` to ``top`` about the plane's height)."""
+    recipe = model.recipe
+    o = recipe.obstacles
+    opts: dict = {}
+    if o.count and o.shape == "cylinder":
+        opts.update(obstacle_shape="cylinder", obstacle_extent=(o.bottom, o.top))
+    if recipe.lifted:
+        opts["obstacle_height"] = recipe.task_space.height
+    if model.kin is None:
+        return opts
+    from ..robots import wam7_urdf
+
+    return {**opts, "robot_joint_names": model.kin.joint_names,
+            "robot_description": wam7_urdf(), "kinematics": model.kin,
+            "frame_id": model.kin.frame_names[0]}
+
+
+def _env(context: dict, obstacles, radii) -> torch.Tensor:
+    """``observation.environment_state`` of one trajectory: the exploration targets,
+    the obstacle centres and their radii, the confidences ``xi`` (``Recipe.env_names``)."""
+    parts = [context["targets"].reshape(-1)]
+    if obstacles is not None:
+        parts += [obstacles.reshape(-1), radii.reshape(-1)]
+    if "xi" in context:  # per-trajectory confidences
+        parts.append(context["xi"].reshape(-1))
+    return torch.cat(parts)
+
+
+def _lerobot_writer(model: Model, root: Path, extras: dict):
+    from ..io.lerobot import LeRobotWriter
+
+    recipe = model.recipe
+    names = model.kin.joint_names if model.kin is not None else None
+    return LeRobotWriter(root, recipe.fps, recipe.state_dim, recipe.env_dim, task=recipe.task,
+                         robot_type=recipe.robot, dof_names=names,
+                         env_names=recipe.env_names(), **extras)
+
+
+def _extras(context: dict) -> dict:
+    """The lift's per-episode features where the trajectory has them: the elbow branch
+    and the swivel angle (``LeRobotWriter``'s ``branch`` / ``swivel``)."""
+    return {k: True for k in ("branch", "swivel") if k in context}
+
+
 def export_lerobot_from_shards(paths: list[Path], root: Path, model: Model) -> int:
     """Stream the solved trajectories of the shard recordings, in order, into one LeRobot
     dataset at ``root`` (one episode each); memory is bounded by one shard.
 
     ``observation.environment_state`` is the exploration targets, the obstacle centres
     and their radii, flattened (``Recipe.env_names``)."""
-    from ..io.lerobot import LeRobotWriter
-
-    recipe = model.recipe
-    names = model.kin.joint_names if model.kin is not None else None
-    with LeRobotWriter(root, recipe.fps, recipe.state_dim, recipe.env_dim, task=recipe.task,
-                       robot_type=recipe.robot, dof_names=names,
-                       env_names=recipe.env_names()) as writer:
+    writer = None
+    try:
         for path in paths:
             for r in read_recording(path).trajectories:
                 if not r.info.get("feasible", False):
                     continue
-                parts = [r.context["targets"].reshape(-1)]
-                if r.obstacles is not None:
-                    parts += [r.obstacles.reshape(-1), r.obstacle_radii.reshape(-1)]
-                if "xi" in r.context:  # per-trajectory confidences (Recipe.env_names)
-                    parts.append(r.context["xi"].reshape(-1))
-                writer.add_episode(r.t, r.q, r.qd, torch.cat(parts))
-        return writer.num_episodes
+                if writer is None:
+                    writer = _lerobot_writer(model, root, _extras(r.context))
+                writer.add_episode(r.t, r.q, r.qd, _env(r.context, r.obstacles,
+                                                        r.obstacle_radii),
+                                   **_episode_extras(r.context))
+    finally:
+        if writer is not None:
+            writer.close()
+    return 0 if writer is None else writer.num_episodes
+
+
+def _episode_extras(context: dict) -> dict:
+    return {k: context[k] for k in ("branch", "swivel") if k in context}
+
+
+def export_shard_episodes(model: Model, shard_dir: Path, t: torch.Tensor,
+                          episodes: list[tuple]) -> int:
+    """The shard's solved trajectories, from the tensors just recorded, into the shard's
+    own LeRobot dataset ``shard_dir/lerobot`` (none when nothing was solved: a dataset
+    without episodes cannot be loaded), then the :data:`LEROBOT_DONE` marker. Each of
+    ``episodes`` is ``(q (T, d), qd (T, d), context, {"obstacles", "obstacle_radii"} or
+    {})``: what :meth:`Recorder.write_trajectory` was given, so the dataset is the one
+    :func:`export_shard_lerobot` reads back from the recording."""
+    root = shard_dir / "lerobot"
+    remove_path(root)
+    if episodes:
+        with _lerobot_writer(model, root, _extras(episodes[0][2])) as writer:
+            for q, qd, context, obs in episodes:
+                writer.add_episode(t, q, qd, _env(context, obs.get("obstacles"),
+                                                  obs.get("obstacle_radii")),
+                                   **_episode_extras(context))
+    atomic_write_text(shard_dir / LEROBOT_DONE, json.dumps({"episodes": len(episodes)}))
+    return len(episodes)
 
 
 def merge_recordings(paths: Iterable[Path], out: Path, metadata: dict[str, str],
                      **recorder_options) -> int:
     """Concatenate shard recordings into one MCAP file, bit-exact; returns the count.
-    ``recorder_options`` go to :class:`Recorder` (joint names, robot description)."""
+    ``recorder_options`` go to :class:`Recorder` (joint names, robot description, ...).
+    Shards written with the same options and their first index (as ``run_shard`` writes
+    them) are copied chunk by chunk as bytes; others are decoded and written again."""
     n = 0
     with Recorder(out, metadata, **recorder_options) as rec:
         for path in paths:
-            shard = read_recording(path)
-            ids = {pid: rec.add_primitive(p.promp(), p.name) for pid, p in shard.primitives.items()}
-            for r in shard.trajectories:
-                rec.write_trajectory(
-                    r.t, r.q, r.qd, primitive=ids.get(r.primitive), context=r.context,
-                    obstacles=r.obstacles, obstacle_radii=r.obstacle_radii, status=r.status,
-                    ee_path=r.ee_path, tube=r.tube, weights=r.weights, mean=r.mean,
-                    cov_factor=r.cov_factor, info=r.info)
-                n += 1
+            n += rec.append_recording(path)
     return n
 
 
 def export_shard_lerobot(model: Model, shard_dir: Path) -> int:
     """The solved trajectories of one shard's recording into its own LeRobot dataset
-    ``shard_dir/lerobot`` (none when nothing was solved: a dataset without episodes
-    cannot be loaded), then the :data:`LEROBOT_DONE` marker. Runs in the worker that
-    recorded the shard, so the export is as parallel as the shards."""
+    ``shard_dir/lerobot``, then the :data:`LEROBOT_DONE` marker; nothing when the shard
+    already exported them from its tensors (``run_shard`` does). Runs in the worker
+    that recorded the shard, so the export is as parallel as the shards."""
+    done = read_json(shard_dir / LEROBOT_DONE)
+    if done is not None and isinstance(done.get("episodes"), int) and (
+            not done["episodes"] or (shard_dir / "lerobot" / "meta" / "info.json").is_file()):
+        return done["episodes"]
     root = shard_dir / "lerobot"
     remove_path(root)
     recording = shard_dir / "trajectories.mcap"
-    solved = sum(bool(r.info.get("feasible", False))
-                 for r in read_recording(recording).trajectories)
-    n = export_lerobot_from_shards([recording], root, model) if solved else 0
+    n = export_lerobot_from_shards([recording], root, model)
     atomic_write_text(shard_dir / LEROBOT_DONE, json.dumps({"episodes": n}))
     return n
 

@@ -337,7 +337,12 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
     meta = {"recipe": recipe.source, "seed": str(recipe.seed), "shard": str(index),
             "shard_seed": str(seed)}
     mcap_path = shard_dir / "trajectories.mcap"
-    with Recorder(mcap_path, meta, **_recorder_options(model)) as rec:
+    # the shard's trajectories at their places in the run (index, timeline), so that the
+    # driver's merge copies their chunks; every link pose in one batched FK call
+    first = index * recipe.shard_size
+    poses = None if model.kin is None else model.kin.frame_poses(q)  # (n, T, F, 4, 4)
+    lerobot = []
+    with Recorder(mcap_path, meta, first_index=first, **_recorder_options(model)) as rec:
         pid = rec.add_primitive(model.primitive, name=recipe.name)
         for i in range(n):
             context = {"targets": targets[i], "y": y[i]}
@@ -350,16 +355,23 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
                 info["min_margin"] = float(margin[i])
             if plane is not None:
                 info["target_error"] = float(miss[i])
+            kw = {"obstacles": obs[i], "obstacle_radii": radii[i]} if recipe.obstacles.count \
+                else {}
             rec.write_trajectory(
-                t, q[i], qd[i], primitive=pid, context=context,
-                obstacles=obs[i] if recipe.obstacles.count else None,
-                obstacle_radii=radii[i] if recipe.obstacles.count else None,
-                status=status[i].lower(), ee_path=None if ee is None else ee[i],
+                t, q[i], qd[i], primitive=pid, context=context, status=status[i].lower(),
+                ee_path=None if ee is None else ee[i],
                 tube=None if tube is None else (tube[0][i], tube[1][i]),
-                weights=weights[i], mean=means[i], info=info)
+                weights=weights[i], mean=means[i], info=info,
+                link_poses=None if poses is None else poses[i], **kw)
+            if feasible[i]:
+                lerobot.append((q[i], qd[i], context, kw))
             if progress is not None:
                 progress.update(1)
     lap("recording")
+    # the shard's LeRobot episodes from the same tensors (no second pass over the MCAP)
+    from .export import export_shard_episodes
+
+    export_shard_episodes(model, shard_dir, t, lerobot)
     margins = margin.tolist() if recipe.obstacles.count else []
     result = ShardResult(index, n, Counter(s.lower() for s in status), dict(secs),
                          int(feasible.sum()), array("d", margins), rss)
@@ -371,12 +383,10 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
 
 
 def _recorder_options(model: Model) -> dict:
-    """Joint names and URDF for Foxglove's URDF layer (WAM recipes)."""
-    if model.kin is None:
-        return {}
-    from ..robots import wam7_urdf
+    """The Recorder options of the run's recordings (shards and merged file alike)."""
+    from .export import recorder_options
 
-    return {"robot_joint_names": model.kin.joint_names, "robot_description": wam7_urdf()}
+    return recorder_options(model)
 
 
 def _load_done(shard_dir: Path) -> ShardResult | None:
