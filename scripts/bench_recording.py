@@ -33,8 +33,8 @@ from mcap_ros2._dynamic import serialize_dynamic
 
 import torchpromp as tp
 from torchpromp.io import Recorder, read_recording
-from torchpromp.io.cdr import JointStateEncoder as _JointStateEncoder
 from torchpromp.io.cdr import JOINT_STATE_MSGDEF
+from torchpromp.io.cdr import JointStateEncoder as _JointStateEncoder
 
 T_STEPS, N_DOF, N_BASIS = 100, 7, 20
 

@@ -92,7 +92,7 @@ def test_json_schema_matches_foxglove_field_by_field(name, proto):
     _check_message(_schema(name), proto.DESCRIPTOR, name, declared_only)
     if name == "foxglove.SceneUpdate":  # the primitive kinds the recorder never writes
         assert sorted(p.rsplit(".", 1)[1] for p in declared_only) == [
-            "arrows", "cubes", "cylinders", "models", "texts", "triangles"]
+            "arrows", "cubes", "models", "texts", "triangles"]
 
 
 def _check_value(value, f, where: str) -> None:
@@ -140,14 +140,22 @@ def test_emitted_messages_use_only_foxglove_fields_with_their_types(tmp_path):
                              obstacle_radii=torch.tensor([0.05]), ee_path=q,
                              tube=(q, 0.01 + 0 * q))
         rec.write_trajectory(t, q, q, ee_path=q[:, :2])  # planar: z = 0, no obstacles
+    with Recorder(path2 := tmp_path / "c.mcap", obstacle_shape="cylinder",
+                  obstacle_height=-0.3, obstacle_extent=(-0.05, 0.2)) as rec:
+        rec.write_trajectory(t, q, q, obstacles=torch.tensor([[0.1, 0.2], [0.3, 0.1]]),
+                             obstacle_radii=torch.tensor([0.05, 0.03]), ee_path=q)
     seen = {TOPIC_EE_PATH: 0, TOPIC_SCENE: 0}
-    with open(path, "rb") as f:
-        for _, channel, msg in make_reader(f).iter_messages(topics=list(seen)):
-            desc = (PosesInFrame if channel.topic == TOPIC_EE_PATH else SceneUpdate).DESCRIPTOR
-            obj = json.loads(msg.data)
-            _check_object(obj, desc, channel.topic)
-            seen[channel.topic] += 1
-            if channel.topic == TOPIC_SCENE:
-                kinds = {k for e in obj["entities"] for k in ("spheres", "lines") if e[k]}
-                assert kinds <= {"spheres", "lines"}
-    assert seen == {TOPIC_EE_PATH: 2, TOPIC_SCENE: 2}
+    kinds = set()
+    for p in (path, path2):
+        with open(p, "rb") as f:
+            for _, channel, msg in make_reader(f).iter_messages(topics=list(seen)):
+                desc = (PosesInFrame if channel.topic == TOPIC_EE_PATH
+                        else SceneUpdate).DESCRIPTOR
+                obj = json.loads(msg.data)
+                _check_object(obj, desc, channel.topic)
+                seen[channel.topic] += 1
+                if channel.topic == TOPIC_SCENE:
+                    kinds |= {k for e in obj["entities"]
+                              for k in ("spheres", "cylinders", "lines") if e[k]}
+    assert kinds == {"spheres", "cylinders", "lines"}
+    assert seen == {TOPIC_EE_PATH: 3, TOPIC_SCENE: 3}
