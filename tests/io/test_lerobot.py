@@ -322,3 +322,51 @@ def test_contextual_fit_recovers_a_linear_context_map(tmp_path):
     assert float(out.cov[0].trace()) == pytest.approx(n * 2e-6, rel=0.5)
     with pytest.raises(ValueError, match="context must have shape"):
         model(torch.zeros(3))
+
+
+def test_fit_is_per_elbow_branch_and_refuses_to_average_them(tmp_path):
+    """Episodes on two elbow branches (two postures far apart): ``branch=b`` fits that
+    branch's episodes alone (the oracle: the same fit of a dataset holding only them),
+    and without ``branch`` the mixed dataset is refused, naming both counts."""
+    promp = _known_promp(n_dof=2, n_basis=5, seed=7)
+    t = torch.arange(21, dtype=F64) / 20
+    w = promp.rsample_weights((6,), generator=torch.Generator().manual_seed(3))
+    q = promp.trajectory(w, t)  # (6, T, 2)
+    branches = [0, 1, 1, 0, 1, 0]
+    q = q + 3.0 * torch.tensor(branches, dtype=F64)[:, None, None]  # the mirrored posture
+    swivel = torch.linspace(-1, 1, 21, dtype=F64)
+    with lio.LeRobotWriter(tmp_path / "mixed", 20, 2, repo_id=REPO, branch=True,
+                           swivel=True) as wr:
+        for qi, b in zip(q, branches, strict=True):
+            wr.add_episode(t, qi, torch.zeros_like(qi), branch=b, swivel=swivel)
+    for b in (0, 1):
+        with lio.LeRobotWriter(tmp_path / f"only{b}", 20, 2, repo_id=REPO) as wr:
+            for qi, bi in zip(q, branches, strict=True):
+                if bi == b:
+                    wr.add_episode(t, qi, torch.zeros_like(qi))
+    with pytest.raises(ValueError, match="both elbow branches .*branch 0: 3, branch 1: 3.*"
+                                         "pass branch=0 or branch=1"):
+        lio.fit_promp_from_lerobot(tmp_path / "mixed", REPO, promp.basis, dofs=[0, 1])
+    for b in (0, 1):
+        got = lio.fit_promp_from_lerobot(tmp_path / "mixed", REPO, promp.basis, dofs=[0, 1],
+                                         branch=b)
+        ref = lio.fit_promp_from_lerobot(tmp_path / f"only{b}", REPO, promp.basis,
+                                         dofs=[0, 1])
+        torch.testing.assert_close(got.mean, ref.mean, rtol=0, atol=0)
+        torch.testing.assert_close(got.cov, ref.cov, rtol=0, atol=0)
+        assert float(got.mean_trajectory(t[:1])[0, 0] - promp.mean_trajectory(t[:1])[0, 0]) \
+            == pytest.approx(3.0 * b, abs=0.5)
+    # episodes of one branch only: no refusal without branch=
+    one = lio.fit_promp_from_lerobot(tmp_path / "mixed", REPO, promp.basis, dofs=[0, 1],
+                                     episodes=[0, 3, 5])
+    torch.testing.assert_close(one.mean, lio.fit_promp_from_lerobot(
+        tmp_path / "only0", REPO, promp.basis, dofs=[0, 1]).mean, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="branch must be 0"):
+        lio.fit_promp_from_lerobot(tmp_path / "mixed", REPO, promp.basis, branch=2)
+    with pytest.raises(ValueError, match="no 'observation.branch' feature"):
+        lio.fit_promp_from_lerobot(tmp_path / "only0", REPO, promp.basis, branch=0)
+    # the features as LeRobotDataset loads them
+    ds = LeRobotDataset(REPO, root=tmp_path / "mixed")
+    assert ds.features[lio.BRANCH_KEY]["dtype"] == "int64"
+    assert [int(ds[21 * i][lio.BRANCH_KEY]) for i in range(6)] == branches
+    assert float(ds[5][lio.SWIVEL_KEY]) == pytest.approx(float(swivel[5]), abs=1e-7)

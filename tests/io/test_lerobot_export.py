@@ -34,13 +34,15 @@ FPS, D, E = 10, 2, 3
 def _episodes(seed: int = 0, lengths=(5, 8, 3, 6, 4, 7, 2)):
     rng = np.random.default_rng(seed)
     return [dict(q=rng.normal(size=(n, D)), qd=rng.normal(size=(n, D)), env=rng.normal(size=E),
-                 task=("a", "b", "c")[i % 3]) for i, n in enumerate(lengths)]
+                 task=("a", "b", "c")[i % 3], branch=int(rng.integers(2)),
+                 swivel=rng.normal(size=n)) for i, n in enumerate(lengths)]
 
 
-def _write(root, episodes):
-    with le.LeRobotWriter(root, FPS, D, E, repo_id=REPO) as w:
+def _write(root, episodes, lift: bool = False):
+    with le.LeRobotWriter(root, FPS, D, E, repo_id=REPO, branch=lift, swivel=lift) as w:
         for ep in episodes:
-            w.add_episode(None, ep["q"], ep["qd"], ep["env"], ep["task"])
+            kw = {"branch": ep["branch"], "swivel": ep["swivel"]} if lift else {}
+            w.add_episode(None, ep["q"], ep["qd"], ep["env"], ep["task"], **kw)
     return root
 
 
@@ -80,19 +82,31 @@ def test_feature_stats_match_lerobot_on_random_columns(n, c, seed, ties):
 
 
 # ---------------------------------------------------------- against lerobot's writer
-def test_files_equal_what_lerobots_own_writer_writes(tmp_path):
+@pytest.mark.parametrize("lift", [False, True])
+def test_files_equal_what_lerobots_own_writer_writes(tmp_path, lift, monkeypatch):
+    # lift: with the elbow branch and the swivel angle as (1,) features; lerobot 0.4.4
+    # validates a (1,) feature as a (1,) array and then stores it as a scalar column,
+    # which numpy 2 refuses (int() of a 1-d array): its reference gets the scalars
+    import lerobot.datasets.lerobot_dataset as lds
+
+    if lift:
+        monkeypatch.setattr(lds, "validate_frame", lambda frame, features: None)
     eps = _episodes()
-    features = le.lerobot_features(D, E)
+    features = le.lerobot_features(D, E, branch=lift, swivel=lift)
     ds = LeRobotDataset.create(REPO, FPS, features, root=tmp_path / "ref", use_videos=False)
     for ep in eps:
         q, qd = ep["q"].astype(np.float32), ep["qd"].astype(np.float32)
         state, action = np.concatenate([q, qd], 1), np.concatenate([q[1:], q[-1:]])
         for k in range(len(q)):
-            ds.add_frame({le.STATE_KEY: state[k], le.ACTION_KEY: action[k],
-                          le.ENV_KEY: ep["env"].astype(np.float32), "task": ep["task"]})
+            frame = {le.STATE_KEY: state[k], le.ACTION_KEY: action[k],
+                     le.ENV_KEY: ep["env"].astype(np.float32), "task": ep["task"]}
+            if lift:
+                frame[le.BRANCH_KEY] = np.int64(ep["branch"])
+                frame[le.SWIVEL_KEY] = np.float32(ep["swivel"][k])
+            ds.add_frame(frame)
         ds.save_episode()
     ds.finalize()
-    _write(tmp_path / "mine", eps)
+    _write(tmp_path / "mine", eps, lift)
     ref, mine = tmp_path / "ref", tmp_path / "mine"
     assert sorted(_files(ref)) == sorted(_files(mine))
     for rel in ("data/chunk-000/file-000.parquet", "meta/episodes/chunk-000/file-000.parquet",
@@ -120,6 +134,10 @@ def test_files_equal_what_lerobots_own_writer_writes(tmp_path):
     loaded = LeRobotDataset(REPO, root=mine)
     assert loaded.num_episodes == len(eps) and len(loaded) == sum(len(e["q"]) for e in eps)
     assert loaded[5 + 8]["task"] == "c"
+    if lift:
+        frame = loaded[5 + 8 + 1]  # episode 2, frame 1
+        assert int(frame[le.BRANCH_KEY]) == eps[2]["branch"]
+        assert float(frame[le.SWIVEL_KEY]) == np.float32(eps[2]["swivel"][1])
 
 
 def test_two_exports_of_the_same_episodes_are_identical_files(tmp_path):

@@ -209,7 +209,8 @@ def test_file_passes_mcap_reader_with_crc_validation(recording):
     with open(path, "rb") as f:  # the non-seeking reader also checks the data-section CRC
         assert sum(1 for _ in NonSeekingReader(f, validate_crcs=True).iter_messages()) == n
     assert summary.statistics.message_count == n == 1 + 6 * (20 + 3)
-    assert len(summary.chunk_indexes) == 6  # one chunk per trajectory
+    # the primitive's chunk, then one chunk per trajectory
+    assert len(summary.chunk_indexes) == 1 + 6
     assert all(ci.message_index_offsets for ci in summary.chunk_indexes)
     assert {c.topic for c in summary.channels.values()} >= {
         TOPIC_JOINT_STATES, TOPIC_EE_PATH, TOPIC_SCENE}
@@ -226,9 +227,10 @@ def test_corrupted_chunk_fails_crc_and_recovery_keeps_the_prefix(tmp_path):
     path = tmp_path / "plain.mcap"
     write(path, 6, compression=None)
     with open(path, "rb") as f:
-        chunk = make_reader(f).get_summary().chunk_indexes[3]
+        # chunk 0 holds the primitive, chunk 1 + i trajectory i
+        chunk = make_reader(f).get_summary().chunk_indexes[1 + 3]
     data = bytearray(path.read_bytes())
-    data[chunk.chunk_start_offset + chunk.chunk_length - 10] ^= 0xFF  # inside chunk 3's data
+    data[chunk.chunk_start_offset + chunk.chunk_length - 10] ^= 0xFF  # inside trajectory 3's
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(bytes(data))
     with open(bad, "rb") as f, pytest.raises(CRCValidationError):
@@ -334,7 +336,7 @@ def test_joint_state_encoder_matches_mcap_ros2_serializer(names, n_t, t0, frame)
                                "frame_id": frame},
                     "name": names, "position": q[k].tolist(), "velocity": qd[k].tolist(),
                     "effort": []})
-        assert out[k * enc.size:(k + 1) * enc.size] == want
+        assert out[k].tobytes() == want
 
 
 def _validate(value, schema: dict, root: dict, where: str = "$") -> None:
@@ -525,8 +527,9 @@ def test_truncation_is_recovered_or_rejected_clearly(tmp_path, compression):
             assert cut <= ends[0]  # only files cut before the first chunk can be hopeless
             n_rejected += 1
             continue
-        # exactly the trajectories whose chunk is wholly inside the file, bit-exact
-        assert len(rec) == sum(e <= cut for e in ends)
+        # exactly the trajectories whose chunk is wholly inside the file, bit-exact (the
+        # first chunk holds the primitive)
+        assert len(rec) == sum(e <= cut for e in ends[1:])
         for i, r in enumerate(rec.trajectories):
             assert_matches_source(r, i)
         fixed = read_recording(tmp_path / f"fix{cut}.mcap")
@@ -656,7 +659,7 @@ def test_replay_prints_summary_and_plots(recording, tmp_path, capsys):
 def test_replay_on_truncated_file_exits_cleanly_and_recovers(recording, tmp_path, capsys):
     path, _ = recording
     cut = tmp_path / "cut.mcap"
-    cut.write_bytes(path.read_bytes()[: _chunk_ends(path)[2] + 5])
+    cut.write_bytes(path.read_bytes()[: _chunk_ends(path)[3] + 5])  # primitive + 3
     assert _cli(str(cut)) == 2
     err = capsys.readouterr().err
     assert err.startswith("torchpromp replay: error:") and "--recover" in err

@@ -17,6 +17,7 @@ imported only when these functions run.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -29,9 +30,11 @@ from ..context_regression import LinearContextProMP
 from ..promp import ProMP
 from .lerobot_export import (
     ACTION_KEY,
+    BRANCH_KEY,
     DEFAULT_REPO_ID,
     ENV_KEY,
     STATE_KEY,
+    SWIVEL_KEY,
     Episode,
     LeRobotWriter,
     export_lerobot,
@@ -41,8 +44,10 @@ from .lerobot_merge import merge_lerobot
 
 __all__ = [
     "ACTION_KEY",
+    "BRANCH_KEY",
     "ENV_KEY",
     "STATE_KEY",
+    "SWIVEL_KEY",
     "Episode",
     "LeRobotWriter",
     "LinearContextProMP",
@@ -208,10 +213,48 @@ def _phase_demos(root, repo_id, key, dofs, n_phase, episodes, dtype, extra_keys=
     return demos, dur, cols, starts
 
 
+def _has_feature(root: str | Path, key: str) -> bool:
+    try:
+        info = json.loads((Path(root) / "meta" / "info.json").read_text())
+    except (OSError, ValueError):
+        return False  # _open says what is missing
+    return key in info.get("features", {})
+
+
+def _one_branch(root, branch: int | None, cols: dict, starts: np.ndarray) -> np.ndarray | None:
+    """Which episodes (by position) a fit uses: all of them (None) where the dataset has
+    no ``observation.branch``; else those of ``branch``, and a refusal to average the
+    two elbow branches of a dataset that holds both when none is chosen."""
+    if branch is not None and (isinstance(branch, bool) or branch not in (0, 1)):
+        raise ValueError(f"branch must be 0 (the home elbow side), 1 (the mirrored elbow) or "
+                         f"None, got {branch!r}")
+    if BRANCH_KEY not in cols:
+        if branch is not None:
+            raise ValueError(f"branch={branch} was asked for, but the dataset at {root} has "
+                             f"no {BRANCH_KEY!r} feature")
+        return None
+    per_episode = cols[BRANCH_KEY][starts, 0].astype(np.int64)  # constant per episode
+    counts = {int(b): int((per_episode == b).sum()) for b in np.unique(per_episode)}
+    if branch is None:
+        if len(counts) > 1:
+            raise ValueError(
+                f"the dataset at {root} holds episodes on both elbow branches "
+                f"({', '.join(f'branch {b}: {n}' for b, n in counts.items())}); one ProMP "
+                "over both averages two postures into one neither uses: pass branch=0 or "
+                "branch=1 (or fit each)")
+        return None
+    keep = np.flatnonzero(per_episode == branch)
+    if keep.size == 0:
+        raise ValueError(f"the dataset at {root} has no episode on branch {branch} "
+                         f"(it has {counts})")
+    return keep
+
+
 def fit_promp_from_lerobot(root: str | Path, repo_id: str = DEFAULT_REPO_ID,
                            basis: GaussianBasis | None = None, key: str = STATE_KEY,
                            dofs: _DofSelect = None,
                            episodes: Sequence[int] | None = None, *,
+                           branch: int | None = None,
                            duration: float | None = None, ridge: float = 1e-6,
                            cov_reg: float = 1e-6, noise: bool = True,
                            dtype: torch.dtype = torch.float64) -> ProMP:
@@ -224,10 +267,19 @@ def fit_promp_from_lerobot(root: str | Path, repo_id: str = DEFAULT_REPO_ID,
     own residual degrees of freedom. ``duration`` defaults to the mean episode
     duration. Note that ``observation.state`` holds ``(q, qdot)``: pass e.g.
     ``dofs=slice(0, d)`` for the positions.
+
+    A dataset with ``observation.branch`` (the lift's elbow branch, as ``torchpromp
+    generate`` writes it) is fitted one branch at a time: ``branch=0`` or ``1`` fits
+    that branch's episodes; with ``branch=None`` a dataset that holds both branches is
+    refused (a ProMP over both averages two postures into one neither uses).
     """
     if not isinstance(basis, GaussianBasis):
         raise TypeError(f"basis must be a GaussianBasis, got {type(basis).__name__}")
-    cols, ts, starts, lengths = _read(root, repo_id, [key], episodes)
+    extra = [BRANCH_KEY] if _has_feature(root, BRANCH_KEY) and key != BRANCH_KEY else []
+    cols, ts, starts, lengths = _read(root, repo_id, [key, *extra], episodes)
+    keep = _one_branch(root, branch, cols, starts)
+    if keep is not None:
+        starts, lengths = starts[keep], lengths[keep]
     if (lengths < 2).any():
         bad = int(np.flatnonzero(lengths < 2)[0])
         raise ValueError(f"episode {bad} has {lengths[bad]} frame(s); a fit needs >= 2")
@@ -246,6 +298,7 @@ def fit_contextual_from_lerobot(root: str | Path, repo_id: str = DEFAULT_REPO_ID
                                 context_idx: _DofSelect = None, frame: int = 0,
                                 degree: int = 1, n_phase: int = 100,
                                 episodes: Sequence[int] | None = None,
+                                branch: int | None = None,
                                 duration: float | None = None, ridge: float = 1e-6,
                                 coef_ridge: float = 1e-9, cov_reg: float = 1e-6,
                                 noise: bool = True,
@@ -257,15 +310,21 @@ def fit_contextual_from_lerobot(root: str | Path, repo_id: str = DEFAULT_REPO_ID
     :func:`fit_promp_from_lerobot`. The context ``c_k`` is
     ``context_key[..., context_idx]`` at frame ``frame`` of the episode (the first by
     default; ``-1`` for the last). Needs more episodes than features
-    ``p = 1 + degree * c`` for a meaningful covariance.
+    ``p = 1 + degree * c`` for a meaningful covariance. ``branch``: as
+    :func:`fit_promp_from_lerobot` (one elbow branch at a time).
     """
     if not isinstance(basis, GaussianBasis):
         raise TypeError(f"basis must be a GaussianBasis, got {type(basis).__name__}")
     if isinstance(degree, bool) or not isinstance(degree, int) or degree < 1:
         raise ValueError(f"degree must be an int >= 1, got {degree!r}")
+    extra = [BRANCH_KEY] if _has_feature(root, BRANCH_KEY) else []
     demos, dur, cols, starts = _phase_demos(root, repo_id, key, dofs, n_phase, episodes,
-                                            dtype, extra_keys=(context_key,))
+                                            dtype, extra_keys=(context_key, *extra))
     lengths = np.diff(np.r_[starts, cols[context_key].shape[0]])
+    keep = _one_branch(root, branch, cols, starts)
+    if keep is not None:
+        demos, dur = demos[torch.as_tensor(keep)], dur[torch.as_tensor(keep)]
+        starts, lengths = starts[keep], lengths[keep]
     if not -int(lengths.min()) <= frame < int(lengths.min()):
         raise ValueError(f"frame={frame} is outside the shortest episode ({lengths.min()} frames)")
     rows = starts + (frame if frame >= 0 else lengths + frame)
