@@ -344,8 +344,8 @@ def test_fit_is_per_elbow_branch_and_refuses_to_average_them(tmp_path):
             for qi, bi in zip(q, branches, strict=True):
                 if bi == b:
                     wr.add_episode(t, qi, torch.zeros_like(qi))
-    with pytest.raises(ValueError, match="both elbow branches .*branch 0: 3, branch 1: 3.*"
-                                         "pass branch=0 or branch=1"):
+    with pytest.raises(ValueError, match=r"both elbow branches .*branch 0: 3, branch 1: 3.*"
+                                         r"pass branch=0 or branch=1"):
         lio.fit_promp_from_lerobot(tmp_path / "mixed", REPO, promp.basis, dofs=[0, 1])
     for b in (0, 1):
         got = lio.fit_promp_from_lerobot(tmp_path / "mixed", REPO, promp.basis, dofs=[0, 1],
@@ -363,7 +363,7 @@ def test_fit_is_per_elbow_branch_and_refuses_to_average_them(tmp_path):
         tmp_path / "only0", REPO, promp.basis, dofs=[0, 1]).mean, rtol=0, atol=0)
     with pytest.raises(ValueError, match="branch must be 0"):
         lio.fit_promp_from_lerobot(tmp_path / "mixed", REPO, promp.basis, branch=2)
-    with pytest.raises(ValueError, match="no 'observation.branch' feature"):
+    with pytest.raises(ValueError, match=r"no 'observation\.branch' feature"):
         lio.fit_promp_from_lerobot(tmp_path / "only0", REPO, promp.basis, branch=0)
     # the features as LeRobotDataset loads them
     ds = LeRobotDataset(REPO, root=tmp_path / "mixed")

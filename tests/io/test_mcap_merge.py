@@ -154,7 +154,7 @@ def test_branch_and_swivel_are_checked_and_named(tmp_path):
         rec.write_trajectory(**tr)
         for bad in ({"branch": torch.tensor(2)}, {"branch": torch.tensor([1])},
                     {"branch": torch.tensor(1.0)}, {"swivel": torch.zeros(3, dtype=F64)}):
-            with pytest.raises(ValueError, match="context\\['(branch|swivel)'\\]"):
+            with pytest.raises(ValueError, match=r"context\['(branch|swivel)'\]"):
                 rec.write_trajectory(**{**tr, "context": {**tr["context"], **bad}})
     (r,) = read_recording(tmp_path / "a.mcap").trajectories
     assert r.info == {"i": 1, "branch": 1}
