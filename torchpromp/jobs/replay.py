@@ -1,8 +1,9 @@
 """``torchpromp replay FILE.mcap [--recover [--out FIXED.mcap]] [--plot PNG]``.
 
 Reads a recording back (:func:`torchpromp.io.read_recording`), prints a summary
-table and optionally plots the joint positions of every trajectory, with the mean
-+/- 2 sigma band of each recorded primitive. ``--recover`` reads an unfinished or
+table and optionally plots every trajectory with each recorded primitive's mean
++/- 2 sigma band on the axes of the primitive's own space (the joints, or the plane
+of a lifted recipe). ``--recover`` reads an unfinished or
 truncated file in file order instead (:func:`torchpromp.io.recover_recording`)
 and ``--out`` rewrites what it recovered as a valid, indexed file. Errors are one line
 on stderr and exit status 2, never a traceback.
@@ -19,7 +20,7 @@ import torch
 from ..io import Recording, RecordingError, read_recording, recover_recording, summarize
 from .outdir import existing_ancestor
 
-__all__ = ["add_parser", "plot_recording", "run"]
+__all__ = ["add_parser", "plot_recording", "recording_figure", "run"]
 
 
 DESCRIPTION = """\
@@ -116,33 +117,78 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _spaces(rec: Recording) -> dict[str, str]:
+    """Each primitive's space: ``"plane"`` when its trajectories carry the plane path it
+    was lifted from (``context["plane_path"]``, a lifted recipe's 2-D primitive, in
+    metres), ``"joints"`` when it has the trajectories' ``q`` width, else ``"other"``
+    (its band is then drawn nowhere)."""
+    out = {}
+    for pid, prim in rec.primitives.items():
+        mine = [r for r in rec.trajectories if r.primitive == pid]
+        if any("plane_path" in r.context and r.context["plane_path"].shape[-1] == prim.n_dof
+               for r in mine):
+            out[pid] = "plane"
+        elif mine and all(r.q.shape[1] == prim.n_dof for r in mine):
+            out[pid] = "joints"
+        else:
+            out[pid] = "other"
+    return out
+
+
+def _band(prim) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``t (200,)``, mean and std ``(200, d)`` of a recorded primitive."""
+    promp = prim.promp()
+    t = torch.linspace(0.0, float(promp.duration), 200, dtype=promp.dtype)
+    return t, promp.mean_trajectory(t), promp.variance_trajectory(t).clamp_min(0).sqrt()
+
+
 def plot_recording(rec: Recording, path: str | Path, max_lines: int = 200) -> None:
-    """Save a PNG: one panel per DoF, positions of (up to ``max_lines``) trajectories
-    against time, and each primitive's mean +/- 2 sigma band over its duration."""
+    """Save a PNG that plots each primitive in its own space: one panel per joint
+    (positions of up to ``max_lines`` trajectories against time, radians for a robot)
+    with the band (mean +/- 2 sigma) of each joint-space primitive; and, for a lifted
+    recipe, one panel per axis of its plane (the plane paths the joints were lifted
+    from, metres) with the plane primitive's band, and the plane seen from above with
+    the obstacles. A band is never drawn on axes of another space."""
+    import matplotlib.pyplot as plt
+
+    fig = recording_figure(rec, max_lines)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def recording_figure(rec: Recording, max_lines: int = 200):
+    """The figure :func:`plot_recording` saves (a matplotlib ``Figure``; close it)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.patches import Circle
 
-    trajs = rec.trajectories
-    d = max(r.q.shape[1] for r in trajs)
-    cols = min(d, 4)
-    rows = (d + cols - 1) // cols
-    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.8 * rows), squeeze=False,
-                             sharex=True)
     if isinstance(max_lines, bool) or not isinstance(max_lines, int) or max_lines < 1:
         raise ValueError(f"max_lines must be an int >= 1, got {max_lines!r}")
+    trajs = rec.trajectories
     step = max(1, len(trajs) // max_lines)
     shown = trajs[::step]
-    bands = []
+    spaces = _spaces(rec)
     colors = {pid: f"C{(k + 1) % 10}" for k, pid in enumerate(rec.primitives)}
-    for pid, prim in rec.primitives.items():
-        promp = prim.promp()
-        t = torch.linspace(0.0, float(promp.duration), 200, dtype=promp.dtype)
-        mean = promp.mean_trajectory(t)
-        std = promp.variance_trajectory(t).clamp_min(0).sqrt()
-        bands.append((prim.name or pid[:8], colors[pid], t, mean, std))
-    for j in range(rows * cols):
+    planes = [pid for pid, s in spaces.items() if s == "plane"]
+    d = max(r.q.shape[1] for r in trajs)
+    m = max((rec.primitives[p].n_dof for p in planes), default=0)
+    cols = max(min(d, 4), m + 1 if m else 0)
+    joint_rows = (d + cols - 1) // cols
+    rows = joint_rows + (1 if m else 0)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.9 * rows), squeeze=False)
+    robot = bool(planes) or d == 7  # lifted recipes and the WAM: q are joint angles
+    bands = {pid: (rec.primitives[pid].name or pid[:8], _band(rec.primitives[pid]))
+             for pid in rec.primitives}
+
+    def draw_band(ax, pid, j):
+        label, (t, mean, std) = bands[pid]
+        ax.fill_between(t, mean[:, j] - 2 * std[:, j], mean[:, j] + 2 * std[:, j],
+                        color=colors[pid], alpha=0.2, label=f"{label}: mean ± 2σ")
+        ax.plot(t, mean[:, j], color=colors[pid], lw=1.8)
+
+    for j in range(joint_rows * cols):
         ax = axes[j // cols][j % cols]
         if j >= d:
             ax.axis("off")
@@ -151,23 +197,63 @@ def plot_recording(rec: Recording, path: str | Path, max_lines: int = 200) -> No
             if j < r.q.shape[1]:
                 ax.plot((r.t - r.t[0]).double(), r.q[:, j].double(), lw=0.6, alpha=0.35,
                         color=colors.get(r.primitive, "C0"))
-        for label, color, t, mean, std in bands:
-            if j >= mean.shape[-1]:
-                continue
-            ax.fill_between(t, mean[:, j] - 2 * std[:, j], mean[:, j] + 2 * std[:, j],
-                            color=color, alpha=0.2, label=f"{label}: mean ± 2σ")
-            ax.plot(t, mean[:, j], color=color, lw=1.8)
-        ax.set_title(f"DoF {j + 1}", fontsize=9)
+        for pid, space in spaces.items():
+            if space == "joints" and j < rec.primitives[pid].n_dof:
+                draw_band(ax, pid, j)
+        ax.set_title(f"joint {j + 1}" if robot else f"DoF {j + 1}", fontsize=9)
         ax.tick_params(labelsize=7)
         if j % cols == 0:
-            ax.set_ylabel("q", fontsize=8)
-        if j // cols == rows - 1:
+            ax.set_ylabel("q [rad]" if robot else "q", fontsize=8)
+        ax.set_xlabel("t [s]", fontsize=8)
+    if m:
+        plane_axes = axes[joint_rows]
+        names = "xyz"
+        for k in range(m):
+            ax = plane_axes[k]
+            for r in shown:
+                pp = r.context.get("plane_path")
+                if pp is not None and k < pp.shape[1]:
+                    ax.plot((r.t - r.t[0]).double(), pp[:, k].double(), lw=0.6, alpha=0.35,
+                            color=colors.get(r.primitive, "C0"))
+            for pid in planes:
+                if k < rec.primitives[pid].n_dof:
+                    draw_band(ax, pid, k)
+            ax.set_title(f"plane primitive, axis {names[k] if k < 3 else k + 1}", fontsize=9)
+            ax.set_ylabel(f"{names[k] if k < 3 else 'y'} [m]", fontsize=8)
             ax.set_xlabel("t [s]", fontsize=8)
-    if bands:
-        axes[0][0].legend(fontsize=6, loc="best")
+            ax.tick_params(labelsize=7)
+        top = plane_axes[m]
+        if m >= 2:  # the plane from above: paths, the primitive's mean, the obstacles
+            for i, r in enumerate(shown):
+                pp = r.context.get("plane_path")
+                if pp is not None:
+                    top.plot(pp[:, 0], pp[:, 1], lw=0.6, alpha=0.35,
+                             color=colors.get(r.primitive, "C0"))
+                if r.obstacles is not None and r.obstacles.shape[1] == 2 and i < 8:
+                    for c, rad in zip(r.obstacles.tolist(), r.obstacle_radii.tolist(),
+                                      strict=True):
+                        top.add_patch(Circle(c, rad, color="C3", alpha=0.15))
+            for pid in planes:
+                _, (_, mean, _) = bands[pid]
+                top.plot(mean[:, 0], mean[:, 1], color=colors[pid], lw=1.8)
+            top.set_aspect("equal", adjustable="datalim")
+            top.set_title("plane from above (obstacles of the first 8)", fontsize=9)
+            top.set_xlabel("x [m]", fontsize=8)
+            top.set_ylabel("y [m]", fontsize=8)
+            top.tick_params(labelsize=7)
+        for ax in plane_axes[m + (1 if m >= 2 else 0):]:
+            ax.axis("off")
+    handles = {}
+    for row in axes:
+        for ax in row:
+            for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+                handles.setdefault(lab, h)
+    if handles:
+        fig.legend(list(handles.values()), list(handles), loc="lower center",
+                   ncols=min(4, len(handles)), fontsize=7)
     status = "complete" if rec.complete else "recovered"
     fig.suptitle(f"{len(shown)} of {len(trajs)} trajectories ({status}), "
-                 f"{len(rec.primitives)} primitive(s)", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+                 f"{len(rec.primitives)} primitive(s); each band on the axes of its own "
+                 "space", fontsize=10)
+    fig.tight_layout(rect=(0, 0.05 if handles else 0, 1, 1))
+    return fig
