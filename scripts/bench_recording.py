@@ -16,7 +16,15 @@ read-back time, and the ratio of recording to generation time. A second table co
 the vectorised JointState CDR encoder with mcap-ros2-support's per-message encoder on the
 same messages.
 
-    python scripts/bench_recording.py [--n 10000] [--quick] [--json PATH]
+The third table is the job's output stages on the job's shape (161 frames x 7 DoF, the
+WAM with ``/tf`` from a batched FK, two cylinders, the tube), ms per trajectory, each
+with its peer in the same run: recording through torchpromp's sink against the same
+Recorder on ``mcap``'s own ``Writer`` (one Python message object per message, what the
+Recorder used before); the MCAP merge copying chunks against decoding and writing
+again; the LeRobot export from the tensors against reading the recording back first;
+the LeRobot merge.
+
+    python scripts/bench_recording.py [--n 10000] [--stages-n 500] [--smoke] [--json PATH]
 """
 
 from __future__ import annotations
@@ -108,10 +116,156 @@ def bench_encoders(q: torch.Tensor, qd: torch.Tensor, n: int) -> dict:
             "mcap_ros2_us_per_traj": 1e6 * theirs / n, "speedup": theirs / ours}
 
 
+class _WriterSink:
+    """``McapSink``'s interface on ``mcap.writer.Writer`` (one ``add_message`` a
+    message): the Recorder as it wrote before, the peer of the stages table."""
+
+    def __init__(self, stream, compression, library, metadata, schemas, channels):
+        from mcap.writer import CompressionType, Writer
+
+        self.stream = stream
+        self.w = Writer(stream, chunk_size=1 << 62, compression={
+            None: CompressionType.NONE, "zstd": CompressionType.ZSTD,
+            "lz4": CompressionType.LZ4}[compression])
+        self.w.start(profile="", library=library)
+        for name, data in metadata:
+            self.w.add_metadata(name, data)
+        for sc in schemas:
+            self.w.register_schema(*sc)
+        self.channel_ids = {t: self.w.register_channel(t, e, sid, m)
+                            for t, e, sid, m in channels}
+
+    def add(self, topic, log_time, data, sequence=0):
+        self.w.add_message(self.channel_ids[topic], log_time, data, log_time, sequence)
+
+    def add_batch(self, topic, log_times, sequences, payloads):
+        for lg, sq, row in zip(log_times.tolist(), sequences.tolist(), payloads, strict=True):
+            self.add(topic, lg, row.tobytes(), sq)
+
+    def commit(self, fsync=False):
+        self.w.flush()
+
+    def finish(self):
+        self.w.finish()
+
+
+def job_stages(n: int, repeat: int) -> dict:
+    """The job's output stages per trajectory (ms), each against its peer."""
+    import contextlib
+    import os
+
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    from torchpromp.io import lerobot_merge, mcap_reader, mcap_writer
+    from torchpromp.io.lerobot import LeRobotWriter
+
+    n_t, shard = 161, max(2, n // 2)
+    kin = tp.robots.wam7()
+    g = torch.Generator().manual_seed(0)
+    t = torch.arange(n_t, dtype=torch.float64) / 20
+    q = 0.3 * torch.randn(n, n_t, 7, generator=g, dtype=torch.float64).cumsum(1) / n_t ** 0.5
+    qd = torch.gradient(q, spacing=0.05, dim=1)[0]
+    ee = kin.flange_position(q)
+    std = torch.full((n, n_t, 3), 0.01, dtype=torch.float64)
+    obs = torch.rand(n, 2, 2, generator=g, dtype=torch.float64)
+    radii = torch.full((n, 2), 0.03, dtype=torch.float64)
+    ctx = {"targets": torch.randn(n, 1, 2, generator=g, dtype=torch.float64),
+           "plane_path": ee[..., :2]}
+    opts = dict(kinematics=kin, frame_id="wam_base", obstacle_shape="cylinder",
+                obstacle_height=-0.3, obstacle_extent=(-0.05, 0.2),
+                robot_joint_names=kin.joint_names, robot_description=tp.robots.wam7_urdf())
+    prim = make_primitive()
+
+    def record(path, idx, first=0, poses=None):
+        with mcap_writer.Recorder(path, {"run": "bench"}, first_index=first, **opts) as rec:
+            pid = rec.add_primitive(prim)
+            for i in idx:
+                rec.write_trajectory(t, q[i], qd[i], primitive=pid,
+                                     context={k: v[i] for k, v in ctx.items()},
+                                     obstacles=obs[i], obstacle_radii=radii[i], ee_path=ee[i],
+                                     tube=(ee[i], std[i]), info={"feasible": True},
+                                     link_poses=None if poses is None else poses[i])
+
+    def best(fn) -> float:
+        out = []
+        for _ in range(max(1, repeat)):
+            t0 = time.process_time()
+            fn()
+            out.append(time.process_time() - t0)
+        return 1e3 * min(out) / n
+
+    rows = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        fk = []
+
+        def poses_fn():
+            fk.append(kin.frame_poses(q))
+        rows["batched FK for /tf (all frames, one call)"] = best(poses_fn)
+        poses = fk[0]
+        rows["record (torchpromp sink)"] = best(lambda: record(tmp / "a.mcap", range(n),
+                                                               poses=poses))
+        with contextlib.ExitStack() as st:
+            st.callback(setattr, mcap_writer, "McapSink", mcap_writer.McapSink)
+            mcap_writer.McapSink = _WriterSink
+            rows["record (peer: mcap Writer, a message each)"] = best(
+                lambda: record(tmp / "b.mcap", range(n), poses=poses))
+        shards = [tmp / "s0.mcap", tmp / "s1.mcap"]
+        record(shards[0], range(shard), 0, poses)
+        record(shards[1], range(shard, n), shard, poses)
+
+        def merge():
+            with mcap_writer.Recorder(tmp / "m.mcap", {"run": "bench"}, **opts) as rec:
+                for s_ in shards:
+                    rec.append_recording(s_)
+        rows["MCAP merge (copy the chunks)"] = best(merge)
+        assert (tmp / "m.mcap").read_bytes() == (tmp / "a.mcap").read_bytes()
+        with contextlib.ExitStack() as st:
+            st.callback(setattr, mcap_reader, "copyable_chunks", mcap_reader.copyable_chunks)
+            mcap_reader.copyable_chunks = lambda *a: None
+            rows["MCAP merge (peer: decode, write again)"] = best(merge)
+        env = torch.cat([ctx["targets"].reshape(n, -1), obs.reshape(n, -1), radii], 1)
+
+        def export(root, from_file):
+            import shutil
+
+            shutil.rmtree(root, ignore_errors=True)
+            with LeRobotWriter(root, 20, 7, env.shape[1]) as w:
+                if from_file:
+                    for r in read_recording(tmp / "a.mcap").trajectories:
+                        w.add_episode(r.t, r.q, r.qd, torch.cat([
+                            r.context["targets"].reshape(-1), r.obstacles.reshape(-1),
+                            r.obstacle_radii]))
+                else:
+                    for i in range(n):
+                        w.add_episode(t, q[i], qd[i], env[i])
+        rows["LeRobot export (from the tensors)"] = best(lambda: export(tmp / "le", False))
+        rows["LeRobot export (peer: read the MCAP back)"] = best(
+            lambda: export(tmp / "le2", True))
+        half = [tmp / "h0", tmp / "h1"]
+        for k, (a, b) in enumerate([(0, shard), (shard, n)]):
+            import shutil
+
+            shutil.rmtree(half[k], ignore_errors=True)
+            with LeRobotWriter(half[k], 20, 7, env.shape[1]) as w:
+                for i in range(a, b):
+                    w.add_episode(t, q[i], qd[i], env[i])
+
+        def lmerge():
+            import shutil
+
+            shutil.rmtree(tmp / "lm", ignore_errors=True)
+            lerobot_merge.merge_lerobot(half, tmp / "lm")
+        rows["LeRobot merge"] = best(lmerge)
+    return {"trajectories": n, "frames": n_t, "ms_per_trajectory": rows}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--n", type=int, default=10_000, help="trajectories (default 10,000)")
-    ap.add_argument("--quick", action="store_true", help="small smoke run (n = 300)")
+    ap.add_argument("--quick", "--smoke", action="store_true", dest="quick",
+                    help="small smoke run (n = 300, stages n = 20)")
+    ap.add_argument("--stages-n", type=int, default=500,
+                    help="trajectories for the output-stages table (default 500)")
     ap.add_argument("--json", type=Path, default=None, help="write the results here")
     ap.add_argument("--repeat", type=int, default=2,
                     help="runs per configuration; the fastest is reported (default 2)")
@@ -154,6 +308,7 @@ def main() -> None:
             results.append(row)
             path.unlink()
     enc = bench_encoders(q, qd, min(n, 200))
+    stages = job_stages(20 if args.quick else args.stages_n, args.repeat)
 
     print(f"\nRecording {n} trajectories x {T_STEPS} steps x {N_DOF} DoF "
           f"(torch {torch.__version__}, {torch.get_num_threads()} threads, "
@@ -178,10 +333,16 @@ def main() -> None:
     print(f"  numpy (torchpromp)      {enc['numpy_cdr_us_per_traj']:10.1f} us/trajectory")
     print(f"  mcap-ros2-support       {enc['mcap_ros2_us_per_traj']:10.1f} us/trajectory")
     print(f"  ratio                   {enc['speedup']:10.1f}x")
+    print(f"\nThe job's output stages, {stages['trajectories']} trajectories x "
+          f"{stages['frames']} frames x 7 DoF (WAM, /tf, cylinders, tube), CPU ms per "
+          "trajectory, best of --repeat:")
+    for name, ms in stages["ms_per_trajectory"].items():
+        print(f"  {name:45} {ms:8.3f}")
     if args.json is not None:
         args.json.write_text(json.dumps({"n": n, "steps": T_STEPS, "dof": N_DOF,
                                          "generation": gen, "recording": results,
-                                         "joint_state_encoding": enc}, indent=2))
+                                         "joint_state_encoding": enc,
+                                         "job_stages": stages}, indent=2))
 
 
 if __name__ == "__main__":

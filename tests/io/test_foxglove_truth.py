@@ -181,3 +181,34 @@ def test_tf_joints_follow_q_about_the_urdf_axes(tmp_path):
         r = j1.transform.rotation
         assert (r.x, r.y) == pytest.approx((0, 0), abs=1e-15)
         assert 2 * math.atan2(r.z, r.w) == pytest.approx(float(q[k, 0]), abs=1e-12)
+
+
+def test_the_shipped_layout_names_what_a_run_records(wam_run):
+    """datasets/foxglove_layout.json: a valid layout tree whose panels exist, whose
+    topics and message paths are in the default run's MCAP, in the run's frame."""
+    from pathlib import Path
+
+    layout = json.loads((Path(__file__).resolve().parents[2] / "datasets" /
+                         "foxglove_layout.json").read_text())
+    panels = layout["configById"]
+
+    def leaves(node):
+        if isinstance(node, str):
+            return [node]
+        return leaves(node["first"]) + leaves(node["second"])
+
+    assert sorted(leaves(layout["layout"])) == sorted(panels)
+    _, path = wam_run
+    rec = read_recording(path)
+    (three_d,) = [v for k, v in panels.items() if k.startswith("3D!")]
+    (urdf,) = [v for v in three_d["layers"].values() if v["layerId"] == "foxglove.Urdf"]
+    named = {urdf["topic"], *three_d["topics"]}
+    (plot,) = [v for k, v in panels.items() if k.startswith("Plot!")]
+    named |= {p["value"].split(".")[0] for p in plot["paths"]}
+    (raw,) = [v for k, v in panels.items() if k.startswith("RawMessages!")]
+    named.add(raw["topicPath"].split(".")[0])
+    assert named <= set(rec.topics) and TOPIC_TF in rec.topics
+    assert three_d["followTf"] == "wam_base"
+    assert [p["value"] for p in plot["paths"]] == [f"/joint_states.position[{j}]"
+                                                   for j in range(7)]
+    assert raw["topicPath"] == "/torchpromp/trajectory.info"

@@ -48,7 +48,7 @@ def test_sink_writes_what_mcaps_writer_writes(compression):
     w.finish()
 
     out = io.BytesIO()
-    sink = McapSink(out, compression, "lib", metadata, schemas, channels)
+    sink = McapSink(out, compression, "lib", metadata, schemas, channels, zstd_level=3)
     topic = {i + 1: c[0] for i, c in enumerate(channels)}
     for chunk in chunks:
         batch = [m for m in chunk if m[0] == 2 and len(m[2]) == 24]  # equal sizes: a batch

@@ -79,14 +79,16 @@ def _record(rec) -> bytes:
 
 
 class _Compressor:
-    """Chunk compression as ``mcap.Writer``'s (zstd level 3 with the content size, lz4
-    frames), one zstd context kept for the file instead of one a chunk."""
+    """Chunk compression: zstd frames with the content size (level 1: on the job's
+    chunks 1.5x faster than ``mcap.Writer``'s level 3 for 3 % more bytes), lz4 frames as
+    ``mcap.Writer``'s; one zstd context kept for the file instead of one a chunk."""
 
-    def __init__(self, compression: str | None) -> None:
+    def __init__(self, compression: str | None, zstd_level: int = 1) -> None:
         if compression not in (None, "zstd", "lz4"):
             raise ValueError(f"compression must be 'zstd', 'lz4' or None, got {compression!r}")
         self.name = compression or ""
-        self._zstd = zstandard.ZstdCompressor(level=3) if compression == "zstd" else None
+        self._zstd = zstandard.ZstdCompressor(level=zstd_level) if compression == "zstd" \
+            else None
 
     def __call__(self, data: bytes) -> bytes:
         if self._zstd is not None:
@@ -107,9 +109,10 @@ class McapSink:
     def __init__(self, stream: IO[bytes], compression: str | None, library: str,
                  metadata: Sequence[tuple[str, dict[str, str]]],
                  schemas: Sequence[tuple[str, str, bytes]],
-                 channels: Sequence[tuple[str, str, int, dict[str, str]]]) -> None:
+                 channels: Sequence[tuple[str, str, int, dict[str, str]]],
+                 zstd_level: int = 1) -> None:
         self.stream = stream
-        self._compress = _Compressor(compression)
+        self._compress = _Compressor(compression, zstd_level)
         self._crc = 0
         self._pos = 0
         self.schemas = [Schema(id=i + 1, name=n, encoding=e, data=d)

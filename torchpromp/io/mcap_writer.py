@@ -516,9 +516,16 @@ class Recorder:
                             '"lines":[]}')
         if tube is not None:
             mean = _rows3(tube[0])
-            size = [tuple(4.0 * abs(v) for v in s) for s in _rows3(tube[1])]  # +/- 2 std
-            spheres = ",".join(_SPHERE_TPL % (*m, *sz, *_TUBE_RGBA)
-                               for m, sz in zip(mean, size, strict=True))
+            # the band's ellipsoids overlap at every step: at most _TUBE_SPHERES of them
+            # (and the last) draw the same band for a third of the JSON
+            every = -(-len(mean) // _TUBE_SPHERES)
+            keep = [*range(0, len(mean), every), *([len(mean) - 1] if
+                                                    (len(mean) - 1) % every else [])]
+            two_sd = 4.0 * tube[1].to(torch.float64).abs()[keep]  # +/- 2 std
+            if two_sd.shape[1] == 2:
+                two_sd = torch.cat([two_sd, torch.zeros_like(two_sd[:, :1])], 1)
+            spheres = ",".join(_SPHERE_TPL % (*mean[k], *sz, *_TUBE_RGBA)
+                               for k, sz in zip(keep, two_sd.tolist(), strict=True))
             points = ",".join(_XYZ_TPL % m for m in mean)
             line = ('{"type":0,"pose":' + _IDENTITY_POSE + ',"thickness":0.005,'
                     '"scale_invariant":false,"points":[' + points + '],'
@@ -561,6 +568,7 @@ _CYLINDER_TPL = ('{"pose":{"position":{"x":%.12g,"y":%.12g,"z":%.12g},'
                  '"color":{"r":%.3g,"g":%.3g,"b":%.3g,"a":%.3g}}')
 _OBSTACLE_RGBA = (0.85, 0.2, 0.2, 0.8)
 _TUBE_RGBA = (0.2, 0.4, 0.9, 0.15)
+_TUBE_SPHERES = 40
 
 
 def _stamp(ns: int) -> str:
