@@ -16,6 +16,10 @@
    the merge streams; the RSS peak also carries the allocator's wandering high-water mark).
 
     python scripts/bench_lerobot_export.py [--episodes 40] [--merge-n 100 1000] [--json PATH]
+    python scripts/bench_lerobot_export.py --smoke
+
+(The job's own export, from the shard's tensors against reading its MCAP back, is in
+``scripts/bench_recording.py``'s stages table.)
 """
 
 from __future__ import annotations
@@ -169,7 +173,11 @@ def main() -> None:
                     help="total episodes of each merge (default 100 1000)")
     ap.add_argument("--shards", type=int, default=10, help="shards per merge (default 10)")
     ap.add_argument("--json", type=Path, default=None, help="write the results here")
+    ap.add_argument("--smoke", action="store_true",
+                    help="a few seconds: 4 episodes, one merge of 20 episodes in 2 shards")
     args = ap.parse_args()
+    if args.smoke:
+        args.episodes, args.repeat, args.merge_n, args.shards = 4, 1, [20], 2
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as tmp:
         export = bench_export(args.episodes, max(1, args.repeat), Path(tmp))

@@ -17,7 +17,7 @@ the vectorised JointState CDR encoder with mcap-ros2-support's per-message encod
 same messages.
 
 The third table is the job's output stages on the job's shape (161 frames x 7 DoF, the
-WAM with ``/tf`` from a batched FK, two cylinders, the tube), ms per trajectory, each
+WAM with ``/tf``, two cylinders, the tube), ms per trajectory, each
 with its peer in the same run: recording through torchpromp's sink against the same
 Recorder on ``mcap``'s own ``Writer`` (one Python message object per message, what the
 Recorder used before); the MCAP merge copying chunks against decoding and writing
@@ -196,12 +196,7 @@ def job_stages(n: int, repeat: int) -> dict:
     rows = {}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        fk = []
-
-        def poses_fn():
-            fk.append(kin.frame_poses(q))
-        rows["batched FK for /tf (all frames, one call)"] = best(poses_fn)
-        poses = fk[0]
+        poses = None  # /tf from the chain's offsets and axes (no FK); not counted apart
         rows["record (torchpromp sink)"] = best(lambda: record(tmp / "a.mcap", range(n),
                                                                poses=poses))
         with contextlib.ExitStack() as st:

@@ -20,7 +20,13 @@ from mcap_ros2.decoder import DecoderFactory
 
 import torchpromp as tp
 from torchpromp.io import Recorder, read_recording
-from torchpromp.io.cdr import TF_MESSAGE_MSGDEF, TFMessageEncoder, quaternion_xyzw
+from torchpromp.io.cdr import (
+    TF_MESSAGE_MSGDEF,
+    ChainTransforms,
+    TFMessageEncoder,
+    quaternion_xyzw,
+    relative_transforms,
+)
 from torchpromp.io.schemas import TOPIC_SCENE, TOPIC_TF
 
 F64 = torch.float64
@@ -36,7 +42,7 @@ def test_tf_message_bytes_equal_the_foxglove_cdr_reference():
     poses = np.broadcast_to(np.eye(4), (1, 2, 4, 4)).copy()
     poses[0, 1, 0, 3] = 3.835
     enc = TFMessageEncoder(["base_link", "radar"])
-    got = enc.encode(np.array([1490149580 * 10**9 + 117017840]), poses)
+    got = enc.encode(np.array([1490149580 * 10**9 + 117017840]), relative_transforms(poses))
     assert got.tobytes() == ref
 
 
@@ -74,6 +80,19 @@ def test_quaternions_give_back_their_rotations(seed, shape):
     assert got.shape == (*shape, 4)
     np.testing.assert_allclose(np.abs((got * q).sum(-1)), 1.0, atol=1e-12)  # same up to sign
     np.testing.assert_allclose(_rotation(got), _rotation(q), atol=1e-12)
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.sampled_from([None, (0.1, -0.2, 0.346)]))
+def test_chain_transforms_equal_the_forward_kinematics(seed, base):
+    # the /tf transforms (joint offset times the motion about the joint axis) against each
+    # frame in its parent's from pytorch-kinematics' FK of the whole chain
+    kin = tp.robots.wam7(base_offset=base)
+    g = torch.Generator().manual_seed(seed)
+    q = kin.lower + (kin.upper - kin.lower) * torch.rand(50, 7, generator=g, dtype=F64)
+    got = ChainTransforms(kin).relative(q.numpy())
+    ref = relative_transforms(kin.frame_poses(q).numpy())
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
 
 
 # ----------------------------------------------------------- a run read back

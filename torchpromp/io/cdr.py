@@ -134,16 +134,17 @@ class TFMessageEncoder:
         self._template = tpl.bytes()
         self.size = self._template.size
 
-    def encode(self, stamps_ns: np.ndarray, poses: np.ndarray) -> np.ndarray:
-        """``stamps_ns (T,)``, ``poses (T, F, 4, 4)`` root-frame poses of the ``F``
-        frames -> ``(T, size) uint8``, one message a row."""
-        n, f = poses.shape[:2]
-        if f != len(self.frames):
-            raise ValueError(f"poses has {f} frames, the chain {len(self.frames)}")
-        rel = relative_transforms(poses)  # (T, F-1, 7)
+    def encode(self, stamps_ns: np.ndarray, rel: np.ndarray) -> np.ndarray:
+        """``stamps_ns (T,)``, ``rel (T, F-1, 7)`` each frame in its parent's (translation
+        xyz, quaternion xyzw; :func:`relative_transforms`) -> ``(T, size) uint8``, one
+        message a row."""
+        n, f = rel.shape[:2]
+        if f != len(self.frames) - 1 or rel.shape[2] != 7:
+            raise ValueError(f"rel must have shape (T, {len(self.frames) - 1}, 7) for the "
+                             f"chain {self.frames}, got {rel.shape}")
         buf = _fill(self._template, n)
         stamp = _stamps(stamps_ns)
-        for j in range(f - 1):  # a few joints; every row at once
+        for j in range(f):  # a few joints; every row at once
             _put(buf, self._stamp[j], stamp)
             _put(buf, self._pose[j], rel[:, j].astype("<f8"))
         return buf
@@ -159,6 +160,67 @@ def relative_transforms(poses: np.ndarray) -> np.ndarray:
     rot = r_pt @ r_c
     trans = (r_pt @ (p_c - p_p)[..., None])[..., 0]
     return np.concatenate([trans, quaternion_xyzw(rot)], axis=-1)
+
+
+class ChainTransforms:
+    """Each link of a serial :class:`~torchpromp.robots.Kinematics` chain in its parent's
+    frame as a function of ``q``, what ``/tf`` carries: the joint's fixed offset (the
+    chain's own, read as its transform at ``q = 0``) times its motion about (along) the
+    chain's joint axis, as quaternion products over all frames at once (no forward
+    kinematics per frame; the tests hold it against :func:`relative_transforms` of the
+    chain's forward kinematics)."""
+
+    def __init__(self, kin) -> None:
+        import torch
+
+        chain = kin.chain
+        zero = torch.zeros(1, kin.n_joints, dtype=torch.float64)
+        base = relative_transforms(kin.frame_poses(zero)[0].numpy())  # (F-1, 7)
+        self.frames = list(kin.frame_names)
+        self._t0, self._q0 = base[:, :3], base[:, 3:]
+        dof = chain.joint_indices[1:].tolist()  # each child frame's joint (-1: fixed)
+        kind = chain.joint_type_indices[1:].tolist()  # 0 fixed, 1 revolute, 2 prismatic
+        axes = chain.axes.detach().to("cpu", torch.float64).numpy()
+        self._rev = [(j, d) for j, (d, k) in enumerate(zip(dof, kind, strict=True)) if k == 1]
+        self._pri = [(j, d) for j, (d, k) in enumerate(zip(dof, kind, strict=True)) if k == 2]
+        self._rev_axes = np.array([axes[d] for _, d in self._rev]).reshape(-1, 3)
+        self._pri_axes = np.array([axes[d] for _, d in self._pri]).reshape(-1, 3)
+
+    def relative(self, q: np.ndarray) -> np.ndarray:
+        """``q (T, n)`` -> ``(T, F-1, 7)``: translation xyz and quaternion xyzw (``w >= 0``)
+        of every frame in its parent's."""
+        n = q.shape[0]
+        trans = np.broadcast_to(self._t0, (n, *self._t0.shape)).copy()
+        quat = np.broadcast_to(self._q0, (n, *self._q0.shape)).copy()
+        if self._rev:
+            j, d = (list(x) for x in zip(*self._rev, strict=True))
+            half = q[:, d] / 2  # (T, J)
+            motion = np.concatenate([self._rev_axes * np.sin(half)[..., None],
+                                     np.cos(half)[..., None]], -1)  # (T, J, 4)
+            quat[:, j] = _quat_mul(quat[:, j], motion)
+        if self._pri:
+            j, d = (list(x) for x in zip(*self._pri, strict=True))
+            rot = _quat_rotate(quat[:, j], self._pri_axes * q[:, d][..., None])
+            trans[:, j] += rot
+        quat = np.where(quat[..., 3:4] < 0, -quat, quat)
+        return np.concatenate([trans, quat], -1)
+
+
+def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton products ``a b`` of quaternions ``(..., 4)`` xyzw."""
+    ax, ay, az, aw = np.moveaxis(a, -1, 0)
+    bx, by, bz, bw = np.moveaxis(b, -1, 0)
+    return np.stack([aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw,
+                     aw * bw - ax * bx - ay * by - az * bz], -1)
+
+
+def _quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Vectors ``v (..., 3)`` rotated by unit quaternions ``q (..., 4)``."""
+    u, w = q[..., :3], q[..., 3:]
+    t = 2 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
 
 
 def quaternion_xyzw(rot: np.ndarray) -> np.ndarray:

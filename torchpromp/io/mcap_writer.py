@@ -27,7 +27,7 @@ from mcap import __version__ as _mcap_version
 from torch import Tensor
 
 from ..promp import ProMP
-from .cdr import JointStateEncoder, TFMessageEncoder
+from .cdr import ChainTransforms, JointStateEncoder, TFMessageEncoder, relative_transforms
 from .mcap_sink import McapSink
 from .schemas import (
     _CHANNELS,
@@ -94,7 +94,8 @@ class Recorder:
         every link in its parent's frame, as robot_state_publisher would publish them),
         from the ``link_poses`` given to :meth:`write_trajectory` or, without them, from
         ``q`` by one batched forward-kinematics call. Foxglove then moves the URDF with no
-        ROS running.
+        ROS running. Without ``link_poses`` the transforms come from the chain's joint
+        offsets and axes (a quaternion product a joint, no forward kinematics).
     obstacle_shape, obstacle_height, obstacle_extent:
         How ``/scene`` draws the obstacles: ``"sphere"`` (default) of the given radius,
         or ``"cylinder"``, vertical, from ``centre z + bottom`` to ``centre z + top``
@@ -152,6 +153,7 @@ class Recorder:
                                else tuple(float(v) for v in obstacle_extent))
         self._kin = kinematics
         self._tf = None if kinematics is None else TFMessageEncoder(kinematics.frame_names)
+        self._chain_tf = None if kinematics is None else ChainTransforms(kinematics)
         self.path = Path(path)
         self.frame_id = str(frame_id)
         self._gap_ns = round(gap * 1e9)
@@ -312,8 +314,8 @@ class Recorder:
             Extra JSON-serialisable values (numbers, strings, booleans).
         link_poses:
             Root-frame poses ``(T, F, 4, 4)`` of the recorder's ``kinematics`` frames (what
-            ``Kinematics.frame_poses(q)`` returns; a batch of trajectories can be computed
-            in one call): the ``/tf`` messages. Computed from ``q`` when omitted.
+            ``Kinematics.frame_poses(q)`` returns): the ``/tf`` messages. Without them
+            (the usual case, and cheaper) they are computed from ``q``.
         """
         self._check_open()
         t = _as_tensor(t, "t")
@@ -401,15 +403,15 @@ class Recorder:
                 raise TypeError(f"info must map str to str, bool, int, finite float or None; "
                                 f"got {k!r}: {type(v).__name__}")
 
-        poses = None
-        if self._tf is not None:
-            poses = (self._kin.frame_poses(q.to(torch.float64)) if link_poses is None
-                     else _as_tensor(link_poses, "link_poses"))
+        tf_rel = None
+        if self._tf is not None and link_poses is not None:
+            poses = _as_tensor(link_poses, "link_poses")
             n_f = len(self._tf.frames)
             if poses.shape != (n_t, n_f, 4, 4) or not poses.is_floating_point():
                 raise ValueError(f"link_poses must have shape (T={n_t}, {n_f}, 4, 4) (the "
                                  f"kinematics' frames {self._tf.frames}), got "
                                  f"{tuple(poses.shape)}")
+            tf_rel = relative_transforms(poses.to(torch.float64).numpy())
 
         # Timeline: this trajectory starts where the previous one ended plus the gap; the
         # first one at first_index * (its span + gap), where a run's merged file has it.
@@ -434,8 +436,11 @@ class Recorder:
             steps = np.append(steps, n_t - 1)
         joints = self._encoder.encode(stamps[steps], q.to(torch.float64).numpy()[steps],
                                       qd.to(torch.float64).numpy()[steps])
-        tf = None if poses is None else self._tf.encode(
-            stamps[steps], poses.to(torch.float64).numpy()[steps])
+        tf = None
+        if self._tf is not None:
+            tf_rel = self._chain_tf.relative(q.to(torch.float64).numpy()[steps]) \
+                if tf_rel is None else tf_rel[steps]
+            tf = self._tf.encode(stamps[steps], tf_rel)
         sel = torch.from_numpy(steps)
         ee_msg = None if ee is None else self._poses_message(start, ee[sel])
         scene_msg = self._scene_message(start, index, obs, radii, None if tube_t is None

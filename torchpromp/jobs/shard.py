@@ -338,9 +338,8 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
             "shard_seed": str(seed)}
     mcap_path = shard_dir / "trajectories.mcap"
     # the shard's trajectories at their places in the run (index, timeline), so that the
-    # driver's merge copies their chunks; every link pose in one batched FK call
+    # driver's merge copies their chunks
     first = index * recipe.shard_size
-    poses = None if model.kin is None else model.kin.frame_poses(q)  # (n, T, F, 4, 4)
     lerobot = []
     with Recorder(mcap_path, meta, first_index=first, **_recorder_options(model)) as rec:
         pid = rec.add_primitive(model.primitive, name=recipe.name)
@@ -361,8 +360,7 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
                 t, q[i], qd[i], primitive=pid, context=context, status=status[i].lower(),
                 ee_path=None if ee is None else ee[i],
                 tube=None if tube is None else (tube[0][i], tube[1][i]),
-                weights=weights[i], mean=means[i], info=info,
-                link_poses=None if poses is None else poses[i], **kw)
+                weights=weights[i], mean=means[i], info=info, **kw)
             if feasible[i]:
                 lerobot.append((q[i], qd[i], context, kw))
             if progress is not None:
