@@ -84,7 +84,21 @@ recipe = recipe.with_overrides(n_trajectories=2 * recipe.shard_size)
 generate(recipe, tmp / "run", progress=False, plots=False)
 shards = sorted((tmp / "run" / "shards").iterdir())
 model = build_model(recipe)
-dirs = [shards[i % len(shards)] for i in range(copies)]
+try:  # the shards at the places of a K-shard run (the merge copies their chunks)
+    from torchpromp.io import Recorder
+    dirs = []
+    for i in range(copies):
+        src, d = shards[i % len(shards)], tmp / "copies" / f"shard_{i:05d}"
+        d.mkdir(parents=True)
+        with Recorder(d / "trajectories.mcap", {}, first_index=i * recipe.shard_size,
+                      **_recorder_options(model)) as rec:
+            rec.append_recording(src / "trajectories.mcap")
+        (d / "lerobot").symlink_to(src / "lerobot")
+        for f in src.glob("*.json"):
+            (d / f.name).write_bytes(f.read_bytes())
+        dirs.append(d)
+except TypeError:  # a version whose Recorder has no first_index: repeat the shards
+    dirs = [shards[i % len(shards)] for i in range(copies)]
 with one_thread():  # both merges in this thread, one after the other: CPU time each
     merge = OrderedMerge(model, dirs, tmp / "merged.mcap", tmp / "merged_lerobot", {},
                          _recorder_options(model))

@@ -175,8 +175,9 @@ def job_stages(n: int, repeat: int) -> dict:
                 robot_joint_names=kin.joint_names, robot_description=tp.robots.wam7_urdf())
     prim = make_primitive()
 
-    def record(path, idx, first=0, poses=None):
-        with mcap_writer.Recorder(path, {"run": "bench"}, first_index=first, **opts) as rec:
+    def record(path, idx, first=0, poses=None, tf=True):
+        kw = opts if tf else {k: v for k, v in opts.items() if k != "kinematics"}
+        with mcap_writer.Recorder(path, {"run": "bench"}, first_index=first, **kw) as rec:
             pid = rec.add_primitive(prim)
             for i in idx:
                 rec.write_trajectory(t, q[i], qd[i], primitive=pid,
@@ -199,11 +200,15 @@ def job_stages(n: int, repeat: int) -> dict:
         poses = None  # /tf from the chain's offsets and axes (no FK); not counted apart
         rows["record (torchpromp sink)"] = best(lambda: record(tmp / "a.mcap", range(n),
                                                                poses=poses))
+        rows["record without /tf (no kinematics)"] = best(
+            lambda: record(tmp / "c.mcap", range(n), tf=False))
         with contextlib.ExitStack() as st:
             st.callback(setattr, mcap_writer, "McapSink", mcap_writer.McapSink)
             mcap_writer.McapSink = _WriterSink
             rows["record (peer: mcap Writer, a message each)"] = best(
                 lambda: record(tmp / "b.mcap", range(n), poses=poses))
+            rows["record without /tf (peer: mcap Writer)"] = best(
+                lambda: record(tmp / "d.mcap", range(n), tf=False))
         shards = [tmp / "s0.mcap", tmp / "s1.mcap"]
         record(shards[0], range(shard), 0, poses)
         record(shards[1], range(shard, n), shard, poses)
