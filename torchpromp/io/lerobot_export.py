@@ -163,9 +163,9 @@ def feature_stats(x: np.ndarray) -> dict[str, np.ndarray]:
     k = np.array([math.ceil(c) for c in target]) - 1
     sorted_b = np.sort(b, axis=0)
     qs = np.empty((len(_QUANTILES), b.shape[1]))
+    edges = _edges(lo - 1e-10, hi + 1e-10)  # (B + 1, c)
     for i in range(b.shape[1]):  # a few columns; every step is a binary search
-        # scalar ends, as lerobot's: a vector linspace can differ in the last bit
-        e = np.linspace(lo[i] - 1e-10, hi[i] + 1e-10, _BINS + 1)
+        e = edges[:, i]
         s = sorted_b[:, i]
         idx = np.searchsorted(e[1:_BINS], s[k], side="right")  # searchsorted(cumsum, c)
         e_lo, e_hi = e[idx], e[np.minimum(idx + 1, _BINS)]
@@ -177,6 +177,25 @@ def feature_stats(x: np.ndarray) -> dict[str, np.ndarray]:
         qs[:, i] = np.where((idx == 0) | (in_bin == 0), e_lo, val)
     for j, q in enumerate(_QUANTILES):
         out[f"q{int(q * 100):02d}"] = qs[j]
+    return out
+
+
+def _edges(start: np.ndarray, stop: np.ndarray) -> np.ndarray:
+    """``np.linspace(start[i], stop[i], _BINS + 1)`` for every column ``i`` at once, bit
+    for bit (``(B + 1, c)``): numpy's own steps for scalar ends, ``arange * step + start``
+    with the last edge set to ``stop`` (and its division-first form where a step
+    underflows to 0, which a vector ``linspace`` would apply to every column)."""
+    div = _BINS
+    dt = np.result_type(start, stop, 1.0)
+    delta = np.subtract(stop, start, dtype=dt)
+    step = delta / div
+    y = np.arange(0, _BINS + 1, dtype=dt).reshape(-1, 1)
+    out = y * step
+    zero = step == 0
+    if zero.any():  # gh-5437's denormal handling, per column
+        out = np.where(zero, (y / div) * delta, out)
+    out += start
+    out[-1] = stop
     return out
 
 
