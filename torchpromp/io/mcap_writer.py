@@ -69,7 +69,8 @@ class Recorder:
         stored in the ``torchpromp.run`` metadata record. Keep it free of timestamps and
         host names if the file must be reproducible.
     compression:
-        ``"zstd"`` (default), ``"lz4"`` or None, per chunk (one chunk per trajectory).
+        ``"zstd"`` (default), ``"lz4"`` or None, per chunk (one chunk per trajectory, one
+        for the standalone messages before it).
     robot_joint_names:
         Names in the ``JointState`` messages (match the URDF for Foxglove's URDF layer);
         default ``joint_1 .. joint_d`` with ``d`` taken from the first trajectory.
