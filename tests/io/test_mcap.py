@@ -36,9 +36,9 @@ from torchpromp.io import (
     read_recording,
     recover_recording,
 )
-from torchpromp.io.mcap_writer import _JointStateEncoder
+from torchpromp.io.cdr import JOINT_STATE_MSGDEF
+from torchpromp.io.cdr import JointStateEncoder as _JointStateEncoder
 from torchpromp.io.schemas import (
-    JOINT_STATE_MSGDEF,
     TOPIC_EE_PATH,
     TOPIC_JOINT_STATES,
     TOPIC_SCENE,
@@ -209,7 +209,8 @@ def test_file_passes_mcap_reader_with_crc_validation(recording):
     with open(path, "rb") as f:  # the non-seeking reader also checks the data-section CRC
         assert sum(1 for _ in NonSeekingReader(f, validate_crcs=True).iter_messages()) == n
     assert summary.statistics.message_count == n == 1 + 6 * (20 + 3)
-    assert len(summary.chunk_indexes) == 6  # one chunk per trajectory
+    # the primitive's chunk, then one chunk per trajectory
+    assert len(summary.chunk_indexes) == 1 + 6
     assert all(ci.message_index_offsets for ci in summary.chunk_indexes)
     assert {c.topic for c in summary.channels.values()} >= {
         TOPIC_JOINT_STATES, TOPIC_EE_PATH, TOPIC_SCENE}
@@ -226,9 +227,10 @@ def test_corrupted_chunk_fails_crc_and_recovery_keeps_every_other_chunk(tmp_path
     path = tmp_path / "plain.mcap"
     write(path, 6, compression=None)
     with open(path, "rb") as f:
-        chunk = make_reader(f).get_summary().chunk_indexes[3]
+        # chunk 0 holds the primitive, chunk 1 + i trajectory i
+        chunk = make_reader(f).get_summary().chunk_indexes[1 + 3]
     data = bytearray(path.read_bytes())
-    data[chunk.chunk_start_offset + chunk.chunk_length - 10] ^= 0xFF  # inside chunk 3's data
+    data[chunk.chunk_start_offset + chunk.chunk_length - 10] ^= 0xFF  # inside trajectory 3's
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(bytes(data))
     with open(bad, "rb") as f, pytest.raises(CRCValidationError):
@@ -338,7 +340,7 @@ def test_joint_state_encoder_matches_mcap_ros2_serializer(names, n_t, t0, frame)
                                "frame_id": frame},
                     "name": names, "position": q[k].tolist(), "velocity": qd[k].tolist(),
                     "effort": []})
-        assert out[k * enc.size:(k + 1) * enc.size] == want
+        assert out[k].tobytes() == want
 
 
 def _validate(value, schema: dict, root: dict, where: str = "$") -> None:
@@ -529,8 +531,9 @@ def test_truncation_is_recovered_or_rejected_clearly(tmp_path, compression):
             assert cut <= ends[0]  # only files cut before the first chunk can be hopeless
             n_rejected += 1
             continue
-        # exactly the trajectories whose chunk is wholly inside the file, bit-exact
-        assert len(rec) == sum(e <= cut for e in ends)
+        # exactly the trajectories whose chunk is wholly inside the file, bit-exact (the
+        # first chunk holds the primitive)
+        assert len(rec) == sum(e <= cut for e in ends[1:])
         for i, r in enumerate(rec.trajectories):
             assert_matches_source(r, i)
         fixed = read_recording(tmp_path / f"fix{cut}.mcap")
@@ -660,7 +663,7 @@ def test_replay_prints_summary_and_plots(recording, tmp_path, capsys):
 def test_replay_on_truncated_file_exits_cleanly_and_recovers(recording, tmp_path, capsys):
     path, _ = recording
     cut = tmp_path / "cut.mcap"
-    cut.write_bytes(path.read_bytes()[: _chunk_ends(path)[2] + 5])
+    cut.write_bytes(path.read_bytes()[: _chunk_ends(path)[3] + 5])  # primitive + 3
     assert _cli(str(cut)) == 2
     err = capsys.readouterr().err
     assert err.startswith("torchpromp replay: error:") and "--recover" in err
@@ -695,35 +698,21 @@ def test_cuda_and_float32_tensors_are_recorded_exactly(tmp_path):
     assert_same_bits(r.primitives[pid].mean, p.mean.cpu())
 
 
-def test_packed_chunk_indexes_write_the_same_file_and_hold_bytes_only(tmp_path, monkeypatch):
-    # mcap's Writer keeps a ChunkIndex object a chunk (a trajectory) until the summary;
-    # the Recorder swaps in serialized records: the file must be the same to the byte
+def test_the_writer_holds_bytes_only_per_trajectory(tmp_path):
+    # the chunk indexes are kept as serialized records until the summary (mcap's Writer
+    # keeps a ~0.65 KB object a chunk: 65 MB for a merged file of 10^5 trajectories)
     import tracemalloc
-
-    from torchpromp.io import mcap_writer
 
     t = torch.linspace(0, 1, 5, dtype=torch.float64)
     q = torch.zeros(5, 3, dtype=torch.float64)
-
-    def write(path: Path, n: int) -> int:
-        with Recorder(path, {"run": "x"}) as rec:
-            assert isinstance(rec._sink.writer._Writer__chunk_indices,
-                              mcap_writer._PackedChunkIndexes) == packed
-            for _ in range(20):
-                rec.write_trajectory(t, q, q)
-            tracemalloc.start()
-            before = tracemalloc.get_traced_memory()[0]
-            for _ in range(n):
-                rec.write_trajectory(t, q + 1, q)
-            grown = tracemalloc.get_traced_memory()[0] - before
-            tracemalloc.stop()
-        return grown
-
-    packed = True
-    small = write(tmp_path / "packed.mcap", 2000)
-    packed = False
-    monkeypatch.setattr(mcap_writer, "_pack_chunk_indexes", lambda writer: None)
-    large = write(tmp_path / "plain.mcap", 2000)
-    assert (tmp_path / "packed.mcap").read_bytes() == (tmp_path / "plain.mcap").read_bytes()
-    assert small < 200 * 2000 < large  # bytes held per trajectory: ~115 against ~650
-    assert len(read_recording(tmp_path / "packed.mcap")) == 2020
+    with Recorder(tmp_path / "a.mcap", {"run": "x"}) as rec:
+        for _ in range(20):
+            rec.write_trajectory(t, q, q)
+        tracemalloc.start()
+        before = tracemalloc.get_traced_memory()[0]
+        for _ in range(2000):
+            rec.write_trajectory(t, q + 1, q)
+        grown = tracemalloc.get_traced_memory()[0] - before
+        tracemalloc.stop()
+    assert grown < 200 * 2000
+    assert len(read_recording(tmp_path / "a.mcap")) == 2020

@@ -344,6 +344,9 @@ def _generate(model: Model, seeds: list[int], sizes: list[int], out: Path, progr
         "contextual_psd_repaired": model.info["psd_repaired"],
         # whole-arm (or flange / point) clearance margin of every trajectory, metres
         "min_margin": [m for r in results for m in r.min_margin],
+        # robots: the largest joint speed and acceleration of the solved trajectories, and
+        # of all, as a fraction of the robot's limits (robots.WAM7_VELOCITY_LIMITS, ...)
+        "joint_rates": _joint_rates(results),
         # merge / lerobot: the driver's CPU seconds in each merge (with workers they run
         # while the shards do); merge_wait: what the run waited for them after the shards
         "seconds": {"contextual_fit": model.fit_seconds, **dict(stages),
@@ -365,6 +368,12 @@ def _generate(model: Model, seeds: list[int], sizes: list[int], out: Path, progr
         stage.name = "plotting"
         plot_run(mcap, recipe, out / "plots")
     return summary
+
+
+def _joint_rates(results: list[ShardResult]) -> dict[str, float] | None:
+    """The largest of each shard's joint-rate figures (None without a robot)."""
+    rates = [r.joint_rates for r in results if r.joint_rates]
+    return {k: max(r[k] for r in rates) for k in rates[0]} if rates else None
 
 
 def _show_counts(bar: tqdm, results: list[ShardResult]) -> None:

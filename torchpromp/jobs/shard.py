@@ -38,6 +38,9 @@ class ShardResult:
     # whole-arm margin per trajectory: 8 B each (as Python floats in a list, 32 B)
     min_margin: array = field(default_factory=lambda: array("d"))
     peak_rss_mb: dict[str, float] = field(default_factory=dict)  # at each stage's end
+    # the largest |qdot| (rad/s) and |qddot| (rad/s^2) of the solved trajectories, and
+    # the largest over all of them as a fraction of the robot's limits (None: no robot)
+    joint_rates: dict[str, float] | None = None
 
 
 # The convex solver enforces clearance on a grid of at most this many intervals,
@@ -345,7 +348,8 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
         feasible = feasible & ~violated
     speed = accel = None
     if model.kin is not None:  # the robot's rate limits (robots.WAM7_VELOCITY_LIMITS, ...)
-        speed, accel, status, feasible = _rate_checks(model, qd, status, feasible)
+        speed, accel, speed_ratio, accel_ratio, status, feasible = _rate_checks(
+            model, qd, status, feasible)
     lap("checks", "recording")
     if progress is not None:  # the shard's statuses are known now, before it is recorded
         _show_shard_counts(progress, int(feasible.sum()), n - int(feasible.sum()))
@@ -354,7 +358,11 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
     meta = {"recipe": recipe.source, "seed": str(recipe.seed), "shard": str(index),
             "shard_seed": str(seed)}
     mcap_path = shard_dir / "trajectories.mcap"
-    with Recorder(mcap_path, meta, **_recorder_options(model)) as rec:
+    # the shard's trajectories at their places in the run (index, timeline), so that the
+    # driver's merge copies their chunks
+    first = index * recipe.shard_size
+    lerobot = []
+    with Recorder(mcap_path, meta, first_index=first, **_recorder_options(model)) as rec:
         pid = rec.add_primitive(model.primitive, name=recipe.name)
         for i in range(n):
             context = {"targets": targets[i], "y": y[i]}
@@ -373,22 +381,35 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
             if speed is not None:
                 info["max_joint_speed"] = float(speed[i])
                 info["max_joint_acceleration"] = float(accel[i])
+            kw = {"obstacles": obs[i], "obstacle_radii": radii[i]} if recipe.obstacles.count \
+                else {}
             rec.write_trajectory(
-                t, q[i], qd[i], primitive=pid, context=context,
-                obstacles=obs[i] if recipe.obstacles.count else None,
-                obstacle_radii=radii[i] if recipe.obstacles.count else None,
-                status=status[i].lower(), ee_path=None if ee is None else ee[i],
+                t, q[i], qd[i], primitive=pid, context=context, status=status[i].lower(),
+                ee_path=None if ee is None else ee[i],
                 tube=None if tube is None else (tube[0][i], tube[1][i]),
-                weights=weights[i], mean=means[i], info=info)
+                weights=weights[i], mean=means[i], info=info, **kw)
+            if feasible[i]:
+                lerobot.append((q[i], qd[i], context, kw))
             advance(_WORK_DONE_AFTER["checks"] + (1 - _WORK_DONE_AFTER["checks"]) * (i + 1) / n)
     lap("recording")
+    # the shard's LeRobot episodes from the same tensors (no second pass over the MCAP)
+    from .export import export_shard_episodes
+
+    export_shard_episodes(model, shard_dir, t, lerobot)
+    lap("export")
     margins = margin.tolist() if recipe.obstacles.count else []
+    rates = None
+    if speed is not None:
+        rates = {"max_joint_speed": float(speed[feasible].max()) if feasible.any() else 0.0,
+                 "max_joint_acceleration": float(accel[feasible].max()) if feasible.any()
+                 else 0.0, "max_speed_over_limit": float(speed_ratio.max()),
+                 "max_acceleration_over_limit": float(accel_ratio.max())}
     result = ShardResult(index, n, Counter(s.lower() for s in status), dict(secs),
-                         int(feasible.sum()), array("d", margins), rss)
+                         int(feasible.sum()), array("d", margins), rss, rates)
     atomic_write_text(shard_dir / SHARD_DONE, json.dumps(
         {"index": index, "n": n, "seed": seed, "feasible": result.feasible,
          "status": dict(result.status), "seconds": result.seconds,
-         "min_margin": margins, "peak_rss_mb": rss}, indent=1))
+         "min_margin": margins, "peak_rss_mb": rss, "joint_rates": rates}, indent=1))
     return result
 
 
@@ -411,32 +432,31 @@ def _show_shard_counts(progress: tqdm, solved: int, unsolved: int) -> None:
 
 
 def _rate_checks(model: Model, qd: Tensor, status: list[str], feasible: Tensor
-                 ) -> tuple[Tensor, Tensor, list[str], Tensor]:
+                 ) -> tuple[Tensor, Tensor, Tensor, Tensor, list[str], Tensor]:
     """Joint speed and acceleration against the robot's limits: the largest ``|qd|``
-    (rad/s) and ``|qdd|`` (rad/s^2) per trajectory ``(n,)`` over joints and frames; a
-    solved trajectory with a joint above its limit is marked ``SPEED_LIMIT_EXCEEDED``
-    or ``ACCELERATION_LIMIT_EXCEEDED``."""
+    (rad/s) and ``|qdd|`` (rad/s^2) per trajectory ``(n,)`` over joints and frames, and
+    the largest ratio to a joint's limit of each; a solved trajectory with a joint above
+    its limit is marked ``SPEED_LIMIT_EXCEEDED`` or ``ACCELERATION_LIMIT_EXCEEDED``."""
     from ..robots.wam import WAM7_ACCELERATION_LIMITS, WAM7_VELOCITY_LIMITS
 
     fps = model.recipe.fps
     qdd = torch.gradient(qd, spacing=1.0 / fps, dim=1, edge_order=2)[0]
     vmax = torch.tensor(WAM7_VELOCITY_LIMITS, dtype=qd.dtype)
     amax = torch.tensor(WAM7_ACCELERATION_LIMITS, dtype=qd.dtype)
-    fast = feasible & (qd.abs() > vmax).any(-1).any(-1)
-    jerky = feasible & (qdd.abs() > amax).any(-1).any(-1)
+    speed_ratio = (qd.abs() / vmax).amax((1, 2))
+    accel_ratio = (qdd.abs() / amax).amax((1, 2))
+    fast, jerky = feasible & (speed_ratio > 1), feasible & (accel_ratio > 1)
     status = ["SPEED_LIMIT_EXCEEDED" if f else "ACCELERATION_LIMIT_EXCEEDED" if j else s
               for s, f, j in zip(status, fast.tolist(), jerky.tolist(), strict=True)]
-    return (qd.abs().amax((1, 2)), qdd.abs().amax((1, 2)), status,
+    return (qd.abs().amax((1, 2)), qdd.abs().amax((1, 2)), speed_ratio, accel_ratio, status,
             feasible & ~fast & ~jerky)
 
 
 def _recorder_options(model: Model) -> dict:
-    """Joint names and URDF for Foxglove's URDF layer (WAM recipes)."""
-    if model.kin is None:
-        return {}
-    from ..robots import wam7_urdf
+    """The Recorder options of the run's recordings (shards and merged file alike)."""
+    from .export import recorder_options
 
-    return {"robot_joint_names": model.kin.joint_names, "robot_description": wam7_urdf()}
+    return recorder_options(model)
 
 
 def _load_done(shard_dir: Path) -> ShardResult | None:
@@ -449,7 +469,7 @@ def _load_done(shard_dir: Path) -> ShardResult | None:
         return ShardResult(int(d["index"]), int(d["n"]), Counter(d["status"]),
                            dict(d["seconds"]), int(d["feasible"]),
                            array("d", map(float, d.get("min_margin", []))),
-                           dict(d.get("peak_rss_mb", {})))
+                           dict(d.get("peak_rss_mb", {})), d.get("joint_rates"))
     except (KeyError, TypeError, ValueError):
         return None
 
