@@ -190,6 +190,28 @@ def _rows_cols(a) -> tuple[np.ndarray, np.ndarray]:
 _DEFAULT = ClarabelQP()
 
 
+def rows_numpy(c, G, h, mask, A, lo, hi):
+    """A padded batch's rows as float64 numpy arrays (``c (B, n)`` sets the shapes):
+    ``G (B, m, n)``, ``h (B, m)``, ``mask (B, m)`` bool, and the bound rows ``A (B, r, n)``,
+    ``lo``/``hi`` ``(B, r)`` (None without them; missing sides infinite)."""
+    bsz, n = c.shape
+
+    def np_(x, shape):
+        return torch.as_tensor(x, dtype=torch.float64).cpu().expand(shape).numpy()
+
+    if G is None:
+        G, h = c.new_zeros(bsz, 0, n), c.new_zeros(bsz, 0)
+    m = G.shape[1]
+    mask_n = np.ones((bsz, m), dtype=bool) if mask is None else \
+        torch.as_tensor(mask).cpu().expand(bsz, m).numpy().astype(bool)
+    if A is None:
+        return np_(G, (bsz, m, n)), np_(h, (bsz, m)), mask_n, None, None, None
+    r = A.shape[-2]
+    return (np_(G, (bsz, m, n)), np_(h, (bsz, m)), mask_n, np_(A, (bsz, r, n)),
+            np_(-torch.inf if lo is None else lo, (bsz, r)),
+            np_(torch.inf if hi is None else hi, (bsz, r)))
+
+
 def solve_qp_clarabel(diag, c, G=None, h=None, mask=None, *, A=None, lo=None, hi=None,
                       ball=None, trust_center=None, trust_radius=None, penalty=None,
                       lowrank=None, solver: ClarabelQP | None = None) -> QPSolution:
@@ -207,16 +229,8 @@ def solve_qp_clarabel(diag, c, G=None, h=None, mask=None, *, A=None, lo=None, hi
 
     diag_n = np_(diag, (bsz, n))
     c_n = np_(c, None)
-    if G is None:
-        G, h = c.new_zeros(bsz, 0, n), c.new_zeros(bsz, 0)
-    m = G.shape[1]
-    g_n, h_n = np_(G, None), np_(h, (bsz, m))
-    mask_n = np.ones((bsz, m), dtype=bool) if mask is None else \
-        torch.as_tensor(mask).cpu().expand(bsz, m).numpy().astype(bool)
-    r = 0 if A is None else A.shape[-2]
-    a_n = None if A is None else np_(A, (bsz, r, n))
-    lo_n = None if A is None else np_(-torch.inf if lo is None else lo, (bsz, r))
-    hi_n = None if A is None else np_(torch.inf if hi is None else hi, (bsz, r))
+    g_n, h_n, mask_n, a_n, lo_n, hi_n = rows_numpy(c, G, h, mask, A, lo, hi)
+    m, r = g_n.shape[1], 0 if a_n is None else a_n.shape[1]
     b_n = None if ball is None else np_(ball, (bsz,))
     rho_n = None if trust_radius is None else np_(trust_radius, (bsz,))
     ctr_n = None if trust_radius is None else (

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from .clarabel_qp import rows_numpy
 from .qp import QPSolution, QPStatus
 
 __all__ = ["DaqpResult", "solve_one", "solve_qp_daqp", "solve_unit_rows"]
@@ -307,17 +308,9 @@ def solve_qp_daqp(diag, c, G=None, h=None, mask=None, *, A=None, lo=None, hi=Non
             return None
         return torch.as_tensor(x, dtype=torch.float64).cpu().expand(shape).numpy()
 
-    if G is None:
-        G, h = c.new_zeros(bsz, 0, n), c.new_zeros(bsz, 0)
-    m = G.shape[1]
-    d_n, c_n, g_n, h_n = np_(diag, (bsz, n)), np_(c, (bsz, n)), np_(G, (bsz, m, n)), \
-        np_(h, (bsz, m))
-    mask_n = np.ones((bsz, m), dtype=bool) if mask is None else \
-        torch.as_tensor(mask).cpu().expand(bsz, m).numpy().astype(bool)
-    r = 0 if A is None else A.shape[-2]
-    a_n = None if A is None else np_(A, (bsz, r, n))
-    lo_n = None if A is None else np_(-torch.inf if lo is None else lo, (bsz, r))
-    hi_n = None if A is None else np_(torch.inf if hi is None else hi, (bsz, r))
+    d_n, c_n = np_(diag, (bsz, n)), np_(c, (bsz, n))
+    g_n, h_n, mask_n, a_n, lo_n, hi_n = rows_numpy(c, G, h, mask, A, lo, hi)
+    m, r = g_n.shape[1], 0 if a_n is None else a_n.shape[1]
     lb_n, ub_n = np_(lb, (bsz, n)), np_(ub, (bsz, n))
     b_n = None if ball is None else np_(ball, (bsz,))
     pen_n = None if penalty is None else np_(penalty, (bsz,))
