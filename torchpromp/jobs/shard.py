@@ -207,7 +207,7 @@ def _lift_all(model: Model, plane: Tensor, plane_dot: Tensor, obs3: Tensor, radi
     branch = _preferred_branch(model, plane, obs3, radii)
     first = _lift(model, plane, plane_dot, obs3, radii, branch)
     out = {"q": first.q, "qd": first.qd, "swivel": first.swivel, "branch": branch,
-           "score": _lift_score(first)}
+           "score": _lift_score(first), "margin": first.margin.amin(-1)}
     redo = (feasible & (out["score"] < -1e-6)).nonzero().squeeze(-1)
     if redo.numel() == 0 or model.arm_points is None:
         return out
@@ -223,6 +223,7 @@ def _lift_all(model: Model, plane: Tensor, plane_dot: Tensor, obs3: Tensor, radi
         out["q"][dst], out["qd"][dst], out["swivel"][dst] = again.q[better], \
             again.qd[better], again.swivel[better]
         out["branch"][dst], out["score"][dst] = again_branch[better], score[better]
+        out["margin"][dst] = again.margin.amin(-1)[better]
     return out
 
 
@@ -314,7 +315,8 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
         status = ["TARGET_MISSED" if b else s for s, b in zip(status, missed.tolist(),
                                                               strict=True)]
         feasible = feasible & ~missed
-        ee = model.kin.flange_position(q)
+        # the closed form puts the flange on the plane path exactly (tests: FK to 1e-12)
+        ee = torch.cat([plane, torch.full_like(plane[..., :1], h)], -1)
         m, c = dist.marginals(t)
         std = c.diagonal(dim1=-2, dim2=-1).clamp_min(0).sqrt()
         tube = (torch.cat([m, torch.full_like(m[..., :1], h)], -1),
@@ -336,7 +338,13 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
     if recipe.obstacles.count:
         # every recorded frame is checked with the true geometry, whatever the solver
         # promised (paper mode holds the clearance at one time only)
-        if model.arm_points is not None:
+        if recipe.lifted and model.arm_points is not None:  # the lift's every-frame margin
+            margin = lifted["margin"].clone()
+            lost_q = ~torch.isfinite(margin)  # out of reach: the recorded (zeroed) joints'
+            if bool(lost_q.any()):
+                margin[lost_q] = arm_margin(model, q[lost_q], obs3[lost_q],
+                                            radii[lost_q]).amin(-1)
+        elif model.arm_points is not None:
             margin = arm_margin(model, q, obs3, radii).amin(-1)
         elif model.kin is not None:
             margin = clearance_margin(ee, obs, radii, recipe)
