@@ -55,7 +55,7 @@ def main() -> None:
 
     def uncached(fn):
         def run():
-            prior._chol_cache = None
+            prior._kept.clear()
             return fn()
         return run
 

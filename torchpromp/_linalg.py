@@ -11,6 +11,7 @@ __all__ = [
     "as_tensor_like",
     "batch_mv",
     "check_finite",
+    "check_lower_cholesky",
     "check_psd",
     "check_symmetric",
     "gaussian_kl",
@@ -89,7 +90,9 @@ def as_tensor_like(x, ref: Tensor, name: str, validate: bool | None = None) -> T
         if x.is_complex() or (x.is_floating_point() and x.ndim > 0
                               and torch.promote_types(x.dtype, ref.dtype) != ref.dtype):
             raise TypeError(f"{name} has dtype {x.dtype}, which does not convert losslessly to "
-                            f"the model's {ref.dtype}: convert one of them explicitly")
+                            f"the model's {ref.dtype}: convert one of them explicitly "
+                            f"(model.to({x.dtype}), or fit it with ProMP.fit(..., "
+                            f"dtype={x.dtype}); or {name}.to({ref.dtype}))")
         x = x.to(ref.dtype)
     if _resolve(validate):
         check_finite(x, name)
@@ -108,6 +111,10 @@ def batch_mv(a: Tensor, v: Tensor) -> Tensor:
 
 def check_finite(x: Tensor, name: str) -> None:
     """Raise a ValueError naming ``name`` unless every value of ``x`` is finite."""
+    # the sum is finite when every value is (a NaN or inf propagates): one reduction
+    # instead of a bool tensor of x's size; only an overflowing sum needs the full check
+    if x.numel() and bool(torch.isfinite(x.detach().sum())):
+        return
     if not torch.isfinite(x).all():
         raise ValueError(f"{name} must be finite (it contains NaN or inf)")
 
@@ -125,15 +132,39 @@ def check_symmetric(a: Tensor, name: str) -> None:
         raise ValueError(f"{name} must be symmetric (max |A - A^T| = {err.max().item():.3g})")
 
 
-def check_psd(a: Tensor, name: str) -> None:
-    """Raise unless ``a`` is symmetric positive semi-definite up to round-off."""
+def check_psd(a: Tensor, name: str) -> Tensor | None:
+    """Raise unless ``a`` is symmetric positive semi-definite up to round-off.
+
+    One ``cholesky_ex`` of the whole batch decides for the positive-definite elements;
+    only those where it fails get an eigen-check (semi-definite ones pass, indefinite
+    ones raise). Returns the Cholesky factor ``(*b, n, n)`` when every element
+    factorised (callers keep it), else None.
+    """
     check_finite(a, name)
     check_symmetric(a, name)
-    lo = torch.linalg.eigvalsh(symmetrize(a).detach()).amin(-1)
-    if (lo < -_tol(a) * a.shape[-1]).any():
+    # the factor of symmetrize(a), as robust_cholesky computes it (the same bits)
+    chol, info = torch.linalg.cholesky_ex(symmetrize(a))
+    failed = info > 0
+    if not bool(failed.any()):
+        return chol
+    bad = a.detach()[failed] if a.ndim > 2 else a.detach()
+    lo = torch.linalg.eigvalsh(symmetrize(bad)).amin(-1)
+    if (lo < -_tol(bad) * a.shape[-1]).any():
         raise ValueError(
             f"{name} must be positive semi-definite (smallest eigenvalue {lo.min().item():.3g})"
         )
+    return None
+
+
+def check_lower_cholesky(a: Tensor, name: str) -> None:
+    """Raise unless ``a (*b, n, n)`` is lower triangular with a positive diagonal (a
+    Cholesky factor, as ``MultivariateNormal(scale_tril=...)`` takes)."""
+    check_finite(a, name)
+    x = a.detach()
+    if bool(x.triu(1).any()):
+        raise ValueError(f"{name} must be lower triangular (it has entries above the diagonal)")
+    if bool((x.diagonal(dim1=-2, dim2=-1) <= 0).any()):
+        raise ValueError(f"{name} must have a positive diagonal (a Cholesky factor)")
 
 
 def robust_cholesky(a: Tensor, name: str = "covariance", jitter: float | None = None,
@@ -250,13 +281,21 @@ def gaussian_kl(mean_p: Tensor, chol_p: Tensor, mean_q: Tensor, chol_q: Tensor) 
     return 0.5 * (a.square().sum((-2, -1)) + b.square().sum(-1) - k) + logdet_q - logdet_p
 
 
-def version_key(tensors: tuple[Tensor | None, ...]) -> tuple | None:
+def version_key(tensors: tuple[Tensor | None, ...], keep_graph: bool = False) -> tuple | None:
     """What a factor cached from ``tensors`` depends on: the tensors (by identity) and
     their in-place version counters; None where nothing may be cached (under
-    ``torch.compile``, ``vmap``, or when a tensor carries a graph)."""
+    ``torch.compile``, ``vmap``, or when a tensor carries a graph).
+
+    ``keep_graph``: a factor with a graph may be kept when no tensor is a leaf that
+    requires grad (the tensors are outputs of a network, rebuilt every step, as
+    ``MultivariateNormal`` keeps its ``scale_tril``); a leaf (an ``nn.Parameter``) is
+    stepped in place between backward passes, and a kept graph would be stale.
+    """
     if torch.compiler.is_compiling():
         return None
-    if torch.is_grad_enabled() and any(x is not None and x.requires_grad for x in tensors):
+    if torch.is_grad_enabled() and any(
+            x is not None and x.requires_grad and (x.is_leaf or not keep_graph)
+            for x in tensors):
         return None
     try:
         return tuple((x, x._version, x.data_ptr()) if x is not None else None for x in tensors)

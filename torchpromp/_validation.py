@@ -8,7 +8,7 @@ import warnings
 import torch
 from torch import Tensor, nn
 
-from ._linalg import as_tensor_like, check_finite, check_psd
+from ._linalg import as_tensor_like, check_finite, check_lower_cholesky, check_psd
 
 __all__ = ["ViaPointShapeWarning"]
 
@@ -27,29 +27,41 @@ def _warn_ambiguous(k: int, m: int) -> None:
         ViaPointShapeWarning, stacklevel=3)
 
 
-def _validate_params(mean, cov, basis, duration, noise_cov, cov_factor) -> None:
+def _validate_params(mean, cov, basis, duration, noise_cov, cov_factor, scale_tril=None
+                     ) -> tuple[Tensor | None, Tensor | None]:
+    """Check a ProMP's parameters; ``cov`` or ``scale_tril`` is given (the other None).
+
+    Returns the Cholesky factors of ``cov`` and ``noise_cov`` where their PSD checks
+    produced them (every element positive definite), so that the ProMP keeps them;
+    else None.
+    """
     if mean.ndim < 1:
         raise ValueError("mean must have shape (*B, n)")
     n = mean.shape[-1]
     if n % basis.n_basis != 0:
         raise ValueError(f"mean has {n} weights, not a multiple of n_basis={basis.n_basis}")
-    if cov.ndim < 2 or cov.shape[-2:] != (n, n):
-        raise ValueError(f"cov must have shape (*B, {n}, {n}), got {tuple(cov.shape)}")
-    for name, x in (("cov", cov), ("noise_cov", noise_cov), ("cov_factor", cov_factor)):
+    name, s = ("cov", cov) if scale_tril is None else ("scale_tril", scale_tril)
+    if s.ndim < 2 or s.shape[-2:] != (n, n):
+        raise ValueError(f"{name} must have shape (*B, {n}, {n}) (with optional leading batch "
+                         f"dimensions), got {tuple(s.shape)}")
+    for xname, x in ((name, s), ("noise_cov", noise_cov), ("cov_factor", cov_factor)):
         if x is None:
             continue
         if x.dtype != mean.dtype:
-            raise TypeError(f"{name} has dtype {x.dtype} but mean has {mean.dtype}")
+            raise TypeError(f"{xname} has dtype {x.dtype} but mean has {mean.dtype}")
         if x.device != mean.device:
-            raise ValueError(f"{name} is on {x.device} but mean is on {mean.device}")
+            raise ValueError(f"{xname} is on {x.device} but mean is on {mean.device}")
     try:
-        torch.broadcast_shapes(mean.shape[:-1], cov.shape[:-2])
+        torch.broadcast_shapes(mean.shape[:-1], s.shape[:-2])
     except RuntimeError:
-        raise ValueError(f"mean {tuple(mean.shape)} and cov {tuple(cov.shape)} batch shapes "
+        raise ValueError(f"mean {tuple(mean.shape)} and {name} {tuple(s.shape)} batch shapes "
                          "do not broadcast") from None
     check_finite(mean, "mean")
-    if cov_factor is None:
-        check_psd(cov, "cov")
+    chol = None
+    if scale_tril is not None:
+        check_lower_cholesky(scale_tril, "scale_tril")
+    elif cov_factor is None:
+        chol = check_psd(cov, "cov")
     else:
         check_finite(cov, "cov")
         check_finite(cov_factor, "cov_factor")
@@ -61,7 +73,8 @@ def _validate_params(mean, cov, basis, duration, noise_cov, cov_factor) -> None:
         d = n // basis.n_basis
         if noise_cov.shape != (d, d):
             raise ValueError(f"noise_cov must have shape ({d}, {d}), got {tuple(noise_cov.shape)}")
-        check_psd(noise_cov, "noise_cov")
+        return chol, check_psd(noise_cov, "noise_cov")
+    return chol, None
 
 
 def _param_like(x, mean: Tensor, name: str) -> Tensor:

@@ -18,15 +18,19 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from ._linalg import robust_cholesky
+from ._linalg import robust_cholesky, symmetrize
 
 __all__ = [
     "OBSERVE",
     "apply_observation",
+    "block_marginal_cov",
     "condition_factors",
     "dense_cov",
     "marginal_variance",
     "observation_rows",
+    "tril_marginal_cov",
+    "tril_marginal_variance",
+    "whiten_weights",
 ]
 
 # Working-set target for the chunked CPU kernels below: small enough that a
@@ -204,6 +208,66 @@ def _chunk(numel_per_item: int, x: Tensor, budget: int | None = None) -> int:
     if x.device.type != "cpu":  # no cache to fit; just bound the scratch memory
         budget = max(budget, 2**28)
     return max(1, budget // max(1, numel_per_item * x.element_size()))
+
+
+def whiten_weights(x: Tensor, chol_r: Tensor, chol_phi: Tensor) -> Tensor:
+    """``A x`` over the row index of ``x (*, n, c)``, with ``A W = L_R^-1 W L_Phi`` on the
+    DoF-major weights ``W (d, Nf)`` of each column: the square root ``A^T A = R^-1
+    kron Phi^T Phi`` of a trajectory's information ``H^T (I_T kron R^-1) H`` (``R =
+    L_R L_R^T`` (d, d), ``Phi^T Phi = L_Phi L_Phi^T`` (Nf, Nf))."""
+    d, nf = chol_r.shape[-1], chol_phi.shape[-1]
+    w = x.unflatten(-2, (d, nf)).movedim(-1, -3)  # (*, c, d, Nf)
+    w = torch.linalg.solve_triangular(chol_r, w, upper=False) @ chol_phi
+    return w.movedim(-3, -1).flatten(-3, -2)
+
+
+def _dof_blocks(x: Tensor, n_dof: int, dofs: Tensor | None) -> Tensor:
+    """``x (*c, n, k)`` -> DoF-major view ``(*c, m, Nf, k)`` of the observed DoF."""
+    xv = x.unflatten(-2, (n_dof, -1))
+    return xv if dofs is None else xv.index_select(-3, dofs)
+
+
+def block_marginal_cov(base: Tensor, rows: Tensor, n_dof: int, dofs: Tensor | None = None
+                       ) -> Tensor:
+    """``H_t C H_t^T`` per time for a dense ``C (*c, n, n)``, by its DoF blocks.
+
+    With ``H_t = I_d kron phi_t`` (per row kind) the ``(i, j)`` entry is
+    ``phi_t^T C_ij phi_t``: rows ``(T, R, Nf)`` -> ``(*c, T, R m, R m)`` ordered
+    (row kind, DoF), no dense ``H``. Exactly symmetric.
+    """
+    nf = rows.shape[-1]
+    t_len, r = rows.shape[:2]
+    cv = base.unflatten(-1, (n_dof, nf)).unflatten(-3, (n_dof, nf))  # (*c, i, f, j, g)
+    if dofs is not None:
+        cv = cv.index_select(-4, dofs).index_select(-2, dofs)
+    m = cv.shape[-2]
+    # (T, R, f), (*c, i, f, j, g), (T, S, g) -> (*c, T, R, i, S, j); torch contracts f
+    # first, one GEMM whose output is already time-major for the per-time g contraction
+    out = torch.einsum("trf,...ifjg,tsg->...trisj", rows, cv, rows)
+    out = out.reshape(*out.shape[:-5], t_len, r * m, r * m)
+    return symmetrize(out)
+
+
+def tril_marginal_cov(tril: Tensor, rows: Tensor, n_dof: int, dofs: Tensor | None = None
+                      ) -> Tensor:
+    """``H_t L L^T H_t^T`` per time from a factor ``L (*c, n, k)``: ``A_t = H_t L`` by
+    its DoF blocks, then ``A_t A_t^T``. rows ``(T, R, Nf)`` -> ``(*c, T, R m, R m)``."""
+    lv = _dof_blocks(tril, n_dof, dofs)  # (*c, m, Nf, k)
+    # (T, R, Nf), (*c, m, Nf, k) -> (*c, T, R, m, k) -> (*c, T, R m, k)
+    a = torch.einsum("trf,...ifk->...trik", rows, lv).flatten(-3, -2)
+    return a @ a.mT
+
+
+def tril_marginal_variance(tril: Tensor, rows: Tensor, n_dof: int) -> Tensor:
+    """Per-DoF variances ``phi_t^T L_j L_j^T phi_t`` from a factor ``L (*c, n, k)``
+    (``L_j``: the ``Nf`` rows of DoF ``j``): rows ``(T, Nf)`` -> ``(*c, T, d)``.
+
+    Only the diagonal DoF blocks ``L_j L_j^T (Nf, Nf)`` are formed (``d Nf^2 k`` per
+    element, against ``n^2 k`` for ``L L^T``)."""
+    lv = tril.unflatten(-2, (n_dof, -1))  # (*c, d, Nf, k)
+    blocks = lv @ lv.mT  # (*c, d, Nf, Nf)
+    # (T, Nf), (*c, d, Nf, Nf), (T, Nf) -> (*c, T, d)
+    return torch.einsum("tf,...jfg,tg->...tj", rows, blocks, rows)
 
 
 def marginal_variance(base: Tensor, factor: Tensor | None, rows: Tensor, n_dof: int) -> Tensor:

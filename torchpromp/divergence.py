@@ -24,6 +24,7 @@ from torch import Tensor
 
 from ._linalg import _resolve, gaussian_kl, noise_matrix, robust_cholesky
 from .blending import _check_same_space
+from .conditioning import whiten_weights
 from .promp import ProMP
 
 __all__ = ["kl_divergence"]
@@ -99,10 +100,11 @@ def whiten_gaussian(mean: Tensor, cov: Tensor, chol_r: Tensor, chol_phi: Tensor
     """``A mu`` ``(*, n)`` and ``A Sigma A^T + I`` ``(*, n, n)`` for DoF-major weights
     (``A`` from :func:`trajectory_whitener`)."""
     n = mean.shape[-1]
-    cols = _apply_a(cov, chol_r, chol_phi)  # A Sigma
-    out = _apply_a(cols.mT, chol_r, chol_phi)  # A Sigma A^T
+    cols = whiten_weights(cov, chol_r, chol_phi)  # A Sigma
+    out = whiten_weights(cols.mT, chol_r, chol_phi)  # A Sigma A^T
     eye = torch.eye(n, dtype=mean.dtype, device=mean.device)
-    return _apply_a(mean.unsqueeze(-1), chol_r, chol_phi).squeeze(-1), 0.5 * (out + out.mT) + eye
+    mean_w = whiten_weights(mean.unsqueeze(-1), chol_r, chol_phi).squeeze(-1)
+    return mean_w, 0.5 * (out + out.mT) + eye
 
 
 def _whitened(p: ProMP, chol_r: Tensor, chol_phi: Tensor) -> tuple[Tensor, Tensor]:
@@ -110,17 +112,9 @@ def _whitened(p: ProMP, chol_r: Tensor, chol_phi: Tensor) -> tuple[Tensor, Tenso
     mean, base = p.mean, p.cov_base
     m, c = whiten_gaussian(mean, base, chol_r, chol_phi)
     if p.cov_factor is not None:
-        av = _apply_a(p.cov_factor, chol_r, chol_phi)  # (*, n, r)
+        av = whiten_weights(p.cov_factor, chol_r, chol_phi)  # (*, n, r)
         c = c - av @ av.mT
     return m, c
-
-
-def _apply_a(x: Tensor, chol_r: Tensor, chol_phi: Tensor) -> Tensor:
-    """``A x`` over the row index of ``x (*, n, c)``: ``L_R^-1 W L_Phi`` per column."""
-    d, nf = chol_r.shape[-1], chol_phi.shape[-1]
-    w = x.unflatten(-2, (d, nf)).movedim(-1, -3)  # (*, c, d, Nf)
-    w = torch.linalg.solve_triangular(chol_r, w, upper=False) @ chol_phi
-    return w.movedim(-3, -1).flatten(-3, -2)
 
 
 def _noise(p: ProMP, q: ProMP | None, noise, d: int) -> Tensor:

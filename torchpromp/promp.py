@@ -33,10 +33,14 @@ from .conditioning import (
     apply_observation,
     as_index,
     block_diag_cov,
+    block_marginal_cov,
     condition_factors,
     dense_cov,
     marginal_variance,
     observation_rows,
+    tril_marginal_cov,
+    tril_marginal_variance,
+    whiten_weights,
 )
 from .estimation import fit_weights
 
@@ -54,20 +58,31 @@ class ProMP(nn.Module):
         Weight mean ``(*B, n)`` with ``n = n_dof * basis.n_basis``.
     cov:
         Weight covariance ``(*B, n, n)`` (broadcasts against ``mean``), symmetric PSD.
+        Give either ``cov`` or ``scale_tril``.
     basis:
-        The :class:`GaussianBasis` shared by all DoF.
+        The :class:`GaussianBasis` shared by all DoF (required).
     duration:
         Length of the movement; phase is ``z = t / duration``.
     noise_cov:
         Observation noise ``Sigma_y`` ``(d, d)`` added to every trajectory marginal
         (Eq. 1), or None for none.
+    scale_tril:
+        Instead of ``cov``: a lower-triangular factor ``L (*B, n, n)`` with a positive
+        diagonal, ``Sigma = L L^T``, as ``MultivariateNormal(scale_tril=...)`` takes it
+        (what a network that predicts a covariance outputs). It is used as it is:
+        marginals, variances, samples and log-densities work from ``L`` (no ``L L^T``
+        in their paths, no re-factorisation); :attr:`cov` forms ``L L^T`` when asked.
     cov_factor:
         Optional low-rank downdate ``V (*B, n, r)``: the covariance is then
         ``cov - V V^T``. Conditioning returns posteriors in this form, so that many
         posteriors of one prior share its dense ``cov``; :attr:`cov` materialises.
     validate:
         Check shapes, finiteness and PSD-ness of the constructor's inputs (default:
-        ``validate_args``; pass False only for inputs known to be valid).
+        ``validate_args``; pass False only for inputs known to be valid). The PSD check
+        of ``cov`` is one batched ``cholesky_ex`` (an eigen-check only for the elements
+        where it fails, the semi-definite ones); its factor is kept for later calls
+        (:attr:`scale_tril`). ``scale_tril`` is checked lower triangular with a positive
+        diagonal, without any factorisation.
     validate_args:
         Check the values of every method's inputs (finite, times within the
         duration, PSD covariances). None (default) follows the global
@@ -79,14 +94,15 @@ class ProMP(nn.Module):
     are converted to ``mean``'s dtype; a lossy conversion is refused
     (:func:`torchpromp._linalg.as_tensor_like`).
 
-    State (``state_dict``): ``mean``, ``cov_base``, ``cov_factor`` (when present),
+    State (``state_dict``): ``mean``, ``cov_base`` (or ``cov_tril`` when built from
+    ``scale_tril``), ``cov_factor`` (when present),
     ``noise_cov`` (when present), ``duration`` and the basis' ``centers``/``width``.
     Those given as ``nn.Parameter`` are registered as parameters (so
     ``promp.parameters()`` can be optimised), the others as buffers.
     """
 
     mean: Tensor
-    cov_base: Tensor
+    cov_tril: Tensor | None
     cov_factor: Tensor | None
     noise_cov: Tensor | None
     duration: Tensor
@@ -94,11 +110,12 @@ class ProMP(nn.Module):
     def __init__(
         self,
         mean: Tensor,
-        cov: Tensor,
-        basis: GaussianBasis,
+        cov: Tensor | None = None,
+        basis: GaussianBasis | None = None,
         duration: float | Tensor = 1.0,
         noise_cov: Tensor | None = None,
         *,
+        scale_tril: Tensor | None = None,
         cov_factor: Tensor | None = None,
         validate: bool | None = None,
         validate_args: bool | None = None,
@@ -112,26 +129,44 @@ class ProMP(nn.Module):
             raise TypeError(f"mean must be a floating-point tensor, got {mean.dtype}")
         if validate_args is not None and not isinstance(validate_args, bool):
             raise TypeError(f"validate_args must be None or a bool, got {validate_args!r}")
+        if (cov is None) == (scale_tril is None):
+            raise ValueError("pass exactly one of cov (a covariance) and scale_tril (its "
+                             "lower Cholesky factor)")
+        if scale_tril is not None and cov_factor is not None:
+            raise ValueError("cov_factor downdates a dense cov; it cannot go with scale_tril")
         self.validate_args = validate_args
         check = _resolve(validate_args if validate is None else validate)
         # lower-precision covariances (a float32 torch.eye as noise) promote losslessly
-        cov = _param_like(cov, mean, "cov")
+        if cov is not None:
+            cov = _param_like(cov, mean, "cov")
+        if scale_tril is not None:
+            scale_tril = _param_like(scale_tril, mean, "scale_tril")
         noise_cov = None if noise_cov is None else _param_like(noise_cov, mean, "noise_cov")
         if cov_factor is not None:
             cov_factor = _param_like(cov_factor, mean, "cov_factor")
         duration = as_tensor_like(duration, mean, "duration", validate=False)
+        chol = noise_chol = None
         if check:
-            _validate_params(mean, cov, basis, duration, noise_cov, cov_factor)
+            chol, noise_chol = _validate_params(mean, cov, basis, duration, noise_cov, cov_factor,
+                                    scale_tril)
         self.basis = basis
+        self._kept: dict[str, tuple] = {}  # derived tensors: name -> (key, graph, value)
         # nn.Parameters stay parameters (promp.parameters() feeds an optimiser); the
         # rest are buffers, so .to() and state_dict() carry them either way
-        for name, x in (("mean", mean), ("cov_base", cov), ("cov_factor", cov_factor),
+        for name, x in (("mean", mean), ("cov_tril", scale_tril), ("cov_factor", cov_factor),
                         ("noise_cov", noise_cov), ("duration", duration)):
             if isinstance(x, nn.Parameter):
                 self.register_parameter(name, x)
             else:
                 self.register_buffer(name, x)
-        self._chol_cache: tuple | None = None
+        if cov is not None:
+            # cov_base is a property (it derives L L^T for a scale_tril ProMP), so it is
+            # stored past register_buffer's clash check; state_dict/.to()/load see it
+            (self._parameters if isinstance(cov, nn.Parameter) else self._buffers)["cov_base"] = cov
+            if chol is not None:  # the validation's factor, kept for later calls
+                self._keep("chol", (cov, None), chol)
+        if noise_chol is not None:
+            self._keep("noise_chol", (noise_cov,), noise_chol)
 
     # ------------------------------------------------------------------ shapes
     @property
@@ -148,7 +183,7 @@ class ProMP(nn.Module):
 
     @property
     def batch_shape(self) -> torch.Size:
-        shapes = [self.mean.shape[:-1], self.cov_base.shape[:-2]]
+        shapes = [self.mean.shape[:-1], self._cov_param.shape[:-2]]
         if self.cov_factor is not None:
             shapes.append(self.cov_factor.shape[:-2])
         return torch.broadcast_shapes(*shapes)
@@ -162,27 +197,68 @@ class ProMP(nn.Module):
         return self.mean.device
 
     @property
+    def _cov_param(self) -> Tensor:
+        """The stored covariance parameter: ``cov_base`` or ``cov_tril``."""
+        x = self._parameters.get("cov_base")
+        if x is None:
+            x = self._buffers.get("cov_base")
+        return self.cov_tril if x is None else x
+
+    @property
+    def cov_base(self) -> Tensor:
+        """The base ``C (*B, n, n)`` of ``Sigma = C - V V^T`` (``V``: :attr:`cov_factor`);
+        for a ProMP built from ``scale_tril``, ``L L^T``, formed on first use and kept."""
+        x = self._cov_param
+        if self.cov_tril is None:
+            return x
+        return self._derive("tril_cov", (x,), lambda: symmetrize(x @ x.mT))
+
+    @property
     def cov(self) -> Tensor:
         """Dense weight covariance ``(*B, n, n)`` (materialised from the factors, in
         cache-sized chunks: for thousands of posteriors this is memory-bound)."""
         return dense_cov(self.cov_base, self.cov_factor, self.batch_shape)
+
+    def _keep(self, name: str, tensors: tuple, value: Tensor) -> None:
+        """Keep ``value``, derived from ``tensors``, until one of them changes."""
+        key = version_key(tensors, keep_graph=True)
+        if key is not None:
+            self._kept[name] = (key, value.requires_grad, value)
+
+    def _derive(self, name: str, tensors: tuple, compute) -> Tensor:
+        """``compute()``, kept across calls while ``tensors`` are unchanged (identity and
+        in-place version). A kept value without a graph is not reused where one is
+        needed (it was computed under ``no_grad``)."""
+        key = version_key(tensors, keep_graph=True)
+        kept = self._kept.get(name)
+        graph = torch.is_grad_enabled() and any(x is not None and x.requires_grad
+                                                for x in tensors)
+        if (key is not None and kept is not None and kept[1] == graph
+                and same_version_key(kept[0], key)):
+            return kept[2]
+        value = compute()
+        if key is not None:
+            self._kept[name] = (key, value.requires_grad, value)
+        return value
 
     @property
     def _checks(self) -> bool:
         """Whether value checks run (this ProMP's ``validate_args``, else the global)."""
         return _resolve(self.validate_args)
 
-    def _derived(self, mean: Tensor, base: Tensor, factor: Tensor | None) -> ProMP:
+    def _derived(self, mean: Tensor, base: Tensor | None, factor: Tensor | None,
+                 scale_tril: Tensor | None = None) -> ProMP:
         """A ProMP sharing this one's basis, duration, noise and validation setting."""
         return ProMP(mean, base, self.basis, self.duration, self.noise_cov,
-                     cov_factor=factor, validate=False, validate_args=self.validate_args)
+                     scale_tril=scale_tril, cov_factor=factor, validate=False,
+                     validate_args=self.validate_args)
 
     def _apply(self, fn, recurse=True):
         # .to()/.float()/.cuda() convert submodules in place, and derived ProMPs share
         # their prior's basis: convert a private copy, or posterior.to(torch.float32)
         # would silently round the prior's centres to float32 too.
         self.basis = copy.deepcopy(self.basis)
-        self._chol_cache = None
+        self._kept = {}
         return super()._apply(fn, recurse)
 
     @classmethod
@@ -190,15 +266,17 @@ class ProMP(nn.Module):
         """Rebuild a ProMP, basis included, from :meth:`state_dict` (whatever its batch
         shape and whether or not it has a ``cov_factor``). ``load_state_dict`` needs a
         module of exactly the same shapes; this does not."""
-        missing = {"mean", "cov_base", "duration", "basis.centers", "basis.width"} - set(state)
+        missing = {"mean", "duration", "basis.centers", "basis.width"} - set(state)
+        if not {"cov_base", "cov_tril"} & set(state):
+            missing.add("cov_base")
         if missing:
             raise ValueError(f"state is missing {sorted(missing)}")
         centers = state["basis.centers"]
         basis = GaussianBasis(centers.numel(), width=float(state["basis.width"]),
                               centers=centers, dtype=centers.dtype, device=centers.device)
-        return cls(state["mean"], state["cov_base"], basis, state["duration"],
-                   state.get("noise_cov"), cov_factor=state.get("cov_factor"),
-                   validate=validate)
+        return cls(state["mean"], state.get("cov_base"), basis, state["duration"],
+                   state.get("noise_cov"), scale_tril=state.get("cov_tril"),
+                   cov_factor=state.get("cov_factor"), validate=validate)
 
     def __getitem__(self, index) -> ProMP:
         """Index the batch: ``p[i]``, ``p[:, 2]``, ``p[None]`` ... (event dims are
@@ -210,11 +288,14 @@ class ProMP(nn.Module):
                              f"{index!r}: it has no batch dimension (index its mean/cov, "
                              "or add one with p[None])")
         mean = self.mean.expand(*b, self.n_weights)[index]
-        base = self.cov_base.expand(*b, *self.cov_base.shape[-2:])[index]
+        cov = self._cov_param
+        cov = cov.expand(*b, *cov.shape[-2:])[index]
         factor = self.cov_factor
         if factor is not None:
             factor = factor.expand(*b, *factor.shape[-2:])[index]
-        return self._derived(mean, base, factor)
+        if self.cov_tril is not None:
+            return self._derived(mean, None, None, scale_tril=cov)
+        return self._derived(mean, cov, factor)
 
     def extra_repr(self) -> str:
         return (f"n_dof={self.n_dof}, n_basis={self.n_basis}, "
@@ -279,9 +360,10 @@ class ProMP(nn.Module):
         """
         t = self._times(t)
         idx = as_index(dofs, self.n_dof, self.device)
-        rows = self._rows(t, observe).unsqueeze(-3)  # (T, 1, R, Nf): T queries, K = 1
-        mean = apply_observation(self.mean.unsqueeze(-2), rows, self.n_dof, idx)
-        cov = self._marginal_cov(rows, idx, diag=False)
+        rows = self._rows(t.reshape(-1), observe)  # (T, R, Nf)
+        # (*B, 1, n), (T, 1, R, Nf) -> (*B, T, R m)
+        mean = apply_observation(self.mean.unsqueeze(-2), rows.unsqueeze(-3), self.n_dof, idx)
+        cov = self._marginal_cov(rows, idx)
         if noise:
             cov = cov + self._noise_block(observe, idx)
         # the covariance may be shared by a batch of means: give it the batch shape too
@@ -290,8 +372,9 @@ class ProMP(nn.Module):
     def mean_trajectory(self, t) -> Tensor:
         """Mean positions ``(*B, T, d)`` at times ``t (T,)``."""
         t = self._times(t)
-        rows = self._rows(t, "position").unsqueeze(-3)
-        return apply_observation(self.mean.unsqueeze(-2), rows, self.n_dof)
+        phi = self._rows(t.reshape(-1), "position")[..., 0, :]  # (T, Nf)
+        # (*B, d, Nf), (T, Nf) -> (*B, T, d)
+        return torch.einsum("...jf,tf->...tj", self.mean.unflatten(-1, (self.n_dof, -1)), phi)
 
     def variance_trajectory(self, t, noise: bool = True) -> Tensor:
         """Per-DoF marginal position variances ``(*B, T, d)`` at times ``t (T,)``.
@@ -301,24 +384,21 @@ class ProMP(nn.Module):
         """
         t = self._times(t).reshape(-1)
         phi = self._rows(t, "position")[..., 0, :]  # (T, Nf)
-        # only the DoF-diagonal blocks of the base enter; the downdate in chunks
-        var = marginal_variance(self.cov_base, self.cov_factor, phi, self.n_dof)
+        if self.cov_tril is not None:  # the DoF-diagonal blocks L_j L_j^T only
+            var = tril_marginal_variance(self.cov_tril, phi, self.n_dof)
+        else:  # only the DoF-diagonal blocks of the base enter; the downdate in chunks
+            var = marginal_variance(self.cov_base, self.cov_factor, phi, self.n_dof)
         if noise and self.noise_cov is not None:
             var = var + self.noise_cov.diagonal()
         return var.expand(*self.batch_shape, *var.shape[-2:])
 
-    def _marginal_cov(self, rows: Tensor, idx: Tensor | None, diag: bool) -> Tensor:
-        """``H_t Sigma H_t^T`` per time for rows ``(T, 1, R, Nf)`` -> ``(*B, T, m, m)``
-        (or its diagonal ``(*B, T, m)``)."""
-        rows_b = rows.unsqueeze(-4)  # (T, 1, 1, R, Nf): broadcast over matrix rows
-        # (*Bc, 1, n, n) -> (*Bc, T, n, m) -> (*Bc, T, m, m)
-        u = apply_observation(self.cov_base.unsqueeze(-3), rows_b, self.n_dof, idx)
-        huh = apply_observation(u.mT, rows_b, self.n_dof, idx)
-        out = huh.diagonal(dim1=-2, dim2=-1) if diag else symmetrize(huh)
+    def _marginal_cov(self, rows: Tensor, idx: Tensor | None) -> Tensor:
+        """``H_t Sigma H_t^T`` per time for rows ``(T, R, Nf)`` -> ``(*B', T, m, m)``,
+        by the DoF blocks ``phi_t^T Sigma_ij phi_t`` (:mod:`~torchpromp.conditioning`)."""
+        # from scale_tril too: L L^T (kept) and its blocks beat (H_t L)(H_t L)^T per time
+        out = block_marginal_cov(self.cov_base, rows, self.n_dof, idx)
         if self.cov_factor is not None:
-            # (*Bv, 1, r, n) -> (*Bv, T, r, m)
-            hv = apply_observation(self.cov_factor.mT.unsqueeze(-3), rows_b, self.n_dof, idx)
-            out = out - (hv.square().sum(-2) if diag else hv.mT @ hv)
+            out = out - tril_marginal_cov(self.cov_factor, rows, self.n_dof, idx)
         return out
 
     def _noise_block(self, observe: str, idx: Tensor | None) -> Tensor | float:
@@ -335,41 +415,59 @@ class ProMP(nn.Module):
         return s
 
     # ----------------------------------------------------------------- weights
+    @property
     def scale_tril(self) -> Tensor:
-        """Cholesky factor ``(*B, n, n)`` of the weight covariance (jittered where
-        the covariance is only semi-definite).
+        """Lower Cholesky factor ``(*B', n, n)`` of the weight covariance (``B'``
+        broadcasts to the batch shape; jittered where the covariance is only
+        semi-definite, e.g. after hard via-points: see :func:`robust_cholesky`).
 
-        Computed once and kept, like ``MultivariateNormal.scale_tril``: the cache is
-        keyed on the covariance tensors themselves and their in-place version
-        counters, so replacing them, ``load_state_dict``, ``.to()`` or an optimiser step
-        recompute it. A factor that carries an autograd graph is never kept (it would
-        hold a stale graph), nor one computed under ``vmap``/``torch.compile``.
+        The ``scale_tril`` the ProMP was built from, else computed once and kept, like
+        ``MultivariateNormal.scale_tril`` (the constructor's validation keeps the factor
+        of its PSD check): the cache is keyed on the covariance tensors themselves and
+        their in-place version counters, so replacing them, ``load_state_dict``,
+        ``.to()`` or an optimiser step recompute it. A factor with an autograd graph is
+        kept only when the covariance is not a leaf (a network's output: rebuilt every
+        step); for an ``nn.Parameter`` it is recomputed per call. Nothing is kept under
+        ``vmap``/``torch.compile``.
         """
-        key = version_key((self.cov_base, self.cov_factor))
-        cached = self._chol_cache
-        if key is not None and cached is not None and same_version_key(cached[0], key):
-            return cached[1]
+        if self.cov_tril is not None:
+            return self.cov_tril
+        return self._derive("chol", (self.cov_base, self.cov_factor), self._factorise)
+
+    @property
+    def _noise_tril(self) -> Tensor:
+        """Cholesky factor ``(d, d)`` of ``noise_cov``, kept like :attr:`scale_tril`."""
+        noise = self.noise_cov
+        return self._derive("noise_chol", (noise,), lambda: robust_cholesky(
+            noise, "noise_cov", validate=self._checks))
+
+    def _factorise(self) -> Tensor:
         # a factored posterior's round-off is relative to its prior's scale
         scale = None
         if self.cov_factor is not None:
             scale = self.cov_base.diagonal(dim1=-2, dim2=-1).mean(-1)
-        chol = robust_cholesky(self.cov, "the ProMP weight covariance", scale=scale,
+        return robust_cholesky(self.cov, "the ProMP weight covariance", scale=scale,
                                validate=self._checks)
-        if key is not None and not chol.requires_grad:
-            self._chol_cache = (key, chol)
-        return chol
 
+    @property
     def weight_distribution(self) -> MultivariateNormal:
-        """The weight distribution ``N(mu, Sigma)`` as a ``torch.distributions`` object."""
+        """The weight distribution ``N(mu, Sigma)`` as a ``MultivariateNormal`` (batch shape
+        ``B``, event ``(n,)``), on this ProMP's kept factor :attr:`scale_tril`.
+
+        A singular ``Sigma`` (a posterior on hard via-points) has no density in weight
+        space; its factor carries the tiny jitter of :attr:`scale_tril`, so
+        ``log_prob`` of this distribution is dominated by that jitter there. Score
+        trajectories instead (:meth:`at`), where the observation noise makes the
+        density exist."""
         return MultivariateNormal(self.mean.expand(*self.batch_shape, self.n_weights),
-                                  scale_tril=self.scale_tril())
+                                  scale_tril=self.scale_tril, validate_args=False)
 
     def rsample_weights(self, sample_shape: _ShapeLike = (),
                         generator: torch.Generator | None = None) -> Tensor:
         """Reparametrised weight samples ``(*S, *B, n)``."""
         shape = _size(sample_shape) + self.batch_shape + (self.n_weights,)
         eps = torch.randn(shape, dtype=self.dtype, device=self.device, generator=generator)
-        return self.mean + (self.scale_tril() @ eps.unsqueeze(-1)).squeeze(-1)
+        return self.mean + (self.scale_tril @ eps.unsqueeze(-1)).squeeze(-1)
 
     def rsample(self, t, sample_shape: _ShapeLike = (),
                 generator: torch.Generator | None = None) -> Tensor:
@@ -379,7 +477,7 @@ class ProMP(nn.Module):
         w = self.rsample_weights(sample_shape, generator)
         y = self.trajectory(w, t)
         if self.noise_cov is not None:
-            chol = robust_cholesky(self.noise_cov, "noise_cov", validate=self._checks)
+            chol = self._noise_tril
             eps = torch.randn(y.shape, dtype=self.dtype, device=self.device, generator=generator)
             y = y + eps @ chol.mT
         return y
@@ -418,20 +516,8 @@ class ProMP(nn.Module):
         is a position noise, and without noise the density of a long trajectory does
         not exist).
         """
-        if observe not in OBSERVE:
-            raise ValueError(f"observe must be one of {sorted(OBSERVE)}, got {observe!r}")
-        m = self.n_dof * len(OBSERVE[observe])
-        if noise is None:
-            if observe != "position":
-                raise ValueError(f"log_prob(observe={observe!r}) needs noise: the ({m}, {m}) "
-                                 "covariance of the observation noise per step")
-            if self.noise_cov is None:
-                raise ValueError("log_prob needs an observation noise: set noise_cov (e.g. "
-                                 "from_endpoints(..., noise_cov=...)) or pass noise")
-            noise = self.noise_cov
-        noise = self._tensor(noise, "noise")
-        if noise.shape != (m, m):
-            raise ValueError(f"noise must have shape ({m}, {m}), got {tuple(noise.shape)}")
+        noise = self._noise_matrix(observe, noise, "log_prob")
+        m = noise.shape[-1]
         t = self._times(t)
         y = self._tensor(y, "y")
         T, d, r = t.shape[-1], self.n_dof, len(OBSERVE[observe])
@@ -442,26 +528,77 @@ class ProMP(nn.Module):
                              f"observe={observe!r}, got {tuple(y.shape)}")
         rows = self._rows(t, observe)  # (T, R, Nf)
         resid = y - apply_observation(self.mean.unsqueeze(-2), rows.unsqueeze(-3), d)
-        chol_y = robust_cholesky(noise, "noise", validate=self._checks)
+        chol_y, chol_m, lw = self._woodbury(rows, noise)
         # R^-1 r per time step
         rinv_r = torch.cholesky_solve(resid.mT, chol_y).mT  # (*, T, m)
-        r_inv = torch.cholesky_solve(torch.eye(m, dtype=self.dtype, device=self.device), chol_y)
-        # H^T (I_T kron R^-1) H in DoF-major order, with R^-1 indexed (row kind, DoF):
-        # (R, d, R, d), (T, R, Nf), (T, R, Nf) -> (d, Nf, d, Nf) -> (n, n)
-        g = torch.einsum("rjsk,trf,tsg->jfkg", r_inv.reshape(r, d, r, d), rows, rows)
-        g = g.reshape(self.n_weights, self.n_weights)
-        lw = self.scale_tril()  # (*B, n, n)
-        eye = torch.eye(self.n_weights, dtype=self.dtype, device=self.device)
-        chol_m = robust_cholesky(eye + lw.mT @ g @ lw, "I + L^T H^T R^-1 H L",
-                                 validate=self._checks)
         # H^T R^-1 r: (*, T, R, d), (T, R, Nf) -> (*, d, Nf) -> (*, n)
         ht_r = torch.einsum("...trj,trf->...jf", rinv_r.unflatten(-1, (r, d)), rows).flatten(-2)
         c = torch.linalg.solve_triangular(chol_m, lw.mT @ ht_r.unsqueeze(-1),
                                           upper=False).squeeze(-1)
         quad = (resid * rinv_r).sum((-2, -1)) - c.square().sum(-1)
-        logdet = (T * 2.0 * chol_y.diagonal().log().sum()
-                  + 2.0 * chol_m.diagonal(dim1=-2, dim2=-1).log().sum(-1))
-        return -0.5 * (T * m * math.log(2 * math.pi) + logdet + quad)
+        return -0.5 * (T * m * math.log(2 * math.pi) + _logdet(T, chol_y, chol_m) + quad)
+
+    def _noise_matrix(self, observe: str, noise, caller: str) -> Tensor:
+        """The per-step observation noise ``R (m, m)`` of a trajectory density."""
+        if observe not in OBSERVE:
+            raise ValueError(f"observe must be one of {sorted(OBSERVE)}, got {observe!r}")
+        m = self.n_dof * len(OBSERVE[observe])
+        if noise is None:
+            if observe != "position":
+                raise ValueError(f"{caller}(observe={observe!r}) needs noise: the ({m}, {m}) "
+                                 "covariance of the observation noise per step")
+            if self.noise_cov is None:
+                raise ValueError(f"{caller} needs an observation noise: without it a trajectory "
+                                 "of T d > n values has no density; set noise_cov (e.g. "
+                                 "from_endpoints(..., noise_cov=...)) or pass noise")
+            return self.noise_cov
+        noise = self._tensor(noise, "noise")
+        if noise.shape != (m, m):
+            raise ValueError(f"noise must have shape ({m}, {m}), got {tuple(noise.shape)}")
+        return noise
+
+    def _woodbury(self, rows: Tensor, noise: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Factors of the trajectory covariance ``H Sigma H^T + I_T kron R`` in weight
+        space: ``L_R (m, m)``, ``L_M (*B, n, n)`` of ``M = I + L^T H^T (I kron R^-1) H L``
+        and the weight factor ``L (*B, n, n)`` (matrix determinant lemma and Woodbury).
+
+        rows ``(T, R, Nf)``. For one row kind (positions or velocities) with ``T >= Nf``,
+        ``H^T (I kron R^-1) H = R^-1 kron Phi^T Phi = A^T A`` with ``A W = L_R^-1 W
+        L_Phi`` on ``W (d, Nf)`` (DoF blocks: ``O(n^2 (d + Nf))`` instead of ``n^3``);
+        otherwise the ``(n, n)`` information matrix is formed by its DoF blocks.
+        """
+        d, n = self.n_dof, self.n_weights
+        t_len, r, nf = rows.shape
+        chol_y = (self._noise_tril if noise is self.noise_cov
+                  else robust_cholesky(noise, "noise", validate=self._checks))
+        lw = self.scale_tril  # (*B, n, n)
+        eye = torch.eye(n, dtype=self.dtype, device=self.device)
+        chol_phi = None
+        if r == 1 and t_len >= nf:
+            phi = rows[:, 0]
+            chol_phi, info = torch.linalg.cholesky_ex(phi.mT @ phi)
+            if self._checks and bool(info.any()):  # repeated times: the general form
+                chol_phi = None
+        if chol_phi is not None:
+            am = whiten_weights(lw, chol_y, chol_phi)  # A L (*B, n, n)
+            inner = am.mT @ am
+        else:
+            r_inv = torch.cholesky_solve(torch.eye(r * d, dtype=self.dtype, device=self.device),
+                                         chol_y)
+            # H^T (I_T kron R^-1) H in DoF-major order, with R^-1 indexed (row kind, DoF):
+            # (R, d, R, d), (T, R, Nf), (T, R, Nf) -> (d, Nf, d, Nf) -> (n, n)
+            g = torch.einsum("rjsk,trf,tsg->jfkg", r_inv.reshape(r, d, r, d), rows, rows)
+            inner = lw.mT @ g.reshape(n, n) @ lw
+        chol_m = robust_cholesky(eye + inner, "I + L^T H^T R^-1 H L", validate=self._checks)
+        return chol_y, chol_m, lw
+
+    def at(self, t, validate_args: bool | None = None):
+        """The trajectory distribution at times ``t (T,)`` as a
+        ``torch.distributions.Distribution`` (batch shape ``B``, event ``(T, d)``), the
+        observation noise included: see
+        :class:`~torchpromp.distributions.TrajectoryDistribution`."""
+        from .distributions import TrajectoryDistribution
+        return TrajectoryDistribution(self, t, validate_args=validate_args)
 
     # ------------------------------------------------------------ conditioning
     def condition(
@@ -563,6 +700,9 @@ class ProMP(nn.Module):
         ridge: float = 1e-6,
         cov_reg: float = 1e-6,
         noise: bool = True,
+        *,
+        dtype: torch.dtype | None = None,
+        trainable: bool = False,
     ) -> ProMP:
         """Fit from demonstrations (paper Section II-A).
 
@@ -580,11 +720,33 @@ class ProMP(nn.Module):
         the prior variance of the unseen directions). With ``noise``, ``Sigma_y`` is
         the covariance of the fit residuals divided by their degrees of freedom
         ``sum_k (T_k - tr(hat_k))``, so that it is unbiased (floored at ``1e-10 I``).
-        The dtype is that of the demonstrations (promoted across a list).
+        dtype: like every torch operation, the fit follows its inputs: the dtype of the
+        demonstrations (promoted across a list; float32 demonstrations give a float32
+        ProMP), unless ``dtype`` is given (e.g. ``torch.float64`` for float32 recordings
+        that will meet float64 network outputs): the demonstrations are then converted
+        before the fit.
+
+        trainable: the result holds ``mean`` and ``cov_base`` as buffers
+        (``parameters()`` is empty) unless ``trainable=True`` makes them
+        ``nn.Parameter`` objects (to refine the fit by gradient).
         """
+        if dtype is not None:
+            if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+                raise TypeError(f"dtype must be a floating torch.dtype or None, got {dtype!r}")
+            demos = (demos.to(dtype) if isinstance(demos, Tensor)
+                     else [torch.as_tensor(y).to(dtype) for y in demos])
         mean, cov, noise_cov, dur = fit_weights(t, demos, basis, duration, ridge, cov_reg,
                                                 noise)
+        if trainable:
+            mean, cov = nn.Parameter(mean), nn.Parameter(cov)
         return cls(mean, cov, basis, dur, noise_cov)
+
+
+def _logdet(t_len: int, chol_y: Tensor, chol_m: Tensor) -> Tensor:
+    """``log det(H Sigma H^T + I_T kron R) = T log det R + log det M`` from the factors
+    of :meth:`ProMP._woodbury` -> ``(*B,)``."""
+    return (t_len * 2.0 * chol_y.diagonal().log().sum()
+            + 2.0 * chol_m.diagonal(dim1=-2, dim2=-1).log().sum(-1))
 
 
 def _size(shape: _ShapeLike) -> torch.Size:

@@ -196,10 +196,10 @@ def test_jitter_for_a_singular_batch_element_leaves_the_others_alone(gen):
     cov = torch.stack([torch.zeros(3, 2, 2, dtype=F64),  # pinned: needs jitter
                        torch.eye(2, dtype=F64).expand(3, 2, 2)])  # comfortably SPD
     post = p.condition(t, y, cov)
-    batched = post.scale_tril()
+    batched = post.scale_tril
     torch.testing.assert_close(batched[1], torch.linalg.cholesky(post[1].cov), rtol=0,
                                atol=1e-15)
-    torch.testing.assert_close(batched[0], post[0].scale_tril(), rtol=0, atol=1e-15)
+    torch.testing.assert_close(batched[0], post[0].scale_tril, rtol=0, atol=1e-15)
 
 
 def test_log_prob_is_differentiable(gen):
@@ -285,7 +285,7 @@ def test_weight_distribution_is_the_weight_gaussian(gen):
     p = _prior(gen, batch=(2,))
     post = _posterior(p, gen)
     for q in (p, post):
-        dist = q.weight_distribution()
+        dist = q.weight_distribution
         assert isinstance(dist, MultivariateNormal)
         assert dist.batch_shape == q.batch_shape and dist.event_shape == (18,)
         torch.testing.assert_close(dist.mean, q.mean.expand(*q.batch_shape, 18), rtol=0, atol=0)
@@ -293,7 +293,7 @@ def test_weight_distribution_is_the_weight_gaussian(gen):
     w = torch.randn(2, 18, generator=gen, dtype=F64)
     expected = torch.stack([MultivariateNormal(p.mean[i], p.cov[i]).log_prob(w[i])
                             for i in range(2)])
-    torch.testing.assert_close(p.weight_distribution().log_prob(w), expected, **TOL)
+    torch.testing.assert_close(p.weight_distribution.log_prob(w), expected, **TOL)
 
 
 def test_indexing_selects_batch_elements(gen):

@@ -193,7 +193,7 @@ def tp_kl(*args, **kwargs):
 
 def test_kl_divergence_in_weight_space_equals_torch_distributions(gen):
     p, q = _prior(gen, batch=(3,)), _prior(gen)
-    want = torch.distributions.kl_divergence(p.weight_distribution(), q.weight_distribution())
+    want = torch.distributions.kl_divergence(p.weight_distribution, q.weight_distribution)
     torch.testing.assert_close(tp_kl(p, q, space="weights"), want, rtol=1e-10, atol=1e-10)
     pinned = p.condition(torch.linspace(0, 2, 5, dtype=F64)[None],
                          torch.zeros(1, 5, 2, dtype=F64))  # 10 hard constraints, n = 10
@@ -212,7 +212,7 @@ def test_kl_divergence_is_stable_for_hard_conditioned_contextual_promps():
     # the model is exact here: its weight-space KL is all jitter (thousands one way,
     # ~10 the other), the trajectory-space KL is round-off both ways
     kd = torch.distributions.kl_divergence
-    assert kd(model.weight_distribution(), exact.weight_distribution()).item() > 1.0
+    assert kd(model.weight_distribution, exact.weight_distribution).item() > 1.0
     assert tp_kl(model, exact).item() < 1e-8 and tp_kl(exact, model).item() < 1e-8
     assert tp_kl(exact, exact).item() == 0.0 and tp_kl(model, copy.deepcopy(model)).item() == 0.0
     # nearly equal ProMPs: nearly 0 both ways (the weight-space KL gave 3.67 and 100.6)
@@ -355,25 +355,25 @@ def test_parameters_given_as_nn_parameters_are_optimised(gen):
 # ------------------------------------------------ (a) the cached Cholesky factor
 def test_scale_tril_is_cached_and_invalidated_by_every_change(gen):
     p = _prior(gen)
-    chol = p.scale_tril()
-    assert p.scale_tril() is chol  # kept
+    chol = p.scale_tril
+    assert p.scale_tril is chol  # kept
     torch.testing.assert_close(chol, torch.linalg.cholesky(p.cov), rtol=0, atol=1e-14)
     # in place (version counter)
     p.cov_base.mul_(2.0)
-    torch.testing.assert_close(p.scale_tril(), torch.linalg.cholesky(p.cov), rtol=0, atol=1e-14)
+    torch.testing.assert_close(p.scale_tril, torch.linalg.cholesky(p.cov), rtol=0, atol=1e-14)
     # load_state_dict copies in place
     other = _prior(gen)
     p.load_state_dict(other.state_dict())
-    torch.testing.assert_close(p.scale_tril(), other.scale_tril(), rtol=0, atol=0)
+    torch.testing.assert_close(p.scale_tril, other.scale_tril, rtol=0, atol=0)
     # replacing the buffer
     p.cov_base = 3.0 * other.cov_base
-    torch.testing.assert_close(p.scale_tril(), 3.0**0.5 * other.scale_tril(), rtol=1e-14, atol=0)
+    torch.testing.assert_close(p.scale_tril, 3.0**0.5 * other.scale_tril, rtol=1e-14, atol=0)
     # .to() converts it
-    assert p.float().scale_tril().dtype == torch.float32
+    assert p.float().scale_tril.dtype == torch.float32
     # rsample and weight_distribution use the kept factor
     q = _prior(gen)
-    chol = q.scale_tril()
-    assert q.weight_distribution()._unbroadcasted_scale_tril is chol
+    chol = q.scale_tril
+    assert q.weight_distribution._unbroadcasted_scale_tril is chol
 
 
 def test_scale_tril_keeps_no_stale_graph(gen):
@@ -381,18 +381,18 @@ def test_scale_tril_keeps_no_stale_graph(gen):
     cov = torch.nn.Parameter(p.cov.clone())
     q = tp.ProMP(p.mean, cov, p.basis, p.duration, p.noise_cov)
     with torch.no_grad():
-        q.scale_tril()  # cached without a graph
-    chol = q.scale_tril()
+        assert not q.scale_tril.requires_grad  # cached without a graph
+    chol = q.scale_tril
     assert chol.requires_grad  # recomputed with a graph, not cached
-    assert q.scale_tril() is not chol
+    assert q.scale_tril is not chol
     chol.sum().backward()
     g_ref = torch.autograd.grad(torch.linalg.cholesky(cov).sum(), cov)[0]
     torch.testing.assert_close(cov.grad, g_ref, rtol=1e-10, atol=1e-12)
     # an optimiser step changes cov in place: the no-grad cache is invalidated
     with torch.no_grad():
-        before = q.scale_tril()
+        before = q.scale_tril
         cov.mul_(4.0)
-        torch.testing.assert_close(q.scale_tril(), 2.0 * before, rtol=1e-14, atol=0)
+        torch.testing.assert_close(q.scale_tril, 2.0 * before, rtol=1e-14, atol=0)
 
 
 # ---------------------------------------------------- 9. validation switch
