@@ -28,6 +28,7 @@ from .basis import GaussianBasis
 from .blending import product
 from .contextual import ContextualProMP, SyntheticData, synthesize
 from .control import FeedbackController
+from .distributions import TrajectoryDistribution
 from .divergence import kl_divergence
 from .policy_search import ContextualREPS
 from .prior import from_endpoints, min_jerk
@@ -61,6 +62,7 @@ __all__ = [
     "Recipe",
     "RecipeError",
     "SyntheticData",
+    "TrajectoryDistribution",
     "ViaPointShapeWarning",
     "__version__",
     "avoid",
