@@ -65,9 +65,15 @@ class ContextualProMP(nn.Module):
     with via-point targets at the exploration times: ``ctx(y (*Q, P, d),
     xi (*Q, P) | None) -> ProMP`` with batch shape ``Q``.
 
-    Parameters ``K_w (n, F)`` and ``Lambda (P, n, n)`` are ``nn.Parameter``\ s, so
-    the model composes with upstream modules that produce the context; the prior,
-    the exploration times and ``Sigma_s`` are buffers / submodules.
+    What trains: the fitted ``K_w (n, F)`` and ``Lambda (P, n, n)`` (and
+    ``Lambda_0``) are buffers by default, so ``parameters()`` of a fitted model (and of
+    a policy that holds one) is empty and an optimiser of the surrounding network
+    leaves the fit alone. ``trainable=True`` (constructor, :meth:`fit_synthetic`) or
+    :meth:`set_trainable` makes them ``nn.Parameter``\ s; :meth:`fit_autograd` and
+    :meth:`fit_demonstrations` leave them trainable (a model fitted by gradient is
+    meant to be trained on). Either way the model is differentiable in its inputs
+    (a network that produces the context), and ``state_dict`` holds the same keys.
+    The prior, the exploration times and ``Sigma_s`` are buffers / submodules.
 
     ``intercept=True`` (not in the paper) adds a constant term ``Lambda_0 (n, n)``
     to Eq. 13, ``Sigma^0 + K_w Sigma_s K_w^T + Lambda_0 + sum_p xi_p Lambda_p``, and
@@ -85,7 +91,8 @@ class ContextualProMP(nn.Module):
     feature_cov: Tensor
 
     def __init__(self, prior: ProMP, explore_t, degree: int = 3, combine: str = "product",
-                 sigma_lambda: float = 0.0, intercept: bool = False) -> None:
+                 sigma_lambda: float = 0.0, intercept: bool = False,
+                 trainable: bool = False) -> None:
         super().__init__()
         _check_degree(degree)
         if combine not in ("product", "exact"):
@@ -106,17 +113,36 @@ class ContextualProMP(nn.Module):
         self.register_buffer("explore_t", t)
         self.register_buffer("feature_cov", torch.zeros(f, f, dtype=prior.dtype,
                                                         device=prior.device))
-        self.K_w = nn.Parameter(torch.zeros(n, f, dtype=prior.dtype, device=prior.device))
-        self.Lambda = nn.Parameter(torch.zeros(n_p, n, n, dtype=prior.dtype,
-                                               device=prior.device))
         self.intercept = bool(intercept)
-        if self.intercept:
-            self.Lambda_0 = nn.Parameter(torch.zeros(n, n, dtype=prior.dtype,
-                                                     device=prior.device))
-        else:
-            self.register_parameter("Lambda_0", None)
+        like = dict(dtype=prior.dtype, device=prior.device)
+        self.register_buffer("K_w", torch.zeros(n, f, **like))
+        self.register_buffer("Lambda", torch.zeros(n_p, n, n, **like))
+        self.register_buffer("Lambda_0", torch.zeros(n, n, **like) if self.intercept else None)
+        self.set_trainable(trainable)
         self.psd_repairs = 0
         self.evaluations = 0
+
+    def set_trainable(self, trainable: bool = True) -> ContextualProMP:
+        """Hold ``K_w``, ``Lambda`` (and ``Lambda_0``) as ``nn.Parameter`` objects (``True``:
+        ``parameters()`` yields them) or as buffers (``False``); values and
+        ``state_dict`` keys are unchanged. Returns ``self``."""
+        if not isinstance(trainable, bool):
+            raise TypeError(f"trainable must be a bool, got {trainable!r}")
+        for name in ("K_w", "Lambda", "Lambda_0"):
+            x = getattr(self, name)
+            delattr(self, name)
+            if x is None:
+                self.register_buffer(name, None)
+            elif trainable:
+                self.register_parameter(name, nn.Parameter(x.detach()))
+            else:
+                self.register_buffer(name, x.detach())
+        return self
+
+    @property
+    def trainable(self) -> bool:
+        """Whether the fitted terms are parameters (see :meth:`set_trainable`)."""
+        return isinstance(self.K_w, nn.Parameter)
 
     @property
     def n_points(self) -> int:
@@ -229,14 +255,16 @@ class ContextualProMP(nn.Module):
         combine: str = "product",
         chunk_size: int = 8192,
         intercept: bool = False,
+        trainable: bool = False,
     ) -> ContextualProMP:
         """Algorithm 3: synthetic data, then ``K_w`` (Eq. 12) and ``Lambda`` (Eqs. 14-15)
         in closed form, streaming over ``chunk_size`` samples at a time.
 
         ``combine``: how the exploration points' conditionings are combined, the
         paper's ``"product"`` of independently conditioned ProMPs or ``"exact"``
-        joint conditioning. ``intercept``: see the class docstring."""
-        model = cls(prior, explore_t, degree, combine, sigma_lambda, intercept)
+        joint conditioning. ``intercept``, ``trainable``: see the class docstring (by
+        default the fitted terms are buffers: ``parameters()`` is empty)."""
+        model = cls(prior, explore_t, degree, combine, sigma_lambda, intercept, trainable)
         data = synthesize(model.prior, model.explore_t, n_samples, sigma_lambda, generator,
                           combine)
         model.fit_closed_form(data, chunk_size)
@@ -342,7 +370,8 @@ class ContextualProMP(nn.Module):
         coordinates: ``K_w = K~ L_s^-1`` with ``L_s L_s^T`` the features' Gram
         matrix, and likewise for the xi terms. Uses the first ``batch_size`` samples
         (all by default). Returns the loss before each L-BFGS step and the final loss
-        (for ``"lsq"``: the mean stage's, then the covariance stage's).
+        (for ``"lsq"``: the mean stage's, then the covariance stage's). Leaves the
+        fitted terms trainable (:meth:`set_trainable`).
         """
         if objective not in ("lsq", "kl"):
             raise ValueError(f"objective must be 'lsq' or 'kl', got {objective!r}")
@@ -387,6 +416,7 @@ class ContextualProMP(nn.Module):
 
             losses = _minimise([k_white, lam_white], kl, steps)
         self._set_whitened(k_white, s_chol, lam_white, x_chol)
+        self.set_trainable(True)
         return losses
 
     def trajectory_kl(self, data: SyntheticData, t=None, noise_std: float = 1e-2,
@@ -437,7 +467,7 @@ class ContextualProMP(nn.Module):
         ``-log N(demo | ctx(y, xi))`` (needs the prior's ``noise_cov``) by L-BFGS in the
         whitened coordinates of :meth:`fit_autograd`; ``Sigma_s`` becomes the
         covariance of the demonstrations' features. Returns the loss before each step
-        and the final loss.
+        and the final loss. Leaves the fitted terms trainable (:meth:`set_trainable`).
         """
         if self.prior.noise_cov is None:
             raise ValueError("fit_demonstrations needs a prior with noise_cov set")
@@ -465,6 +495,7 @@ class ContextualProMP(nn.Module):
 
         losses = _minimise([k_white, lam_white], nll, steps)
         self._set_whitened(k_white, s_chol, lam_white, x_chol)
+        self.set_trainable(True)
         return losses
 
     def _whitened(self, s_chol: Tensor, x_chol: Tensor) -> tuple[nn.Parameter, nn.Parameter]:
