@@ -32,6 +32,7 @@ MP_PyTorch, within 1.3x of the hand-written einsum, validation <= 10 % of a step
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import time
 
@@ -165,6 +166,9 @@ def run(args, dtype) -> dict:
     reps = {k: r for k in steps}
     for k in ("torchpromp cov=L L^T + marginals", "hand-written einsum, full marginals"):
         reps[k] = max(1, r // 3)
+    if not args.no_mp and importlib.util.find_spec("mp_pytorch") is None:
+        print("MP_PyTorch is not installed (pip install torchpromp[bench]): skipped")
+        args.no_mp = True
     if not args.no_mp:
         mp = mp_pytorch_model(d, nf, dtype)
         steps["MP_PyTorch 0.1.4"] = lambda: mp_pytorch_step(mp, mean_p, raw, t, target,
