@@ -100,17 +100,17 @@ def build_problem(n_queries: int, n_steps: int, seed: int = 0):
 
 # ----------------------------------------------------------------- torchpromp
 def tp_w1(prior, t_q, y_q, t_grid):
-    post = prior.condition(t_q, y_q)
+    post = prior.condition(y_q, t=t_q)
     return post.mean_trajectory(t_grid), post.variance_trajectory(t_grid)
 
 
 def tp_w2(prior, t_q, y_q):
-    post = prior.condition(t_q, y_q)
+    post = prior.condition(y_q, t=t_q)
     return post.mean, post.cov
 
 
 def tp_w2_reused(prior, t_q, y_q, out):
-    post = prior.condition(t_q, y_q)
+    post = prior.condition(y_q, t=t_q)
     return post.mean, dense_cov(post.cov_base, post.cov_factor, post.batch_shape, out=out)
 
 
@@ -144,7 +144,7 @@ def peer_w2(p, t_q, y_q):
 
 def agreement(prior, peer, t_q, y_q, t_grid, n: int = 5) -> dict[str, float]:
     """Max |torchpromp - movement_primitives| over the first ``n`` queries."""
-    post = prior.condition(t_q[:n], y_q[:n])
+    post = prior.condition(y_q[:n], t=t_q[:n])
     mt, vt = post.mean_trajectory(t_grid).numpy(), post.variance_trajectory(t_grid).numpy()
     wm, wc = post.mean.numpy(), post.cov.numpy()
     res = peer_w1(peer, t_q[:n, 0].numpy(), y_q[:n, 0].numpy(), t_grid.numpy())

@@ -50,13 +50,13 @@ def generate(p: tp.ProMP, t: torch.Tensor, n: int, seed: int):
     """Time both ways of generating n trajectories; return (q, qd, timings)."""
     g = torch.Generator().manual_seed(seed)
     t0, c0 = time.perf_counter(), time.process_time()
-    p.sample(t, (n,), generator=g)
+    p.sample((n,), t=t, generator=g)
     t_sample, c_sample = time.perf_counter() - t0, time.process_time() - c0
     g = torch.Generator().manual_seed(seed)
     t0, c0 = time.perf_counter(), time.process_time()
     w = p.rsample_weights((n,), generator=g)
-    q = p.trajectory(w, t)
-    qd = p.trajectory(w, t, observe="velocity")
+    q = p.trajectory(w, t=t)
+    qd = p.trajectory(w, t=t, observe="velocity")
     t_state, c_state = time.perf_counter() - t0, time.process_time() - c0
     return q, qd, {"sample_s": t_sample, "sample_cpu_s": c_sample,
                    "sample_state_s": t_state, "sample_state_cpu_s": c_state}

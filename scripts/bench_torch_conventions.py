@@ -50,7 +50,7 @@ def main() -> None:
                               fixed_t=[0.5], noise_cov=1e-4)
     t = torch.linspace(0, 1, 100)
     gen = torch.Generator().manual_seed(0)
-    demos = prior.sample(t, (16,), generator=gen)
+    demos = prior.sample((16,), t=t, generator=gen)
     rows = []
 
     def uncached(fn):
@@ -59,8 +59,8 @@ def main() -> None:
             return fn()
         return run
 
-    for name, fn in (("rsample (16 samples)", lambda: prior.rsample(t, (16,), generator=gen)),
-                     ("log_prob (16 demos)", lambda: prior.log_prob(demos, t))):
+    for name, fn in (("rsample (16 samples)", lambda: prior.rsample((16,), t=t, generator=gen)),
+                     ("log_prob (16 demos)", lambda: prior.log_prob(demos, t=t))):
         rows.append((name, "factor kept", _time(fn, args.repeats)))
         rows.append((name, "refactorised", _time(uncached(fn), args.repeats)))
 
@@ -68,11 +68,11 @@ def main() -> None:
     ys = 0.5 * torch.rand(args.queries, 1, 2, d, generator=gen, dtype=prior.dtype)
 
     def eager_one(y):
-        return prior.condition(tv, y).mean_trajectory(t)
+        return prior.condition(y, t=tv).mean_trajectory(t)
 
     with set_validate_args(False):
         rows.append((f"condition+mean, {args.queries} queries", "eager batched",
-                     _time(lambda: prior.condition(tv.expand(args.queries, 1, 2), ys)
+                     _time(lambda: prior.condition(ys, t=tv.expand(args.queries, 1, 2))
                            .mean_trajectory(t), args.repeats)))
         rows.append((f"condition+mean, {args.queries} queries", "vmap",
                      _time(lambda: torch.func.vmap(eager_one)(ys), args.repeats)))

@@ -104,7 +104,7 @@ def build_scenario(n_samples: int = 500, n_t: int = 40, seed: int = 0) -> Scenar
     t0 = torch.tensor([0.0], dtype=F64)
     start3 = torch.tensor([*START, PLANE_Z], dtype=F64)
     q_start = condition_task(prior7, kin, t0, start3[None]).promp.mean_trajectory(t0)
-    fixed7 = prior7.condition(t0, q_start)
+    fixed7 = prior7.condition(q_start, t=t0)
     tv = torch.linspace(0, DURATION, 9, dtype=F64)[1:]
     line = torch.cat([prior2.mean_trajectory(tv), torch.full((8, 1), PLANE_Z, dtype=F64)], -1)
     nominal7 = condition_task(fixed7, kin, tv, line,
@@ -151,7 +151,7 @@ def plot_xy(sc: Scenario, res2: AvoidResult, res7: AvoidResult, path: Path) -> N
     m1, v1 = sc.cond2.mean_trajectory(t), sc.cond2.variance_trajectory(t)
     y2 = res2.trajectory(t)
     m7, c7 = task_marginals(sc.cond7, sc.kin, t)
-    y7 = sc.kin.flange_position(sc.cond7.trajectory(torch.nan_to_num(res7.weights), t))
+    y7 = sc.kin.flange_position(sc.cond7.trajectory(torch.nan_to_num(res7.weights), t=t))
     t_star = res2.closest_time.reshape(-1).numpy() if res2.closest_time is not None else None
     for j, name in enumerate("XY"):
         ax = axes[j, 0]
@@ -193,7 +193,7 @@ def plot_3d(sc: Scenario, res7: AvoidResult, path: Path) -> None:
     t = torch.linspace(0, DURATION, 200, dtype=F64)
     pts = wam7_link_points(1, 1, 1)  # shoulder, elbow, wrist, flange: the skeleton
     q_c = sc.cond7.mean_trajectory(t)
-    q_a = sc.cond7.trajectory(torch.nan_to_num(res7.weights), t)
+    q_a = sc.cond7.trajectory(torch.nan_to_num(res7.weights), t=t)
     x_c = sc.kin.flange_position(q_c).numpy()
     x_a = sc.kin.flange_position(q_a).numpy()
     fig = plt.figure(figsize=(10, 8))
@@ -235,7 +235,7 @@ def summarise(sc: Scenario, res2: AvoidResult, res7: AvoidResult, lat2: float,
               lat7: float) -> dict:
     t = torch.linspace(0, DURATION, 400, dtype=F64)
     pts = wam7_link_points()
-    q_a = sc.cond7.trajectory(torch.nan_to_num(res7.weights), t)
+    q_a = sc.cond7.trajectory(torch.nan_to_num(res7.weights), t=t)
     dist = (sc.kin.points(q_a, pts)[:, :, None] - sc.obstacles).norm(dim=-1)
     q_m = sc.cond7.mean_trajectory(t)
     dist_m = (sc.kin.points(q_m, pts)[:, :, None] - sc.obstacles).norm(dim=-1)

@@ -50,7 +50,7 @@ def fig2(out: Path, gen: torch.Generator) -> dict:
     plotting.plot_samples(axes, t, demos, color="0.55", alpha=0.8, linewidth=0.8,
                           label="demonstrations")
     plotting.plot_promp(axes, p, t, color="k", label="ProMP mean ± 2σ", alpha=0.2)
-    ys = p.sample(t, (5,), generator=gen)
+    ys = p.sample((5,), t=t, generator=gen)
     plotting.plot_samples(axes, t, ys, color="tab:blue", alpha=0.9, linewidth=1.2,
                           label="samples")
     axes[0].legend(loc="upper left", fontsize=9)
@@ -78,12 +78,12 @@ def fig3(out: Path, gen: torch.Generator) -> dict:
     cov = torch.full((3, 1, 1), via_std**2, dtype=F64)
 
     # each point on its own, from the prior: batch of 3 posteriors (Eqs. 4-6)
-    single = prior.condition(t_via.unsqueeze(-1), y_via.unsqueeze(-2), cov.unsqueeze(-3))
+    single = prior.condition(y_via.unsqueeze(-2), t=t_via.unsqueeze(-1), cov=cov.unsqueeze(-3))
     c1, c2, c3 = single[0], single[1], single[2]
     c12 = tp.product(c1, c2)  # Eqs. 7-8, sequentially
     c123 = tp.product(c12, c3)
-    batched_product = prior.condition(t_via, y_via, cov, method="product")
-    exact = prior.condition(t_via, y_via, cov)
+    batched_product = prior.condition(y_via, t=t_via, cov=cov, method="product")
+    exact = prior.condition(y_via, t=t_via, cov=cov)
 
     fig = Figure(figsize=(15, 6.5), layout="constrained")
     FigureCanvasAgg(fig)

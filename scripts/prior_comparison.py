@@ -50,8 +50,8 @@ def main() -> None:
     rows, result = [], {}
     for k, (kind, color) in enumerate((("isotropic", "C3"), ("min_jerk", "C0"))):
         prior = recipe_prior(recipe.with_overrides(prior=kind))
-        post = prior.condition(torch.tensor([recipe.duration], dtype=torch.float64),
-                               goals[:, None, :])  # batch of 25
+        t_goal = torch.tensor([recipe.duration], dtype=torch.float64)
+        post = prior.condition(goals[:, None, :], t=t_goal)  # batch of 25
         paths = post.mean_trajectory(t)  # (25, T, 2)
         spread = paths.std(0).norm(dim=-1)  # (T,) spread across end points
         err = (paths - reach).norm(dim=-1).amax(0)  # (T,) worst distance to min-jerk

@@ -20,7 +20,7 @@ class ViaPointShapeWarning(UserWarning):
 
 def _warn_ambiguous(k: int, m: int) -> None:
     warnings.warn(
-        f"condition(t ({k},), y ({k}, {m})) is read as ONE query with K = {k} via-points "
+        f"condition(y ({k}, {m}), t=({k},)) is read as ONE query with K = {k} via-points "
         f"(t (*Q, K), y (*Q, K, m)). For {k} queries of one via-point each pass t ({k}, 1) "
         f"and y ({k}, 1, {m}); for one query without this warning pass t (1, {k}) and "
         f"y (1, {k}, {m}) (or filter torchpromp.ViaPointShapeWarning).",

@@ -238,9 +238,9 @@ class ContextualProMP(nn.Module):
         cov = None if bool((lam2 == 0).all()) else lam2 * m0
         if not batch:  # one query of P points, spelled (1, P) / (1, P, d): unambiguous
             cov = None if cov is None else cov[None]
-            return self.prior.condition(self.explore_t[None], y[None], cov,
+            return self.prior.condition(y[None], t=self.explore_t[None], cov=cov,
                                         method=self.combine)[0]
-        return self.prior.condition(self.explore_t, y, cov, method=self.combine)
+        return self.prior.condition(y, t=self.explore_t, cov=cov, method=self.combine)
 
     # -------------------------------------------------------------- fitting
     @classmethod
@@ -491,7 +491,7 @@ class ContextualProMP(nn.Module):
                    + torch.einsum("kp,pab->kab", x_white, lam_white))
             model = ProMP(prior.mean + s_white @ k_white.mT, psd_repair(cov)[0], prior.basis,
                           prior.duration, prior.noise_cov, validate=False)
-            return -model.log_prob(demos, t).mean()
+            return -model.log_prob(demos, t=t).mean()
 
         losses = _minimise([k_white, lam_white], nll, steps)
         self._set_whitened(k_white, s_chol, lam_white, x_chol)

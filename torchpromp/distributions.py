@@ -83,7 +83,7 @@ class TrajectoryDistribution(Distribution):
     def rsample(self, sample_shape: torch.Size | tuple = ()) -> Tensor:
         """Reparametrised samples ``(*S, *B, T, d)`` (differentiable in the ProMP's
         mean and covariance factor)."""
-        return self.promp.rsample(self.t, sample_shape)
+        return self.promp.rsample(sample_shape, t=self.t)
 
     # -------------------------------------------------------------- scores
     def _noise(self, caller: str) -> Tensor:
@@ -94,7 +94,7 @@ class TrajectoryDistribution(Distribution):
         if self._validate_args:
             self._validate_sample(value)
         self._noise("log_prob")
-        return self.promp.log_prob(value, self.t)
+        return self.promp.log_prob(value, t=self.t)
 
     def entropy(self) -> Tensor:
         """``(*B,)``: ``(T d (1 + log 2 pi) + log det C) / 2``, the log-determinant from the

@@ -130,7 +130,7 @@ def plot_promp(axes: Sequence[Axes], p: ProMP, t: ArrayLike, *, n_std: float = 2
                   fill=fill)
     if samples <= 0:
         return None
-    ys = p.sample(t, (samples,), generator=generator)
+    ys = p.sample((samples,), t=t, generator=generator)
     plot_samples(axes, t, ys, color=color, alpha=0.5, linewidth=0.7)
     return ys
 

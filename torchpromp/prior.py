@@ -107,7 +107,7 @@ def from_endpoints(
     if lam > 0:
         cov = lam**2 * prior.marginals(fixed_t, noise=False)[1]
     # one query of k points, spelled (1, k) / (1, k, d): unambiguous
-    post = prior.condition(fixed_t[None], fixed_y[None], None if cov is None else cov[None],
+    post = prior.condition(fixed_y[None], t=fixed_t[None], cov=None if cov is None else cov[None],
                            method="product", include_prior=True)
     return ProMP(post.mean[0], post.cov[0], basis, duration, noise, validate=False)
 

@@ -469,26 +469,28 @@ class ProMP(nn.Module):
         eps = torch.randn(shape, dtype=self.dtype, device=self.device, generator=generator)
         return self.mean + (self.scale_tril @ eps.unsqueeze(-1)).squeeze(-1)
 
-    def rsample(self, t, sample_shape: _ShapeLike = (),
+    def rsample(self, sample_shape: _ShapeLike = (), *, t,
                 generator: torch.Generator | None = None) -> Tensor:
-        """Reparametrised trajectory samples ``(*S, *B, T, d)`` at times ``t (T,)``,
-        with observation noise when it is set."""
+        """Reparametrised trajectory samples ``(*S, *B, T, d)`` at times ``t (T,)``
+        (keyword-only), with observation noise when it is set. ``sample_shape`` first,
+        as in ``torch.distributions``; ``p.at(t).rsample(sample_shape)`` is the same."""
         t = self._times(t)
         w = self.rsample_weights(sample_shape, generator)
-        y = self.trajectory(w, t)
+        y = self.trajectory(w, t=t)
         if self.noise_cov is not None:
             chol = self._noise_tril
             eps = torch.randn(y.shape, dtype=self.dtype, device=self.device, generator=generator)
             y = y + eps @ chol.mT
         return y
 
-    def sample(self, t, sample_shape: _ShapeLike = (),
+    def sample(self, sample_shape: _ShapeLike = (), *, t,
                generator: torch.Generator | None = None) -> Tensor:
-        """Trajectory samples ``(*S, *B, T, d)`` (no gradient; see :meth:`rsample`)."""
+        """Trajectory samples ``(*S, *B, T, d)`` at times ``t (T,)`` (no gradient; see
+        :meth:`rsample`)."""
         with torch.no_grad():
-            return self.rsample(t, sample_shape, generator)
+            return self.rsample(sample_shape, t=t, generator=generator)
 
-    def trajectory(self, weights: Tensor, t, observe: str = "position") -> Tensor:
+    def trajectory(self, weights: Tensor, *, t, observe: str = "position") -> Tensor:
         """Positions (or velocities, or states) of given weights: ``weights (*W, n)``,
         ``t (T,)`` -> ``(*W, T, m)``."""
         t = self._times(t)
@@ -500,7 +502,7 @@ class ProMP(nn.Module):
         return apply_observation(weights.unsqueeze(-2), rows, self.n_dof)
 
     # ---------------------------------------------------------- log-likelihood
-    def log_prob(self, y, t, observe: str = "position", noise=None) -> Tensor:
+    def log_prob(self, y, *, t, observe: str = "position", noise=None) -> Tensor:
         """Log-density of whole trajectories ``y (*B, T, m)`` observed at ``t (T,)``.
 
         The trajectory is jointly Gaussian, ``N(H mu, H Sigma H^T + I_T kron R)``
@@ -603,8 +605,9 @@ class ProMP(nn.Module):
     # ------------------------------------------------------------ conditioning
     def condition(
         self,
-        t,
         y,
+        *,
+        t,
         cov=None,
         method: str = "exact",
         observe: str = "position",
@@ -613,8 +616,14 @@ class ProMP(nn.Module):
     ) -> ProMP:
         """Condition on ``K`` via-points jointly, for a batch of queries (Eqs. 4-8).
 
+        The targets come first, everything else is keyword-only:
+        ``p.condition(y, t=t, cov=cov)``.
+
         Parameters
         ----------
+        y:
+            Targets ``(*Q, K, m)``: positions, velocities or states (positions then
+            velocities) of the DoF in ``dofs`` (all by default).
         t:
             Via-point times ``(*Q, K)`` (a 0-dim or ``(K,)`` tensor for one query).
             A ``(K,)`` t with a ``(K, m)`` y is one query of K via-points; since
@@ -622,9 +631,6 @@ class ProMP(nn.Module):
             (:class:`ViaPointShapeWarning`): spell it ``t (1, K)``, ``y (1, K, m)``
             (a batch of one) or silence the warning; K queries of one point are
             ``t (K, 1)``, ``y (K, 1, m)``.
-        y:
-            Targets ``(*Q, K, m)``: positions, velocities or states (positions then
-            velocities) of the DoF in ``dofs`` (all by default).
         cov:
             Target covariances ``(*Q, K, m, m)``, or None for hard constraints.
         method:
@@ -750,6 +756,9 @@ def _logdet(t_len: int, chol_y: Tensor, chol_m: Tensor) -> Tensor:
 
 
 def _size(shape: _ShapeLike) -> torch.Size:
+    if isinstance(shape, Tensor) and shape.is_floating_point():
+        raise TypeError("sample_shape must be an int or a sequence of ints, got a floating "
+                        "tensor: times go in t=... (sample(sample_shape, t=t))")
     return torch.Size((shape,)) if isinstance(shape, int) else torch.Size(shape)
 
 

@@ -317,7 +317,7 @@ def test_paper_mode_several_obstacles_hold_every_equality():
     f = res.feasible
     assert f.sum() >= 15
     for i in torch.nonzero(f)[:, 0].tolist():
-        y = p[i].trajectory(res.weights[i], res.closest_time[i])  # (2, d)
+        y = p[i].trajectory(res.weights[i], t=res.closest_time[i])  # (2, d)
         dist = (y - obs[i]).norm(dim=-1) / 2**0.25  # M = I / sqrt(2)
         torch.testing.assert_close(dist, torch.tensor([0.1, 0.05], dtype=F64), atol=1e-8,
                                    rtol=0)
@@ -435,7 +435,7 @@ def test_trajectory_mode_is_not_worse_than_a_feasible_perturbation(fig4_like):
     dense = torch.cat([t, torch.linspace(0, 1, 601, dtype=F64)])  # covers the solver's checks
     for _ in range(200):
         u = u_star + 0.05 * torch.randn(u_star.shape, generator=gen, dtype=F64)
-        y = fig4_like.trajectory(fig4_like.mean + ell @ u, dense)
+        y = fig4_like.trajectory(fig4_like.mean + ell @ u, t=dense)
         if (y - obs).norm(dim=-1).min() / 2**0.25 >= 0.08 and u.norm() <= 10.0:
             assert float(u.square().sum()) >= float(u_star.square().sum()) - 1e-6
 
@@ -443,7 +443,7 @@ def test_trajectory_mode_is_not_worse_than_a_feasible_perturbation(fig4_like):
 def test_trajectory_mode_never_moves_a_hard_fixed_point(fig4_like):
     t_fix = torch.tensor([0.6], dtype=F64)
     y_fix = torch.tensor([[0.3, 0.25]], dtype=F64)
-    post = fig4_like.condition(t_fix, y_fix)  # hard via-point: cov=None
+    post = fig4_like.condition(y_fix, t=t_fix)  # hard via-point: cov=None
     t = torch.linspace(0, 1, 80, dtype=F64)
     # an obstacle at t = 0.25, away from the prior's own (soft) fixed point at 0.5
     obs = (post.mean_trajectory(t)[20] + torch.tensor([0.01, 0.0], dtype=F64))[None]
@@ -456,7 +456,7 @@ def test_trajectory_mode_never_moves_a_hard_fixed_point(fig4_like):
 def test_trajectory_mode_reports_infeasible_without_a_solution_in_the_bound(fig4_like):
     t_fix = torch.tensor([0.6], dtype=F64)
     y_fix = torch.tensor([[0.3, 0.25]], dtype=F64)
-    post = fig4_like.condition(t_fix, y_fix)
+    post = fig4_like.condition(y_fix, t=t_fix)
     # an obstacle sitting on the hard via-point cannot be avoided at all
     res = avoid(post, y_fix, 0.05, mode="trajectory", mahalanobis=50.0)
     assert int(res.status) == INFEASIBLE and not bool(res.feasible)

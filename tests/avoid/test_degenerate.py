@@ -29,7 +29,7 @@ def models():
     basis = tp.GaussianBasis(8)
     p = tp.from_endpoints(torch.zeros(2, dtype=F64), torch.full((2,), 0.4, dtype=F64),
                           basis, prior_var=1e-2, fixed_t=[0.0, 0.5, 1.0])
-    post = p.condition(torch.tensor([0.3], dtype=F64), torch.tensor([[0.1, 0.2]], dtype=F64))
+    post = p.condition(torch.tensor([[0.1, 0.2]], dtype=F64), t=torch.tensor([0.3], dtype=F64))
     return p, post
 
 

@@ -26,7 +26,7 @@ def _prior(gen, d=3, nf=7, duration=1.5, batch=(), noise=False, dtype=F64):
 
 
 def _check_against_dense(p, t, y, cov, observe="position", dofs=None, method="exact"):
-    post = p.condition(t, y, cov, observe=observe, dofs=dofs, method=method)
+    post = p.condition(y, t=t, cov=cov, observe=observe, dofs=dofs, method=method)
     H = dense_H(p.basis, t, float(p.duration), p.n_dof, observe, dofs)
     R = None if cov is None else block_diag(cov)
     mean, sigma = dense_condition(p.mean, p.cov, H, y.reshape(-1), R)
@@ -66,7 +66,7 @@ def test_hard_via_points_are_hit_with_zero_variance(gen):
     p = _prior(gen)
     t = torch.tensor([0.0, 0.75, 1.5], dtype=F64)
     y = torch.randn(3, 3, generator=gen, dtype=F64)
-    post = p.condition(t, y)
+    post = p.condition(y, t=t)
     mean, cov = post.marginals(t, noise=False)
     torch.testing.assert_close(mean, y, rtol=0, atol=1e-10)
     torch.testing.assert_close(cov, torch.zeros_like(cov), rtol=0, atol=1e-10)
@@ -86,10 +86,10 @@ def test_sequential_exact_conditioning_equals_joint(gen, noisy):
     t = torch.tensor([0.1, 0.8, 1.3], dtype=F64)
     y = torch.randn(3, 3, generator=gen, dtype=F64)
     cov = random_spd(3, gen, batch=(3,), scale=1e-2) if noisy else None
-    joint = p.condition(t, y, cov)
+    joint = p.condition(y, t=t, cov=cov)
     seq = p
     for k in range(3):
-        seq = seq.condition(t[k:k + 1], y[k:k + 1], None if cov is None else cov[k:k + 1])
+        seq = seq.condition(y[k:k + 1], t=t[k:k + 1], cov=None if cov is None else cov[k:k + 1])
     assert seq.cov_factor is not None and seq.cov_factor.shape[-1] == 9
     torch.testing.assert_close(seq.mean, joint.mean, **TOL)
     torch.testing.assert_close(seq.cov, joint.cov, **TOL)
@@ -97,14 +97,14 @@ def test_sequential_exact_conditioning_equals_joint(gen, noisy):
 
 def test_conditioning_a_factored_posterior_again_matches_dense(gen):
     p = _prior(gen)
-    post = p.condition(torch.tensor([0.4], dtype=F64), torch.randn(1, 3, generator=gen,
-                                                                  dtype=F64))
+    post = p.condition(torch.randn(1, 3, generator=gen, dtype=F64),
+                       t=torch.tensor([0.4], dtype=F64))
     assert post.cov_factor is not None
     # condition on velocities of one DoF at two other times, noisy
     t2 = torch.tensor([0.9, 1.2], dtype=F64)
     y2 = torch.randn(2, 1, generator=gen, dtype=F64)
     cov2 = torch.full((2, 1, 1), 1e-3, dtype=F64)
-    post2 = post.condition(t2, y2, cov2, observe="velocity", dofs=[1])
+    post2 = post.condition(y2, t=t2, cov=cov2, observe="velocity", dofs=[1])
     H = dense_H(p.basis, t2, 1.5, 3, "velocity", [1])
     mean, sigma = dense_condition(post.mean, post.cov, H, y2.reshape(-1), block_diag(cov2))
     torch.testing.assert_close(post2.mean, mean, **TOL)
@@ -124,11 +124,11 @@ def test_batch_of_priors_broadcasts_against_batch_of_queries(gen):
     t = torch.rand(3, 2, generator=gen, dtype=F64) * 1.5
     y = torch.randn(3, 2, 3, generator=gen, dtype=F64)
     cov = random_spd(3, gen, batch=(3, 2), scale=1e-2)
-    post = p.condition(t, y, cov)
+    post = p.condition(y, t=t, cov=cov)
     assert post.batch_shape == (4, 3)
     for i in range(4):
         for q in range(3):
-            one = p[i, 0].condition(t[q], y[q], cov[q])
+            one = p[i, 0].condition(y[q], t=t[q], cov=cov[q])
             torch.testing.assert_close(post[i, q].mean, one.mean, **TOL)
             torch.testing.assert_close(post[i, q].cov, one.cov, **TOL)
             H = dense_H(p.basis, t[q], 1.5, 3)
@@ -142,17 +142,17 @@ def test_shared_times_broadcast_against_batched_targets(gen):
     p = _prior(gen)
     t = torch.tensor([0.3, 1.0], dtype=F64)  # (K,)
     y = torch.randn(5, 2, 3, generator=gen, dtype=F64)  # (Q, K, d)
-    post = p.condition(t, y)
+    post = p.condition(y, t=t)
     assert post.batch_shape == (5,)
     for q in range(5):
-        torch.testing.assert_close(post[q].mean, p.condition(t, y[q]).mean, **TOL)
+        torch.testing.assert_close(post[q].mean, p.condition(y[q], t=t).mean, **TOL)
 
 
 def test_single_via_point_shorthand(gen):
     p = _prior(gen)
     y = torch.randn(3, generator=gen, dtype=F64)
-    a = p.condition(torch.tensor(0.7, dtype=F64), y)
-    b = p.condition(torch.tensor([0.7], dtype=F64), y.unsqueeze(0))
+    a = p.condition(y, t=torch.tensor(0.7, dtype=F64))
+    b = p.condition(y.unsqueeze(0), t=torch.tensor([0.7], dtype=F64))
     torch.testing.assert_close(a.mean, b.mean, rtol=0, atol=0)
     torch.testing.assert_close(a.cov, b.cov, rtol=0, atol=0)
 
@@ -173,7 +173,7 @@ def test_gradcheck_wrt_targets_and_their_covariance(gen):
 
     def f(y, c):
         c = 0.5 * (c + c.mT)
-        post = p.condition(t, y, c)
+        post = p.condition(y, t=t, cov=c)
         return post.mean, post.cov
 
     assert torch.autograd.gradcheck(f, (y, c), fast_mode=True)
@@ -190,7 +190,7 @@ def test_gradcheck_wrt_prior_mean_and_covariance(gen, noisy):
 
     def f(mu, sigma):
         p = tp.ProMP(mu, 0.5 * (sigma + sigma.mT), basis)
-        post = p.condition(t, y, c)
+        post = p.condition(y, t=t, cov=c)
         tq = torch.tensor([0.1, 0.5, 0.9], dtype=F64)
         return post.mean, post.cov, post.marginals(tq)[1]
 
@@ -206,7 +206,7 @@ def test_gradcheck_wrt_via_point_times(gen):
     c = 1e-2 * torch.eye(2, dtype=F64).expand(2, 2, 2)
 
     def f(t):
-        post = p.condition(t, y, c)
+        post = p.condition(y, t=t, cov=c)
         return post.mean, post.cov
 
     assert torch.autograd.gradcheck(f, (t,))
@@ -219,9 +219,9 @@ def test_gradients_flow_through_a_factored_posterior(gen):
 
     def f(y1, y2):
         p = tp.ProMP(mu, sigma, basis)
-        post = p.condition(torch.tensor([0.2], dtype=F64), y1)
-        post = post.condition(torch.tensor([0.7], dtype=F64), y2, 1e-2 * torch.eye(2, dtype=F64)
-                              .expand(1, 2, 2))
+        post = p.condition(y1, t=torch.tensor([0.2], dtype=F64))
+        post = post.condition(y2, t=torch.tensor([0.7], dtype=F64),
+                              cov=1e-2 * torch.eye(2, dtype=F64).expand(1, 2, 2))
         return post.mean_trajectory(torch.linspace(0, 1, 5, dtype=F64))
 
     assert torch.autograd.gradcheck(f, (y1, y2))
@@ -250,7 +250,7 @@ def test_property_shapes_broadcast_and_psd(prior_batch, query_batch, slots, obse
     t = (grid + jitter).clamp(0, 1.5)
     y = torch.randn(*query_batch, k, m, generator=gen, dtype=F64)
     cov = random_spd(m, gen, batch=(*query_batch, k), scale=1e-2) if noisy else None
-    post = p.condition(t, y, cov, observe=observe)
+    post = p.condition(y, t=t, cov=cov, observe=observe)
     batch = torch.broadcast_shapes(prior_batch, query_batch)
     assert post.batch_shape == batch
     assert post.mean.shape == (*batch, 14) and post.cov.shape == (*batch, 14, 14)
@@ -269,10 +269,10 @@ def test_float32_matches_float64(gen):
     t = torch.tensor([0.2, 1.0], dtype=F64)
     y = torch.randn(2, 3, generator=gen, dtype=F64)
     cov = random_spd(3, gen, batch=(2,), scale=1e-2)
-    post64 = p64.condition(t, y, cov)
+    post64 = p64.condition(y, t=t, cov=cov)
     p32 = tp.ProMP(p64.mean.float(), p64.cov.float(), tp.GaussianBasis(7, margin=0.1),
                    duration=1.5)
-    post32 = p32.condition(t.float(), y.float(), cov.float())
+    post32 = p32.condition(y.float(), t=t.float(), cov=cov.float())
     assert post32.mean.dtype == torch.float32 and post32.cov.dtype == torch.float32
     torch.testing.assert_close(post32.mean.double(), post64.mean, rtol=0, atol=1e-3)
     torch.testing.assert_close(post32.cov.double(), post64.cov, rtol=0, atol=1e-3)
@@ -284,10 +284,10 @@ def test_cuda_matches_cpu(gen):
     t = torch.tensor([0.2, 1.0], dtype=F64)
     y = torch.randn(4, 2, 3, generator=gen, dtype=F64)
     cov = random_spd(3, gen, batch=(4, 2), scale=1e-2)
-    cpu = p.condition(t, y, cov)
+    cpu = p.condition(y, t=t, cov=cov)
     q = tp.ProMP(p.mean.cuda(), p.cov.cuda(), tp.GaussianBasis(7, margin=0.1, device="cuda"),
                  duration=1.5)
-    gpu = q.condition(t.cuda(), y.cuda(), cov.cuda())
+    gpu = q.condition(y.cuda(), t=t.cuda(), cov=cov.cuda())
     assert gpu.device.type == "cuda" and gpu.batch_shape == (2, 4)
     torch.testing.assert_close(gpu.mean.cpu(), cpu.mean, **TOL)
     torch.testing.assert_close(gpu.cov.cpu(), cpu.cov, **TOL)
@@ -349,11 +349,13 @@ def _t(*v):
     ],
 )
 def test_bad_input_raises_naming_the_argument(prior, args, kwargs, exc, match):
+    t, y, *cov = args  # (t, y[, cov]) in the cases above: y first, t and cov by keyword
+    kwargs = dict(kwargs, t=t, **({"cov": cov[0]} if cov else {}))
     with pytest.raises(exc, match=match):
-        prior.condition(*args, **kwargs)
+        prior.condition(y, **kwargs)
 
 
 def test_query_batch_that_does_not_broadcast_with_the_prior_batch_raises(gen):
     p = _prior(gen, batch=(2,))
     with pytest.raises(ValueError, match="batch_shape"):
-        p.condition(torch.rand(3, 1, dtype=F64), torch.zeros(3, 1, 3, dtype=F64))
+        p.condition(torch.zeros(3, 1, 3, dtype=F64), t=torch.rand(3, 1, dtype=F64))

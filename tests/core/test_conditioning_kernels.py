@@ -20,7 +20,7 @@ def _posterior(gen, q=13, d=3, nf=7, k=2, dtype=F64):
     t = 2.0 * torch.rand(q, k, generator=gen, dtype=F64).to(dtype)
     y = torch.randn(q, k, d, generator=gen, dtype=F64).to(dtype)
     cov = 1e-2 * torch.eye(d, dtype=dtype).expand(q, k, d, d)
-    return p, p.condition(t, y, cov)
+    return p, p.condition(y, t=t, cov=cov)
 
 
 def _dense_variance(post, t):

@@ -134,7 +134,8 @@ def test_autograd_fit_agrees_with_closed_form():
 def test_gradients_flow_from_trajectory_loss_to_upstream_context_network():
     prior = _prior()
     ctx = ContextualProMP.fit_synthetic(prior, [0.3, 0.7], 3, 100, 0.2,
-                                        generator=torch.Generator().manual_seed(9))
+                                        generator=torch.Generator().manual_seed(9),
+                                        trainable=True)  # the fit trains too, asked for
     net = nn.Linear(3, 4, dtype=F64)
     obs = torch.randn(5, 3, dtype=F64, generator=torch.Generator().manual_seed(10))
     y = prior.mean_trajectory(ctx.explore_t) + 0.1 * net(obs).reshape(5, 2, 2)
@@ -228,10 +229,10 @@ def test_fit_demonstrations_recovers_the_exact_model_by_maximum_likelihood():
                                           generator=torch.Generator().manual_seed(19))
     t = torch.linspace(0, 1, 25, dtype=F64)
     y = _targets(prior, [0.5], 300, 0.2, seed=20)
-    demos = truth.exact(y).sample(t, generator=torch.Generator().manual_seed(21))
+    demos = truth.exact(y).sample(t=t, generator=torch.Generator().manual_seed(21))
     ctx = ContextualProMP(prior, [0.5], degree=1)
     losses = ctx.fit_demonstrations(y, demos, t, steps=20)
-    assert losses[-1] <= -truth(y).log_prob(demos, t).mean().item() + 1e-9
+    assert losses[-1] <= -truth(y).log_prob(demos, t=t).mean().item() + 1e-9
     held = _targets(prior, [0.5], 100, 0.2, seed=22)
     offset = truth.exact(held).mean_trajectory(t) - prior.mean_trajectory(t)
     err = ctx(held).mean_trajectory(t) - truth.exact(held).mean_trajectory(t)

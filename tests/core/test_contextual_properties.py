@@ -163,8 +163,8 @@ def test_product_samples_equal_the_library_product_of_point_conditionings():
     m0 = _m0(prior, t)
     for k in range(3):
         lam2 = 1.0 / data.xi[k] - 1.0
-        parts = [prior.condition(torch.tensor([t[p]], dtype=F64), y[k, p:p + 1],
-                                 (lam2[p] * m0[p])[None]) for p in range(3)]
+        parts = [prior.condition(y[k, p:p + 1], t=torch.tensor([t[p]], dtype=F64),
+                                 cov=(lam2[p] * m0[p])[None]) for p in range(3)]
         both = tp.product(tp.product(parts[0], parts[1]), parts[2])
         assert _close(mu_k[k], both.mean, 1e-8)
         assert _close(sigma_k[k], both.cov, 1e-8)
@@ -419,7 +419,7 @@ def test_exact_with_unit_xi_is_hard_conditioning(combine):
     ctx = ContextualProMP(prior, t, 1, combine=combine)
     y = _targets(prior, t, (3,), 0.5, 29)
     got = ctx.exact(y)
-    lib = prior.condition(torch.tensor(t, dtype=F64), y, method=combine)
+    lib = prior.condition(y, t=torch.tensor(t, dtype=F64), method=combine)
     assert torch.allclose(got.mean, lib.mean, rtol=0, atol=1e-12)
     assert torch.allclose(got.cov, lib.cov, rtol=0, atol=1e-12)
     oracle = _oracle_exact if combine == "exact" else _oracle_product
@@ -428,7 +428,7 @@ def test_exact_with_unit_xi_is_hard_conditioning(combine):
         assert _close(got.mean[q], mean, 1e-8)
         assert _close(got.cov[q], cov, 1e-8)
         # hard via-points are met
-        assert torch.allclose(prior.trajectory(got.mean[q], torch.tensor(t, dtype=F64)), y[q],
+        assert torch.allclose(prior.trajectory(got.mean[q], t=torch.tensor(t, dtype=F64)), y[q],
                               atol=1e-8)
 
 

@@ -114,8 +114,8 @@ def test_noise_free_trajectories_have_samples_but_no_density(gen):
 
 def test_hard_via_point_posteriors_have_a_finite_trajectory_density(gen):
     p, _ = _pair(gen, batch=())
-    post = p.condition(torch.tensor([[0.5, 1.5]], dtype=F64),
-                       torch.zeros(1, 2, 2, dtype=F64))[0]  # hard: Sigma is singular
+    post = p.condition(torch.zeros(1, 2, 2, dtype=F64),
+                       t=torch.tensor([[0.5, 1.5]], dtype=F64))[0]  # hard: Sigma is singular
     t = torch.linspace(0, 2, 8, dtype=F64)
     dist, ref = post.at(t), _dense(post, t)
     y = ref.sample((3,)).unflatten(-1, (8, 2))

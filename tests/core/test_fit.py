@@ -62,9 +62,9 @@ def test_fewer_demos_than_weights_gives_a_regularised_full_rank_covariance(gen):
     assert float(evals.min()) == pytest.approx(1e-4, rel=1e-6)
     assert int((evals > 2e-4).sum()) == 2
     # and it is a usable prior: conditioning and sampling work
-    post = p.condition(torch.tensor([0.5], dtype=F64), demos[0, 20:21])
+    post = p.condition(demos[0, 20:21], t=torch.tensor([0.5], dtype=F64))
     assert bool(torch.isfinite(post.cov).all())
-    assert p.sample(t, (2,)).shape == (2, 40, 2)
+    assert p.sample((2,), t=t).shape == (2, 40, 2)
 
 
 def test_single_demo_gives_the_regulariser_as_covariance(gen):

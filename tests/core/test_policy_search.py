@@ -169,7 +169,7 @@ def test_contextual_reps_improves_a_context_dependent_reward():
 
     def reward(y, w):
         s = (y - y0)[..., 0, :]  # the task's own context, fixed
-        end = model.prior.trajectory(w, t_end)[:, 0]
+        end = model.prior.trajectory(w, t=t_end)[:, 0]
         return -(end - (0.4 + 2 * s)).square().sum(-1)
 
     y0 = model.prior.mean_trajectory(model.explore_t)

@@ -135,8 +135,8 @@ def test_property_product_shapes_psd_and_precision_sum(batch1, batch2, scale, se
 def test_product_of_a_gaussian_with_itself_halves_the_covariance(gen):
     p = _prior(gen)
     # a hard-conditioned posterior: singular covariance, so Sigma_1 + Sigma_2 is singular
-    post = p.condition(torch.tensor([0.2, 0.8], dtype=F64),
-                       torch.randn(2, 2, generator=gen, dtype=F64))
+    post = p.condition(torch.randn(2, 2, generator=gen, dtype=F64),
+                       t=torch.tensor([0.2, 0.8], dtype=F64))
     for q in (p, post):
         r = tp.product(q, q)
         assert bool(torch.isfinite(r.cov).all()) and bool(torch.isfinite(r.mean).all())
@@ -157,7 +157,7 @@ def test_product_is_stable_for_nearly_singular_covariances(gen, rel_var):
         tt = torch.tensor([t], dtype=F64)
         y = torch.randn(1, 2, generator=gen, dtype=F64)
         c = rel_var * p.marginals(tt, noise=False)[1]
-        q = p.condition(tt, y, c if rel_var > 0 else None)
+        q = p.condition(y, t=tt, cov=c if rel_var > 0 else None)
         posts.append(tp.ProMP(q.mean, q.cov, p.basis, validate=False))  # dense inputs
     p1, p2 = posts
     assert torch.linalg.eigvalsh(p1.cov).min() < 1e-7  # nearly singular indeed
@@ -177,7 +177,8 @@ def test_product_singular_in_a_shared_direction_is_as_accurate_as_its_conditioni
     mpmath.mp.dps = 60
     tt = torch.tensor([0.4], dtype=F64)
     c = 1e-10 * p.marginals(tt, noise=False)[1]
-    posts = [p.condition(tt, torch.randn(1, 2, generator=gen, dtype=F64), c) for _ in range(2)]
+    posts = [p.condition(torch.randn(1, 2, generator=gen, dtype=F64), t=tt, cov=c)
+             for _ in range(2)]
     p1, p2 = (tp.ProMP(q.mean, q.cov, p.basis, validate=False) for q in posts)
     r = tp.product(p1, p2)
     m, cv = _mp_eq78(_mp(p1.mean), _mp(p1.cov), _mp(p2.mean), _mp(p2.cov))
@@ -226,7 +227,7 @@ def test_product_conditioning_matches_pairwise_fold_of_eqs_7_8(gen, observe, dof
     t = torch.tensor([0.1, 0.5, 0.9][:k], dtype=F64)
     y = torch.randn(k, m, generator=gen, dtype=F64)
     cov = random_spd(m, gen, batch=(k,), scale=1e-2) if noisy else None
-    got = p.condition(t, y, cov, method="product", observe=observe, dofs=dofs,
+    got = p.condition(y, t=t, cov=cov, method="product", observe=observe, dofs=dofs,
                       include_prior=include_prior)
     posts = _independent(p, t, y, cov, observe, dofs)
     mean, sigma = _fold(posts, (p.mean, p.cov) if include_prior else None)
@@ -238,7 +239,7 @@ def test_product_conditioning_matches_pairwise_fold_of_eqs_7_8(gen, observe, dof
 def test_single_point_product_equals_exact(gen):
     p = _prior(gen)
     t, y = torch.tensor([0.3], dtype=F64), torch.randn(1, 2, generator=gen, dtype=F64)
-    a, b = p.condition(t, y, method="product"), p.condition(t, y)
+    a, b = p.condition(y, t=t, method="product"), p.condition(y, t=t)
     torch.testing.assert_close(a.mean, b.mean, **TOL)
     torch.testing.assert_close(a.cov, b.cov, **TOL)
 
@@ -249,7 +250,7 @@ def test_product_conditioning_is_overconfident_compared_with_exact(gen):
     t = torch.tensor([0.2, 0.6, 0.95], dtype=F64)
     y = torch.randn(3, 2, generator=gen, dtype=F64)
     cov = random_spd(2, gen, batch=(3,), scale=1e-1)
-    exact, prod = p.condition(t, y, cov), p.condition(t, y, cov, method="product")
+    exact, prod = p.condition(y, t=t, cov=cov), p.condition(y, t=t, cov=cov, method="product")
     assert_psd(exact.cov - prod.cov, rtol=1e-10, scale=1.0)
     assert float(torch.linalg.eigvalsh(exact.cov - prod.cov).max()) > 1e-3
 
@@ -262,7 +263,7 @@ def test_product_conditioning_is_accurate_for_tight_via_points(gen):
     t = torch.tensor([0.15, 0.5, 0.85], dtype=F64)
     y = torch.randn(3, 2, generator=gen, dtype=F64)
     cov = 1e-12 * p.marginals(t, noise=False)[1]
-    got = p.condition(t, y, cov, method="product")
+    got = p.condition(y, t=t, cov=cov, method="product")
     acc = None
     for k in range(3):
         H = _mp(dense_H(p.basis, t[k:k + 1], 1.0, 2))
@@ -279,9 +280,9 @@ def test_batched_product_conditioning_equals_per_element(gen):
     t = torch.rand(4, 3, generator=gen, dtype=F64)
     y = torch.randn(4, 3, 2, generator=gen, dtype=F64)
     cov = random_spd(2, gen, batch=(4, 3), scale=1e-2)
-    got = p.condition(t, y, cov, method="product")
+    got = p.condition(y, t=t, cov=cov, method="product")
     for q in range(4):
-        one = p.condition(t[q], y[q], cov[q], method="product")
+        one = p.condition(y[q], t=t[q], cov=cov[q], method="product")
         torch.testing.assert_close(got[q].mean, one.mean, **TOL)
         torch.testing.assert_close(got[q].cov, one.cov, **TOL)
         mean, sigma = _fold(_independent(p, t[q], y[q], cov[q]))
@@ -296,7 +297,7 @@ def test_property_product_conditioning_psd_and_shrinks(k, include_prior, seed):
     t = (torch.arange(k, dtype=F64) + torch.rand(k, generator=gen, dtype=F64)) / k
     y = torch.randn(k, 2, generator=gen, dtype=F64)
     cov = random_spd(2, gen, batch=(k,), scale=1e-2)
-    got = p.condition(t, y, cov, method="product", include_prior=include_prior)
+    got = p.condition(y, t=t, cov=cov, method="product", include_prior=include_prior)
     assert got.cov.shape == (16, 16)
     assert_psd(got.cov, rtol=1e-12, scale=1.0)
     assert bool((got.cov.diagonal() <= p.cov.diagonal() / (k + include_prior) + 1e-12).all())
@@ -329,7 +330,7 @@ def test_gradcheck_product_conditioning(gen):
 
     def f(mu, sigma, y, c):
         p = tp.ProMP(mu, 0.5 * (sigma + sigma.mT), basis)
-        r = p.condition(t, y, 0.5 * (c + c.mT), method="product", include_prior=True)
+        r = p.condition(y, t=t, cov=0.5 * (c + c.mT), method="product", include_prior=True)
         return r.mean, r.cov
 
     assert torch.autograd.gradcheck(f, (mu, sigma, y, c), fast_mode=True)

@@ -28,7 +28,7 @@ def _posterior(p, gen):
     """A posterior in factored form (``cov_factor`` set)."""
     t = torch.tensor([0.4, 1.5], dtype=p.dtype)
     y = torch.randn(2, p.n_dof, generator=gen, dtype=F64).to(p.dtype)
-    post = p.condition(t, y, 1e-3 * torch.eye(p.n_dof, dtype=p.dtype).expand(2, -1, -1))
+    post = p.condition(y, t=t, cov=1e-3 * torch.eye(p.n_dof, dtype=p.dtype).expand(2, -1, -1))
     assert post.cov_factor is not None
     return post
 
@@ -104,7 +104,7 @@ def test_trajectory_of_weights_matches_dense(gen):
     for observe in ("position", "velocity", "state"):
         H = dense_H(p.basis, t, 2.0, 3, observe)
         expected = (w @ H.mT).reshape(4, 5, 6, -1)
-        torch.testing.assert_close(p.trajectory(w, t, observe), expected, **TOL)
+        torch.testing.assert_close(p.trajectory(w, t=t, observe=observe), expected, **TOL)
 
 
 def test_velocities_are_time_derivatives_of_positions(gen):
@@ -112,8 +112,8 @@ def test_velocities_are_time_derivatives_of_positions(gen):
     w = torch.randn(18, generator=gen, dtype=F64)
     t = torch.linspace(0.1, 1.9, 10, dtype=F64)
     h = 1e-6
-    fd = (p.trajectory(w, t + h) - p.trajectory(w, t - h)) / (2 * h)
-    torch.testing.assert_close(p.trajectory(w, t, "velocity"), fd, rtol=0, atol=1e-6)
+    fd = (p.trajectory(w, t=t + h) - p.trajectory(w, t=t - h)) / (2 * h)
+    torch.testing.assert_close(p.trajectory(w, t=t, observe="velocity"), fd, rtol=0, atol=1e-6)
 
 
 def test_batched_marginals_equal_per_element(gen):
@@ -138,18 +138,18 @@ def _dense_log_prob(p, y, t):
 def test_log_prob_matches_dense_multivariate_normal(gen):
     p = _prior(gen)
     t = torch.linspace(0, 2, 15, dtype=F64)
-    y = p.sample(t, (4,), generator=gen)
-    torch.testing.assert_close(p.log_prob(y, t), _dense_log_prob(p, y, t), rtol=1e-12, atol=1e-9)
+    y = p.sample((4,), t=t, generator=gen)
+    torch.testing.assert_close(p.log_prob(y, t=t), _dense_log_prob(p, y, t), rtol=1e-12, atol=1e-9)
 
 
 def test_log_prob_of_batched_and_factored_posteriors(gen):
     p = _prior(gen, batch=(2,))
-    post = p.condition(torch.tensor([0.5, 1.0], dtype=F64),
-                       torch.randn(3, 1, 2, 3, generator=gen, dtype=F64))  # hard: singular
+    post = p.condition(torch.randn(3, 1, 2, 3, generator=gen, dtype=F64),
+                       t=torch.tensor([0.5, 1.0], dtype=F64))  # hard: singular
     assert post.batch_shape == (3, 2)
     t = torch.linspace(0, 2, 8, dtype=F64)
-    y = post.sample(t, generator=gen)
-    got = post.log_prob(y, t)
+    y = post.sample(t=t, generator=gen)
+    got = post.log_prob(y, t=t)
     assert got.shape == (3, 2)
     for i in range(3):
         for j in range(2):
@@ -162,8 +162,8 @@ def test_log_prob_of_batched_and_factored_posteriors(gen):
 def test_log_prob_broadcasts_a_sample_batch(gen):
     p = _prior(gen, batch=(3,))
     t = torch.linspace(0, 2, 5, dtype=F64)
-    y = p.sample(t, (4,), generator=gen)  # (S, B, T, d)
-    got = p.log_prob(y, t)
+    y = p.sample((4,), t=t, generator=gen)  # (S, B, T, d)
+    got = p.log_prob(y, t=t)
     assert got.shape == (4, 3)
     for i in range(3):
         torch.testing.assert_close(got[:, i], _dense_log_prob(p[i], y[:, i], t), rtol=1e-12,
@@ -178,13 +178,13 @@ def test_a_fully_pinned_posterior_can_be_sampled_and_scored(gen):
                  noise_cov=1e-2 * torch.eye(2, dtype=F64))
     t_fix = torch.tensor([0.0, 0.5, 1.0], dtype=F64)
     y_fix = torch.randn(3, 2, generator=gen, dtype=F64)
-    post = p.condition(t_fix, y_fix)
+    post = p.condition(y_fix, t=t_fix)
     w = post.rsample_weights((5,), generator=gen)
-    torch.testing.assert_close(post.trajectory(w, t_fix), y_fix.expand(5, 3, 2), rtol=0,
+    torch.testing.assert_close(post.trajectory(w, t=t_fix), y_fix.expand(5, 3, 2), rtol=0,
                                atol=1e-5)
     t = torch.linspace(0, 1, 4, dtype=F64)
-    y = post.sample(t, (2,), generator=gen)
-    torch.testing.assert_close(post.log_prob(y, t), _dense_log_prob(post, y, t), rtol=1e-10,
+    y = post.sample((2,), t=t, generator=gen)
+    torch.testing.assert_close(post.log_prob(y, t=t), _dense_log_prob(post, y, t), rtol=1e-10,
                                atol=1e-8)
 
 
@@ -195,7 +195,7 @@ def test_jitter_for_a_singular_batch_element_leaves_the_others_alone(gen):
     y = torch.randn(2, 3, 2, generator=gen, dtype=F64)
     cov = torch.stack([torch.zeros(3, 2, 2, dtype=F64),  # pinned: needs jitter
                        torch.eye(2, dtype=F64).expand(3, 2, 2)])  # comfortably SPD
-    post = p.condition(t, y, cov)
+    post = p.condition(y, t=t, cov=cov)
     batched = post.scale_tril
     torch.testing.assert_close(batched[1], torch.linalg.cholesky(post[1].cov), rtol=0,
                                atol=1e-15)
@@ -211,7 +211,7 @@ def test_log_prob_is_differentiable(gen):
 
     def f(mu, sigma):
         p = tp.ProMP(mu, 0.5 * (sigma + sigma.mT), basis, noise_cov=0.1 * torch.eye(2, dtype=F64))
-        return p.log_prob(y, t)
+        return p.log_prob(y, t=t)
 
     assert torch.autograd.gradcheck(f, (mu, sigma), fast_mode=True)
 
@@ -221,7 +221,7 @@ def test_sample_statistics_converge(gen):
     p = _prior(gen, d=2, nf=4)
     t = torch.linspace(0, 2, 4, dtype=F64)
     n_s = 40000
-    y = p.sample(t, (n_s,), generator=gen)
+    y = p.sample((n_s,), t=t, generator=gen)
     assert y.shape == (n_s, 4, 2)
     H = dense_H(p.basis, t, 2.0, 2)
     cov = H @ p.cov @ H.mT + torch.kron(torch.eye(4, dtype=F64), p.noise_cov)
@@ -249,9 +249,9 @@ def test_weight_samples_follow_the_weight_distribution(gen):
 def test_generator_makes_sampling_reproducible(gen):
     p = _prior(gen, batch=(2,))
     t = torch.linspace(0, 2, 5, dtype=F64)
-    a = p.sample(t, (3,), generator=torch.Generator().manual_seed(7))
-    b = p.sample(t, (3,), generator=torch.Generator().manual_seed(7))
-    c = p.sample(t, (3,), generator=torch.Generator().manual_seed(8))
+    a = p.sample((3,), t=t, generator=torch.Generator().manual_seed(7))
+    b = p.sample((3,), t=t, generator=torch.Generator().manual_seed(7))
+    c = p.sample((3,), t=t, generator=torch.Generator().manual_seed(8))
     assert a.shape == (3, 2, 5, 3)
     torch.testing.assert_close(a, b, rtol=0, atol=0)
     assert not torch.allclose(a, c)
@@ -262,12 +262,12 @@ def test_rsample_is_reparametrised(gen):
     mu = p0.mean.clone().requires_grad_(True)
     p = tp.ProMP(mu, p0.cov, p0.basis, duration=2.0)
     t = torch.linspace(0, 2, 5, dtype=F64)
-    y = p.rsample(t, (6,), generator=gen)
+    y = p.rsample((6,), t=t, generator=gen)
     y.sum().backward()
     # y = H (mu + L eps): d sum(y) / d mu = 6 * H^T 1
     H = dense_H(p.basis, t, 2.0, 3)
     torch.testing.assert_close(mu.grad, 6 * H.sum(0), **TOL)
-    assert not p.sample(t, (2,)).requires_grad
+    assert not p.sample((2,), t=t).requires_grad
 
 
 @given(batch=st.sampled_from([(), (2,), (3, 1)]), sample=st.sampled_from([(), (1,), (2, 3)]),
@@ -275,7 +275,7 @@ def test_rsample_is_reparametrised(gen):
 def test_property_sample_shapes(batch, sample, n_t):
     p = _prior(torch.Generator().manual_seed(0), d=2, nf=3, batch=batch)
     t = torch.linspace(0, 2, n_t, dtype=F64)
-    assert p.sample(t, sample).shape == (*sample, *batch, n_t, 2)
+    assert p.sample(sample, t=t).shape == (*sample, *batch, n_t, 2)
     assert p.rsample_weights(sample).shape == (*sample, *batch, 6)
     assert p.marginals(t)[1].shape == (*batch, n_t, 2, 2)
 
@@ -346,8 +346,8 @@ def test_to_dtype_converts_every_buffer(gen):
     assert mean32.dtype == torch.float32
     torch.testing.assert_close(mean32.double(), mean64, rtol=0, atol=1e-4)
     torch.testing.assert_close(cov32.double(), cov64, rtol=0, atol=1e-4)
-    y = q.sample(t.float(), (2,))
-    assert y.dtype == torch.float32 and torch.isfinite(q.log_prob(y, t.float())).all()
+    y = q.sample((2,), t=t.float())
+    assert y.dtype == torch.float32 and torch.isfinite(q.log_prob(y, t=t.float())).all()
 
 
 def test_converting_a_posterior_leaves_its_prior_alone(gen):
@@ -369,11 +369,11 @@ def test_cuda_matches_cpu(gen):
     assert q.device.type == "cuda"
     for a, b in zip(q.marginals(t.cuda()), p.marginals(t), strict=True):
         torch.testing.assert_close(a.cpu(), b, **TOL)
-    y = p.sample(t, (3,), generator=gen)
-    torch.testing.assert_close(q.log_prob(y.cuda(), t.cuda()).cpu(), p.log_prob(y, t),
+    y = p.sample((3,), t=t, generator=gen)
+    torch.testing.assert_close(q.log_prob(y.cuda(), t=t.cuda()).cpu(), p.log_prob(y, t=t),
                                rtol=1e-9, atol=1e-8)
     g = torch.Generator(device="cuda").manual_seed(0)
-    assert q.sample(t.cuda(), (2,), generator=g).device.type == "cuda"
+    assert q.sample((2,), t=t.cuda(), generator=g).device.type == "cuda"
 
 
 # ------------------------------------------------------------------ bad input
@@ -445,15 +445,16 @@ def prior(gen):
         (lambda p: p.marginals(torch.tensor([0.5], dtype=F64), observe="jerk"), ValueError,
          "observe"),
         (lambda p: p.marginals(torch.tensor([0.5], dtype=F64), dofs=[5]), ValueError, "dofs"),
-        (lambda p: p.sample(torch.tensor([3.0], dtype=F64)), ValueError, "t must lie in"),
-        (lambda p: p.log_prob(torch.zeros(4, 2, dtype=F64), torch.linspace(0, 2, 4,
+        (lambda p: p.sample(t=torch.tensor([3.0], dtype=F64)), ValueError, "t must lie in"),
+        (lambda p: p.log_prob(torch.zeros(4, 2, dtype=F64), t=torch.linspace(0, 2, 4,
                                                                            dtype=F64)),
          ValueError, "y must have shape"),
         (lambda p: p.log_prob(torch.full((4, 3), float("nan"), dtype=F64),
-                              torch.linspace(0, 2, 4, dtype=F64)), ValueError, "y must be finite"),
-        (lambda p: p.trajectory(torch.zeros(17, dtype=F64), torch.zeros(1, dtype=F64)),
+                              t=torch.linspace(0, 2, 4, dtype=F64)),
+         ValueError, "y must be finite"),
+        (lambda p: p.trajectory(torch.zeros(17, dtype=F64), t=torch.zeros(1, dtype=F64)),
          ValueError, "weights"),
-        (lambda p: p.float().trajectory(torch.zeros(18, dtype=F64), torch.zeros(1)), TypeError,
+        (lambda p: p.float().trajectory(torch.zeros(18, dtype=F64), t=torch.zeros(1)), TypeError,
          "weights"),
     ],
 )
@@ -465,7 +466,7 @@ def test_bad_method_arguments_raise_naming_them(prior, call, exc, match):
 def test_log_prob_without_noise_raises(gen):
     p = _prior(gen, noise=False)
     with pytest.raises(ValueError, match="noise_cov"):
-        p.log_prob(torch.zeros(3, 3, dtype=F64), torch.linspace(0, 2, 3, dtype=F64))
+        p.log_prob(torch.zeros(3, 3, dtype=F64), t=torch.linspace(0, 2, 3, dtype=F64))
 
 
 def test_dense_condition_oracle_is_itself_right(gen):

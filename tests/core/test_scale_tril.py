@@ -52,11 +52,11 @@ def test_scale_tril_promp_equals_the_cov_promp(gen, dofs, observe):
                     q.marginals(t, observe=observe, dofs=dofs), strict=True):
         torch.testing.assert_close(a, b, **TOL)
     torch.testing.assert_close(p.variance_trajectory(t), q.variance_trajectory(t), **TOL)
-    y = p.sample(t, (4,), generator=gen)
-    torch.testing.assert_close(p.log_prob(y, t), q.log_prob(y, t), rtol=1e-12, atol=1e-9)
+    y = p.sample((4,), t=t, generator=gen)
+    torch.testing.assert_close(p.log_prob(y, t=t), q.log_prob(y, t=t), rtol=1e-12, atol=1e-9)
     # the same draws: both sample through the same factor
-    torch.testing.assert_close(p.rsample(t, (3,), generator=torch.Generator().manual_seed(5)),
-                               q.rsample(t, (3,), generator=torch.Generator().manual_seed(5)),
+    torch.testing.assert_close(p.rsample((3,), t=t, generator=torch.Generator().manual_seed(5)),
+                               q.rsample((3,), t=t, generator=torch.Generator().manual_seed(5)),
                                **TOL)
     torch.testing.assert_close(q.cov, p.cov, **TOL)
 
@@ -67,15 +67,15 @@ def test_scale_tril_is_used_as_given_without_refactorisation(gen):
     q = tp.ProMP(p.mean, basis=p.basis, duration=p.duration, noise_cov=p.noise_cov,
                  scale_tril=chol)
     t = torch.linspace(0, 2, 6, dtype=F64)
-    y = p.sample(t, (2,), generator=gen)
+    y = p.sample((2,), t=t, generator=gen)
     with mock.patch.object(torch.linalg, "cholesky_ex", side_effect=AssertionError), \
             mock.patch.object(torch.linalg, "eigvalsh", side_effect=AssertionError):
         assert q.scale_tril is chol
         assert q.weight_distribution._unbroadcasted_scale_tril is chol
         q.variance_trajectory(t)
-        q.rsample(t, (2,))
+        q.rsample((2,), t=t)
     # log_prob factorises only its own small matrices, not the weight covariance
-    torch.testing.assert_close(q.log_prob(y, t), p.log_prob(y, t), rtol=1e-12, atol=1e-9)
+    torch.testing.assert_close(q.log_prob(y, t=t), p.log_prob(y, t=t), rtol=1e-12, atol=1e-9)
 
 
 def test_gradients_through_scale_tril_equal_those_through_cov(gen):

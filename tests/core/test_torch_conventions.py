@@ -45,12 +45,12 @@ def test_lower_precision_and_integer_inputs_are_promoted_to_the_model_dtype(gen)
     cov = 1e-3 * torch.eye(2).expand(2, 2, 2)  # float32
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ViaPointShapeWarning)
-        a = p.condition(torch.tensor([0.5, 1.5]), y.float(), cov)
-        b = p.condition(torch.tensor([0.5, 1.5], dtype=F64), y.float().double(), cov.double())
+        a = p.condition(y.float(), t=torch.tensor([0.5, 1.5]), cov=cov)
+        b = p.condition(y.float().double(), t=torch.tensor([0.5, 1.5], dtype=F64), cov=cov.double())
     assert a.dtype == F64 and torch.equal(a.mean, b.mean) and torch.equal(a.cov, b.cov)
-    traj = p.sample(t64, (3,), generator=gen)
-    assert torch.equal(p.log_prob(traj.float(), t32), p.log_prob(traj.float().double(),
-                                                                  t32.double()))
+    traj = p.sample((3,), t=t64, generator=gen)
+    assert torch.equal(p.log_prob(traj.float(), t=t32), p.log_prob(traj.float().double(),
+                                                                  t=t32.double()))
     # constructor: a float32 noise (the default torch.eye) promotes into a float64 model
     q = tp.ProMP(p.mean, p.cov, p.basis, noise_cov=torch.eye(2) * 1e-2)
     assert q.noise_cov.dtype == F64
@@ -60,9 +60,9 @@ def test_lossy_inputs_are_refused_consistently(gen):
     p = _prior(gen).float()
     t = torch.tensor([0.5], dtype=F64)
     for call in (lambda: p.marginals(t), lambda: p.mean_trajectory(t),
-                 lambda: p.condition(t, torch.zeros(1, 2)),
-                 lambda: p.condition(torch.tensor([0.5]), torch.zeros(1, 2, dtype=F64)),
-                 lambda: p.log_prob(torch.zeros(1, 2, dtype=F64), torch.tensor([0.5]))):
+                 lambda: p.condition(torch.zeros(1, 2), t=t),
+                 lambda: p.condition(torch.zeros(1, 2, dtype=F64), t=torch.tensor([0.5])),
+                 lambda: p.log_prob(torch.zeros(1, 2, dtype=F64), t=torch.tensor([0.5]))):
         with pytest.raises(TypeError, match="does not convert losslessly"):
             call()
     with pytest.raises(TypeError, match=r"noise_cov has dtype torch\.float64"):
@@ -195,8 +195,8 @@ def test_kl_divergence_in_weight_space_equals_torch_distributions(gen):
     p, q = _prior(gen, batch=(3,)), _prior(gen)
     want = torch.distributions.kl_divergence(p.weight_distribution, q.weight_distribution)
     torch.testing.assert_close(tp_kl(p, q, space="weights"), want, rtol=1e-10, atol=1e-10)
-    pinned = p.condition(torch.linspace(0, 2, 5, dtype=F64)[None],
-                         torch.zeros(1, 5, 2, dtype=F64))  # 10 hard constraints, n = 10
+    pinned = p.condition(torch.zeros(1, 5, 2, dtype=F64),
+                         t=torch.linspace(0, 2, 5, dtype=F64)[None])  # 10 hard constraints, n = 10
     with pytest.raises(ValueError, match="not full rank"):
         tp_kl(pinned, q, space="weights")
 
@@ -257,21 +257,21 @@ def test_one_dimensional_t_with_two_dimensional_y_warns_with_both_readings(gen):
     y = torch.zeros(3, 2, dtype=F64)
     t = torch.tensor([0.5, 1.0, 1.5], dtype=F64)
     with pytest.warns(ViaPointShapeWarning, match=r"ONE query with K = 3.*t \(3, 1\)"):
-        post = p.condition(t, y)
+        post = p.condition(y, t=t)
     assert post.batch_shape == ()
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        one = p.condition(t[None], y[None])  # unambiguous spellings: no warning
-        many = p.condition(t[:, None], y[:, None])
-        p.condition(t[:1], y[:1])
+        one = p.condition(y[None], t=t[None])  # unambiguous spellings: no warning
+        many = p.condition(y[:, None], t=t[:, None])
+        p.condition(y[:1], t=t[:1])
     assert one.batch_shape == (1,) and many.batch_shape == (3,)
     torch.testing.assert_close(one.mean[0], post.mean, rtol=0, atol=1e-14)
 
 
 def test_condition_on_an_empty_batch_returns_an_empty_result(gen):
     p = _prior(gen)
-    post = p.condition(torch.zeros(0, 2, dtype=F64), torch.zeros(0, 2, 2, dtype=F64),
-                       1e-2 * torch.eye(2, dtype=F64).expand(0, 2, 2, 2))
+    post = p.condition(torch.zeros(0, 2, 2, dtype=F64), t=torch.zeros(0, 2, dtype=F64),
+                       cov=1e-2 * torch.eye(2, dtype=F64).expand(0, 2, 2, 2))
     assert post.batch_shape == (0,) and post.mean.shape == (0, 10)
     assert post.marginals(torch.linspace(0, 2, 3, dtype=F64))[1].shape == (0, 3, 2, 2)
 
@@ -298,11 +298,11 @@ def test_log_prob_of_velocities_and_states_matches_the_dense_gaussian(gen, obser
     dense = MultivariateNormal(p.mean @ h.mT, h @ p.cov @ h.mT
                                + torch.kron(torch.eye(6, dtype=F64), noise))
     y = dense.sample((3,)).reshape(3, 2, 6, m)
-    torch.testing.assert_close(p.log_prob(y, t, observe=observe, noise=noise),
+    torch.testing.assert_close(p.log_prob(y, t=t, observe=observe, noise=noise),
                                dense.log_prob(y.flatten(-2)), rtol=1e-10, atol=1e-9)
     if observe != "position":
         with pytest.raises(ValueError, match="needs noise"):
-            p.log_prob(y, t, observe=observe)
+            p.log_prob(y, t=t, observe=observe)
 
 
 # --------------------------------------------------- 7. from_endpoints noise_cov
@@ -315,7 +315,7 @@ def test_from_endpoints_takes_a_noise_cov_for_log_prob():
     t = torch.linspace(0, 1, 5, dtype=F64)
     want = tp.ProMP(ref.mean, ref.cov, basis, noise_cov=1e-3 * torch.eye(2, dtype=F64))
     y = p.mean_trajectory(t)
-    torch.testing.assert_close(p.log_prob(y, t), want.log_prob(y, t), rtol=0, atol=0)
+    torch.testing.assert_close(p.log_prob(y, t=t), want.log_prob(y, t=t), rtol=0, atol=0)
     with pytest.raises(ValueError, match=r"noise_cov must be a number or have shape \(2, 2\)"):
         tp.from_endpoints([0.0, 0.0], [1.0, 0.5], basis, 0.3, noise_cov=torch.eye(3))
 
@@ -331,7 +331,7 @@ def test_promp_and_init_do_not_import_each_other():
 def test_parameters_given_as_nn_parameters_are_optimised(gen):
     base = _prior(gen)
     t = torch.linspace(0, 2, 10, dtype=F64)
-    demos = base.sample(t, (20,), generator=gen) + 0.7
+    demos = base.sample((20,), t=t, generator=gen) + 0.7
     p = tp.ProMP(torch.nn.Parameter(torch.zeros(10, dtype=F64)), base.cov, base.basis,
                  base.duration, base.noise_cov)
     names = [n for n, _ in p.named_parameters()]
@@ -340,7 +340,7 @@ def test_parameters_given_as_nn_parameters_are_optimised(gen):
     losses = []
     for _ in range(30):
         opt.zero_grad()
-        loss = -p.log_prob(demos, t).mean()
+        loss = -p.log_prob(demos, t=t).mean()
         loss.backward()
         opt.step()
         losses.append(loss.item())
@@ -412,7 +412,7 @@ def test_set_validate_args_is_global_and_a_context_manager(gen):
     q.marginals(bad)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ViaPointShapeWarning)
-        post = q.condition(torch.tensor([0.5, 1.0], dtype=F64), torch.zeros(2, 2, dtype=F64))
+        post = q.condition(torch.zeros(2, 2, dtype=F64), t=torch.tensor([0.5, 1.0], dtype=F64))
     assert post.validate_args is False
     post.marginals(bad)  # inherited
 
@@ -424,14 +424,14 @@ def test_vmap_over_via_points_works_with_validation_off(gen):
     ys = torch.randn(4, 1, 2, 2, generator=gen, dtype=F64)
 
     def f(y):
-        post = p.condition(t, y)
+        post = p.condition(y, t=t)
         return post.mean_trajectory(tq), post.variance_trajectory(tq)
 
     with pytest.raises(RuntimeError, match="data-dependent control flow"):
         torch.func.vmap(f)(ys)
     with set_validate_args(False):
         mean, var = torch.func.vmap(f)(ys)
-    ref = p.condition(t, ys)
+    ref = p.condition(ys, t=t)
     torch.testing.assert_close(mean, ref.mean_trajectory(tq), rtol=0, atol=1e-12)
     torch.testing.assert_close(var, ref.variance_trajectory(tq), rtol=0, atol=1e-12)
 
@@ -444,7 +444,7 @@ def test_condition_and_mean_trajectory_compile_without_graph_breaks(gen):
     y = torch.randn(1, 2, 2, generator=gen, dtype=F64)
 
     def f(t, y):
-        return p.condition(t, y).mean_trajectory(tq)
+        return p.condition(y, t=t).mean_trajectory(tq)
 
     torch._dynamo.reset()
     # fullgraph=True raises on any graph break; the "eager" backend keeps the test fast
@@ -452,3 +452,24 @@ def test_condition_and_mean_trajectory_compile_without_graph_breaks(gen):
     with set_validate_args(False):
         out = torch.compile(f, fullgraph=True, backend="eager")(t, y)
     torch.testing.assert_close(out, f(t, y), rtol=0, atol=1e-12)
+
+
+# ------------------------------------------------- one argument order (issue 27)
+def test_values_come_first_and_times_are_keywords(gen):
+    p = _prior(gen)
+    t = torch.linspace(0, 2, 6, dtype=F64)
+    g = torch.Generator().manual_seed(3)
+    y = p.sample((3,), t=t, generator=g)  # sample_shape first, as torch has it
+    assert y.shape == (3, 6, 2)
+    torch.testing.assert_close(p.log_prob(y, t=t), p.at(t).log_prob(y), rtol=0, atol=0)
+    post = p.condition(y[0, :2][None], t=t[:2][None])  # what is conditioned on first
+    assert post.batch_shape == (1,)
+    assert p.trajectory(p.mean, t=t).shape == (6, 2)
+    with pytest.raises(TypeError, match="'t'"):
+        p.sample((3,))  # the habit of torch.distributions now says what is missing
+    with pytest.raises(TypeError, match="'t'"):
+        p.sample(t)  # the old order: t is missing
+    with pytest.raises(TypeError, match="times go in t="):
+        p.sample(t, t=t)  # times as sample_shape are refused with the fix in the message
+    with pytest.raises(TypeError):
+        p.condition(t[:2][None], y[0, :2][None])  # t is keyword-only

@@ -81,7 +81,7 @@ def test_gradient_fits_leave_the_model_trainable(prior):
 def test_fitted_promp_has_no_parameters_unless_asked(gen):
     p = random_promp(gen, d=2, nf=4, noise=True)
     t = torch.linspace(0, 2, 30, dtype=F64)
-    demos = p.sample(t, (12,), generator=gen)
+    demos = p.sample((12,), t=t, generator=gen)
     basis = tp.GaussianBasis(4)
     fit = tp.ProMP.fit(t, demos, basis)
     assert list(fit.parameters()) == []
@@ -95,15 +95,15 @@ def test_fitted_promp_has_no_parameters_unless_asked(gen):
 def test_fit_follows_the_demonstrations_dtype_unless_given(gen):
     p = random_promp(gen, d=2, nf=4, noise=True)
     t = torch.linspace(0, 2, 30, dtype=F64)
-    demos = p.sample(t, (12,), generator=gen).float()
+    demos = p.sample((12,), t=t, generator=gen).float()
     basis = tp.GaussianBasis(4)
     f32 = tp.ProMP.fit(t.float(), demos, basis)
     assert f32.dtype == torch.float32
     y64 = torch.zeros(30, 2, dtype=F64)
     with pytest.raises(TypeError, match=r"dtype=torch.float64"):  # the error names the fix
-        f32.log_prob(y64, t.float())
+        f32.log_prob(y64, t=t.float())
     f64 = tp.ProMP.fit(t, demos, basis, dtype=F64)
-    assert f64.dtype == F64 and f64.log_prob(y64, t).dtype == F64
+    assert f64.dtype == F64 and f64.log_prob(y64, t=t).dtype == F64
     ref = tp.ProMP.fit(t, demos.double(), basis)
     torch.testing.assert_close(f64.mean, ref.mean, rtol=0, atol=0)
     ragged = tp.ProMP.fit([t, t[:20]], [demos[0], demos[1, :20]], basis, dtype=F64)

@@ -49,8 +49,8 @@ def exported(tmp_path_factory):
     t = torch.arange(N_T, dtype=F64) / FPS
     g = torch.Generator().manual_seed(7)
     w = promp.rsample_weights((N_EP,), generator=g)  # (E, n)
-    q = promp.trajectory(w, t)  # (E, T, d)
-    qd = promp.trajectory(w, t, observe="velocity")
+    q = promp.trajectory(w, t=t)  # (E, T, d)
+    qd = promp.trajectory(w, t=t, observe="velocity")
     env = torch.randn(N_EP, 3, generator=g, dtype=F64)
     root = tmp_path_factory.mktemp("lerobot") / "samples"
     episodes = (lio.Episode(q=q[i], qd=qd[i], t=t, env=env[i], task=f"task {i % 2}")
@@ -302,7 +302,7 @@ def test_contextual_fit_recovers_a_linear_context_map(tmp_path):
     w = m0 + c @ b + 1e-3 * torch.randn(n_ep, n, generator=g, dtype=F64)
     t = torch.arange(N_T, dtype=F64) / FPS
     promp = tp.ProMP(m0, torch.eye(n, dtype=F64), basis, duration=1.0)
-    q = promp.trajectory(w, t)
+    q = promp.trajectory(w, t=t)
     env = torch.cat([torch.zeros(n_ep, 1, dtype=F64), c], -1)  # context in columns 1, 2
     lio.export_lerobot(tmp_path / "ds", (dict(q=q[i], qd=q[i], env=env[i]) for i in range(n_ep)),
                        FPS, repo_id=REPO)

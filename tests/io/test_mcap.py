@@ -165,9 +165,9 @@ def test_round_trip_keeps_dtype_and_bits_of_extreme_values(tmp_path_factory, val
 def test_posterior_distribution_round_trips_through_its_prior(tmp_path):
     path = tmp_path / "post.mcap"
     prior = make_primitive()
-    post = prior.condition(torch.tensor([[0.5], [1.0]], dtype=F64),
-                           torch.randn(2, 1, 3, dtype=F64, generator=torch.Generator()
-                                       .manual_seed(3)))  # batch of 2 posteriors
+    post = prior.condition(torch.randn(2, 1, 3, dtype=F64, generator=torch.Generator()
+                                       .manual_seed(3)),
+                           t=torch.tensor([[0.5], [1.0]], dtype=F64))  # batch of 2 posteriors
     assert post.cov_factor is not None
     with Recorder(path) as rec:
         pid = rec.add_primitive(prior)
@@ -599,8 +599,8 @@ def test_bad_inputs_are_rejected_with_named_arguments(tmp_path):
     src = make(0)
     with Recorder(tmp_path / "b.mcap") as rec:
         with pytest.raises(ValueError, match="batch_shape"):
-            rec.add_primitive(p.condition(torch.tensor([[0.5], [0.7]], dtype=F64),
-                                          torch.zeros(2, 1, 3, dtype=F64)))
+            rec.add_primitive(p.condition(torch.zeros(2, 1, 3, dtype=F64),
+                                          t=torch.tensor([[0.5], [0.7]], dtype=F64)))
         with pytest.raises(TypeError, match="promp"):
             rec.add_primitive("prior")
         with pytest.raises(ValueError, match="strictly increasing"):

@@ -64,7 +64,7 @@ def test_min_jerk_prior_conditioned_on_a_new_goal_is_the_min_jerk_reach_to_it():
     err = {}
     for kind in ("min_jerk", "isotropic"):
         prior = recipe_prior(r.with_overrides(prior=kind))
-        post = prior.condition(torch.tensor([r.duration], dtype=F64), new_goal[None])
+        post = prior.condition(new_goal[None], t=torch.tensor([r.duration], dtype=F64))
         err[kind] = float((post.mean_trajectory(t) - reach).norm(dim=-1).max())
     assert err["min_jerk"] < 0.015  # the whole reach follows the new end point (K I blurs it)
     assert err["isotropic"] > 3 * err["min_jerk"]  # K I alone bends only the end

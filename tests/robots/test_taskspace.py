@@ -253,7 +253,7 @@ def line_promp(kin) -> tp.ProMP:
     # conditioning; then soft points along the line (the end stays variable)
     t0 = torch.tensor([0.0], dtype=F64)
     q_start = condition_task(prior, kin, t0, start[None]).promp.mean_trajectory(t0)
-    fixed = prior.condition(t0, q_start)
+    fixed = prior.condition(q_start, t=t0)
     tv = torch.linspace(0, DURATION, 9, dtype=F64)[1:]
     s = tp.min_jerk(torch.zeros(1, dtype=F64), torch.ones(1, dtype=F64), tv, DURATION)
     cov = 1e-5 * torch.eye(3, dtype=F64).expand(8, 3, 3)
@@ -282,7 +282,7 @@ def test_avoid_task_keeps_every_link_point_outside_every_obstacle(kin, line_prom
     assert (before[:, :, None] - obs).norm(dim=-1).min() < 0.5 * clearance
     res = avoid_task(line_promp, kin, obs, clearance, points=pts, t=t)
     assert bool(res.feasible) and res.status_names() == ["SOLVED"]
-    q = line_promp.trajectory(res.weights, t)
+    q = line_promp.trajectory(res.weights, t=t)
     after = kin.points(q, pts)
     dist = (after[:, :, None] - obs).norm(dim=-1)  # (T, P, O): every point, time, obstacle
     assert bool((dist >= clearance * (1 - 1e-6)).all())
@@ -303,11 +303,11 @@ def test_avoid_task_respects_joint_limits_that_the_free_solution_breaks(kin, lin
     urdf = wam7_urdf().replace('lower="-2.6" upper="2.6"', f'lower="{lo!r}" upper="{hi!r}"')
     tight = Kinematics(load_serial_chain(urdf, "wam_flange"))
     free = avoid_task(line_promp, tight, obs, 0.08, t=t, joint_limits=False)
-    q_free = line_promp.trajectory(free.weights, t)
+    q_free = line_promp.trajectory(free.weights, t=t)
     assert bool(free.feasible) and (q_free[:, 0] > hi).any() | (q_free[:, 0] < lo).any()
     res = avoid_task(line_promp, tight, obs, 0.08, t=t)
     assert bool(res.feasible)
-    q = line_promp.trajectory(res.weights, t)
+    q = line_promp.trajectory(res.weights, t=t)
     assert bool(((q >= tight.lower - 1e-7) & (q <= tight.upper + 1e-7)).all())
     d = (kin.flange_position(q)[:, None] - obs).norm(dim=-1)
     assert bool((d >= 0.08 * (1 - 1e-6)).all())
@@ -319,7 +319,7 @@ def test_avoid_task_solves_a_batch_of_obstacle_sets(kin, line_promp):
     t = torch.linspace(0, DURATION, 20, dtype=F64)
     res = avoid_task(line_promp, kin, batch, 0.06, t=t)
     assert res.weights.shape == (2, line_promp.n_weights) and bool(res.feasible.all())
-    x = kin.flange_position(line_promp.trajectory(res.weights, t))  # (2, T, 3)
+    x = kin.flange_position(line_promp.trajectory(res.weights, t=t))  # (2, T, 3)
     dist = (x[:, :, None] - batch[:, None]).norm(dim=-1)  # (2, T, O)
     assert bool((dist >= 0.06 * (1 - 1e-6)).all())
     # the batch shares one (union) active set, so it matches the single problem to the

@@ -143,7 +143,7 @@ def _closest_time(promp: ProMP, mean: Tensor, obs: Tensor, t) -> Tensor:
             if t is None else promp._times(t).reshape(-1))
     d, nf = promp.n_dof, promp.n_basis
     mean_v = mean.unflatten(-1, (d, nf)).unsqueeze(-3)  # (*B, 1, d, Nf)
-    ygrid = promp.trajectory(mean, grid)  # (*B, T, d)
+    ygrid = promp.trajectory(mean, t=grid)  # (*B, T, d)
     dist = (ygrid.unsqueeze(-2) - obs.unsqueeze(-3)).square().sum(-1)  # (*B, T, O)
     idx = dist.argmin(-2)  # (*B, O)
     last = grid.numel() - 1

@@ -90,7 +90,7 @@ class AvoidResult:
         """Positions of the avoiding weights at ``t (T,)`` -> ``(*B, T, m)``; NaN
         rows for infeasible problems."""
         w = torch.nan_to_num(self.weights)
-        y = self.promp.trajectory(w, t, observe)
+        y = self.promp.trajectory(w, t=t, observe=observe)
         bad = ~self.feasible
         return y.masked_fill(bad[..., None, None], float("nan"))
 

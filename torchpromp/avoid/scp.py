@@ -137,7 +137,7 @@ def _solve_batch(promp, obstacles, clearance, m, b, t, points_fn, q_min, q_max, 
     t_fine = (tt[:-1, None] + (tt[1:] - tt[:-1])[:, None] * frac).reshape(-1)
     t_all = torch.cat([tt, t_fine])
     phi = promp.basis(t_all / promp.duration).detach()  # (Ta, Nf)
-    q0 = promp.trajectory(mean, t_all).detach()  # (nb, Ta, d)
+    q0 = promp.trajectory(mean, t=t_all).detach()  # (nb, Ta, d)
 
     eng = _Engine(q0, ell, wv, phi, tt.numel(), promp.n_dof, obs, m, clearance, b, lo_b, hi_b,
                   points_fn, max_iter, tol, margin, trust_radius, qp)

@@ -80,15 +80,15 @@ def run(args: argparse.Namespace) -> int:
     t_via = torch.tensor(VIA_T, dtype=F64)
     y_via = _draw_targets(prior, t_via, gen)  # (K, d)
     # one query of K via-points, spelled (1, K): hard via-points, joint (Eqs. 4-6)
-    exact = prior.condition(t_via[None], y_via[None])[0]
-    product = prior.condition(t_via[None], y_via[None], method="product")[0]  # Eqs. 7-8
+    exact = prior.condition(y_via[None], t=t_via[None])[0]
+    product = prior.condition(y_via[None], t=t_via[None], method="product")[0]  # Eqs. 7-8
 
     # Many queries at once: one random via-point each, one call.
     t_batch = DURATION * (0.05 + 0.9 * torch.rand(N_BATCH, 1, generator=gen, dtype=F64))
     y_batch = _draw_targets(prior, t_batch[:, 0], gen).unsqueeze(1)  # (Q, 1, d)
     t_grid = torch.linspace(0.0, DURATION, 200, dtype=F64)
     tb = time.perf_counter()
-    batch = prior.condition(t_batch, y_batch)
+    batch = prior.condition(y_batch, t=t_batch)
     batch_mean = batch.mean_trajectory(t_grid)  # (Q, T, d)
     batch_var = batch.variance_trajectory(t_grid)  # (Q, T, d), from the low-rank factors
     batch_s = time.perf_counter() - tb

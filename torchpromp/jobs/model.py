@@ -89,7 +89,7 @@ def recipe_prior(recipe: Recipe, dtype: torch.dtype = torch.float64, device=None
         return prior
     ts = torch.tensor(fixed_t, dtype=dtype, device=device)
     obs_cov = recipe.lam**2 * prior.marginals(ts, noise=False)[1] if recipe.lam > 0 else None
-    post = prior.condition(ts, fixed, obs_cov, method="product", include_prior=True)
+    post = prior.condition(fixed, t=ts, cov=obs_cov, method="product", include_prior=True)
     return ProMP(post.mean, post.cov, basis, recipe.duration, validate=False)
 
 

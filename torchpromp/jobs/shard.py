@@ -275,7 +275,7 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
     feasible = torch.isfinite(weights).all(-1)
     # an infeasible problem keeps the unavoided mean, marked as such
     weights = torch.where(feasible[:, None], weights, means)
-    y_path = dist.trajectory(weights, t)
+    y_path = dist.trajectory(weights, t=t)
     ee = tube = plane = None
     margin = torch.full((n,), math.inf, dtype=F64)
     if recipe.lifted:
@@ -294,7 +294,7 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
         # the reach must go where its context says: the plane path at the exploration
         # times within TARGET_TOL of the targets (the avoidance may not move them)
         tp_ = torch.tensor(recipe.explore_t, dtype=F64)
-        miss = (dist.trajectory(weights, tp_) - targets).norm(dim=-1).amax(-1)  # (n,)
+        miss = (dist.trajectory(weights, t=tp_) - targets).norm(dim=-1).amax(-1)  # (n,)
         missed = feasible & (miss > TARGET_TOL)
         status = ["TARGET_MISSED" if b else s for s, b in zip(status, missed.tolist(),
                                                               strict=True)]
@@ -306,7 +306,7 @@ def run_shard(model: Model, index: int, n: int, seed: int, shard_dir: Path,
                 torch.cat([std, torch.zeros_like(std[..., :1])], -1))
     else:
         q = y_path
-        qd = dist.trajectory(weights, t, observe="velocity")
+        qd = dist.trajectory(weights, t=t, observe="velocity")
         obs3 = obs
     if model.kin is not None and not recipe.lifted:
         from ..robots.taskspace import task_marginals

@@ -110,8 +110,8 @@ def task_marginals(
         if not isinstance(n_samples, int) or n_samples < 2:
             raise ValueError(f"n_samples must be an int >= 2, got {n_samples!r}")
         with torch.no_grad():
-            q = (promp.rsample(t, (n_samples,), generator) if noise
-                 else promp.trajectory(promp.rsample_weights((n_samples,), generator), t))
+            q = (promp.rsample((n_samples,), t=t, generator=generator) if noise
+                 else promp.trajectory(promp.rsample_weights((n_samples,), generator), t=t))
         xs = kin.points(q, pts)  # (S, *B, T, P, 3)
         x = xs.mean(0)
         c = xs - x
@@ -427,7 +427,7 @@ def avoid_task(
                     mahalanobis=mahalanobis,
                     mode="trajectory", t=tt[t_on], points_fn=points_fn, tol=tol,
                     trust_radius=trust_radius, **opts)
-        q = promp.trajectory(torch.nan_to_num(res.weights), tt)
+        q = promp.trajectory(torch.nan_to_num(res.weights), t=tt)
         slack, lim = check(q)
         ok = res.feasible.unsqueeze(-1).unsqueeze(-1)
         bad_pts = (slack < -tol_short) & ok  # (*, T, P)
