@@ -24,7 +24,7 @@ def _warn_ambiguous(k: int, m: int) -> None:
         f"(t (*Q, K), y (*Q, K, m)). For {k} queries of one via-point each pass t ({k}, 1) "
         f"and y ({k}, 1, {m}); for one query without this warning pass t (1, {k}) and "
         f"y (1, {k}, {m}) (or filter torchpromp.ViaPointShapeWarning).",
-        ViaPointShapeWarning, stacklevel=3)
+        ViaPointShapeWarning, stacklevel=4)  # user -> ProMP.condition -> condition_promp
 
 
 def _validate_params(mean, cov, basis, duration, noise_cov, cov_factor, scale_tril=None

@@ -18,13 +18,15 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from ._linalg import robust_cholesky, symmetrize
+from ._linalg import check_psd, robust_cholesky, symmetrize
+from ._validation import _warn_ambiguous
 
 __all__ = [
     "OBSERVE",
     "apply_observation",
     "block_marginal_cov",
     "condition_factors",
+    "condition_promp",
     "dense_cov",
     "marginal_variance",
     "observation_rows",
@@ -367,3 +369,115 @@ def dense_cov(base: Tensor, factor: Tensor | None,
         torch.baddbmm(b, v[s:e], v[s:e].mT, beta=0.5, alpha=-0.5, out=x)
         torch.add(x, x.mT, out=out_f[s:e])
     return out
+
+
+def condition_promp(
+    p,
+    y,
+    *,
+    t,
+    cov=None,
+    method: str = "exact",
+    observe: str = "position",
+    dofs: Sequence[int] | None = None,
+    include_prior: bool = False,
+):
+    """Condition on ``K`` via-points jointly, for a batch of queries (Eqs. 4-8).
+
+    The targets come first, everything else is keyword-only:
+    ``p.condition(y, t=t, cov=cov)``.
+
+    Parameters
+    ----------
+    y:
+        Targets ``(*Q, K, m)``: positions, velocities or states (positions then
+        velocities) of the DoF in ``dofs`` (all by default).
+    t:
+        Via-point times ``(*Q, K)`` (a 0-dim or ``(K,)`` tensor for one query).
+        A ``(K,)`` t with a ``(K, m)`` y is one query of K via-points; since
+        that reads like K queries of one point each, it warns
+        (:class:`ViaPointShapeWarning`): spell it ``t (1, K)``, ``y (1, K, m)``
+        (a batch of one) or silence the warning; K queries of one point are
+        ``t (K, 1)``, ``y (K, 1, m)``.
+    cov:
+        Target covariances ``(*Q, K, m, m)``, or None for hard constraints.
+    method:
+        ``"exact"``: joint Gaussian conditioning on all points (equal to
+        conditioning sequentially). ``"product"``: the paper's Section II-B,
+        condition the prior independently on each point and combine the ``K``
+        posteriors with Eqs. 7-8. Since each posterior carries the prior once,
+        their product equals exact conditioning of ``N(mu, Sigma / K)``, which is
+        how it is computed (one batched solve, stable for tight via-points).
+    observe:
+        ``"position"``, ``"velocity"`` or ``"state"``.
+    include_prior:
+        With ``method="product"``, multiply the prior itself in as one more
+        factor (Algorithm 2's blend chain starts from the initial ProMP), i.e.
+        condition ``N(mu, Sigma / (K + 1))``.
+
+    Returns a ProMP (``p._derived``) with batch shape ``broadcast(B, Q)``; its covariance is kept
+    as the prior's minus a rank ``K m`` downdate.
+    """
+    if method not in ("exact", "product"):
+        raise ValueError(f"method must be 'exact' or 'product', got {method!r}")
+    if include_prior and method != "product":
+        raise ValueError("include_prior=True only applies to method='product'")
+    t = p._times(t)
+    if t.ndim == 0:
+        t = t.reshape(1)
+    idx = as_index(dofs, p.n_dof, p.device)
+    m = p._obs_dim(observe, idx)
+    y = p._tensor(y, "y")
+    if y.ndim == 1 and t.ndim == 1 and t.shape[0] == 1:
+        y = y.unsqueeze(0)
+    if y.ndim < 2 or y.shape[-1] != m:
+        raise ValueError(f"y must have shape (*Q, K, {m}) for observe={observe!r}, "
+                         f"got {tuple(y.shape)}")
+    if t.shape[-1] != y.shape[-2]:
+        raise ValueError(f"t and y must hold the same number of via-points K: t "
+                         f"{tuple(t.shape)} has K = {t.shape[-1]} (its last dim), y "
+                         f"{tuple(y.shape)} has K = {y.shape[-2]} (its second-to-last)")
+    if t.ndim == 1 and y.ndim == 2 and t.shape[0] > 1:
+        _warn_ambiguous(t.shape[0], m)
+    try:
+        qk = torch.broadcast_shapes(t.shape, y.shape[:-1])
+    except RuntimeError:
+        raise ValueError(f"t {tuple(t.shape)} and y {tuple(y.shape)} do not broadcast "
+                         "as (*Q, K) and (*Q, K, m)") from None
+    try:
+        torch.broadcast_shapes(p.batch_shape, qk[:-1])
+    except RuntimeError:
+        raise ValueError(f"the query batch {tuple(qk[:-1])} (t {tuple(t.shape)}, "
+                         f"y {tuple(y.shape)}) does not broadcast with the ProMP's "
+                         f"batch_shape {tuple(p.batch_shape)}") from None
+    t = t.expand(qk)
+    k = qk[-1]
+    if k == 0:
+        raise ValueError("t and y hold no via-points (K = 0): condition needs K >= 1")
+    obs_cov = via_point_cov(p, cov, qk, m)
+    rows = p._rows(t, observe)  # (*Q, K, R, Nf)
+    scale = 1.0 if method == "exact" else 1.0 / (k + int(include_prior))
+    mean, base, factor = condition_factors(
+        p.mean, p.cov_base, p.cov_factor, rows, p.n_dof, idx,
+        y.flatten(-2), obs_cov, prior_scale=scale,
+    )
+    return p._derived(mean, base, factor)
+
+
+def via_point_cov(p, cov, qk: torch.Size, m: int) -> Tensor | None:
+    """Validate per-point covariances ``(*Q, K, m, m)`` (None: hard constraints) and
+    return them block-diagonal ``(*Q, K m, K m)`` for via-point shape ``qk = (*Q, K)``."""
+    if cov is None:
+        return None
+    cov = p._tensor(cov, "cov")
+    if cov.ndim < 3 or cov.shape[-2:] != (m, m) or cov.shape[-3] not in (1, qk[-1]):
+        raise ValueError(f"cov must have shape (*Q, K={qk[-1]}, {m}, {m}), "
+                         f"got {tuple(cov.shape)}")
+    if p._checks:
+        check_psd(cov, "cov")
+    try:
+        shape = torch.broadcast_shapes(qk, cov.shape[:-2])
+    except RuntimeError:
+        raise ValueError(f"cov {tuple(cov.shape)} does not broadcast with the via-points' "
+                         f"(*Q, K) = {tuple(qk)} (plus ({m}, {m}))") from None
+    return block_diag_cov(cov.expand(*shape, m, m))

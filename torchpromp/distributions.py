@@ -22,16 +22,19 @@ so.
 from __future__ import annotations
 
 import math
-from typing import ClassVar
+from typing import TYPE_CHECKING, ClassVar
 
 import torch
 from torch import Tensor
 from torch.distributions import Distribution, constraints
-from torch.distributions.kl import register_kl
 
-from .promp import ProMP, _logdet
+from ._linalg import robust_cholesky
+from .conditioning import OBSERVE, apply_observation, whiten_weights
 
-__all__ = ["TrajectoryDistribution"]
+if TYPE_CHECKING:
+    from .promp import ProMP
+
+__all__ = ["TrajectoryDistribution", "trajectory_log_prob"]
 
 
 class TrajectoryDistribution(Distribution):
@@ -50,7 +53,7 @@ class TrajectoryDistribution(Distribution):
     has_rsample = True
 
     def __init__(self, promp: ProMP, t, validate_args: bool | None = None) -> None:
-        if not isinstance(promp, ProMP):
+        if not hasattr(promp, "mean_trajectory"):  # a ProMP (duck-typed: promp imports us)
             raise TypeError(f"promp must be a ProMP, got {type(promp).__name__}")
         t = promp._times(t)
         if t.ndim != 1 or t.numel() == 0:
@@ -87,7 +90,7 @@ class TrajectoryDistribution(Distribution):
 
     # -------------------------------------------------------------- scores
     def _noise(self, caller: str) -> Tensor:
-        return self.promp._noise_matrix("position", None, caller)
+        return noise_matrix_of(self.promp, "position", None, caller)
 
     def log_prob(self, value: Tensor) -> Tensor:
         """Log-density of trajectories ``value (*S, *B, T, d)`` -> ``(*S, *B)``."""
@@ -101,23 +104,95 @@ class TrajectoryDistribution(Distribution):
         weight-space factors."""
         p = self.promp
         noise = self._noise("entropy")
-        chol_y, chol_m, _ = p._woodbury(p._rows(self.t, "position"), noise)
+        chol_y, chol_m, _ = woodbury_factors(p, p._rows(self.t, "position"), noise)
         k = self.t.shape[0] * p.n_dof
         h = 0.5 * (k * (1.0 + math.log(2 * math.pi)) + _logdet(self.t.shape[0], chol_y, chol_m))
         return h.expand(self.batch_shape)
 
 
-@register_kl(TrajectoryDistribution, TrajectoryDistribution)
-def _kl_trajectory(p: TrajectoryDistribution, q: TrajectoryDistribution) -> Tensor:
-    """``KL(p || q)`` ``(*broadcast(B_p, B_q),)`` of two ProMPs' trajectories at the same
-    times, with the same observation noise, on the same basis and duration
-    (:func:`torchpromp.kl_divergence` in trajectory space: ``T >= Nf`` is needed)."""
-    from .divergence import kl_divergence  # divergence imports promp: import late
+def trajectory_log_prob(p, y, t, observe: str = "position", noise=None) -> Tensor:
+    """:meth:`ProMP.log_prob` (its docstring says what): ``y (*B, T, m)`` -> ``(*B,)``."""
+    noise = noise_matrix_of(p, observe, noise, "log_prob")
+    m = noise.shape[-1]
+    t = p._times(t)
+    y = p._tensor(y, "y")
+    T, d, r = t.shape[-1], p.n_dof, len(OBSERVE[observe])
+    if t.ndim != 1:
+        raise ValueError(f"t must have shape (T,), got {tuple(t.shape)}")
+    if y.ndim < 2 or y.shape[-2:] != (T, m):
+        raise ValueError(f"y must have shape (*B, {T}, {m}) for t ({T},) and "
+                         f"observe={observe!r}, got {tuple(y.shape)}")
+    rows = p._rows(t, observe)  # (T, R, Nf)
+    resid = y - apply_observation(p.mean.unsqueeze(-2), rows.unsqueeze(-3), d)
+    chol_y, chol_m, lw = woodbury_factors(p, rows, noise)
+    # R^-1 r per time step
+    rinv_r = torch.cholesky_solve(resid.mT, chol_y).mT  # (*, T, m)
+    # H^T R^-1 r: (*, T, R, d), (T, R, Nf) -> (*, d, Nf) -> (*, n)
+    ht_r = torch.einsum("...trj,trf->...jf", rinv_r.unflatten(-1, (r, d)), rows).flatten(-2)
+    c = torch.linalg.solve_triangular(chol_m, lw.mT @ ht_r.unsqueeze(-1),
+                                      upper=False).squeeze(-1)
+    quad = (resid * rinv_r).sum((-2, -1)) - c.square().sum(-1)
+    return -0.5 * (T * m * math.log(2 * math.pi) + _logdet(T, chol_y, chol_m) + quad)
 
-    if p.t.shape != q.t.shape or not torch.equal(p.t, q.t):
-        raise ValueError("kl_divergence of trajectory distributions needs the same times t")
-    noise_p, noise_q = p._noise("kl_divergence"), q._noise("kl_divergence")
-    if not torch.equal(noise_p, noise_q):
-        raise ValueError("kl_divergence of trajectory distributions needs the same "
-                         "observation noise (noise_cov) for p and q")
-    return kl_divergence(p.promp, q.promp, t=p.t, noise=noise_p)
+
+def noise_matrix_of(p, observe: str, noise, caller: str) -> Tensor:
+    """The per-step observation noise ``R (m, m)`` of a trajectory density."""
+    if observe not in OBSERVE:
+        raise ValueError(f"observe must be one of {sorted(OBSERVE)}, got {observe!r}")
+    m = p.n_dof * len(OBSERVE[observe])
+    if noise is None:
+        if observe != "position":
+            raise ValueError(f"{caller}(observe={observe!r}) needs noise: the ({m}, {m}) "
+                             "covariance of the observation noise per step")
+        if p.noise_cov is None:
+            raise ValueError(f"{caller} needs an observation noise: without it a trajectory "
+                             "of T d > n values has no density; set noise_cov (e.g. "
+                             "from_endpoints(..., noise_cov=...)) or pass noise")
+        return p.noise_cov
+    noise = p._tensor(noise, "noise")
+    if noise.shape != (m, m):
+        raise ValueError(f"noise must have shape ({m}, {m}), got {tuple(noise.shape)}")
+    return noise
+
+
+def woodbury_factors(p, rows: Tensor, noise: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Factors of the trajectory covariance ``H Sigma H^T + I_T kron R`` in weight
+    space: ``L_R (m, m)``, ``L_M (*B, n, n)`` of ``M = I + L^T H^T (I kron R^-1) H L``
+    and the weight factor ``L (*B, n, n)`` (matrix determinant lemma and Woodbury).
+
+    rows ``(T, R, Nf)``. For one row kind (positions or velocities) with ``T >= Nf``,
+    ``H^T (I kron R^-1) H = R^-1 kron Phi^T Phi = A^T A`` with ``A W = L_R^-1 W
+    L_Phi`` on ``W (d, Nf)`` (DoF blocks: ``O(n^2 (d + Nf))`` instead of ``n^3``);
+    otherwise the ``(n, n)`` information matrix is formed by its DoF blocks.
+    """
+    d, n = p.n_dof, p.n_weights
+    t_len, r, nf = rows.shape
+    chol_y = (p._noise_tril if noise is p.noise_cov
+              else robust_cholesky(noise, "noise", validate=p._checks))
+    lw = p.scale_tril  # (*B, n, n)
+    eye = torch.eye(n, dtype=p.dtype, device=p.device)
+    chol_phi = None
+    if r == 1 and t_len >= nf:
+        phi = rows[:, 0]
+        chol_phi, info = torch.linalg.cholesky_ex(phi.mT @ phi)
+        if p._checks and bool(info.any()):  # repeated times: the general form
+            chol_phi = None
+    if chol_phi is not None:
+        am = whiten_weights(lw, chol_y, chol_phi)  # A L (*B, n, n)
+        inner = am.mT @ am
+    else:
+        r_inv = torch.cholesky_solve(torch.eye(r * d, dtype=p.dtype, device=p.device),
+                                     chol_y)
+        # H^T (I_T kron R^-1) H in DoF-major order, with R^-1 indexed (row kind, DoF):
+        # (R, d, R, d), (T, R, Nf), (T, R, Nf) -> (d, Nf, d, Nf) -> (n, n)
+        g = torch.einsum("rjsk,trf,tsg->jfkg", r_inv.reshape(r, d, r, d), rows, rows)
+        inner = lw.mT @ g.reshape(n, n) @ lw
+    chol_m = robust_cholesky(eye + inner, "I + L^T H^T R^-1 H L", validate=p._checks)
+    return chol_y, chol_m, lw
+
+
+def _logdet(t_len: int, chol_y: Tensor, chol_m: Tensor) -> Tensor:
+    """``log det(H Sigma H^T + I_T kron R) = T log det R + log det M`` from the factors
+    of :func:`woodbury_factors` -> ``(*B,)``."""
+    return (t_len * 2.0 * chol_y.diagonal().log().sum()
+            + 2.0 * chol_m.diagonal(dim1=-2, dim2=-1).log().sum(-1))

@@ -21,10 +21,12 @@ from __future__ import annotations
 
 import torch
 from torch import Tensor
+from torch.distributions.kl import register_kl
 
 from ._linalg import _resolve, gaussian_kl, noise_matrix, robust_cholesky
 from .blending import _check_same_space
 from .conditioning import whiten_weights
+from .distributions import TrajectoryDistribution
 from .promp import ProMP
 
 __all__ = ["kl_divergence"]
@@ -132,3 +134,17 @@ def _full_rank_tril(p: ProMP, name: str) -> Tensor:
         raise ValueError(f"{name}'s weight covariance is not full rank: its weight-space KL "
                          "does not exist; use space='trajectory'")
     return chol
+
+
+@register_kl(TrajectoryDistribution, TrajectoryDistribution)
+def _kl_trajectory(p: TrajectoryDistribution, q: TrajectoryDistribution) -> Tensor:
+    """``KL(p || q)`` ``(*broadcast(B_p, B_q),)`` of two ProMPs' trajectories at the same
+    times, with the same observation noise, on the same basis and duration
+    (:func:`torchpromp.kl_divergence` in trajectory space: ``T >= Nf`` is needed)."""
+    if p.t.shape != q.t.shape or not torch.equal(p.t, q.t):
+        raise ValueError("kl_divergence of trajectory distributions needs the same times t")
+    noise_p, noise_q = p._noise("kl_divergence"), q._noise("kl_divergence")
+    if not torch.equal(noise_p, noise_q):
+        raise ValueError("kl_divergence of trajectory distributions needs the same "
+                         "observation noise (noise_cov) for p and q")
+    return kl_divergence(p.promp, q.promp, t=p.t, noise=noise_p)

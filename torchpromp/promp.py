@@ -10,7 +10,6 @@ operation broadcasts over ``B``.
 from __future__ import annotations
 
 import copy
-import math
 from collections.abc import Mapping, Sequence
 
 import torch
@@ -20,28 +19,27 @@ from torch.distributions import MultivariateNormal
 from ._linalg import (
     _resolve,
     as_tensor_like,
-    check_psd,
     robust_cholesky,
     same_version_key,
     symmetrize,
     version_key,
 )
-from ._validation import ViaPointShapeWarning, _param_like, _validate_params, _warn_ambiguous
+from ._validation import ViaPointShapeWarning, _param_like, _validate_params
 from .basis import GaussianBasis
 from .conditioning import (
     OBSERVE,
     apply_observation,
     as_index,
-    block_diag_cov,
     block_marginal_cov,
-    condition_factors,
+    condition_promp,
     dense_cov,
     marginal_variance,
     observation_rows,
     tril_marginal_cov,
     tril_marginal_variance,
-    whiten_weights,
+    via_point_cov,
 )
+from .distributions import TrajectoryDistribution, trajectory_log_prob
 from .estimation import fit_weights
 
 __all__ = ["ProMP", "ViaPointShapeWarning"]
@@ -321,22 +319,8 @@ class ProMP(nn.Module):
         return t
 
     def _via_point_cov(self, cov, qk: torch.Size, m: int) -> Tensor | None:
-        """Validate per-point covariances ``(*Q, K, m, m)`` (None: hard constraints) and
-        return them block-diagonal ``(*Q, K m, K m)`` for via-point shape ``qk = (*Q, K)``."""
-        if cov is None:
-            return None
-        cov = self._tensor(cov, "cov")
-        if cov.ndim < 3 or cov.shape[-2:] != (m, m) or cov.shape[-3] not in (1, qk[-1]):
-            raise ValueError(f"cov must have shape (*Q, K={qk[-1]}, {m}, {m}), "
-                             f"got {tuple(cov.shape)}")
-        if self._checks:
-            check_psd(cov, "cov")
-        try:
-            shape = torch.broadcast_shapes(qk, cov.shape[:-2])
-        except RuntimeError:
-            raise ValueError(f"cov {tuple(cov.shape)} does not broadcast with the via-points' "
-                             f"(*Q, K) = {tuple(qk)} (plus ({m}, {m}))") from None
-        return block_diag_cov(cov.expand(*shape, m, m))
+        """:func:`~torchpromp.conditioning.via_point_cov` of this ProMP."""
+        return via_point_cov(self, cov, qk, m)
 
     def _rows(self, t: Tensor, observe: str) -> Tensor:
         return observation_rows(self.basis, t, self.duration, observe)
@@ -518,88 +502,13 @@ class ProMP(nn.Module):
         is a position noise, and without noise the density of a long trajectory does
         not exist).
         """
-        noise = self._noise_matrix(observe, noise, "log_prob")
-        m = noise.shape[-1]
-        t = self._times(t)
-        y = self._tensor(y, "y")
-        T, d, r = t.shape[-1], self.n_dof, len(OBSERVE[observe])
-        if t.ndim != 1:
-            raise ValueError(f"t must have shape (T,), got {tuple(t.shape)}")
-        if y.ndim < 2 or y.shape[-2:] != (T, m):
-            raise ValueError(f"y must have shape (*B, {T}, {m}) for t ({T},) and "
-                             f"observe={observe!r}, got {tuple(y.shape)}")
-        rows = self._rows(t, observe)  # (T, R, Nf)
-        resid = y - apply_observation(self.mean.unsqueeze(-2), rows.unsqueeze(-3), d)
-        chol_y, chol_m, lw = self._woodbury(rows, noise)
-        # R^-1 r per time step
-        rinv_r = torch.cholesky_solve(resid.mT, chol_y).mT  # (*, T, m)
-        # H^T R^-1 r: (*, T, R, d), (T, R, Nf) -> (*, d, Nf) -> (*, n)
-        ht_r = torch.einsum("...trj,trf->...jf", rinv_r.unflatten(-1, (r, d)), rows).flatten(-2)
-        c = torch.linalg.solve_triangular(chol_m, lw.mT @ ht_r.unsqueeze(-1),
-                                          upper=False).squeeze(-1)
-        quad = (resid * rinv_r).sum((-2, -1)) - c.square().sum(-1)
-        return -0.5 * (T * m * math.log(2 * math.pi) + _logdet(T, chol_y, chol_m) + quad)
-
-    def _noise_matrix(self, observe: str, noise, caller: str) -> Tensor:
-        """The per-step observation noise ``R (m, m)`` of a trajectory density."""
-        if observe not in OBSERVE:
-            raise ValueError(f"observe must be one of {sorted(OBSERVE)}, got {observe!r}")
-        m = self.n_dof * len(OBSERVE[observe])
-        if noise is None:
-            if observe != "position":
-                raise ValueError(f"{caller}(observe={observe!r}) needs noise: the ({m}, {m}) "
-                                 "covariance of the observation noise per step")
-            if self.noise_cov is None:
-                raise ValueError(f"{caller} needs an observation noise: without it a trajectory "
-                                 "of T d > n values has no density; set noise_cov (e.g. "
-                                 "from_endpoints(..., noise_cov=...)) or pass noise")
-            return self.noise_cov
-        noise = self._tensor(noise, "noise")
-        if noise.shape != (m, m):
-            raise ValueError(f"noise must have shape ({m}, {m}), got {tuple(noise.shape)}")
-        return noise
-
-    def _woodbury(self, rows: Tensor, noise: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """Factors of the trajectory covariance ``H Sigma H^T + I_T kron R`` in weight
-        space: ``L_R (m, m)``, ``L_M (*B, n, n)`` of ``M = I + L^T H^T (I kron R^-1) H L``
-        and the weight factor ``L (*B, n, n)`` (matrix determinant lemma and Woodbury).
-
-        rows ``(T, R, Nf)``. For one row kind (positions or velocities) with ``T >= Nf``,
-        ``H^T (I kron R^-1) H = R^-1 kron Phi^T Phi = A^T A`` with ``A W = L_R^-1 W
-        L_Phi`` on ``W (d, Nf)`` (DoF blocks: ``O(n^2 (d + Nf))`` instead of ``n^3``);
-        otherwise the ``(n, n)`` information matrix is formed by its DoF blocks.
-        """
-        d, n = self.n_dof, self.n_weights
-        t_len, r, nf = rows.shape
-        chol_y = (self._noise_tril if noise is self.noise_cov
-                  else robust_cholesky(noise, "noise", validate=self._checks))
-        lw = self.scale_tril  # (*B, n, n)
-        eye = torch.eye(n, dtype=self.dtype, device=self.device)
-        chol_phi = None
-        if r == 1 and t_len >= nf:
-            phi = rows[:, 0]
-            chol_phi, info = torch.linalg.cholesky_ex(phi.mT @ phi)
-            if self._checks and bool(info.any()):  # repeated times: the general form
-                chol_phi = None
-        if chol_phi is not None:
-            am = whiten_weights(lw, chol_y, chol_phi)  # A L (*B, n, n)
-            inner = am.mT @ am
-        else:
-            r_inv = torch.cholesky_solve(torch.eye(r * d, dtype=self.dtype, device=self.device),
-                                         chol_y)
-            # H^T (I_T kron R^-1) H in DoF-major order, with R^-1 indexed (row kind, DoF):
-            # (R, d, R, d), (T, R, Nf), (T, R, Nf) -> (d, Nf, d, Nf) -> (n, n)
-            g = torch.einsum("rjsk,trf,tsg->jfkg", r_inv.reshape(r, d, r, d), rows, rows)
-            inner = lw.mT @ g.reshape(n, n) @ lw
-        chol_m = robust_cholesky(eye + inner, "I + L^T H^T R^-1 H L", validate=self._checks)
-        return chol_y, chol_m, lw
+        return trajectory_log_prob(self, y, t, observe, noise)
 
     def at(self, t, validate_args: bool | None = None):
         """The trajectory distribution at times ``t (T,)`` as a
         ``torch.distributions.Distribution`` (batch shape ``B``, event ``(T, d)``), the
         observation noise included: see
         :class:`~torchpromp.distributions.TrajectoryDistribution`."""
-        from .distributions import TrajectoryDistribution
         return TrajectoryDistribution(self, t, validate_args=validate_args)
 
     # ------------------------------------------------------------ conditioning
@@ -614,86 +523,11 @@ class ProMP(nn.Module):
         dofs: Sequence[int] | None = None,
         include_prior: bool = False,
     ) -> ProMP:
-        """Condition on ``K`` via-points jointly, for a batch of queries (Eqs. 4-8).
-
-        The targets come first, everything else is keyword-only:
-        ``p.condition(y, t=t, cov=cov)``.
-
-        Parameters
-        ----------
-        y:
-            Targets ``(*Q, K, m)``: positions, velocities or states (positions then
-            velocities) of the DoF in ``dofs`` (all by default).
-        t:
-            Via-point times ``(*Q, K)`` (a 0-dim or ``(K,)`` tensor for one query).
-            A ``(K,)`` t with a ``(K, m)`` y is one query of K via-points; since
-            that reads like K queries of one point each, it warns
-            (:class:`ViaPointShapeWarning`): spell it ``t (1, K)``, ``y (1, K, m)``
-            (a batch of one) or silence the warning; K queries of one point are
-            ``t (K, 1)``, ``y (K, 1, m)``.
-        cov:
-            Target covariances ``(*Q, K, m, m)``, or None for hard constraints.
-        method:
-            ``"exact"``: joint Gaussian conditioning on all points (equal to
-            conditioning sequentially). ``"product"``: the paper's Section II-B,
-            condition the prior independently on each point and combine the ``K``
-            posteriors with Eqs. 7-8. Since each posterior carries the prior once,
-            their product equals exact conditioning of ``N(mu, Sigma / K)``, which is
-            how it is computed (one batched solve, stable for tight via-points).
-        observe:
-            ``"position"``, ``"velocity"`` or ``"state"``.
-        include_prior:
-            With ``method="product"``, multiply the prior itself in as one more
-            factor (Algorithm 2's blend chain starts from the initial ProMP), i.e.
-            condition ``N(mu, Sigma / (K + 1))``.
-
-        Returns a ProMP with batch shape ``broadcast(B, Q)``; its covariance is kept
-        as the prior's minus a rank ``K m`` downdate.
-        """
-        if method not in ("exact", "product"):
-            raise ValueError(f"method must be 'exact' or 'product', got {method!r}")
-        if include_prior and method != "product":
-            raise ValueError("include_prior=True only applies to method='product'")
-        t = self._times(t)
-        if t.ndim == 0:
-            t = t.reshape(1)
-        idx = as_index(dofs, self.n_dof, self.device)
-        m = self._obs_dim(observe, idx)
-        y = self._tensor(y, "y")
-        if y.ndim == 1 and t.ndim == 1 and t.shape[0] == 1:
-            y = y.unsqueeze(0)
-        if y.ndim < 2 or y.shape[-1] != m:
-            raise ValueError(f"y must have shape (*Q, K, {m}) for observe={observe!r}, "
-                             f"got {tuple(y.shape)}")
-        if t.shape[-1] != y.shape[-2]:
-            raise ValueError(f"t and y must hold the same number of via-points K: t "
-                             f"{tuple(t.shape)} has K = {t.shape[-1]} (its last dim), y "
-                             f"{tuple(y.shape)} has K = {y.shape[-2]} (its second-to-last)")
-        if t.ndim == 1 and y.ndim == 2 and t.shape[0] > 1:
-            _warn_ambiguous(t.shape[0], m)
-        try:
-            qk = torch.broadcast_shapes(t.shape, y.shape[:-1])
-        except RuntimeError:
-            raise ValueError(f"t {tuple(t.shape)} and y {tuple(y.shape)} do not broadcast "
-                             "as (*Q, K) and (*Q, K, m)") from None
-        try:
-            torch.broadcast_shapes(self.batch_shape, qk[:-1])
-        except RuntimeError:
-            raise ValueError(f"the query batch {tuple(qk[:-1])} (t {tuple(t.shape)}, "
-                             f"y {tuple(y.shape)}) does not broadcast with the ProMP's "
-                             f"batch_shape {tuple(self.batch_shape)}") from None
-        t = t.expand(qk)
-        k = qk[-1]
-        if k == 0:
-            raise ValueError("t and y hold no via-points (K = 0): condition needs K >= 1")
-        obs_cov = self._via_point_cov(cov, qk, m)
-        rows = self._rows(t, observe)  # (*Q, K, R, Nf)
-        scale = 1.0 if method == "exact" else 1.0 / (k + int(include_prior))
-        mean, base, factor = condition_factors(
-            self.mean, self.cov_base, self.cov_factor, rows, self.n_dof, idx,
-            y.flatten(-2), obs_cov, prior_scale=scale,
-        )
-        return self._derived(mean, base, factor)
+        """Condition on ``K`` via-points ``y (*Q, K, m)`` at times ``t (*Q, K)`` jointly, for
+        a batch of queries (Eqs. 4-8): see :func:`torchpromp.conditioning.condition_promp`
+        (targets first, everything else keyword-only: ``p.condition(y, t=t, cov=cov)``)."""
+        return condition_promp(self, y, t=t, cov=cov, method=method, observe=observe,
+                               dofs=dofs, include_prior=include_prior)
 
     # ------------------------------------------------------------ construction
     @classmethod
@@ -746,13 +580,6 @@ class ProMP(nn.Module):
         if trainable:
             mean, cov = nn.Parameter(mean), nn.Parameter(cov)
         return cls(mean, cov, basis, dur, noise_cov)
-
-
-def _logdet(t_len: int, chol_y: Tensor, chol_m: Tensor) -> Tensor:
-    """``log det(H Sigma H^T + I_T kron R) = T log det R + log det M`` from the factors
-    of :meth:`ProMP._woodbury` -> ``(*B,)``."""
-    return (t_len * 2.0 * chol_y.diagonal().log().sum()
-            + 2.0 * chol_m.diagonal(dim1=-2, dim2=-1).log().sum(-1))
 
 
 def _size(shape: _ShapeLike) -> torch.Size:
