@@ -32,6 +32,7 @@ if TYPE_CHECKING:
     from .blending import product
     from .contextual import ContextualProMP, SyntheticData, synthesize
     from .control import FeedbackController
+    from .distributions import TrajectoryDistribution
     from .divergence import kl_divergence
     from .jobs.generate import generate
     from .jobs.recipe import Recipe, RecipeError, load_recipe
@@ -58,6 +59,7 @@ _LAZY_NAMES = {
     "SyntheticData": "torchpromp.contextual",
     "synthesize": "torchpromp.contextual",
     "FeedbackController": "torchpromp.control",
+    "TrajectoryDistribution": "torchpromp.distributions",
     "kl_divergence": "torchpromp.divergence",
     "ContextualREPS": "torchpromp.policy_search",
     "from_endpoints": "torchpromp.prior",
@@ -94,6 +96,7 @@ __all__ = [
     "Recipe",
     "RecipeError",
     "SyntheticData",
+    "TrajectoryDistribution",
     "ViaPointShapeWarning",
     "__version__",
     "avoid",

@@ -18,15 +18,21 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from ._linalg import robust_cholesky
+from ._linalg import check_psd, robust_cholesky, symmetrize
+from ._validation import _warn_ambiguous
 
 __all__ = [
     "OBSERVE",
     "apply_observation",
+    "block_marginal_cov",
     "condition_factors",
+    "condition_promp",
     "dense_cov",
     "marginal_variance",
     "observation_rows",
+    "tril_marginal_cov",
+    "tril_marginal_variance",
+    "whiten_weights",
 ]
 
 # Working-set target for the chunked CPU kernels below: small enough that a
@@ -206,6 +212,66 @@ def _chunk(numel_per_item: int, x: Tensor, budget: int | None = None) -> int:
     return max(1, budget // max(1, numel_per_item * x.element_size()))
 
 
+def whiten_weights(x: Tensor, chol_r: Tensor, chol_phi: Tensor) -> Tensor:
+    """``A x`` over the row index of ``x (*, n, c)``, with ``A W = L_R^-1 W L_Phi`` on the
+    DoF-major weights ``W (d, Nf)`` of each column: the square root ``A^T A = R^-1
+    kron Phi^T Phi`` of a trajectory's information ``H^T (I_T kron R^-1) H`` (``R =
+    L_R L_R^T`` (d, d), ``Phi^T Phi = L_Phi L_Phi^T`` (Nf, Nf))."""
+    d, nf = chol_r.shape[-1], chol_phi.shape[-1]
+    w = x.unflatten(-2, (d, nf)).movedim(-1, -3)  # (*, c, d, Nf)
+    w = torch.linalg.solve_triangular(chol_r, w, upper=False) @ chol_phi
+    return w.movedim(-3, -1).flatten(-3, -2)
+
+
+def _dof_blocks(x: Tensor, n_dof: int, dofs: Tensor | None) -> Tensor:
+    """``x (*c, n, k)`` -> DoF-major view ``(*c, m, Nf, k)`` of the observed DoF."""
+    xv = x.unflatten(-2, (n_dof, -1))
+    return xv if dofs is None else xv.index_select(-3, dofs)
+
+
+def block_marginal_cov(base: Tensor, rows: Tensor, n_dof: int, dofs: Tensor | None = None
+                       ) -> Tensor:
+    """``H_t C H_t^T`` per time for a dense ``C (*c, n, n)``, by its DoF blocks.
+
+    With ``H_t = I_d kron phi_t`` (per row kind) the ``(i, j)`` entry is
+    ``phi_t^T C_ij phi_t``: rows ``(T, R, Nf)`` -> ``(*c, T, R m, R m)`` ordered
+    (row kind, DoF), no dense ``H``. Exactly symmetric.
+    """
+    nf = rows.shape[-1]
+    t_len, r = rows.shape[:2]
+    cv = base.unflatten(-1, (n_dof, nf)).unflatten(-3, (n_dof, nf))  # (*c, i, f, j, g)
+    if dofs is not None:
+        cv = cv.index_select(-4, dofs).index_select(-2, dofs)
+    m = cv.shape[-2]
+    # (T, R, f), (*c, i, f, j, g), (T, S, g) -> (*c, T, R, i, S, j); torch contracts f
+    # first, one GEMM whose output is already time-major for the per-time g contraction
+    out = torch.einsum("trf,...ifjg,tsg->...trisj", rows, cv, rows)
+    out = out.reshape(*out.shape[:-5], t_len, r * m, r * m)
+    return symmetrize(out)
+
+
+def tril_marginal_cov(tril: Tensor, rows: Tensor, n_dof: int, dofs: Tensor | None = None
+                      ) -> Tensor:
+    """``H_t L L^T H_t^T`` per time from a factor ``L (*c, n, k)``: ``A_t = H_t L`` by
+    its DoF blocks, then ``A_t A_t^T``. rows ``(T, R, Nf)`` -> ``(*c, T, R m, R m)``."""
+    lv = _dof_blocks(tril, n_dof, dofs)  # (*c, m, Nf, k)
+    # (T, R, Nf), (*c, m, Nf, k) -> (*c, T, R, m, k) -> (*c, T, R m, k)
+    a = torch.einsum("trf,...ifk->...trik", rows, lv).flatten(-3, -2)
+    return a @ a.mT
+
+
+def tril_marginal_variance(tril: Tensor, rows: Tensor, n_dof: int) -> Tensor:
+    """Per-DoF variances ``phi_t^T L_j L_j^T phi_t`` from a factor ``L (*c, n, k)``
+    (``L_j``: the ``Nf`` rows of DoF ``j``): rows ``(T, Nf)`` -> ``(*c, T, d)``.
+
+    Only the diagonal DoF blocks ``L_j L_j^T (Nf, Nf)`` are formed (``d Nf^2 k`` per
+    element, against ``n^2 k`` for ``L L^T``)."""
+    lv = tril.unflatten(-2, (n_dof, -1))  # (*c, d, Nf, k)
+    blocks = lv @ lv.mT  # (*c, d, Nf, Nf)
+    # (T, Nf), (*c, d, Nf, Nf), (T, Nf) -> (*c, T, d)
+    return torch.einsum("tf,...jfg,tg->...tj", rows, blocks, rows)
+
+
 def marginal_variance(base: Tensor, factor: Tensor | None, rows: Tensor, n_dof: int) -> Tensor:
     """Per-DoF marginal variances ``diag(H_t Sigma H_t^T)`` for ``Sigma = base - V V^T``.
 
@@ -303,3 +369,115 @@ def dense_cov(base: Tensor, factor: Tensor | None,
         torch.baddbmm(b, v[s:e], v[s:e].mT, beta=0.5, alpha=-0.5, out=x)
         torch.add(x, x.mT, out=out_f[s:e])
     return out
+
+
+def condition_promp(
+    p,
+    y,
+    *,
+    t,
+    cov=None,
+    method: str = "exact",
+    observe: str = "position",
+    dofs: Sequence[int] | None = None,
+    include_prior: bool = False,
+):
+    """Condition on ``K`` via-points jointly, for a batch of queries (Eqs. 4-8).
+
+    The targets come first, everything else is keyword-only:
+    ``p.condition(y, t=t, cov=cov)``.
+
+    Parameters
+    ----------
+    y:
+        Targets ``(*Q, K, m)``: positions, velocities or states (positions then
+        velocities) of the DoF in ``dofs`` (all by default).
+    t:
+        Via-point times ``(*Q, K)`` (a 0-dim or ``(K,)`` tensor for one query).
+        A ``(K,)`` t with a ``(K, m)`` y is one query of K via-points; since
+        that reads like K queries of one point each, it warns
+        (:class:`ViaPointShapeWarning`): spell it ``t (1, K)``, ``y (1, K, m)``
+        (a batch of one) or silence the warning; K queries of one point are
+        ``t (K, 1)``, ``y (K, 1, m)``.
+    cov:
+        Target covariances ``(*Q, K, m, m)``, or None for hard constraints.
+    method:
+        ``"exact"``: joint Gaussian conditioning on all points (equal to
+        conditioning sequentially). ``"product"``: the paper's Section II-B,
+        condition the prior independently on each point and combine the ``K``
+        posteriors with Eqs. 7-8. Since each posterior carries the prior once,
+        their product equals exact conditioning of ``N(mu, Sigma / K)``, which is
+        how it is computed (one batched solve, stable for tight via-points).
+    observe:
+        ``"position"``, ``"velocity"`` or ``"state"``.
+    include_prior:
+        With ``method="product"``, multiply the prior itself in as one more
+        factor (Algorithm 2's blend chain starts from the initial ProMP), i.e.
+        condition ``N(mu, Sigma / (K + 1))``.
+
+    Returns a ProMP (``p._derived``) with batch shape ``broadcast(B, Q)``; its covariance is kept
+    as the prior's minus a rank ``K m`` downdate.
+    """
+    if method not in ("exact", "product"):
+        raise ValueError(f"method must be 'exact' or 'product', got {method!r}")
+    if include_prior and method != "product":
+        raise ValueError("include_prior=True only applies to method='product'")
+    t = p._times(t)
+    if t.ndim == 0:
+        t = t.reshape(1)
+    idx = as_index(dofs, p.n_dof, p.device)
+    m = p._obs_dim(observe, idx)
+    y = p._tensor(y, "y")
+    if y.ndim == 1 and t.ndim == 1 and t.shape[0] == 1:
+        y = y.unsqueeze(0)
+    if y.ndim < 2 or y.shape[-1] != m:
+        raise ValueError(f"y must have shape (*Q, K, {m}) for observe={observe!r}, "
+                         f"got {tuple(y.shape)}")
+    if t.shape[-1] != y.shape[-2]:
+        raise ValueError(f"t and y must hold the same number of via-points K: t "
+                         f"{tuple(t.shape)} has K = {t.shape[-1]} (its last dim), y "
+                         f"{tuple(y.shape)} has K = {y.shape[-2]} (its second-to-last)")
+    if t.ndim == 1 and y.ndim == 2 and t.shape[0] > 1:
+        _warn_ambiguous(t.shape[0], m)
+    try:
+        qk = torch.broadcast_shapes(t.shape, y.shape[:-1])
+    except RuntimeError:
+        raise ValueError(f"t {tuple(t.shape)} and y {tuple(y.shape)} do not broadcast "
+                         "as (*Q, K) and (*Q, K, m)") from None
+    try:
+        torch.broadcast_shapes(p.batch_shape, qk[:-1])
+    except RuntimeError:
+        raise ValueError(f"the query batch {tuple(qk[:-1])} (t {tuple(t.shape)}, "
+                         f"y {tuple(y.shape)}) does not broadcast with the ProMP's "
+                         f"batch_shape {tuple(p.batch_shape)}") from None
+    t = t.expand(qk)
+    k = qk[-1]
+    if k == 0:
+        raise ValueError("t and y hold no via-points (K = 0): condition needs K >= 1")
+    obs_cov = via_point_cov(p, cov, qk, m)
+    rows = p._rows(t, observe)  # (*Q, K, R, Nf)
+    scale = 1.0 if method == "exact" else 1.0 / (k + int(include_prior))
+    mean, base, factor = condition_factors(
+        p.mean, p.cov_base, p.cov_factor, rows, p.n_dof, idx,
+        y.flatten(-2), obs_cov, prior_scale=scale,
+    )
+    return p._derived(mean, base, factor)
+
+
+def via_point_cov(p, cov, qk: torch.Size, m: int) -> Tensor | None:
+    """Validate per-point covariances ``(*Q, K, m, m)`` (None: hard constraints) and
+    return them block-diagonal ``(*Q, K m, K m)`` for via-point shape ``qk = (*Q, K)``."""
+    if cov is None:
+        return None
+    cov = p._tensor(cov, "cov")
+    if cov.ndim < 3 or cov.shape[-2:] != (m, m) or cov.shape[-3] not in (1, qk[-1]):
+        raise ValueError(f"cov must have shape (*Q, K={qk[-1]}, {m}, {m}), "
+                         f"got {tuple(cov.shape)}")
+    if p._checks:
+        check_psd(cov, "cov")
+    try:
+        shape = torch.broadcast_shapes(qk, cov.shape[:-2])
+    except RuntimeError:
+        raise ValueError(f"cov {tuple(cov.shape)} does not broadcast with the via-points' "
+                         f"(*Q, K) = {tuple(qk)} (plus ({m}, {m}))") from None
+    return block_diag_cov(cov.expand(*shape, m, m))

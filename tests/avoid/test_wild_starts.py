@@ -35,7 +35,7 @@ def shard():
 
 
 def _plane_speed(dist, weights, t):
-    path = dist.trajectory(weights, t)
+    path = dist.trajectory(weights, t=t)
     return ((path.diff(dim=1).norm(dim=-1)) / (t[1] - t[0])).amax(-1)  # (n,) m/s
 
 

@@ -91,7 +91,7 @@ def recipe_prior(recipe: Recipe, dtype: torch.dtype = torch.float64, device=None
         return prior
     ts = torch.tensor(fixed_t, dtype=dtype, device=device)
     obs_cov = recipe.lam**2 * prior.marginals(ts, noise=False)[1] if recipe.lam > 0 else None
-    post = prior.condition(ts, fixed, obs_cov, method="product", include_prior=True)
+    post = prior.condition(fixed, t=ts, cov=obs_cov, method="product", include_prior=True)
     return ProMP(post.mean, post.cov, basis, recipe.duration, validate=False)
 
 
@@ -252,14 +252,15 @@ def pin_ends(model: Model, dist: ProMP) -> ProMP:
     if r.pin_start and model.start_y is not None:
         y0 = model.start_y.to(like)
         obs, y = ("state", torch.cat([y0, zero])) if r.rest else ("position", y0)
-        dist = dist.condition(torch.zeros(1, 1, dtype=like.dtype), y.reshape(1, 1, -1),
+        dist = dist.condition(y.reshape(1, 1, -1), t=torch.zeros(1, 1, dtype=like.dtype),
                               observe=obs)
     elif r.rest:
-        dist = dist.condition(torch.zeros(1, 1, dtype=like.dtype), zero.reshape(1, 1, -1),
+        dist = dist.condition(zero.reshape(1, 1, -1), t=torch.zeros(1, 1, dtype=like.dtype),
                               observe="velocity")
     if r.rest:
-        dist = dist.condition(torch.full((1, 1), r.duration, dtype=like.dtype),
-                              zero.reshape(1, 1, -1), observe="velocity")
+        dist = dist.condition(zero.reshape(1, 1, -1),
+                              t=torch.full((1, 1), r.duration, dtype=like.dtype),
+                              observe="velocity")
     return dist
 
 
