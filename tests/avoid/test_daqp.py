@@ -233,7 +233,7 @@ def test_hard_via_points_stay_exactly_where_they_are(fig4_like):
     t_hard = torch.tensor([[0.0, 0.35, 1.0]], dtype=F64)
     state = torch.tensor([[[0.0, 0.0, 0.0, 0.0], [0.15, 0.12, 0.3, 0.2],
                            [0.4, 0.4, 0.0, 0.0]]], dtype=F64)  # (x, y, vx, vy)
-    post = fig4_like.condition(t_hard, state, observe="state")
+    post = fig4_like.condition(state, t=t_hard, observe="state")
     lam = torch.linalg.eigvalsh(post.cov[0])
     assert int((lam < 1e-10 * lam.max()).sum()) >= 10  # exactly singular
     t = torch.linspace(0, 1, 80, dtype=F64)

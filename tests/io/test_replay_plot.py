@@ -34,12 +34,12 @@ def mixed(tmp_path):
     with Recorder(tmp_path / "r.mcap") as rec:
         p_id, j_id = rec.add_primitive(plane, "plane"), rec.add_primitive(joints, "joints")
         for _ in range(3):
-            path = plane.sample(t, generator=g)  # (T, 2) metres
+            path = plane.sample(t=t, generator=g)  # (T, 2) metres
             q = torch.randn(11, 7, generator=g, dtype=F64)
             rec.write_trajectory(t, q, q, primitive=p_id, context={"plane_path": path},
                                  obstacles=torch.tensor([[0.2, 0.1]], dtype=F64),
                                  obstacle_radii=torch.tensor([0.03], dtype=F64))
-            q = joints.sample(t, generator=g)
+            q = joints.sample(t=t, generator=g)
             rec.write_trajectory(t, q, q, primitive=j_id)
     return read_recording(tmp_path / "r.mcap"), plane, joints, p_id, j_id
 
