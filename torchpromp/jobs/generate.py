@@ -48,8 +48,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from .arguments import DEFAULT_RECIPE, with_overrides
 from .export import OrderedMerge, export_shard_lerobot
-from .generate_cli import DEFAULT_RECIPE, with_overrides
 from .model import Model, build_model
 from .outdir import (
     API_NAMES,

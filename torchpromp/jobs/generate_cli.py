@@ -9,12 +9,12 @@ import sys
 import warnings
 from pathlib import Path
 
-from .outdir import CLI_NAMES, Names, OutDirError, check_out
-from .recipe import Recipe, RecipeError, load_recipe
+from .arguments import DEFAULT_RECIPE, with_overrides
+from .outdir import CLI_NAMES, OutDirError, check_out
+from .recipe import RecipeError, load_recipe
 
 __all__ = ["DEFAULT_RECIPE", "add_parser", "run", "with_overrides"]
 
-DEFAULT_RECIPE = Path(__file__).resolve().parents[2] / "datasets" / "wam_reach.toml"
 
 DESCRIPTION = """\
 Generate a dataset of contextual, obstacle-avoiding trajectories from a recipe.
@@ -82,20 +82,6 @@ def _ray_address(text: str) -> str:
 def _error(message: str) -> int:
     print(f"torchpromp generate: error: {message}", file=sys.stderr)
     return 2
-
-
-def with_overrides(recipe: Recipe, n: int | None, seed: int | None, names: Names) -> Recipe:
-    """``recipe`` with the job's ``n`` and ``seed``; a bad one is a :class:`RecipeError`
-    naming the argument as the caller spells it (``--n``, ``n``), not the recipe key."""
-    try:
-        return recipe.with_overrides(n_trajectories=n, seed=seed)
-    except RecipeError as exc:
-        msg = str(exc)
-        for value, key, name in ((n, "output.n_trajectories", names.n),
-                                 (seed, "output.seed", names.seed)):
-            if value is not None and msg.startswith(f"{key}:"):
-                raise RecipeError(name + msg.removeprefix(key)) from None
-        raise
 
 
 def run(args) -> int:
