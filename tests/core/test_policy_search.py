@@ -17,7 +17,13 @@ from scipy.optimize import minimize
 
 import torchpromp as tp
 from torchpromp.contextual import ContextualProMP, polynomial_features
-from torchpromp.policy_search import ContextualREPS, reps_weights, weighted_update
+from torchpromp.policy_search import (
+    ContextualREPS,
+    covariance_floor,
+    reps_weights,
+    set_covariance,
+    weighted_update,
+)
 
 F64 = torch.float64
 
@@ -72,10 +78,33 @@ def test_reps_weights_without_features_and_invariance_to_reward_scale():
 
 
 # -------------------------------------------------------- weighted ML update
-def oracle_weighted_ml(design, w, p, unbiased):
-    """Normal equations with an explicit solve, then the weighted residual covariance."""
-    P = np.diag(p)
-    beta = np.linalg.solve(design.T @ P @ design, design.T @ P @ w)
+def basis_matrix(model: ContextualProMP) -> np.ndarray:
+    """``H (P d, n)``: the positions at the exploration times of unit weight vectors."""
+    n = model.prior.n_weights
+    rows = model.prior.trajectory(torch.eye(n, dtype=F64), model.explore_t)  # (n, P, d)
+    return rows.reshape(n, -1).T.numpy()
+
+
+def oracle_weighted_ml(design, w, p, unbiased, h=None, origin=None, cov=None):
+    """Weighted least squares from its KKT system with an explicit solve (with the
+    constraint ``H beta_0 = origin`` when given, in the metric ``cov^-1``), then the
+    weighted residual covariance."""
+    n_c, n = design.shape[1], w.shape[1]
+    gram = design.T @ np.diag(p) @ design  # (C, C)
+    rhs = design.T @ np.diag(p) @ w  # (C, n)
+    if h is None:
+        beta = np.linalg.solve(gram, rhs)
+    else:
+        # min sum_i p_i r_i^T cov^-1 r_i: stationarity G beta cov^-1 + e_0 lambda^T H = rhs
+        # cov^-1, multiplied through by cov (no inverse of a nearly singular cov);
+        # unknowns vec(beta) row-major (C * n), then the multipliers
+        m = h.shape[0]
+        kkt = np.zeros((n_c * n + m, n_c * n + m))
+        kkt[:n_c * n, :n_c * n] = np.kron(gram, np.eye(n))
+        kkt[:n, n_c * n:] = cov @ h.T  # the constraint acts on beta_0 = the first row
+        kkt[n_c * n:, :n] = h
+        sol = np.linalg.solve(kkt, np.r_[rhs.reshape(-1), origin.reshape(-1)])
+        beta = sol[:n_c * n].reshape(n_c, n)
     r = w - design @ beta
     z = 1 - (p**2).sum() if unbiased else 1.0
     return beta, (r * p[:, None]).T @ r / z
@@ -83,7 +112,7 @@ def oracle_weighted_ml(design, w, p, unbiased):
 
 @pytest.mark.parametrize("intercept", [False, True])
 @pytest.mark.parametrize("unbiased", [True, False])
-def test_weighted_update_is_the_closed_form_weighted_ml_solution(intercept, unbiased):
+def test_weighted_update_is_the_origin_keeping_weighted_ml_solution(intercept, unbiased):
     model = small_model(intercept)
     y = contexts(model, 100, 2)
     g = torch.Generator().manual_seed(3)
@@ -93,13 +122,19 @@ def test_weighted_update_is_the_closed_form_weighted_ml_solution(intercept, unbi
     feats = polynomial_features(model.context(y), model.degree)
     design = torch.cat([torch.ones(100, 1, dtype=F64), feats], 1).numpy()
     p = (weights / weights.sum()).numpy()
-    beta, cov = oracle_weighted_ml(design, w.numpy(), p, unbiased)
+    origin = model.prior.mean_trajectory(model.explore_t).numpy()
+    h = basis_matrix(model)
     keys = {k: v.shape for k, v in model.state_dict().items()}
     xi = torch.full((1,), 0.8, dtype=F64)
-    weighted_update(model, y, w, weights, xi, unbiased=unbiased)
+    shift = weighted_update(model, y, w, weights, xi, unbiased=unbiased)
+    # the maximum-likelihood mean is the generalised least-squares fit in the metric of
+    # the ML covariance, and that covariance is the fit's residual covariance
+    beta, cov = oracle_weighted_ml(design, w.numpy(), p, unbiased, h, origin,
+                                   model.cov_of(xi).detach().numpy())
     np.testing.assert_allclose(model.prior.mean.numpy(), beta[0], rtol=1e-8, atol=1e-10)
     np.testing.assert_allclose(model.K_w.detach().numpy(), beta[1:].T, rtol=1e-8, atol=1e-10)
     np.testing.assert_allclose(model.cov_of(xi).detach().numpy(), cov, rtol=1e-8, atol=1e-11)
+    assert shift.abs().max() < 1e-12
     # a valid ContextualProMP: same layout, PSD covariance handed out without repair
     assert {k: v.shape for k, v in model.state_dict().items()} == keys
     repairs = model.psd_repairs
@@ -108,7 +143,84 @@ def test_weighted_update_is_the_closed_form_weighted_ml_solution(intercept, unbi
     assert (torch.linalg.eigvalsh(out.cov) > 0).all()
 
 
+def readme_model() -> ContextualProMP:
+    """The README's example model: 12 basis functions, via-point at 0.5, context at 0.25."""
+    prior = tp.from_endpoints([0.0, 0.0], [0.4, 0.4], tp.GaussianBasis(12), 0.2, fixed_t=[0.5])
+    return ContextualProMP.fit_synthetic(prior, [0.25], degree=3, n_samples=500,
+                                         generator=torch.Generator().manual_seed(0))
+
+
+def readme_reward(prior, w):
+    end = prior.trajectory(w, torch.tensor([1.0], dtype=F64))[:, 0]
+    return -(end - torch.tensor([0.5, 0.3], dtype=F64)).norm(dim=-1)
+
+
+def readme_contexts(prior, gen, n=100):
+    y = prior.mean_trajectory(torch.tensor([0.25], dtype=F64))
+    return y + 0.05 * torch.randn(n, 1, 2, generator=gen, dtype=F64)
+
+
+@pytest.mark.parametrize("xi", [0.25, 0.5, 1.0])
+def test_after_an_update_the_mean_map_is_the_fit_for_every_xi(xi):
+    """The model's mean map, on the episodes' contexts and on new ones, equals the
+    weighted least-squares fit of an independent solver (numpy KKT, features measured
+    from the origin before the update), and the fit is the weighted ML estimate."""
+    model = readme_model()
+    reps = ContextualREPS(model, epsilon=0.5, xi=torch.full((1,), xi, dtype=F64))
+    gen = torch.Generator().manual_seed(1)
+    y = readme_contexts(model.prior, gen)
+    w = reps.sample(y, gen)
+    origin = model.prior.mean_trajectory(model.explore_t).numpy()
+    y_new = readme_contexts(model.prior, gen, 50)
+
+    def design(y):
+        s = y.numpy() - origin  # (N, 1, 2)
+        return np.concatenate([np.ones((len(s), 1)), np.concatenate(
+            [s[:, 0] ** k for k in (1, 2, 3)], 1)], 1)
+
+    weights = reps_weights(readme_reward(model.prior, w),
+                           polynomial_features(model.context(y), 2), 0.5)[0]
+    step = reps.update(y, w, readme_reward(model.prior, w))
+    torch.testing.assert_close(step.weights, weights, rtol=1e-6, atol=1e-12)
+    cov = model.cov_of(reps.xi).detach()
+    beta, cov_oracle = oracle_weighted_ml(design(y), w.numpy(), weights.numpy(), True,
+                                          basis_matrix(model), origin, cov.numpy())
+    np.testing.assert_allclose(cov_oracle, cov.numpy(), rtol=1e-7, atol=1e-12)
+    sd = float(cov.diagonal().sqrt().max())
+    for yy in (y, y_new):
+        err = np.abs(model.mean_of(yy).detach().numpy() - design(yy) @ beta).max()
+        assert err < 1e-7 * sd
+    np.testing.assert_allclose(model.prior.mean_trajectory(model.explore_t).numpy(), origin,
+                               rtol=0, atol=1e-13)
+
+
+def test_readme_loop_with_xi_half_improves_steadily_and_stays_finite():
+    """20 REPS iterations of the README loop with xi = 0.5 (three seeds): the mean reward
+    rises block by block (5 iterations each), every quantity stays finite, and the
+    mean policy ends near the goal."""
+    curves = []
+    for seed in range(3):
+        model = readme_model()
+        reps = ContextualREPS(model, epsilon=0.5, xi=torch.full((1,), 0.5, dtype=F64))
+        gen = torch.Generator().manual_seed(seed)
+        curve = []
+        for _ in range(20):
+            y = readme_contexts(model.prior, gen)
+            w = reps.sample(y, gen)
+            step = reps.update(y, w, readme_reward(model.prior, w))
+            curve.append(step.reward)
+            assert math.isfinite(step.eta) and step.ess > 10
+            assert all(torch.isfinite(x).all() for x in model.state_dict().values())
+        curves.append(curve)
+        mean_policy = float(readme_reward(model.prior, reps.mean(y)).mean())
+        assert mean_policy > 0.05 * curve[0]  # 95 % of the initial miss removed
+    blocks = torch.tensor(curves, dtype=F64).mean(0).reshape(4, 5).mean(1)
+    assert (blocks.diff() > 0).all(), blocks
+
+
 def test_weighted_ml_update_is_stationary_for_the_weighted_likelihood():
+    """At the update the weighted log-likelihood is stationary in K_w and the covariance,
+    and in mu^0 along every direction that keeps the origin (the null space of H)."""
     model = small_model()
     y = contexts(model, 200, 4)
     g = torch.Generator().manual_seed(5)
@@ -122,8 +234,11 @@ def test_weighted_ml_update_is_stationary_for_the_weighted_likelihood():
     p = weights / weights.sum()
     ll = (p * torch.distributions.MultivariateNormal(mu0 + f @ k_w.mT, cov).log_prob(w)).sum()
     g_mu, g_k, g_c = torch.autograd.grad(ll, (mu0, k_w, cov))
-    assert g_mu.abs().max() < 1e-8 and g_k.abs().max() < 1e-8
+    h = torch.from_numpy(basis_matrix(model))
+    null = torch.linalg.svd(h, full_matrices=True).Vh[h.shape[0]:]  # (n - P d, n)
+    assert (null @ g_mu).abs().max() < 1e-8 and g_k.abs().max() < 1e-8
     assert g_c.abs().max() < 1e-8
+    assert g_mu.abs().max() > 1e-3  # the constraint is active: the plain fit moves it
 
 
 def test_update_with_pinned_via_point_keeps_the_context_origin():
@@ -203,3 +318,112 @@ def test_bad_inputs_are_refused():
         weighted_update(model, y, w, -torch.ones(10, dtype=F64))
     with pytest.raises(TypeError, match="ContextualProMP"):
         ContextualREPS(model.prior)
+
+
+# ------------------------------------------------------------ degenerate samples
+def test_degenerate_samples_get_a_clear_error():
+    g = torch.Generator().manual_seed(11)
+    reward = torch.randn(30, generator=g, dtype=F64)
+    phi = torch.randn(30, 4, generator=g, dtype=F64)
+    # epsilon >= log N admits all the weight on one sample (ESS 1, covariance ~0)
+    for eps in (10.0, math.log(30)):
+        with pytest.raises(ValueError, match="epsilon must be below log N"):
+            reps_weights(reward, phi, eps)
+    # N = 2-4 (and up to F + 2): the baseline interpolates the rewards, eta -> 0
+    for n in (2, 3, 4, 6):
+        with pytest.raises(ValueError, match="needs N >= F \\+ 3"):
+            reps_weights(reward[:n], phi[:n], 0.1)
+    bad = phi.clone()
+    bad[3, 1] = math.nan
+    with pytest.raises(ValueError, match="features must be finite"):
+        reps_weights(reward, bad, 0.5)
+    model = small_model()  # 1 + F = 5 regression columns
+    y = contexts(model, 5, 0)
+    w = torch.randn(5, model.prior.n_weights, generator=g, dtype=F64)
+    with pytest.raises(ValueError, match="more samples than regression columns"):
+        weighted_update(model, y, w, torch.ones(5, dtype=F64))
+    with pytest.raises(ValueError, match="w must be finite"):
+        weighted_update(model, contexts(model, 6, 0), torch.full_like(w[:1], math.nan).expand(
+            6, -1), torch.ones(6, dtype=F64))
+    cov = model.cov_of(torch.ones(1, dtype=F64)).detach()
+    with pytest.raises(ValueError, match="cov must be positive semi-definite"):
+        set_covariance(model, -torch.eye(cov.shape[0], dtype=F64))
+    torch.testing.assert_close(model.cov_of(torch.ones(1, dtype=F64)).detach(), cov)
+
+
+def test_extreme_reward_scales_and_explained_rewards_give_the_right_weights():
+    g = torch.Generator().manual_seed(12)
+    reward = torch.randn(40, generator=g, dtype=F64)
+    phi = torch.randn(40, 3, generator=g, dtype=F64)
+    p, eta, theta = reps_weights(reward, phi, 0.5)
+    assert float((p * (p * 40).log()).sum()) == pytest.approx(0.5, rel=1e-5)
+    for scale in (1e300, 1e-300):  # reward.std() over- or underflows at these scales
+        p2, eta2, theta2 = reps_weights(scale * reward, phi, 0.5)
+        torch.testing.assert_close(p2, p, rtol=1e-6, atol=1e-12)
+        assert eta2 == pytest.approx(scale * eta, rel=1e-6)
+    # rewards the baseline explains exactly: nothing to prefer, uniform weights
+    for r in (torch.zeros(40, dtype=F64), torch.full((40,), 3.0, dtype=F64),
+              2.0 - phi @ torch.tensor([1.0, -2.0, 0.5], dtype=F64)):
+        p3, eta3, theta3 = reps_weights(r, phi, 0.5)
+        torch.testing.assert_close(p3, torch.full_like(p3, 1 / 40))
+        assert eta3 == math.inf and torch.isfinite(theta3).all()
+
+
+def test_a_low_effective_sample_size_warns():
+    model = small_model()
+    y = contexts(model, 40, 13)
+    w = torch.randn(40, model.prior.n_weights, generator=torch.Generator().manual_seed(14),
+                    dtype=F64)
+    weights = torch.zeros(40, dtype=F64)
+    weights[:4] = 1.0  # ESS 4 <= 5 regression columns
+    with pytest.warns(RuntimeWarning, match="effective sample size of 4.0"):
+        weighted_update(model, y, w, weights)
+
+
+# ------------------------------------------------------------------ exploration
+def test_covariance_floor_is_the_loewner_lift_onto_the_floor():
+    """Against its definition: the result is >= the floor and >= cov (PSD differences),
+    it keeps cov where cov is above the floor, and in the floor's whitened coordinates
+    its eigenvalues are max(eigenvalue of cov, 1) with cov's eigenvectors."""
+    g = torch.Generator().manual_seed(15)
+    a = torch.randn(6, 6, generator=g, dtype=F64)
+    floor = a @ a.mT + 0.1 * torch.eye(6, dtype=F64)
+    b = torch.randn(6, 3, generator=g, dtype=F64)
+    cov = b @ b.mT  # rank 3: below the floor in three directions
+    out = covariance_floor(cov, floor)
+    assert torch.linalg.eigvalsh(out - floor).min() > -1e-10
+    assert torch.linalg.eigvalsh(out - cov).min() > -1e-10
+    big = cov + 10 * floor
+    torch.testing.assert_close(covariance_floor(big, floor), big)
+    ln = np.linalg.cholesky(floor.numpy())
+    m = np.linalg.solve(ln, np.linalg.solve(ln, cov.numpy()).T)
+    lam = np.linalg.eigvalsh(m)
+    m_out = np.linalg.solve(ln, np.linalg.solve(ln, out.numpy()).T)
+    np.testing.assert_allclose(np.linalg.eigvalsh(m_out), np.maximum(lam, 1.0), rtol=1e-9,
+                               atol=1e-9)
+
+
+def test_cov_floor_keeps_exploring_where_plain_reps_collapses():
+    """A reward with a sharp optimum in one weight: plain REPS shrinks that weight's
+    variance towards zero; with ``cov_floor`` the covariance stays above the floor in
+    the Loewner order, and the mean policy improves in both."""
+    out = {}
+    for floor in (0.0, 0.3):
+        model = small_model(degree=1)
+        xi = torch.ones(1, dtype=F64)
+        reps = ContextualREPS(model, epsilon=1.0, baseline_degree=1, cov_floor=floor)
+        start = model.cov_of(xi).detach().clone()
+        y = contexts(model, 200, 999)
+        before = float((reps.mean(y)[:, 7] - 0.3).square().mean())
+        gen = torch.Generator().manual_seed(16)
+        for it in range(15):
+            yy = contexts(model, 60, 200 + it)
+            w = reps.sample(yy, gen)
+            reps.update(yy, w, -(w[:, 7] - 0.3).square())
+        cov = model.cov_of(xi).detach()
+        out[floor] = float(cov[7, 7] / start[7, 7])
+        assert float((reps.mean(y)[:, 7] - 0.3).square().mean()) < 0.1 * before
+        if floor:
+            lo = torch.linalg.eigvalsh(cov - floor * start).min()
+            assert lo > -1e-9 * float(start.diagonal().max())
+    assert out[0.0] < 0.05 and out[0.3] >= 0.3 * (1 - 1e-9), out
