@@ -361,6 +361,7 @@ def test_extreme_reward_scales_and_explained_rewards_give_the_right_weights():
         p2, eta2, theta2 = reps_weights(scale * reward, phi, 0.5)
         torch.testing.assert_close(p2, p, rtol=1e-6, atol=1e-12)
         assert eta2 == pytest.approx(scale * eta, rel=1e-6)
+        torch.testing.assert_close(theta2 / scale, theta, rtol=1e-5, atol=1e-8)
     # rewards the baseline explains exactly: nothing to prefer, uniform weights
     for r in (torch.zeros(40, dtype=F64), torch.full((40,), 3.0, dtype=F64),
               2.0 - phi @ torch.tensor([1.0, -2.0, 0.5], dtype=F64)):
