@@ -206,6 +206,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="small smoke run")
+    ap.add_argument("--smoke", action="store_true", help="a few seconds (CI)")
     ap.add_argument("--json", type=str, default=None, help="write results as JSON")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch intra-op threads (default 1: these are small problems)")
@@ -213,6 +214,8 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     n, n_peer, reps = (1000, 100, 2) if args.quick else (10_000, 1000, 3)
+    if args.smoke:
+        n, n_peer, reps = 20, 2, 1
 
     paper = None
     if not args.trajectory_only:
@@ -231,8 +234,8 @@ def main() -> None:
               f"misses a feasible problem {paper['slsqp_misses_feasible']}, feasible where we say "
               f"infeasible {paper['slsqp_feasible_we_call_infeasible']}")
 
-    rows = [bench_fig4(*((64, 16) if args.quick else (256, 256))),
-            bench_wam(*((4, 2) if args.quick else (16, 8)))]
+    rows = [bench_fig4(*((4, 2) if args.smoke else (64, 16) if args.quick else (256, 256))),
+            bench_wam(*((1, 1) if args.smoke else (4, 2) if args.quick else (16, 8)))]
     print(f"\nTrajectory mode (SCP), threads={args.threads}: solver='batched' vs 'clarabel' "
           "(problems/s, wall; CPU-time rate in brackets)")
     print(f"{'case':<40}{'batched':>16}{'clarabel':>16}{'x wall':>7}{'x cpu':>7}"

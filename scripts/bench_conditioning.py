@@ -50,10 +50,13 @@ def _parse() -> argparse.Namespace:
                     help="set THP_MEM_ALLOC_ENABLE=1 (transparent huge pages for large "
                          "torch allocations; W2's 1.6 GB output is page-fault bound without)")
     ap.add_argument("--quick", action="store_true", help="small smoke run")
+    ap.add_argument("--smoke", action="store_true", help="a few seconds (CI)")
     ap.add_argument("--json", type=str, default=None, help="write the results here")
     args = ap.parse_args()
     if args.quick:
         args.queries, args.peer_queries, args.repeats = 500, 50, 2
+    if args.smoke:
+        args.queries, args.peer_queries, args.repeats, args.steps = 20, 5, 1, 10
     return args
 
 

@@ -34,8 +34,9 @@ def main(argv=None) -> int:
     ap.add_argument("--chunk", type=int, default=8192)
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--smoke", action="store_true", help="a few seconds (CI)")
     args = ap.parse_args(argv)
-    n = 5_000 if args.quick else args.n
+    n = 300 if args.smoke else 5_000 if args.quick else args.n
 
     f64 = torch.float64
     basis = tp.GaussianBasis(20)

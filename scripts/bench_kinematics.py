@@ -135,6 +135,7 @@ def bench_avoid(repeats: int, n_samples: int) -> dict:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="small smoke run")
+    parser.add_argument("--smoke", action="store_true", help="a few seconds (CI)")
     parser.add_argument("--json", type=Path, default=None)
     parser.add_argument("--threads", type=int, default=1,
                         help="torch and Clarabel (rayon) threads; 0 leaves the defaults")
@@ -145,10 +146,11 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.threads > 0:
         torch.set_num_threads(args.threads)
-    n = 10_000 if args.quick else 100_000
-    repeats = 3 if args.quick else 7
+    n = 100 if args.smoke else 10_000 if args.quick else 100_000
+    repeats = 1 if args.smoke else 3 if args.quick else 7
     fk = bench_fk(n, repeats)
-    av = bench_avoid(3 if args.quick else 15, 100 if args.quick else 500)
+    av = bench_avoid(1 if args.smoke else 3 if args.quick else 15,
+                     5 if args.smoke else 100 if args.quick else 500)
 
     print(f"torch {torch.__version__}, {torch.get_num_threads()} torch thread(s), "
           f"RAYON_NUM_THREADS={os.environ.get('RAYON_NUM_THREADS', 'default')}")

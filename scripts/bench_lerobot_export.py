@@ -169,7 +169,10 @@ def main() -> None:
                     help="total episodes of each merge (default 100 1000)")
     ap.add_argument("--shards", type=int, default=10, help="shards per merge (default 10)")
     ap.add_argument("--json", type=Path, default=None, help="write the results here")
+    ap.add_argument("--smoke", action="store_true", help="a few seconds (CI)")
     args = ap.parse_args()
+    if args.smoke:
+        args.episodes, args.repeat, args.merge_n, args.shards = 2, 1, [4], 2
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as tmp:
         export = bench_export(args.episodes, max(1, args.repeat), Path(tmp))

@@ -176,6 +176,7 @@ def bench_peers(a, k, ref) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--smoke", action="store_true", help="a few seconds (CI)")
     ap.add_argument("--json", default=None)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--device", default="cpu")
@@ -184,6 +185,8 @@ def main() -> None:
     torch.set_num_threads(opt.threads)
     sizes = [64, 256] if opt.quick else [256, 1024]
     n_ref = 32 if opt.quick else 128
+    if opt.smoke:
+        sizes, n_ref = [2, 4], 2
     kinds = ["fig4", "fig4-trust", "wam", "wam-limits", "qp"]
     rows = [bench_kind(kd, sizes, n_ref, opt.device, not opt.no_peers) for kd in kinds]
     big = sizes[-1]

@@ -112,11 +112,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--n", type=int, default=10_000, help="trajectories (default 10,000)")
     ap.add_argument("--quick", action="store_true", help="small smoke run (n = 300)")
+    ap.add_argument("--smoke", action="store_true", help="a few seconds (CI)")
     ap.add_argument("--json", type=Path, default=None, help="write the results here")
     ap.add_argument("--repeat", type=int, default=2,
                     help="runs per configuration; the fastest is reported (default 2)")
     args = ap.parse_args()
     n = 300 if args.quick else args.n
+    if args.smoke:
+        n, args.repeat = 10, 1
     torch.set_num_threads(1)
 
     p = make_primitive()

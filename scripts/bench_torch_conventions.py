@@ -42,7 +42,10 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--no-compile", action="store_true", help="skip torch.compile")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--smoke", action="store_true", help="a few seconds (CI)")
     args = ap.parse_args()
+    if args.smoke:
+        args.queries, args.repeats, args.no_compile = 8, 2, True
     torch.set_num_threads(1)
     d, nf = args.n_dof, args.n_basis
     basis = tp.GaussianBasis(nf)

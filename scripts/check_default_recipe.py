@@ -29,7 +29,10 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=11)
     p.add_argument("--out", type=Path, default=None)
     p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--smoke", action="store_true", help="a few seconds (CI)")
     args = p.parse_args()
+    if args.smoke:
+        args.n = 2
     torch.set_num_threads(1)
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     from torchpromp.io import read_recording

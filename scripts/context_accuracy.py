@@ -97,15 +97,18 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=Path("runs/context_accuracy"))
     ap.add_argument("--json", type=Path, default=None, help="default: OUT/context_accuracy.json")
     ap.add_argument("--quick", action="store_true", help="small grid for a smoke run")
+    ap.add_argument("--smoke", action="store_true", help="a few seconds (CI)")
     ap.add_argument("--held-out", type=int, default=1000)
     ap.add_argument("--noise-std", type=float, default=1e-3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--kl-steps", type=int, default=10, help="L-BFGS steps of the KL refinement")
     args = ap.parse_args(argv)
 
-    n_data = [50, 500] if args.quick else [50, 500, 5_000, 50_000]
-    degrees = [1, 3] if args.quick else [1, 2, 3]
-    n_held = 100 if args.quick else args.held_out
+    n_data = [50] if args.smoke else [50, 500] if args.quick else [50, 500, 5_000, 50_000]
+    degrees = [1] if args.smoke else [1, 3] if args.quick else [1, 2, 3]
+    n_held = 20 if args.smoke else 100 if args.quick else args.held_out
+    if args.smoke:
+        args.kl_steps = 1
     sigmas = [0.0, 0.2]
     t = torch.linspace(0, 1, 100, dtype=F64)
     rows = []

@@ -267,10 +267,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", type=Path, default=Path("fig5_out"))
     parser.add_argument("--quick", action="store_true", help="fewer synthetic samples")
+    parser.add_argument("--smoke", action="store_true", help="a few seconds (CI)")
     parser.add_argument("--json", type=Path, default=None, help="also write the summary here")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    sc = build_scenario(n_samples=100 if args.quick else 500)
+    sc = build_scenario(n_samples=40 if args.smoke else 100 if args.quick else 500)
     tic = time.perf_counter()
     res2 = avoid_paper_2d(sc)
     lat2 = time.perf_counter() - tic

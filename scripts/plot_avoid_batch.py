@@ -32,7 +32,10 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--spread", type=float, default=0.05,
                     help="std of the obstacles' offsets from the mean path")
+    ap.add_argument("--smoke", action="store_true", help="a few seconds (CI)")
     opt = ap.parse_args()
+    if opt.smoke:
+        opt.n = 4
     torch.set_num_threads(1)
     _, p, _ = fig4.build((0.005, 0.2), 0)
     gen = torch.Generator().manual_seed(opt.seed)

@@ -25,6 +25,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, default=Path("prior_comparison.png"))
     p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--smoke", action="store_true",
+                   help="for CI (tests/test_scripts.py); the default run takes seconds already")
     args = p.parse_args()
     torch.set_num_threads(1)
     import matplotlib

@@ -282,8 +282,9 @@ def _origin_keeping_fit(design: Tensor, w: Tensor, p: Tensor, phi: Tensor, origi
 def set_covariance(model: ContextualProMP, cov: Tensor, xi: Tensor | None = None) -> None:
     """Make Eq. 13 at ``xi (P,)`` (default ones) equal ``cov (n, n)``, in place, by
     shifting the xi terms (``Lambda_0`` with an intercept, else every ``Lambda_p`` by
-    ``Delta / sum_p xi_p``); e.g. ``set_covariance(m, 0.05 * m.cov_of(xi), xi)`` sets
-    the exploration magnitude of policy search."""
+    ``Delta / sum_p xi_p``); e.g. ``set_covariance(m, 0.05 * m(y, xi).cov[0], xi)`` sets
+    the exploration magnitude of policy search. ``cov`` must be PSD (``m.cov_of(xi)``
+    need not be: ``m(y, xi).cov`` is its PSD repair)."""
     prior = model.prior
     if xi is None:
         xi = torch.ones(model.n_points, dtype=prior.dtype, device=prior.device)
