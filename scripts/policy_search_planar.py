@@ -100,7 +100,7 @@ def run_seed(recipe, ctx0, task, seed, iters, n_episodes, epsilon, explore, cov_
     model = start_policy(ctx0, explore)
     xi = torch.ones(model.n_points, dtype=F64)
     reps = ContextualREPS(model, epsilon=epsilon, xi=xi, cov_floor=cov_floor)
-    trace0 = float(model.cov_of(xi).trace())
+    trace0 = float(model.cov_of(xi).detach().trace())
     gen = torch.Generator().manual_seed(seed)
     eval_gen = torch.Generator().manual_seed(10_000 + seed)
     curve = {k: [] for k in ("sampled", "sampled_clear", "mean", "mean_clear", "cov_trace")}

@@ -47,6 +47,7 @@ naive ``Sigma_{t+1} - C_t^T Sigma_t^-1 C_t`` loses ``log10(1/dt^2)`` digits.
 
 from __future__ import annotations
 
+import copy
 import math
 from typing import NamedTuple
 
@@ -65,6 +66,15 @@ from .conditioning import apply_observation, observation_rows
 from .promp import ProMP
 
 __all__ = ["FeedbackController", "Rollout", "double_integrator"]
+
+
+def _float64(promp: ProMP) -> ProMP:
+    """The same ProMP in float64 (differentiably: the casts keep the graph)."""
+    if promp.dtype == torch.float64:
+        return promp
+    basis = copy.deepcopy(promp.basis).to(torch.float64)
+    return ProMP(promp.mean.to(torch.float64), promp.cov.to(torch.float64), basis,
+                 promp.duration.to(torch.float64), validate=False)
 
 
 class Rollout(NamedTuple):
@@ -134,7 +144,12 @@ class FeedbackController:
     mean, cov: the ProMP's state marginals ``(*B, T + 1, 2d)``, ``(*B, T + 1, 2d, 2d)``.
 
     Everything is differentiable with respect to the ProMP's (and the system's)
-    tensors; device and dtype follow the ProMP.
+    tensors; device and dtype follow the ProMP. The gains are computed in float64
+    whatever the ProMP's dtype and handed out in it: computed in float32, the planar
+    prior's ``K`` (dt = 0.01) was 3.6 % off and the closed loop's variance 7.5 % off at
+    the pinned step (2.1 % in float64). A ProMP with zero covariance, or gains that
+    come out non-finite (a state covariance singular beyond what ``reg`` bounds), raise
+    a ValueError.
     """
 
     def __init__(self, promp: ProMP, dt: float, A: Tensor | None = None,
@@ -143,9 +158,10 @@ class FeedbackController:
                  metric: str = "state") -> None:
         if not isinstance(promp, ProMP):
             raise TypeError(f"promp must be a ProMP, got {type(promp).__name__}")
-        if isinstance(dt, Tensor):
+        if isinstance(dt, Tensor) and dt.numel() == 1 and dt.is_floating_point():
             dt = float(dt)
-        if not (isinstance(dt, int | float) and dt > 0 and math.isfinite(dt)):
+        if isinstance(dt, bool) or not (isinstance(dt, int | float) and dt > 0
+                                        and math.isfinite(dt)):
             raise ValueError(f"dt must be a positive finite number, got {dt!r}")
         if metric not in ("state", "euclidean"):
             raise ValueError(f"metric must be 'state' or 'euclidean', got {metric!r}")
@@ -160,6 +176,7 @@ class FeedbackController:
         self.dt, self.n_steps, self.n_dof, self.reg = dt, n_steps, promp.n_dof, float(reg)
         s = 2 * self.n_dof
         dtype, device = promp.dtype, promp.device
+        self.dtype = dtype
         if (A is None) != (B is None):
             raise ValueError("give both A and B, or neither (double integrator)")
         if A is None:
@@ -171,6 +188,17 @@ class FeedbackController:
         if noise is not None:
             self.noise = self._system(promp, noise, "noise", (s, s))
             check_psd(self.noise, "noise")
+        for name in ("A", "B", "c", "noise"):
+            x = getattr(self, name)
+            if x is None:
+                continue
+            ne = 1 if name == "c" else 2
+            try:
+                torch.broadcast_shapes(x.shape[:-ne - 1], promp.batch_shape)
+            except RuntimeError:
+                raise ValueError(f"{name}'s batch shape {tuple(x.shape[:-ne - 1])} does not "
+                                 f"broadcast with the ProMP's {tuple(promp.batch_shape)}"
+                                 ) from None
         self.n_controls = self.B.shape[-1]
         btb = self.B.mT @ self.B
         _, info = torch.linalg.cholesky_ex(btb)
@@ -181,7 +209,21 @@ class FeedbackController:
         t = torch.arange(n_steps + 1, dtype=dtype, device=device) * dt
         self.t = torch.cat([t[:-1], promp.duration.reshape(1)])
         self.batch_shape = promp.batch_shape
-        self._gains(promp)
+        if bool((promp.cov.diagonal(dim1=-2, dim2=-1) == 0).all()):
+            raise ValueError("the ProMP has a zero covariance: the controller reproduces a "
+                             "distribution's spread and has none to reproduce (give it a "
+                             "covariance, or track its mean with k and no feedback)")
+        # the gains in float64 whatever the ProMP's dtype: in float32 they are off by
+        # ~4 % (planar prior, dt = 0.01; the step covariances are differences of
+        # nearly equal numbers), then cast back
+        self._gains(_float64(promp), self.dtype)
+        bad = ~(torch.isfinite(self.K).flatten(-2).all(-1) & torch.isfinite(self.k).all(-1)
+                & torch.isfinite(self.Sigma_u).flatten(-2).all(-1))
+        if bool(bad.any()):
+            steps = sorted(set(torch.nonzero(bad)[:, -1].tolist()))
+            raise ValueError(f"the gains are not finite at steps {steps[:10]}: the ProMP's "
+                             "state covariance is singular there beyond what reg bounds "
+                             "(raise reg, or use metric='euclidean')")
 
     # ----------------------------------------------------------------- inputs
     def _system(self, promp: ProMP, x, name: str, event: tuple) -> Tensor:
@@ -216,9 +258,15 @@ class FeedbackController:
         return torch.cholesky_solve(self._z.mT @ x, self._chol_zz)
 
     # ------------------------------------------------------------------ gains
-    def _gains(self, promp: ProMP) -> None:
+    def _gains(self, promp: ProMP, dtype: torch.dtype) -> None:
+        """K, k, Sigma_u, repaired, mean and cov from a float64 ``promp``, stored in
+        ``dtype``."""
         d, s = self.n_dof, 2 * self.n_dof
-        rows = observation_rows(promp.basis, self.t, promp.duration, "state")  # (T+1, 2, Nf)
+        a_sys, b_sys = self.A.to(promp.dtype), self.B.to(promp.dtype)
+        c_sys = None if self.c is None else self.c.to(promp.dtype)
+        noise = None if self.noise is None else self.noise.to(promp.dtype)
+        t = self.t.to(promp.dtype)
+        rows = observation_rows(promp.basis, t, promp.duration, "state")  # (T+1, 2, Nf)
         drows = rows[1:] - rows[:-1]  # dPsi_t (T, 2, Nf)
         mean_w = promp.mean.unsqueeze(-2)  # (*Bm, 1, n)
         cov_w = promp.cov.unsqueeze(-3)  # (*B, 1, n, n)
@@ -232,8 +280,8 @@ class FeedbackController:
         e = apply_observation(u[..., :-1, :, :].mT, drows_b, d)  # Psi_t Sigma_w dPsi_t^T
         v = symmetrize(apply_observation(du.mT, drows_b, d))  # dPsi_t Sigma_w dPsi_t^T
         batch = promp.batch_shape
-        self.mean = mu.expand(*batch, *mu.shape[-2:])
-        self.cov = cov.expand(*batch, *cov.shape[-3:])
+        self.mean = mu.expand(*batch, *mu.shape[-2:]).to(dtype)
+        self.cov = cov.expand(*batch, *cov.shape[-3:]).to(dtype)
 
         diag = cov.diagonal(dim1=-2, dim2=-1)
         floor = torch.finfo(cov.dtype).eps * diag.amax(-1, keepdim=True).clamp_min(
@@ -244,31 +292,32 @@ class FeedbackController:
         eye = torch.eye(s, dtype=cov.dtype, device=cov.device)
         # the metric of the least squares: Sigma_{t+1}^-1 (or the identity)
         self._metric_chol = chol_all[..., 1:, :, :] if self.metric == "state" else None
-        self._z = self.B if self._metric_chol is None else torch.linalg.solve_triangular(
-            self._metric_chol, self.B, upper=False)  # L^-1 B (*, T, 2d, m)
+        self._z = b_sys if self._metric_chol is None else torch.linalg.solve_triangular(
+            self._metric_chol, b_sys, upper=False)  # L^-1 B (*, T, 2d, m)
         self._chol_zz = robust_cholesky(self._z.mT @ self._z, "B^T W B")
         # F_t - I = E_t^T Sigma_t^-1; the target of B K_t is F_t - A_t
         f_minus_i = torch.cholesky_solve(e, chol).mT
-        a_minus_i = self.A - eye
+        a_minus_i = a_sys - eye
         self.K = self._bpinv(f_minus_i - a_minus_i)  # (*, T, m, 2d)
         # mu_{t+1} - c - A mu_t = dmu_t - c - (A - I) mu_t
         resid = dmu - batch_mv(a_minus_i, mu[..., :-1, :])
-        if self.c is not None:
-            resid = resid - self.c
+        if c_sys is not None:
+            resid = resid - c_sys
         self.k = self._bpinv(resid.unsqueeze(-1)).squeeze(-1) - batch_mv(self.K,
                                                                           mu[..., :-1, :])
         # M_t = V_t - E_t^T Sigma_t^-1 E_t, symmetric by construction
         w = torch.linalg.solve_triangular(chol, e, upper=False)
         m_t = v - w.mT @ w
-        if self.noise is not None:
-            m_t = m_t - self.noise
+        if noise is not None:
+            m_t = m_t - noise
         bp = self._bpinv(eye.expand(*self._z.shape[:-1], s))  # B^+ (*, T, m, 2d)
         sigma_u = symmetrize(bp @ m_t @ bp.mT)
         sigma_u, self.repaired = psd_repair(sigma_u)
         self.Sigma_u = sigma_u
-        self.K = self.K.expand(*batch, self.n_steps, *self.K.shape[-2:])
-        self.k = self.k.expand(*batch, self.n_steps, self.n_controls)
-        self.Sigma_u = self.Sigma_u.expand(*batch, self.n_steps, *self.Sigma_u.shape[-2:])
+        self.K = self.K.expand(*batch, self.n_steps, *self.K.shape[-2:]).to(dtype)
+        self.k = self.k.expand(*batch, self.n_steps, self.n_controls).to(dtype)
+        self.Sigma_u = self.Sigma_u.expand(*batch, self.n_steps,
+                                           *self.Sigma_u.shape[-2:]).to(dtype)
         self.repaired = self.repaired.expand(*batch, self.n_steps)
 
     # -------------------------------------------------------------- execution
@@ -279,8 +328,18 @@ class FeedbackController:
 
     def control(self, x: Tensor, step: int) -> Tensor:
         """Mean control ``K_t x + k_t`` ``(*S, *B, m)`` for states ``x (*S, *B, 2d)``."""
-        if not 0 <= step < self.n_steps:
-            raise ValueError(f"step must be in [0, {self.n_steps}), got {step}")
+        if isinstance(step, bool) or not isinstance(step, int) or not 0 <= step < self.n_steps:
+            raise ValueError(f"step must be an int in [0, {self.n_steps}), got {step!r}")
+        s, batch = 2 * self.n_dof, self.batch_shape
+        if not isinstance(x, Tensor) or x.ndim < 1 or x.shape[-1] != s:
+            raise ValueError(f"x must be states of shape (*S, *B, {s}) with B = "
+                             f"{tuple(batch)}, got {tuple(getattr(x, 'shape', ())) or x!r}")
+        try:
+            torch.broadcast_shapes(x.shape[:-1], batch)
+        except RuntimeError:
+            raise ValueError(f"x's batch dimensions {tuple(x.shape[:-1])} do not end in (a "
+                             f"broadcast of) the controller's batch shape {tuple(batch)}"
+                             ) from None
         return batch_mv(self.K[..., step, :, :], x) + self.k[..., step, :]
 
     def rollout(self, x0: Tensor | int, generator: torch.Generator | None = None,

@@ -292,6 +292,51 @@ def test_bad_inputs_are_refused():
         ctl.rollout(2.5)
 
 
+def test_edge_cases_get_a_clear_error():
+    p = demo_promp()
+    zero = tp.ProMP(p.mean, torch.zeros_like(p.cov), p.basis, p.duration)
+    with pytest.raises(ValueError, match="zero covariance"):
+        FeedbackController(zero, 0.1)
+    for dt in (True, torch.tensor([0.1, 0.2], dtype=F64)):
+        with pytest.raises(ValueError, match="dt must be a positive finite number"):
+            FeedbackController(p, dt)
+    batch = tp.ProMP(p.mean.expand(3, -1), p.cov.expand(3, -1, -1), p.basis, p.duration)
+    A, B = double_integrator(2, 0.1)
+    with pytest.raises(ValueError, match="A's batch shape \\(4,\\) does not broadcast"):
+        FeedbackController(batch, 0.1, A.expand(4, 1, 4, 4), B)
+    with pytest.raises(ValueError, match="B's batch shape"):
+        FeedbackController(batch, 0.1, A, B.expand(2, 1, 4, 2))
+    ctl = FeedbackController(batch, 0.1)
+    assert ctl.control(torch.zeros(5, 3, 4, dtype=F64), 0).shape == (5, 3, 2)
+    for x in (torch.zeros(3, 3, dtype=F64), torch.zeros(2, 4, dtype=F64)):
+        with pytest.raises(ValueError, match="x"):
+            ctl.control(x, 0)
+    with pytest.raises(ValueError, match="step"):
+        ctl.control(torch.zeros(3, 4, dtype=F64), True)
+
+
+def test_float32_gains_are_computed_in_float64():
+    """On the planar prior (a pinned via-point, dt = 0.01) float32 arithmetic put K 4 %
+    off; the gains are computed in float64 and handed out in the ProMP's dtype, so they
+    match the float64 controller (itself checked against the numpy oracle above) to
+    float32 round-off, and so does the closed loop's variance at the pin."""
+    prior = tp.from_endpoints([0.0, 0.0], [0.4, 0.4], tp.GaussianBasis(12), 0.2,
+                              fixed_t=[0.5])
+    ref = FeedbackController(prior, 0.01)
+    ctl = FeedbackController(copy.deepcopy(prior).float(), 0.01)
+    assert ctl.K.dtype == ctl.k.dtype == ctl.Sigma_u.dtype == ctl.cov.dtype == torch.float32
+    for a, b in ((ctl.K, ref.K), (ctl.k, ref.k), (ctl.Sigma_u, ref.Sigma_u)):
+        assert float((a.double() - b).norm() / b.norm()) < 1e-4  # was 3.6e-2 for K
+    var = ctl.moments()[1].diagonal(dim1=-2, dim2=-1)[50].double()
+    var_ref = ref.moments()[1].diagonal(dim1=-2, dim2=-1)[50]
+    assert float(((var - var_ref) / var_ref).abs().max()) < 1e-3
+    # and the float32 gains are still differentiable with respect to the ProMP
+    mean = prior.mean.float().requires_grad_()
+    p32 = tp.ProMP(mean, prior.cov.float(), copy.deepcopy(prior.basis).float(), 1.0)
+    FeedbackController(p32, 0.01).k.sum().backward()
+    assert mean.grad is not None and torch.isfinite(mean.grad).all()
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_matches_cpu():
     p = contextual_promp()
