@@ -26,11 +26,18 @@ error), ``k_t`` the Mahalanobis error of the mean at ``t + 1`` and ``Sigma_u`` t
 weighted error of ``B Sigma_u B^T + Sigma_s = Sigma_{t+1} - F_cl Sigma_t F_cl^T``
 (``F_cl = A + B K``; this equals ``B^+ (M_t - Sigma_s) B^+T`` because ``B^+``
 annihilates ``F_t - F_cl``). The papers' continuous-time derivation uses
-``W = I`` (``metric="euclidean"``); the default ``W = Sigma_{t+1}^-1``
-(``metric="state"``) measures the mismatch in the target's own spread, which matters
-where a via-point pins the position: on the planar recipe (dt = 0.01) the closed
-loop's worst relative variance error is 2.1 % against 7.1 % with ``W = I``, 0.3 %
-away from the pinned step, and it falls as ``dt^2``. When ``B`` is square and
+``W = I`` (``metric="euclidean"``); ``W = Sigma_{t+1}^-1`` (``metric="state"``)
+measures the mismatch in the target's own spread, which matters where a via-point pins
+the position: on the planar recipe (dt = 0.01) the closed loop's worst relative
+variance error is 2.1 % (at the pinned step; 0.64 % at the steps beside it, median
+over steps 0.23 %) against 7.1 % with ``W = I``, and it falls as ``dt^2``. Where the
+state covariance is (nearly) rank-deficient, ``Sigma_{t+1}^-1`` weighs round-off and
+the state metric can be worse: a weight covariance of exact rank 2 gives a
+correlation-scale covariance error of 0.42 against 0.16 with ``W = I``, and with 3
+demonstrations either wins depending on the data (``scripts/controller_metric.py``).
+The default ``metric="auto"`` computes both and keeps, per ProMP, the one whose exact
+closed loop is closer (:meth:`FeedbackController.moment_error`; twice the work of one).
+When ``B`` is square and
 invertible the closed loop is exact for either metric; for an under-actuated system
 such as the double integrator (the default) the part of the ProMP's transition
 outside ``range(B)`` is the discretisation error (``O(dt^3)`` per step in position
@@ -124,9 +131,10 @@ class FeedbackController:
     noise:
         System noise covariance ``Sigma_s (*, [T,] 2d, 2d)``, default none.
     metric:
-        ``"state"`` (default): least squares weighted by ``Sigma_{t+1}^-1``;
-        ``"euclidean"``: the plain pseudo-inverse of the papers (see the module
-        docstring).
+        ``"state"``: least squares weighted by ``Sigma_{t+1}^-1``; ``"euclidean"``: the
+        plain pseudo-inverse of the papers; ``"auto"`` (default): per ProMP the one of
+        the two whose closed loop is closer (see the module docstring);
+        :attr:`state_metric` says which.
     reg:
         Relative ridge on ``Sigma_t`` before it is solved against
         (``Sigma_t + reg diag(Sigma_t)``): bounds the gains where a via-point pins
@@ -139,6 +147,7 @@ class FeedbackController:
     K:        feedback gains ``(*B, T, m, 2d)``.
     k:        feed-forward terms ``(*B, T, m)``.
     Sigma_u:  control noise covariances ``(*B, T, m, m)``, PSD.
+    state_metric: ``(*B,)`` bool, True where the gains use ``W = Sigma_{t+1}^-1``.
     repaired: ``(*B, T)`` bool, steps whose ``Sigma_u`` had to be clipped to the PSD
               cone (system noise larger than the ProMP's step covariance).
     mean, cov: the ProMP's state marginals ``(*B, T + 1, 2d)``, ``(*B, T + 1, 2d, 2d)``.
@@ -155,7 +164,7 @@ class FeedbackController:
     def __init__(self, promp: ProMP, dt: float, A: Tensor | None = None,
                  B: Tensor | None = None, c: Tensor | None = None,
                  noise: Tensor | None = None, reg: float = 1e-10,
-                 metric: str = "state") -> None:
+                 metric: str = "auto") -> None:
         if not isinstance(promp, ProMP):
             raise TypeError(f"promp must be a ProMP, got {type(promp).__name__}")
         if isinstance(dt, Tensor) and dt.numel() == 1 and dt.is_floating_point():
@@ -163,8 +172,8 @@ class FeedbackController:
         if isinstance(dt, bool) or not (isinstance(dt, int | float) and dt > 0
                                         and math.isfinite(dt)):
             raise ValueError(f"dt must be a positive finite number, got {dt!r}")
-        if metric not in ("state", "euclidean"):
-            raise ValueError(f"metric must be 'state' or 'euclidean', got {metric!r}")
+        if metric not in ("auto", "state", "euclidean"):
+            raise ValueError(f"metric must be 'auto', 'state' or 'euclidean', got {metric!r}")
         self.metric = metric
         if not (reg >= 0 and math.isfinite(reg)):
             raise ValueError(f"reg must be finite and >= 0, got {reg!r}")
@@ -216,7 +225,13 @@ class FeedbackController:
         # the gains in float64 whatever the ProMP's dtype: in float32 they are off by
         # ~4 % (planar prior, dt = 0.01; the step covariances are differences of
         # nearly equal numbers), then cast back
-        self._gains(_float64(promp), self.dtype)
+        work = _float64(promp)
+        if metric == "auto":
+            self._gains_auto(work)
+        else:
+            self._gains(work, self.dtype)
+            self.state_metric = torch.full(self.batch_shape, metric == "state",
+                                           device=device)
         bad = ~(torch.isfinite(self.K).flatten(-2).all(-1) & torch.isfinite(self.k).all(-1)
                 & torch.isfinite(self.Sigma_u).flatten(-2).all(-1))
         if bool(bad.any()):
@@ -258,6 +273,22 @@ class FeedbackController:
         return torch.cholesky_solve(self._z.mT @ x, self._chol_zz)
 
     # ------------------------------------------------------------------ gains
+    def _gains_auto(self, promp: ProMP) -> None:
+        """Both metrics, and per ProMP the one whose exact closed loop is closer to the
+        ProMP's state covariance (:meth:`moment_error`)."""
+        self.metric = "state"
+        self._gains(promp, self.dtype)
+        state = (self.K, self.k, self.Sigma_u, self.repaired)
+        err_state = self.moment_error()
+        self.metric = "euclidean"
+        self._gains(promp, self.dtype)
+        pick = err_state <= self.moment_error()  # (*B,)
+        self.K, self.k, self.Sigma_u, self.repaired = (
+            torch.where(pick.reshape(*pick.shape, *([1] * (x.ndim - pick.ndim))), a, x)
+            for a, x in zip(state, (self.K, self.k, self.Sigma_u, self.repaired),
+                            strict=True))
+        self.metric, self.state_metric = "auto", pick
+
     def _gains(self, promp: ProMP, dtype: torch.dtype) -> None:
         """K, k, Sigma_u, repaired, mean and cov from a float64 ``promp``, stored in
         ``dtype``."""
@@ -408,6 +439,19 @@ class FeedbackController:
             means.append(m)
             covs.append(symmetrize(p))
         return torch.stack(means, -2), torch.stack(covs, -3)
+
+    def moment_error(self) -> Tensor:
+        """The closed loop's largest covariance error ``(*B,)`` over the steps
+        ``t_1 .. t_T``, in correlation units: ``max_ij |P_t - Sigma_t|_ij / (sd_i sd_j)``
+        with ``P_t`` from :meth:`moments` and ``sd`` the ProMP's state standard
+        deviations (an exactly pinned component, ``sd = 0``, is measured against a
+        floor of 1e-12 of the largest variance)."""
+        p = self.moments()[1][..., 1:, :, :]
+        cov = self.cov[..., 1:, :, :]
+        sd = cov.diagonal(dim1=-2, dim2=-1).clamp_min(0).sqrt()  # (*B, T, 2d)
+        scale = sd.unsqueeze(-1) * sd.unsqueeze(-2)
+        floor = 1e-12 * scale.flatten(-3).amax(-1)[..., None, None, None]
+        return ((p - cov).abs() / torch.maximum(scale, floor)).flatten(-3).amax(-1)
 
     def __repr__(self) -> str:
         return (f"FeedbackController(n_dof={self.n_dof}, n_controls={self.n_controls}, "

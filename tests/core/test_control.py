@@ -337,6 +337,38 @@ def test_float32_gains_are_computed_in_float64():
     assert mean.grad is not None and torch.isfinite(mean.grad).all()
 
 
+def test_auto_metric_picks_the_closer_closed_loop_per_promp():
+    """A batch of a full-rank ProMP and one with a weight covariance of exact rank 2
+    (where ``W = Sigma_{t+1}^-1`` weighs round-off): ``metric="auto"`` gives each the
+    gains of the metric whose closed-loop covariance error is smaller, computed here
+    one by one with each metric and measured directly from the propagated moments."""
+    p = demo_promp()
+    low = 0.1 * torch.randn(p.n_weights, 2, generator=torch.Generator().manual_seed(1),
+                            dtype=F64)
+    batch = tp.ProMP(p.mean.expand(2, -1), torch.stack([p.cov, low @ low.mT]), p.basis,
+                     p.duration)
+    auto = FeedbackController(batch, 0.1)
+    picks = []
+    for i in range(2):
+        one = tp.ProMP(batch.mean[i], batch.cov[i], p.basis, p.duration)
+        errs = {}
+        for metric in ("state", "euclidean"):
+            ctl = FeedbackController(one, 0.1, metric=metric)
+            cov = ctl.cov[1:]
+            sd = cov.diagonal(dim1=-2, dim2=-1).sqrt()
+            err = (ctl.moments()[1][1:] - cov).abs() / (sd[..., :, None] * sd[..., None, :])
+            errs[metric] = (float(err.max()), ctl)
+        best = min(errs, key=lambda m: errs[m][0])
+        picks.append(best == "state")
+        torch.testing.assert_close(auto.K[i], errs[best][1].K)
+        torch.testing.assert_close(auto.Sigma_u[i], errs[best][1].Sigma_u)
+        assert float(auto.moment_error()[i]) == pytest.approx(errs[best][0], rel=1e-6)
+    assert auto.state_metric.tolist() == picks == [True, False]
+    # on the exactly rank-deficient ProMP the state metric was 2.7x worse here
+    assert float(FeedbackController(batch[1], 0.1, metric="state").moment_error()) > 2 * float(
+        auto.moment_error()[1])
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_matches_cpu():
     p = contextual_promp()
