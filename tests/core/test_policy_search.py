@@ -428,3 +428,17 @@ def test_cov_floor_keeps_exploring_where_plain_reps_collapses():
             lo = torch.linalg.eigvalsh(cov - floor * start).min()
             assert lo > -1e-9 * float(start.diagonal().max())
     assert out[0.0] < 0.05 and out[0.3] >= 0.3 * (1 - 1e-9), out
+
+
+def test_readme_controller_and_reps_examples_run_each_on_its_own():
+    """The README section on executing and improving primitives: every Python block runs
+    in a fresh namespace (a reader may paste any one alone)."""
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    section = text.split("## Executing and improving primitives", 1)[1].split("\n## ", 1)[0]
+    blocks = re.findall(r"```python\n(.*?)```", section, re.S)
+    assert len(blocks) >= 2
+    for code in blocks:
+        exec(compile(code, "README.md", "exec"), {})
