@@ -262,7 +262,6 @@ def main(argv=None) -> int:
     ap.add_argument("--shard-size", type=int, default=0, help="override the recipe's")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--smoke", action="store_true", help="a few seconds (CI)")
     ap.add_argument("--merge-ceiling", type=int, default=None, metavar="K",
                     help="also merge two shards K times over: the driver's ceiling")
     ap.add_argument("--baseline", type=Path, default=None,
@@ -275,8 +274,6 @@ def main(argv=None) -> int:
         args.n, args.workers, args.no_ray, args.quick = [4], [1], True, False
         args.shard_size = 2
     sizes, shard = ([40], 2) if args.quick else (args.n, args.shard_size)
-    if args.smoke:
-        sizes, shard, args.workers, args.no_ray = [2], 2, [1], True
     ray = not args.no_ray and importlib.util.find_spec("ray") is not None
     if not args.no_ray and not ray:
         print("ray is not installed: skipping the Ray run (pip install 'torchpromp[ray]')")
