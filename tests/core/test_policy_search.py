@@ -81,7 +81,7 @@ def test_reps_weights_without_features_and_invariance_to_reward_scale():
 def basis_matrix(model: ContextualProMP) -> np.ndarray:
     """``H (P d, n)``: the positions at the exploration times of unit weight vectors."""
     n = model.prior.n_weights
-    rows = model.prior.trajectory(torch.eye(n, dtype=F64), model.explore_t)  # (n, P, d)
+    rows = model.prior.trajectory(torch.eye(n, dtype=F64), t=model.explore_t)  # (n, P, d)
     return rows.reshape(n, -1).T.numpy()
 
 
@@ -151,7 +151,7 @@ def readme_model() -> ContextualProMP:
 
 
 def readme_reward(prior, w):
-    end = prior.trajectory(w, torch.tensor([1.0], dtype=F64))[:, 0]
+    end = prior.trajectory(w, t=torch.tensor([1.0], dtype=F64))[:, 0]
     return -(end - torch.tensor([0.5, 0.3], dtype=F64)).norm(dim=-1)
 
 
