@@ -152,7 +152,11 @@ def shard_episodes(model: Model, shard_dir: Path) -> int:
     done = read_json(shard_dir / LEROBOT_DONE)
     if done is None or not isinstance(done.get("episodes"), int) or (
             done["episodes"] and not (shard_dir / "lerobot").is_dir()):
-        return export_shard_lerobot(model, shard_dir)
+        from .outdir import write_checksums
+
+        n = export_shard_lerobot(model, shard_dir)
+        write_checksums(shard_dir)  # still the shard's last write: it checks as whole
+        return n
     return done["episodes"]
 
 
