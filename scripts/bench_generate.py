@@ -215,6 +215,13 @@ BAR_GROUPS = (
 )
 
 
+def _revision(checkout: Path) -> str:
+    """The checkout's short commit (its folder name where git cannot tell)."""
+    out = subprocess.run(["git", "-C", str(checkout), "rev-parse", "--short", "HEAD"],
+                         capture_output=True, text=True)
+    return out.stdout.strip() or checkout.name
+
+
 def plot_stages(base: dict, new: dict, path: Path, labels: tuple[str, str]) -> None:
     """Stacked bars of the per-trajectory milliseconds by stage group, one per run."""
     import matplotlib
@@ -316,7 +323,7 @@ def main(argv=None) -> int:
         comparison = compare(base_summary, summary)
         if args.plot is not None:
             plot_stages(base_summary, summary, args.plot,
-                        (f"baseline ({args.baseline.name})", "this checkout"))
+                        (f"baseline ({_revision(args.baseline)})", "this checkout"))
     ceiling = merge_ceiling(args.recipe, args.merge_ceiling) if args.merge_ceiling else None
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
