@@ -34,6 +34,7 @@ import torch
 from torch import Tensor
 
 from ..basis import GaussianBasis
+from .clearance import obstacle_distance
 from .kinematics import LinkPoints
 from .wam import WAM7_D7_MANUAL, WAM7_DH
 from .wam_ik import (
@@ -265,9 +266,9 @@ def lift_swivel(xy: Tensor, xy_dot: Tensor, height: float, duration: float,
                 o = obs[rows].to(f32)[:, None, None]  # (m, 1, 1, O, 3)
                 r = o_rad[rows].to(f32)[:, None, None]
                 m = torch.minimum(
-                    _lean_margin(skeleton_points(elbow, wrist.expand_as(elbow), *swing_sk[:2]),
+                    _margin(skeleton_points(elbow, wrist.expand_as(elbow), *swing_sk[:2]),
                                  o, r, swing_sk[2] + clearance, shape, bottom, top),
-                    _lean_margin(skeleton_points(wrist, wrist, *hand_sk[:2]), o, r,
+                    _margin(skeleton_points(wrist, wrist, *hand_sk[:2]), o, r,
                                  hand_sk[2] + clearance, shape, bottom, top))
                 need = buffer[rows].to(f32)[:, None, None]
                 # a penalty for passing within twice the buffer (room for the smoothing)
@@ -303,7 +304,7 @@ def lift_swivel(xy: Tensor, xy_dot: Tensor, height: float, duration: float,
         q[rows], qd[rows] = qb, (ahead - qb) / EPS
         if use_obs:
             pts = skeleton_points(elbow, f + d7 * _UP.to(f), seg, frac)  # (m, T, P, 3)
-            margin[rows] = _lean_margin(pts, obs[rows][:, None], o_rad[rows][:, None],
+            margin[rows] = _margin(pts, obs[rows][:, None], o_rad[rows][:, None],
                                         fine[2] + clearance, shape, bottom, top)
     in_limits = within_limits(q)
     shape_bt = (*batch, n_t)
@@ -325,20 +326,12 @@ WRIST_BAND = 0.6
 EPS = 1e-7
 
 
-def _lean_margin(points: Tensor, centres: Tensor, radii: Tensor, need: Tensor, shape: str,
-                 bottom: float, top: float) -> Tensor:
-    """The search's margin: the smallest ``distance - need`` over points ``(..., P, 3)``
-    and obstacles ``centres (..., O, 3)``, ``radii (..., O)`` (broadcast), ``need (P,)``,
-    as :func:`~torchpromp.robots.clearance.obstacle_distance` outside the obstacles and
-    the deepest face's depth inside, in fewer operations (no gradient, no checks)."""
-    diff = points.unsqueeze(-2) - centres.unsqueeze(-3)  # (..., P, O, 3)
-    r = radii.unsqueeze(-2)
-    if shape == "sphere":
-        d = diff.norm(dim=-1) - r
-    else:
-        dh = diff[..., :2].norm(dim=-1) - r
-        dz = torch.maximum(bottom - diff[..., 2], diff[..., 2] - top)
-        d = torch.where((dh > 0) & (dz > 0), torch.hypot(dh, dz), torch.maximum(dh, dz))
+def _margin(points: Tensor, centres: Tensor, radii: Tensor, need: Tensor, shape: str,
+            bottom: float, top: float) -> Tensor:
+    """The smallest ``distance - need`` over points ``(..., P, 3)`` and obstacles
+    ``centres (..., O, 3)``, ``radii (..., O)`` (broadcast), ``need (P,)``: the arm's
+    margin by :func:`~torchpromp.robots.clearance.obstacle_distance`."""
+    d = obstacle_distance(points, centres, radii, shape, bottom, top)  # (..., P, O)
     return (d - need[:, None]).amin((-2, -1))
 
 
