@@ -118,7 +118,7 @@ print(json.dumps({"shards": copies, "trajectories": merge.n_trajectories,
 """
 
 STAGES = ("contextual_fit", "context", "conditioning", "avoidance", "lift", "checks", "recording",
-          "merge", "lerobot")
+          "export", "merge", "lerobot")
 
 
 def run_one(recipe: Path, n: int, workers: int, ray: str | None, shard_size: int) -> dict:

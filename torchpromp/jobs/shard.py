@@ -52,14 +52,18 @@ CLEARANCE_SAFETY = 1.02
 # recipe's reaches (5 of 400 NOT_CONVERGED at 30, none at 60, for 5 % more time).
 SCP_MAX_ITER = 60
 # The trajectory-mode SCP's subproblem solver, by name (not "auto", whose choice
-# depends on the batch): a shard's answer never depends on where it ran.
+# depends on the device): a shard's answer never depends on where it ran.
 AVOID_SOLVER = "daqp"
 # A lifted recipe's flange keeps this much more than the hand's radius in the plane:
-# the lower forearm leans a few centimetres from the flange's vertical (3 cm: 95.2 % of
-# 520 reaches solved over five seeds; 4.5 cm: 96.7 %; 6 cm starts to miss targets).
+# the lower forearm leans a few centimetres from the flange's vertical, which the plane
+# cannot see (with the swivel lift, 3 cm solved 93.3 % and 4.5 cm 96.0 % of 300 reaches
+# over three seeds, on a wider scene than the default's; re-avoiding the failures with
+# 8 cm changed none of them).
 LIFT_MARGIN = 0.045
 # A lifted reach must pass its exploration targets (its end point) within this (m).
 TARGET_TOL = 0.01
+
+
 def _metric_clearance(o, required: Tensor, k: int) -> tuple[Tensor, tuple | None]:
     """The recipe's clearance and metric ``v`` as :func:`torchpromp.avoid.avoid` takes
     them, with ``metric_norm=o.metric_norm`` (Euclidean ``M = diag(v)`` or the paper's
@@ -104,9 +108,8 @@ def _avoid(model: Model, dist: ProMP, obs: Tensor, radii: Tensor, t: Tensor):
                         mahalanobis=o.mahalanobis, mode="paper")
             return res.weights, res.status_names()
 
-        # the whole shard in one batched SCP, each problem with its own clearance; the
-        # batched subproblem solver by name (not "auto", whose choice depends on the
-        # batch's size), so that a shard's answer never depends on where it ran
+        # the whole shard in one SCP call, each problem with its own clearance, and the
+        # subproblem solver by name (AVOID_SOLVER)
         res = avoid(dist, obs, clear[:, None, :], metric=v, metric_norm=o.metric_norm,
                     mahalanobis=o.mahalanobis, mode="trajectory", t=t, objective=o.objective,
                     solver=AVOID_SOLVER, max_iter=SCP_MAX_ITER)
@@ -202,8 +205,10 @@ def _lift_score(lifted) -> Tensor:
 def _lift_all(model: Model, plane: Tensor, plane_dot: Tensor, obs3: Tensor, radii: Tensor,
               feasible: Tensor) -> dict[str, Tensor]:
     """Lift every path (:func:`_lift`), retry the failures with each of :data:`RETRIES`
-    (one batched call each) and keep each one's best. Returns q, qd, swivel ``(n, T)``, branch
-    ``(n,)`` and the score of :func:`_lift_score`."""
+    (one batched call each) and keep each one's best. Returns q, qd, swivel ``(n, T)``,
+    branch ``(n,)``, the score of :func:`_lift_score` and the whole-arm margin ``(n,)``
+    (the smallest over the frames, from the closed form's skeleton: the same points and
+    distances as :func:`arm_margin`'s forward kinematics, to 1e-12)."""
     branch = _preferred_branch(model, plane, obs3, radii)
     first = _lift(model, plane, plane_dot, obs3, radii, branch)
     out = {"q": first.q, "qd": first.qd, "swivel": first.swivel, "branch": branch,

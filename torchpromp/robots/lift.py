@@ -227,7 +227,7 @@ def lift_swivel(xy: Tensor, xy_dot: Tensor, height: float, duration: float,
             obs = obs - torch.as_tensor(base_offset, dtype=dt, device=dev)
         o_rad = obstacle_radii.reshape(n, -1).to(dt)
 
-        fine = (seg, frac, radii.to(dev))
+        fine_need = radii.to(dev) + clearance  # (P,) of the given points
         search_sk = tuple(x.to(dev) for x in _search_skeleton(seg, frac, radii.float(),
                                                                search_spacing))
         arm = search_sk[0] < 2  # upper arm and forearm move with the swivel; the hand not
@@ -305,7 +305,7 @@ def lift_swivel(xy: Tensor, xy_dot: Tensor, height: float, duration: float,
         if use_obs:
             pts = skeleton_points(elbow, f + d7 * _UP.to(f), seg, frac)  # (m, T, P, 3)
             margin[rows] = _margin(pts, obs[rows][:, None], o_rad[rows][:, None],
-                                        fine[2] + clearance, shape, bottom, top)
+                                        fine_need, shape, bottom, top)
     in_limits = within_limits(q)
     shape_bt = (*batch, n_t)
     return SwivelLift(q.reshape(*shape_bt, 7), qd.reshape(*shape_bt, 7),
