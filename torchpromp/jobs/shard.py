@@ -149,11 +149,18 @@ def arm_margin(model: Model, q: Tensor, obs3: Tensor, radii: Tensor) -> Tensor:
 
 
 # A lift whose swivel search finds no clear path (or whose smoothed swivel cuts into a
-# clearance) is lifted again from each of these variants and keeps the one with the
-# largest whole-arm margin: the elbow's other side (the mirrored start), a swivel that
-# may turn twice as fast (the joint speed check then says whether the arm can), and
-# the other side with a wider search buffer (room for the smoothing).
-RETRIES = ({"other_side": True}, {"max_rate": 2.0}, {"other_side": True, "buffer": 0.025})
+# clearance, or whose joints move faster than the robot's limits) is lifted again from
+# each of these variants and keeps the one with the best score (:func:`_lift_score`):
+# the elbow's other side (the mirrored start), a swivel that may turn twice as fast (the
+# joint speed check then says whether the arm can), the same side with a wider search
+# buffer (room for the smoothing, and a wider elbow path that often turns joint 1 more
+# gently), half the swivel rate, and the other side with the wider buffer.
+RETRIES = ({"other_side": True}, {"max_rate": 2.0}, {"buffer": 0.025}, {"max_rate": 0.5},
+           {"other_side": True, "buffer": 0.025})
+#: A retry's score counts a joint RATE_SCORE metres of clearance short for each limit's
+#: worth it moves too fast (10 % over a speed or acceleration limit ranks as 1 mm
+#: into a clearance): a lift that is clear and within the limits always wins.
+RATE_SCORE = 0.01
 # The swivel search's clearance buffer (m) on its first try, and its largest swivel rate.
 LIFT_BUFFER = 0.01
 LIFT_MAX_RATE = 1.0
@@ -195,11 +202,17 @@ def _lift(model: Model, xy: Tensor, xy_dot: Tensor, obs3: Tensor, radii: Tensor,
                        **kw)
 
 
-def _lift_score(lifted) -> Tensor:
-    """``(n,)``: the smallest whole-arm margin over the frames, ``-inf`` where the lift
+def _lift_score(model: Model, lifted) -> Tensor:
+    """``(n,)``: the smallest whole-arm margin over the frames where the joints keep
+    their speed and acceleration limits; where they do not, the margin's shortfall (if
+    any) and :data:`RATE_SCORE` per limit's worth over (< 0); ``-inf`` where the lift
     left the joint limits or the arm's reach (``inf`` margins: no obstacles)."""
     ok = lifted.in_limits.all(-1) & torch.isfinite(lifted.q).all((-2, -1))
-    return torch.where(ok, lifted.margin.amin(-1), -math.inf)
+    speed, accel = _rate_ratios(model, torch.where(torch.isfinite(lifted.qd), lifted.qd, 0.0))
+    over = (torch.maximum(speed, accel) - 1).clamp_min(0)
+    margin = lifted.margin.amin(-1)
+    score = torch.where(over > 0, margin.clamp_max(0) - RATE_SCORE * over, margin)
+    return torch.where(ok, score, -math.inf)
 
 
 def _lift_all(model: Model, plane: Tensor, plane_dot: Tensor, obs3: Tensor, radii: Tensor,
@@ -208,11 +221,12 @@ def _lift_all(model: Model, plane: Tensor, plane_dot: Tensor, obs3: Tensor, radi
     (one batched call each) and keep each one's best. Returns q, qd, swivel ``(n, T)``,
     branch ``(n,)``, the score of :func:`_lift_score` and the whole-arm margin ``(n,)``
     (the smallest over the frames, from the closed form's skeleton: the same points and
-    distances as :func:`arm_margin`'s forward kinematics, to 1e-12)."""
+    distances as :func:`arm_margin`'s forward kinematics, to 1e-12). Without arm points
+    (nothing to keep clear) nothing is retried."""
     branch = _preferred_branch(model, plane, obs3, radii)
     first = _lift(model, plane, plane_dot, obs3, radii, branch)
     out = {"q": first.q, "qd": first.qd, "swivel": first.swivel, "branch": branch,
-           "score": _lift_score(first), "margin": first.margin.amin(-1)}
+           "score": _lift_score(model, first), "margin": first.margin.amin(-1)}
     redo = (feasible & (out["score"] < -1e-6)).nonzero().squeeze(-1)
     if redo.numel() == 0 or model.arm_points is None:
         return out
@@ -222,7 +236,7 @@ def _lift_all(model: Model, plane: Tensor, plane_dot: Tensor, obs3: Tensor, radi
         again = _lift(model, plane[redo], plane_dot[redo], obs3[redo], radii[redo],
                       again_branch, variant.get("buffer", LIFT_BUFFER),
                       variant.get("max_rate", LIFT_MAX_RATE))
-        score = _lift_score(again)
+        score = _lift_score(model, again)
         better = score > out["score"][redo]
         dst = redo[better]
         out["q"][dst], out["qd"][dst], out["swivel"][dst] = again.q[better], \
@@ -450,19 +464,30 @@ def _rate_checks(model: Model, qd: Tensor, status: list[str], feasible: Tensor
     (rad/s) and ``|qdd|`` (rad/s^2) per trajectory ``(n,)`` over joints and frames, and
     the largest ratio to a joint's limit of each; a solved trajectory with a joint above
     its limit is marked ``SPEED_LIMIT_EXCEEDED`` or ``ACCELERATION_LIMIT_EXCEEDED``."""
-    from ..robots.wam import WAM7_ACCELERATION_LIMITS, WAM7_VELOCITY_LIMITS
-
-    fps = model.recipe.fps
-    qdd = torch.gradient(qd, spacing=1.0 / fps, dim=1, edge_order=2)[0]
-    vmax = torch.tensor(WAM7_VELOCITY_LIMITS, dtype=qd.dtype)
-    amax = torch.tensor(WAM7_ACCELERATION_LIMITS, dtype=qd.dtype)
-    speed_ratio = (qd.abs() / vmax).amax((1, 2))
-    accel_ratio = (qdd.abs() / amax).amax((1, 2))
+    qdd = _joint_acceleration(model, qd)
+    speed_ratio, accel_ratio = _rate_ratios(model, qd, qdd)
     fast, jerky = feasible & (speed_ratio > 1), feasible & (accel_ratio > 1)
     status = ["SPEED_LIMIT_EXCEEDED" if f else "ACCELERATION_LIMIT_EXCEEDED" if j else s
               for s, f, j in zip(status, fast.tolist(), jerky.tolist(), strict=True)]
     return (qd.abs().amax((1, 2)), qdd.abs().amax((1, 2)), speed_ratio, accel_ratio, status,
             feasible & ~fast & ~jerky)
+
+
+def _joint_acceleration(model: Model, qd: Tensor) -> Tensor:
+    """``(n, T, 7)`` joint accelerations from the recorded velocities at the recipe's
+    fps (second-order differences, as a reader of the data would take them)."""
+    return torch.gradient(qd, spacing=1.0 / model.recipe.fps, dim=1, edge_order=2)[0]
+
+
+def _rate_ratios(model: Model, qd: Tensor, qdd: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """The largest ``|qd|`` and ``|qdd|`` per trajectory ``(n,)`` as a fraction of the
+    joint's limit (``robots.WAM7_VELOCITY_LIMITS``, ``WAM7_ACCELERATION_LIMITS``)."""
+    from ..robots.wam import WAM7_ACCELERATION_LIMITS, WAM7_VELOCITY_LIMITS
+
+    qdd = _joint_acceleration(model, qd) if qdd is None else qdd
+    vmax = torch.tensor(WAM7_VELOCITY_LIMITS, dtype=qd.dtype, device=qd.device)
+    amax = torch.tensor(WAM7_ACCELERATION_LIMITS, dtype=qd.dtype, device=qd.device)
+    return (qd.abs() / vmax).amax((1, 2)), (qdd.abs() / amax).amax((1, 2))
 
 
 def _recorder_options(model: Model) -> dict:

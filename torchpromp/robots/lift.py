@@ -319,8 +319,10 @@ _UP = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
 #: smoothness costs are ~1 per rad^2/s: a centimetre outweighs any swivel motion).
 VIOLATION_COST = 1e4
 #: The search's cost per rad^2 that the wrist (|q6|) comes within WRIST_BAND of its
-#: singularity at q6 = 0.
-WRIST_COST = 10.0
+#: singularity at q6 = 0, where joints 5 and 7 spin (on the default recipe's 1,000
+#: reaches of seeds 21-24, 10 left 4 over the speed limit and 11 over the
+#: acceleration limit, 100 left 1 and 9; it outweighs the swivel's motion, not a bottle).
+WRIST_COST = 100.0
 WRIST_BAND = 0.6
 #: Time step (s) of the difference that gives the joint velocities.
 EPS = 1e-7
