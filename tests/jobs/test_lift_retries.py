@@ -64,15 +64,16 @@ def test_lift_all_keeps_the_retry_within_the_limits(model, monkeypatch):
     calls = []
 
     def fake(model_, xy, xy_dot, obs3, radii, branch, buffer=shard.LIFT_BUFFER,
-             max_rate=shard.LIFT_MAX_RATE):
-        calls.append((xy.shape[0], max_rate, buffer, branch.tolist()))
+             max_rate=shard.LIFT_MAX_RATE, raise_elbow=0.0):
+        calls.append((xy.shape[0], max_rate, buffer, branch.tolist(), raise_elbow))
         n = xy.shape[0]
         if len(calls) == 1:  # the first lift: path 0 fine, path 1 too fast
             lifted = _fake_lift(n, 0.02, 0.5)
             fast = _fake_lift(n, 0.03, 1.2)
             lifted.qd[1], lifted.q[1], lifted.margin[1] = fast.qd[1], fast.q[1], fast.margin[1]
             return lifted
-        good = max_rate == 0.5 and buffer == shard.LIFT_BUFFER and branch.tolist() == [0]
+        good = (max_rate == 0.5 and buffer == shard.LIFT_BUFFER and branch.tolist() == [0]
+                and raise_elbow == 0.0)
         return _fake_lift(n, 0.01, 0.8) if good else _fake_lift(n, 0.05, 1.05)
 
     monkeypatch.setattr(shard, "_lift", fake)

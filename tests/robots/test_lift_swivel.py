@@ -216,3 +216,25 @@ def test_the_lift_runs_on_cuda_and_agrees_with_cpu(starts):
                       torch.zeros(3, dtype=torch.long, device="cuda"))
     assert gpu.q.device.type == "cuda"
     assert (gpu.q.cpu() - cpu.q).abs().max() < 1e-9
+
+
+def test_raise_elbow_moves_the_swivel_towards_the_top_after_the_start(kin, starts):
+    """With raise_elbow the search prefers a swivel that much nearer 0 (elbow up) on
+    either branch, weighed against the swivel's rate: it starts at the start's swivel,
+    turns towards 0 mid-reach (by at least a third of the preference: two grid cells of
+    0.17 rad for 0.6 here) and never away from it, and is at rest at both ends."""
+    xy, xy_dot, _ = _reaches(4)
+    branch = torch.tensor([0, 1, 0, 1])
+    plain = lift_swivel(xy, xy_dot, -0.30, DURATION, starts, branch)
+    raised = lift_swivel(xy, xy_dot, -0.30, DURATION, starts, branch, raise_elbow=0.6)
+    psi0 = torch.tensor([s.swivel for s in starts], dtype=F64)[branch]
+    assert (plain.swivel - psi0[:, None]).abs().max() < 1e-12
+    torch.testing.assert_close(raised.swivel[:, 0], psi0, rtol=0, atol=1e-12)
+    towards_up = -psi0.sign()[:, None] * (raised.swivel - psi0[:, None])  # > 0: nearer 0
+    assert float(towards_up.min()) > -0.02
+    mid = towards_up[:, 60:100]
+    assert float(mid.min()) > 0.2 and float(towards_up.max()) <= 0.6 + 2 * math.pi / 36
+    assert float(raised.swivel_rate[:, [0, -1]].abs().max()) < 1e-9
+    pose = kin.flange_pose(raised.q.reshape(-1, 7))
+    target = torch.cat([xy, torch.full_like(xy[..., :1], -0.30)], -1).reshape(-1, 3)
+    assert (pose[:, :3, 3] - target).norm(dim=-1).max() < 1e-12

@@ -154,9 +154,12 @@ def arm_margin(model: Model, q: Tensor, obs3: Tensor, radii: Tensor) -> Tensor:
 # the elbow's other side (the mirrored start), a swivel that may turn twice as fast (the
 # joint speed check then says whether the arm can), the same side with a wider search
 # buffer (room for the smoothing, and a wider elbow path that often turns joint 1 more
-# gently), half the swivel rate, and the other side with the wider buffer.
+# gently), half the swivel rate, the other side with the wider buffer, and the elbow
+# raised 0.6 rad towards the top after the start (where the path swings round the
+# shoulder, joint 1 then turns less: on the default recipe, every reach left over
+# joint 1's acceleration limit by the others, 0.66-0.82 of it with the same margins).
 RETRIES = ({"other_side": True}, {"max_rate": 2.0}, {"buffer": 0.025}, {"max_rate": 0.5},
-           {"other_side": True, "buffer": 0.025})
+           {"other_side": True, "buffer": 0.025}, {"raise_elbow": 0.6})
 #: A retry's score counts a joint RATE_SCORE metres of clearance short for each limit's
 #: worth it moves too fast (10 % over a speed or acceleration limit ranks as 1 mm
 #: into a clearance): a lift that is clear and within the limits always wins.
@@ -184,7 +187,8 @@ def _preferred_branch(model: Model, xy: Tensor, obs3: Tensor, radii: Tensor) -> 
 
 
 def _lift(model: Model, xy: Tensor, xy_dot: Tensor, obs3: Tensor, radii: Tensor,
-          branch: Tensor, buffer: float = LIFT_BUFFER, max_rate: float = LIFT_MAX_RATE):
+          branch: Tensor, buffer: float = LIFT_BUFFER, max_rate: float = LIFT_MAX_RATE,
+          raise_elbow: float = 0.0):
     """Plane paths and their velocities ``(n, T, 2)`` -> the
     :class:`~torchpromp.robots.lift.SwivelLift` of the closed-form WAM IK, each path
     from the start of its ``branch (n,)``."""
@@ -198,6 +202,7 @@ def _lift(model: Model, xy: Tensor, xy_dot: Tensor, obs3: Tensor, radii: Tensor,
                   clearance=o.clearance)
     return lift_swivel(xy, xy_dot, recipe.task_space.height, recipe.duration,
                        model.starts, branch, buffer=buffer, max_rate=max_rate,
+                       raise_elbow=raise_elbow,
                        base_offset=torch.tensor(recipe.task_space.base_offset, dtype=xy.dtype),
                        **kw)
 
@@ -235,7 +240,7 @@ def _lift_all(model: Model, plane: Tensor, plane_dot: Tensor, obs3: Tensor, radi
         again_branch = 1 - branch[redo] if variant.get("other_side") else branch[redo]
         again = _lift(model, plane[redo], plane_dot[redo], obs3[redo], radii[redo],
                       again_branch, variant.get("buffer", LIFT_BUFFER),
-                      variant.get("max_rate", LIFT_MAX_RATE))
+                      variant.get("max_rate", LIFT_MAX_RATE), variant.get("raise_elbow", 0.0))
         score = _lift_score(model, again)
         better = score > out["score"][redo]
         dst = redo[better]

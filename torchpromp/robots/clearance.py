@@ -13,7 +13,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["obstacle_distance", "obstacle_distance_grad"]
+__all__ = ["obstacle_distance", "obstacle_distance_grad", "obstacle_distance_xyz"]
 
 
 def obstacle_distance(points: Tensor, centres: Tensor, radii: Tensor, shape: str = "sphere",
@@ -47,23 +47,20 @@ def _distance(points: Tensor, centres: Tensor, radii: Tensor, shape: str, bottom
     if radii.shape[-1:] != centres.shape[-2:-1]:
         raise ValueError(f"radii must have shape (*B, O) = (*B, {centres.shape[-2]}), got "
                          f"{tuple(radii.shape)}")
+    dist = _distance_only(points, centres, radii, shape, bottom, top)
+    if not grad:
+        return dist, None
+    # the gradient from the (*B, P, O, 3) differences; the distance is the one above
     diff = points.unsqueeze(-2) - centres.unsqueeze(-3)  # (*B, P, O, 3)
-    r = radii.unsqueeze(-2)
     if shape == "sphere":
-        norm = diff.norm(dim=-1)
-        return norm - r, (diff / norm.clamp_min(1e-300).unsqueeze(-1) if grad else None)
-    if not bottom < top:
-        raise ValueError(f"a cylinder needs bottom < top, got {bottom} and {top}")
+        return dist, diff / diff.norm(dim=-1).clamp_min(1e-300).unsqueeze(-1)
     h = diff[..., :2].norm(dim=-1)
-    dh = h - r  # > 0 outside the mantle
+    dh = h - radii.unsqueeze(-2)  # > 0 outside the mantle
     below, above = bottom - diff[..., 2], diff[..., 2] - top
     dz = torch.maximum(below, above)  # > 0 outside the band
     out_h, out_z = dh.clamp_min(0), dz.clamp_min(0)
     outside = torch.hypot(out_h, out_z)
     is_out = (dh > 0) | (dz > 0)
-    dist = torch.where(is_out, outside, torch.maximum(dh, dz))
-    if not grad:
-        return dist, None
     u_h = torch.cat([diff[..., :2] / h.clamp_min(1e-300).unsqueeze(-1),
                      torch.zeros_like(h).unsqueeze(-1)], -1)  # the mantle's normal
     u_z = torch.zeros_like(diff)
@@ -72,3 +69,41 @@ def _distance(points: Tensor, centres: Tensor, radii: Tensor, shape: str, bottom
         / outside.clamp_min(1e-300).unsqueeze(-1)
     g_in = torch.where((dh >= dz).unsqueeze(-1), u_h, u_z)
     return dist, torch.where(is_out.unsqueeze(-1), g_out, g_in)
+
+
+def _distance_only(points: Tensor, centres: Tensor, radii: Tensor, shape: str, bottom: float,
+                   top: float) -> Tensor:
+    return obstacle_distance_xyz(*points.unbind(-1), centres, radii, shape, bottom, top)
+
+
+def obstacle_distance_xyz(px: Tensor, py: Tensor, pz: Tensor, centres: Tensor, radii: Tensor,
+                          shape: str = "sphere", bottom: float = 0.0, top: float = 0.0
+                          ) -> Tensor:
+    """:func:`obstacle_distance` of points given one coordinate at a time, ``px, py, pz
+    (*B, P)`` -> ``(*B, P, O)``: each coordinate's difference is a ``(*B, P, O)`` tensor
+    instead of one ``(*B, P, O, 3)`` (a broadcast over an inner dimension of 3 is several
+    times slower), and the vertical part is computed once per point where all obstacles
+    stand at one height (as a scene on a table does)."""
+    if shape not in ("sphere", "cylinder"):
+        raise ValueError(f"shape must be 'sphere' or 'cylinder', got {shape!r}")
+    cx, cy, cz = centres.unbind(-1)  # (*B, O) each
+    dx = px.unsqueeze(-1) - cx.unsqueeze(-2)  # (*B, P, O)
+    dy = py.unsqueeze(-1) - cy.unsqueeze(-2)
+    r = radii.unsqueeze(-2)
+    if shape == "sphere":
+        dz = pz.unsqueeze(-1) - cz.unsqueeze(-2)
+        return torch.sqrt(dx * dx + dy * dy + dz * dz) - r
+    if not bottom < top:
+        raise ValueError(f"a cylinder needs bottom < top, got {bottom} and {top}")
+    # sqrt, not hypot: hypot is several times slower on CPU, and no distance here is
+    # anywhere near overflow
+    dh = torch.sqrt(dx * dx + dy * dy) - r  # > 0 outside the mantle
+    level = cz.unsqueeze(-2)  # (*B, 1, O)
+    if cz.numel() and bool((cz == cz.flatten()[0]).all()):
+        level = cz.flatten()[:1]  # one height: the band's distance is the point's alone
+    rel = pz.unsqueeze(-1) - level  # (*B, P, O) or (*B, P, 1)
+    dz = torch.maximum(bottom - rel, rel - top)  # > 0 outside the band
+    inside = torch.maximum(dh, dz)
+    out_h, out_z = dh.clamp_min(0), dz.clamp_min(0)
+    outside = torch.sqrt(out_h * out_h + out_z * out_z)
+    return torch.where(inside > 0, outside, inside)

@@ -34,7 +34,7 @@ import torch
 from torch import Tensor
 
 from ..basis import GaussianBasis
-from .clearance import obstacle_distance
+from .clearance import obstacle_distance_xyz
 from .kinematics import LinkPoints
 from .wam import WAM7_D7_MANUAL, WAM7_DH
 from .wam_ik import (
@@ -46,8 +46,8 @@ from .wam_ik import (
     within_limits,
 )
 
-__all__ = ["SwivelLift", "WamStart", "arm_skeleton", "lift_swivel", "skeleton_points",
-           "wam7_start"]
+__all__ = ["SwivelLift", "WamStart", "arm_skeleton", "lift_swivel", "skeleton_coordinates",
+           "skeleton_points", "wam7_start"]
 
 
 class WamStart(NamedTuple):
@@ -132,15 +132,22 @@ def skeleton_points(elbow: Tensor, wrist: Tensor, seg: Tensor, frac: Tensor) -> 
     """Skeleton points ``(..., P, 3)`` of tool-down postures from their elbow point and
     wrist centre ``(..., 3)`` (shoulder frame, the shoulder at the origin), in the
     order of ``seg``, ``frac`` (:func:`arm_skeleton`): each point is ``a E + b W + c
-    (-e_z)``, one broadcast for all of them."""
+    (-e_z)`` (:func:`skeleton_coordinates`, stacked)."""
+    return torch.stack(skeleton_coordinates(elbow, wrist, seg, frac), -1)
+
+
+def skeleton_coordinates(elbow: Tensor, wrist: Tensor, seg: Tensor, frac: Tensor
+                         ) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`skeleton_points` one coordinate at a time: ``x, y, z (..., P)``, each a
+    broadcast of the elbow's and the wrist's coordinate (the form that
+    :func:`~torchpromp.robots.clearance.obstacle_distance_xyz` takes)."""
     frac = frac.to(elbow)
     seg = seg.to(elbow.device)
     a = torch.where(seg == 0, frac, torch.where(seg == 1, 1 - frac, 0.0))  # (P,)
     b = torch.where(seg == 1, frac, torch.where(seg == 2, 1.0, 0.0))
     c = torch.where(seg == 2, frac, 0.0)
-    pts = elbow.unsqueeze(-2) * a[:, None] + wrist.unsqueeze(-2) * b[:, None]
-    return torch.cat([pts[..., :2], pts[..., 2:] - c[:, None]], -1) if bool((c != 0).any()) \
-        else pts
+    x, y, z = (elbow[..., k, None] * a + wrist[..., k, None] * b for k in range(3))
+    return x, y, (z - c if bool((c != 0).any()) else z)
 
 
 def _search_skeleton(seg: Tensor, frac: Tensor, radii: Tensor, spacing: float
@@ -170,7 +177,7 @@ def lift_swivel(xy: Tensor, xy_dot: Tensor, height: float, duration: float,
                 obstacle_radii: Tensor | None = None, shape: str = "sphere",
                 bottom: float = 0.0, top: float = 0.0, clearance: float = 0.0,
                 base_offset: Tensor | None = None, grid: int = 36, stride: int = 8,
-                max_rate: float = 1.0, buffer: float | Tensor = 0.01,
+                max_rate: float = 1.0, buffer: float | Tensor = 0.01, raise_elbow: float = 0.0,
                 search_spacing: float = 0.1, limit_margin: float = 0.02,
                 swivel_basis: int = 20, d7: float = WAM7_D7_MANUAL) -> SwivelLift:
     """Lift plane paths to the WAM's joints, the tool pointing down (module docstring).
@@ -190,6 +197,10 @@ def lift_swivel(xy: Tensor, xy_dot: Tensor, height: float, duration: float,
         path ``(*B,)``); the search runs in float32 on points ``search_spacing`` apart
         (radii grown to cover the links between them); limit_margin: how far inside
         the joint limits the search keeps.
+    raise_elbow: the swivel (rad) the search prefers after the start, this much nearer
+        the elbow-up swivel 0 than the start's (0: the start's own), weighed against
+        the swivel's rate. A raised elbow turns joint 1 less where the path swings
+        round the shoulder.
     swivel_basis: Gaussian basis functions of the smooth swivel.
     """
     if xy.ndim < 2 or xy.shape[-1] != 2 or xy_dot.shape != xy.shape:
@@ -246,7 +257,9 @@ def lift_swivel(xy: Tensor, xy_dot: Tensor, height: float, duration: float,
     cand = (psi0[:, None] + cell * steps.to(dt)).to(f32)  # (N, G)
     cost = torch.full((n, n_k, grid), math.inf, dtype=f32, device=dev)
     short = torch.zeros(n, n_k, grid, dtype=torch.bool, device=dev)  # cuts into the buffer
-    dist_home = 0.1 * (cell * steps.to(f32)).square()  # (G,) rad^2 from the start's swivel
+    # (N, G) rad^2 from the preferred swivel: the start's, or raise_elbow nearer 0
+    prefer = -psi0.sign().to(f32)[:, None] * raise_elbow
+    dist_home = 0.1 * (cell * steps.to(f32) - prefer).square()
     per_path = n_k * grid * (len(swing_sk[0]) if use_obs else 1)
     chunk = max(1, 4_000_000 // per_path)
     flange32 = flange[:, knots].to(f32)
@@ -260,15 +273,16 @@ def lift_swivel(xy: Tensor, xy_dot: Tensor, height: float, duration: float,
             ok = ok & within_limits(q, limit_margin)
             # a cost for the wrist near its singularity (q6 = 0: joints 5 and 7 aligned,
             # where following the tool axis spins them)
-            c = dist_home + WRIST_COST * (WRIST_BAND - q[..., 5].abs()).clamp_min(0).square()
+            c = dist_home[rows, None] \
+                + WRIST_COST * (WRIST_BAND - q[..., 5].abs()).clamp_min(0).square()
             if use_obs:
                 wrist = f + d7 * _UP.to(f)  # (m, K, 1, 3)
                 o = obs[rows].to(f32)[:, None, None]  # (m, 1, 1, O, 3)
                 r = o_rad[rows].to(f32)[:, None, None]
                 m = torch.minimum(
-                    _margin(skeleton_points(elbow, wrist.expand_as(elbow), *swing_sk[:2]),
+                    _margin(skeleton_coordinates(elbow, wrist, *swing_sk[:2]),
                                  o, r, swing_sk[2] + clearance, shape, bottom, top),
-                    _margin(skeleton_points(wrist, wrist, *hand_sk[:2]), o, r,
+                    _margin(skeleton_coordinates(wrist, wrist, *hand_sk[:2]), o, r,
                                  hand_sk[2] + clearance, shape, bottom, top))
                 need = buffer[rows].to(f32)[:, None, None]
                 # a penalty for passing within twice the buffer (room for the smoothing)
@@ -303,7 +317,7 @@ def lift_swivel(xy: Tensor, xy_dot: Tensor, height: float, duration: float,
         ahead = wam7_ik_down(f + EPS * fd, s + EPS * sd, h, start.branch, d7)[0]
         q[rows], qd[rows] = qb, (ahead - qb) / EPS
         if use_obs:
-            pts = skeleton_points(elbow, f + d7 * _UP.to(f), seg, frac)  # (m, T, P, 3)
+            pts = skeleton_coordinates(elbow, f + d7 * _UP.to(f), seg, frac)  # (m, T, P) x 3
             margin[rows] = _margin(pts, obs[rows][:, None], o_rad[rows][:, None],
                                         fine_need, shape, bottom, top)
     in_limits = within_limits(q)
@@ -328,12 +342,12 @@ WRIST_BAND = 0.6
 EPS = 1e-7
 
 
-def _margin(points: Tensor, centres: Tensor, radii: Tensor, need: Tensor, shape: str,
-            bottom: float, top: float) -> Tensor:
-    """The smallest ``distance - need`` over points ``(..., P, 3)`` and obstacles
+def _margin(points: tuple[Tensor, Tensor, Tensor], centres: Tensor, radii: Tensor,
+            need: Tensor, shape: str, bottom: float, top: float) -> Tensor:
+    """The smallest ``distance - need`` over points (``x, y, z (..., P)``) and obstacles
     ``centres (..., O, 3)``, ``radii (..., O)`` (broadcast), ``need (P,)``: the arm's
-    margin by :func:`~torchpromp.robots.clearance.obstacle_distance`."""
-    d = obstacle_distance(points, centres, radii, shape, bottom, top)  # (..., P, O)
+    margin by :func:`~torchpromp.robots.clearance.obstacle_distance_xyz`."""
+    d = obstacle_distance_xyz(*points, centres, radii, shape, bottom, top)  # (..., P, O)
     return (d - need[:, None]).amin((-2, -1))
 
 

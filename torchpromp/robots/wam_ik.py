@@ -107,8 +107,9 @@ def ik_down_with_elbow(flange: Tensor, swivel: Tensor, heading: Tensor | float =
                        ) -> tuple[Tensor, Tensor, Tensor]:
     """:func:`wam7_ik_down` and the elbow point (DH frame 3's origin) ``(..., 3)`` it
     puts the arm through, which the closed form knows without forward kinematics."""
-    flange, swivel = torch.broadcast_tensors(flange, swivel.unsqueeze(-1))
-    swivel = swivel[..., 0]
+    # what does not depend on the swivel (the wrist, q4, the triangle) is computed at
+    # the flange's shape and broadcast from there (a search over many swivels per flange)
+    swivel = torch.as_tensor(swivel, dtype=flange.dtype, device=flange.device)
     heading = torch.as_tensor(heading, dtype=flange.dtype, device=flange.device)
     up = _up(flange)
     w = flange + d7 * up  # the wrist centre
@@ -124,6 +125,7 @@ def ik_down_with_elbow(flange: Tensor, swivel: Tensor, heading: Tensor | float =
     e_dir = c * ref + s * torch.linalg.cross(w_hat, ref)  # the elbow's direction
     elbow = (e * v_hat).sum(-1, keepdim=True) * w_hat + (e * n_hat).sum(-1, keepdim=True) * e_dir
     local = torch.stack([v_hat, n_hat, torch.linalg.cross(v_hat, n_hat)], -1)
+    w_hat = w_hat.expand_as(e_dir)
     world = torch.stack([w_hat, e_dir, torch.linalg.cross(w_hat, e_dir)], -1)
     rot = world @ local.mT  # Rz(q1) Ry(q2) Rz(q3): (..., 3, 3)
     sg = float(branch.shoulder)
@@ -146,7 +148,8 @@ def ik_down_with_elbow(flange: Tensor, swivel: Tensor, heading: Tensor | float =
     hx, hy = heading.cos(), heading.sin()
     q7 = torch.atan2(hx * r6[..., 0, 1] + hy * r6[..., 1, 1],
                      hx * r6[..., 0, 0] + hy * r6[..., 1, 0])
-    q = torch.stack([q1, q2, q3, q4, q5, q6, q7], -1)
+    q = torch.stack(torch.broadcast_tensors(q1, q2, q3, q4, q5, q6, q7), -1)
+    reachable = reachable.expand(q.shape[:-1])
     nan = torch.full_like(q, math.nan)
     return torch.where(reachable.unsqueeze(-1), q, nan), reachable, elbow
 
