@@ -143,11 +143,16 @@ def ik_down_with_elbow(flange: Tensor, swivel: Tensor, heading: Tensor | float =
     q5 = torch.atan2(sw * dy, sw * dx)
     q5 = torch.where(q5 > _Q5_HIGH, q5 - 2 * math.pi, q5)  # joint 5's range is [-4.76, 1.24]
     # q7: the flange x axis along the heading. Frame 6's x and y axes are horizontal
-    # (its z is the tool axis); both come from rot Ry(q4) Rz(q5) Ry(q6)
-    r6 = rot @ _ry(q4) @ _rz(q5) @ _ry(q6)
+    # (its z is the tool axis); both are columns of rot Ry(q4) Rz(q5) Ry(q6), whose x
+    # and y rows are all q7 needs (column by column: no batched 3 x 3 products)
+    top = rot[..., :2, :]  # (..., 2, 3): the x and y rows
+    a0 = top[..., 0] * c4.unsqueeze(-1) - top[..., 2] * s4.unsqueeze(-1)  # rot Ry(q4)
+    a2 = top[..., 0] * s4.unsqueeze(-1) + top[..., 2] * c4.unsqueeze(-1)
+    c5, s5 = q5.cos().unsqueeze(-1), q5.sin().unsqueeze(-1)
+    b0, b1 = a0 * c5 + top[..., 1] * s5, top[..., 1] * c5 - a0 * s5  # ... Rz(q5)
+    x6 = b0 * q6.cos().unsqueeze(-1) - a2 * q6.sin().unsqueeze(-1)  # ... Ry(q6): x axis
     hx, hy = heading.cos(), heading.sin()
-    q7 = torch.atan2(hx * r6[..., 0, 1] + hy * r6[..., 1, 1],
-                     hx * r6[..., 0, 0] + hy * r6[..., 1, 0])
+    q7 = torch.atan2(hx * b1[..., 0] + hy * b1[..., 1], hx * x6[..., 0] + hy * x6[..., 1])
     q = torch.stack(torch.broadcast_tensors(q1, q2, q3, q4, q5, q6, q7), -1)
     reachable = reachable.expand(q.shape[:-1])
     nan = torch.full_like(q, math.nan)
