@@ -7,7 +7,11 @@ import torch
 from hypothesis import given
 from hypothesis import strategies as st
 
-from torchpromp.robots.clearance import obstacle_distance, obstacle_distance_grad
+from torchpromp.robots.clearance import (
+    obstacle_distance,
+    obstacle_distance_grad,
+    obstacle_distance_xyz,
+)
 from torchpromp.robots.wam import WAM7_LINK_RADII, wam7_arm_points
 
 F64 = torch.float64
@@ -93,3 +97,26 @@ def test_distance_gradient_matches_autograd_away_from_the_kinks(shape):
         g, auto = g[smooth], auto[smooth]
     torch.testing.assert_close(g, auto, atol=1e-12, rtol=0)
     torch.testing.assert_close(g.norm(dim=-1), torch.ones_like(g[..., 0]), atol=1e-12, rtol=0)
+
+
+@pytest.mark.parametrize("shape", ["sphere", "cylinder"])
+@pytest.mark.parametrize("one_level", [True, False])
+def test_many_obstacles_equal_each_obstacle_alone(shape, one_level):
+    """A batch of obstacles at one height (the per-point vertical shortcut) or at
+    several: each column equals that obstacle's distance computed alone; the
+    coordinate form (obstacle_distance_xyz) is the same numbers."""
+    g = torch.Generator().manual_seed(3)
+    pts = torch.rand(4, 30, 3, dtype=F64, generator=g) - 0.5  # (B, P, 3)
+    centres = torch.rand(4, 3, 3, dtype=F64, generator=g) - 0.5  # (B, O, 3)
+    if one_level:
+        centres[..., 2] = -0.1
+    radii = 0.05 + 0.1 * torch.rand(4, 3, dtype=F64, generator=g)
+    d = obstacle_distance(pts, centres, radii, shape, -0.05, 0.1)
+    for o in range(3):
+        alone = obstacle_distance(pts, centres[:, o:o + 1], radii[:, o:o + 1], shape, -0.05, 0.1)
+        torch.testing.assert_close(d[..., o:o + 1], alone, rtol=0, atol=1e-15)
+    xyz = obstacle_distance_xyz(*pts.unbind(-1), centres, radii, shape, -0.05, 0.1)
+    torch.testing.assert_close(xyz, d, rtol=0, atol=0)
+    # and the gradient path's distance is the same numbers
+    torch.testing.assert_close(obstacle_distance_grad(pts, centres, radii, shape, -0.05, 0.1)[0],
+                               d, rtol=0, atol=0)
