@@ -58,23 +58,33 @@ def test_score_ranks_clear_and_slow_first_then_by_shortfall(model):
 
 
 def test_lift_all_keeps_the_retry_within_the_limits(model, monkeypatch):
-    """The first lift of path 1 is clear but too fast; of the retries, only the one at
-    half the swivel rate keeps the limits: that one is kept, with its branch; path 0
-    (clear and slow the first time) is not lifted again."""
+    """The first lift of path 1 is clear but too fast; of the retries (one batched call,
+    each row with its variant's options), only the one at half the swivel rate keeps
+    the limits: that one is kept, with its branch; path 0 (clear and slow the first
+    time) is not lifted again."""
     calls = []
 
     def fake(model_, xy, xy_dot, obs3, radii, branch, buffer=shard.LIFT_BUFFER,
              max_rate=shard.LIFT_MAX_RATE, raise_elbow=0.0):
-        calls.append((xy.shape[0], max_rate, buffer, branch.tolist(), raise_elbow))
         n = xy.shape[0]
+        calls.append(n)
         if len(calls) == 1:  # the first lift: path 0 fine, path 1 too fast
             lifted = _fake_lift(n, 0.02, 0.5)
             fast = _fake_lift(n, 0.03, 1.2)
             lifted.qd[1], lifted.q[1], lifted.margin[1] = fast.qd[1], fast.q[1], fast.margin[1]
             return lifted
-        good = (max_rate == 0.5 and buffer == shard.LIFT_BUFFER and branch.tolist() == [0]
-                and raise_elbow == 0.0)
-        return _fake_lift(n, 0.01, 0.8) if good else _fake_lift(n, 0.05, 1.05)
+        # the retries: one row per variant, each row's options as the variant says
+        want = [(1 if v.get("other_side") else 0, v.get("buffer", shard.LIFT_BUFFER),
+                 v.get("max_rate", shard.LIFT_MAX_RATE), v.get("raise_elbow", 0.0))
+                for v in shard.RETRIES]
+        got = list(zip(branch.tolist(), buffer.tolist(), max_rate.tolist(),
+                       raise_elbow.tolist(), strict=True))
+        assert got == want
+        good, bad = _fake_lift(n, 0.01, 0.8), _fake_lift(n, 0.05, 1.05)
+        for i, (b, buf, rate, up) in enumerate(got):
+            if not (rate == 0.5 and buf == shard.LIFT_BUFFER and b == 0 and up == 0.0):
+                good.qd[i], good.q[i], good.margin[i] = bad.qd[i], bad.q[i], bad.margin[i]
+        return good
 
     monkeypatch.setattr(shard, "_lift", fake)
     monkeypatch.setattr(shard, "_preferred_branch",
@@ -82,8 +92,7 @@ def test_lift_all_keeps_the_retry_within_the_limits(model, monkeypatch):
     xy = torch.zeros(2, T, 2, dtype=F64)
     out = shard._lift_all(model, xy, xy, torch.zeros(2, 2, 3, dtype=F64),
                           torch.full((2, 2), 0.03, dtype=F64), torch.ones(2, dtype=torch.bool))
-    assert len(calls) == 1 + len(shard.RETRIES)
-    assert all(c[0] == 1 for c in calls[1:])  # only path 1 is lifted again
+    assert calls == [2, len(shard.RETRIES)]  # only path 1 is lifted again, every variant
     assert float(out["margin"][0]) == pytest.approx(0.02)
     assert float(out["margin"][1]) == pytest.approx(0.01)  # the half-rate retry's
     assert float(out["score"][1]) == pytest.approx(0.01)

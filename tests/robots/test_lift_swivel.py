@@ -238,3 +238,29 @@ def test_raise_elbow_moves_the_swivel_towards_the_top_after_the_start(kin, start
     pose = kin.flange_pose(raised.q.reshape(-1, 7))
     target = torch.cat([xy, torch.full_like(xy[..., :1], -0.30)], -1).reshape(-1, 3)
     assert (pose[:, :3, 3] - target).norm(dim=-1).max() < 1e-12
+
+
+def test_options_per_path_equal_one_call_per_option(starts):
+    """max_rate, buffer and raise_elbow given per path (one batched search) give each
+    path what a call with that path's options alone gives."""
+    xy, xy_dot, _ = _reaches(3)
+    pts, radii = wam7_arm_points()
+    obs = torch.tensor([[0.50, 0.02, -0.30], [0.52, -0.09, -0.30]], dtype=F64).expand(3, 2, 3)
+    kw = dict(points=pts, point_radii=radii, obstacles=obs,
+              obstacle_radii=torch.full((3, 2), 0.03, dtype=F64), shape="cylinder",
+              bottom=-0.05, top=0.10, clearance=0.01)
+    branch = torch.tensor([0, 1, 0])
+    rate, buffer, up = (0.5, 1.0, 2.0), (0.01, 0.025, 0.01), (0.0, 0.6, 0.3)
+    batched = lift_swivel(xy, xy_dot, -0.30, DURATION, starts, branch,
+                          max_rate=torch.tensor(rate, dtype=F64),
+                          buffer=torch.tensor(buffer, dtype=F64),
+                          raise_elbow=torch.tensor(up, dtype=F64), **kw)
+    for i in range(3):
+        alone = lift_swivel(xy[i:i + 1], xy_dot[i:i + 1], -0.30, DURATION, starts,
+                            branch[i:i + 1], max_rate=rate[i], buffer=buffer[i],
+                            raise_elbow=up[i], **kw)
+        torch.testing.assert_close(batched.swivel[i:i + 1], alone.swivel, rtol=0, atol=1e-12)
+        torch.testing.assert_close(batched.q[i:i + 1], alone.q, rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="max_rate"):
+        lift_swivel(xy, xy_dot, -0.30, DURATION, starts, branch,
+                    max_rate=torch.tensor([1.0, 0.0, 1.0], dtype=F64))

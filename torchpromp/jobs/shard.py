@@ -187,11 +187,12 @@ def _preferred_branch(model: Model, xy: Tensor, obs3: Tensor, radii: Tensor) -> 
 
 
 def _lift(model: Model, xy: Tensor, xy_dot: Tensor, obs3: Tensor, radii: Tensor,
-          branch: Tensor, buffer: float = LIFT_BUFFER, max_rate: float = LIFT_MAX_RATE,
-          raise_elbow: float = 0.0):
+          branch: Tensor, buffer: float | Tensor = LIFT_BUFFER,
+          max_rate: float | Tensor = LIFT_MAX_RATE, raise_elbow: float | Tensor = 0.0):
     """Plane paths and their velocities ``(n, T, 2)`` -> the
     :class:`~torchpromp.robots.lift.SwivelLift` of the closed-form WAM IK, each path
-    from the start of its ``branch (n,)``."""
+    from the start of its ``branch (n,)``; the search's options a float or one per path
+    (:func:`~torchpromp.robots.lift.lift_swivel`)."""
     from ..robots.lift import lift_swivel
 
     o, recipe = model.recipe.obstacles, model.recipe
@@ -223,7 +224,7 @@ def _lift_score(model: Model, lifted) -> Tensor:
 def _lift_all(model: Model, plane: Tensor, plane_dot: Tensor, obs3: Tensor, radii: Tensor,
               feasible: Tensor) -> dict[str, Tensor]:
     """Lift every path (:func:`_lift`), retry the failures with each of :data:`RETRIES`
-    (one batched call each) and keep each one's best. Returns q, qd, swivel ``(n, T)``,
+    (all in one batched call) and keep each one's best. Returns q, qd, swivel ``(n, T)``,
     branch ``(n,)``, the score of :func:`_lift_score` and the whole-arm margin ``(n,)``
     (the smallest over the frames, from the closed form's skeleton: the same points and
     distances as :func:`arm_margin`'s forward kinematics, to 1e-12). Without arm points
@@ -235,19 +236,31 @@ def _lift_all(model: Model, plane: Tensor, plane_dot: Tensor, obs3: Tensor, radi
     redo = (feasible & (out["score"] < -1e-6)).nonzero().squeeze(-1)
     if redo.numel() == 0 or model.arm_points is None:
         return out
+    # every variant of every failure in one batched lift (variant-major), each path's
+    # search with its own branch, buffer, swivel rate and raised elbow
+    n_v, n_r = len(RETRIES), redo.numel()
+    rows = redo.repeat(n_v)
+
+    def per_row(key: str, default: float) -> Tensor:
+        return torch.tensor([v.get(key, default) for v in RETRIES],
+                            dtype=plane.dtype).repeat_interleave(n_r)
+
+    other = torch.tensor([bool(v.get("other_side")) for v in RETRIES]).repeat_interleave(n_r)
+    again_branch = torch.where(other, 1 - branch[rows], branch[rows])
+    again = _lift(model, plane[rows], plane_dot[rows], obs3[rows], radii[rows], again_branch,
+                  per_row("buffer", LIFT_BUFFER), per_row("max_rate", LIFT_MAX_RATE),
+                  per_row("raise_elbow", 0.0))
+    score = _lift_score(model, again).reshape(n_v, n_r)
+    # each failure keeps the first variant of the best score, if it beats its first lift
+    best, pick = score.max(0)
+    better = best > out["score"][redo]
+    src = (pick * n_r + torch.arange(n_r))[better]  # rows of the batched lift
+    dst = redo[better]
     out = {key: v.clone() for key, v in out.items()}
-    for variant in RETRIES:  # a few small batches, one per variant
-        again_branch = 1 - branch[redo] if variant.get("other_side") else branch[redo]
-        again = _lift(model, plane[redo], plane_dot[redo], obs3[redo], radii[redo],
-                      again_branch, variant.get("buffer", LIFT_BUFFER),
-                      variant.get("max_rate", LIFT_MAX_RATE), variant.get("raise_elbow", 0.0))
-        score = _lift_score(model, again)
-        better = score > out["score"][redo]
-        dst = redo[better]
-        out["q"][dst], out["qd"][dst], out["swivel"][dst] = again.q[better], \
-            again.qd[better], again.swivel[better]
-        out["branch"][dst], out["score"][dst] = again_branch[better], score[better]
-        out["margin"][dst] = again.margin.amin(-1)[better]
+    out["q"][dst], out["qd"][dst], out["swivel"][dst] = again.q[src], again.qd[src], \
+        again.swivel[src]
+    out["branch"][dst], out["score"][dst] = again_branch[src], best[better]
+    out["margin"][dst] = again.margin.amin(-1)[src]
     return out
 
 

@@ -26,6 +26,7 @@ programme's over the coarse frames, on ``(paths, grid)`` tensors.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -150,6 +151,24 @@ def skeleton_coordinates(elbow: Tensor, wrist: Tensor, seg: Tensor, frac: Tensor
     return x, y, (z - c if bool((c != 0).any()) else z)
 
 
+_SKELETONS: dict = {}
+
+
+def _skeletons(points: LinkPoints, radii: Tensor, d7: float, spacing: float
+               ) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor, Tensor]]:
+    """:func:`arm_skeleton` of the points and their :func:`_search_skeleton`, kept per
+    set of points (a shard's lift and its retries ask for the same ones)."""
+    key = (tuple(points.links), tuple(map(tuple, points.offsets.tolist())),
+           tuple(radii.tolist()), d7, spacing)
+    if key not in _SKELETONS:
+        if len(_SKELETONS) > 16:
+            _SKELETONS.clear()
+        seg, frac = arm_skeleton(points, d7)
+        _SKELETONS[key] = seg, frac, _search_skeleton(seg, frac, radii.to(torch.float64).cpu()
+                                                      .float(), spacing)
+    return _SKELETONS[key]
+
+
 def _search_skeleton(seg: Tensor, frac: Tensor, radii: Tensor, spacing: float
                      ) -> tuple[Tensor, Tensor, Tensor]:
     """Fewer points for the search: each segment covered by points ``spacing`` apart,
@@ -177,7 +196,8 @@ def lift_swivel(xy: Tensor, xy_dot: Tensor, height: float, duration: float,
                 obstacle_radii: Tensor | None = None, shape: str = "sphere",
                 bottom: float = 0.0, top: float = 0.0, clearance: float = 0.0,
                 base_offset: Tensor | None = None, grid: int = 36, stride: int = 8,
-                max_rate: float = 1.0, buffer: float | Tensor = 0.01, raise_elbow: float = 0.0,
+                max_rate: float | Tensor = 1.0, buffer: float | Tensor = 0.01,
+                raise_elbow: float | Tensor = 0.0,
                 search_spacing: float = 0.1, limit_margin: float = 0.02,
                 swivel_basis: int = 20, d7: float = WAM7_D7_MANUAL) -> SwivelLift:
     """Lift plane paths to the WAM's joints, the tool pointing down (module docstring).
@@ -193,14 +213,14 @@ def lift_swivel(xy: Tensor, xy_dot: Tensor, height: float, duration: float,
         clearance (m) on top of the radii.
     base_offset: the shoulder's position in the base frame ``(3,)`` (None: at the base).
     grid, stride, max_rate, buffer: the search's swivel grid, frames between its
-        steps, largest swivel rate (rad/s) and clearance buffer (m; a float or one per
-        path ``(*B,)``); the search runs in float32 on points ``search_spacing`` apart
-        (radii grown to cover the links between them); limit_margin: how far inside
-        the joint limits the search keeps.
+        steps, largest swivel rate (rad/s) and clearance buffer (m); the last two a
+        float or one per path ``(*B,)``; the search runs in float32 on points
+        ``search_spacing`` apart (radii grown to cover the links between them);
+        limit_margin: how far inside the joint limits the search keeps.
     raise_elbow: the swivel (rad) the search prefers after the start, this much nearer
         the elbow-up swivel 0 than the start's (0: the start's own), weighed against
-        the swivel's rate. A raised elbow turns joint 1 less where the path swings
-        round the shoulder.
+        the swivel's rate; a float or one per path ``(*B,)``. A raised elbow turns
+        joint 1 less where the path swings round the shoulder.
     swivel_basis: Gaussian basis functions of the smooth swivel.
     """
     if xy.ndim < 2 or xy.shape[-1] != 2 or xy_dot.shape != xy.shape:
@@ -209,7 +229,9 @@ def lift_swivel(xy: Tensor, xy_dot: Tensor, height: float, duration: float,
     if not (isinstance(grid, int) and grid >= 8 and isinstance(stride, int) and stride >= 1):
         raise ValueError(f"grid must be an int >= 8 and stride an int >= 1, got {grid!r}, "
                          f"{stride!r}")
-    if not (max_rate > 0 and duration > 0):
+    rate_cap = torch.as_tensor(max_rate, dtype=torch.float64)
+    if not (bool((rate_cap > 0).all()) and bool(torch.isfinite(rate_cap).all())
+            and duration > 0):
         raise ValueError(f"max_rate and duration must be positive, got {max_rate}, {duration}")
     if not starts:
         raise ValueError("starts must hold at least one WamStart")
@@ -231,7 +253,7 @@ def lift_swivel(xy: Tensor, xy_dot: Tensor, height: float, duration: float,
 
     use_obs = points is not None and obstacles is not None and obstacles.shape[-2] > 0
     if use_obs:
-        seg, frac = arm_skeleton(points, d7)
+        seg, frac, search_sk = _skeletons(points, point_radii, d7, search_spacing)
         radii = point_radii.to(torch.float64).cpu()
         obs = obstacles.reshape(n, -1, 3).to(dt)
         if base_offset is not None:
@@ -239,8 +261,7 @@ def lift_swivel(xy: Tensor, xy_dot: Tensor, height: float, duration: float,
         o_rad = obstacle_radii.reshape(n, -1).to(dt)
 
         fine_need = radii.to(dev) + clearance  # (P,) of the given points
-        search_sk = tuple(x.to(dev) for x in _search_skeleton(seg, frac, radii.float(),
-                                                               search_spacing))
+        search_sk = tuple(x.to(dev) for x in search_sk)
         arm = search_sk[0] < 2  # upper arm and forearm move with the swivel; the hand not
         swing_sk = tuple(x[arm] for x in search_sk)
         hand_sk = tuple(x[~arm] for x in search_sk)
@@ -253,12 +274,15 @@ def lift_swivel(xy: Tensor, xy_dot: Tensor, height: float, duration: float,
     steps = torch.arange(-(grid // 2), grid - grid // 2, device=dev)  # the start at grid // 2
     cell = 2 * math.pi / grid
     gaps = knots.diff().to(dt) * (duration / (n_t - 1))  # (K-1,) seconds
-    band = max(1, int(max_rate * float(gaps.min()) / cell))
+    # the cells a step may move: one band per path
+    rate_cap = rate_cap.to(dev).reshape(-1).expand(n)
+    band = (rate_cap * float(gaps.min()) / cell).floor().long().clamp_min(1)
     cand = (psi0[:, None] + cell * steps.to(dt)).to(f32)  # (N, G)
     cost = torch.full((n, n_k, grid), math.inf, dtype=f32, device=dev)
     short = torch.zeros(n, n_k, grid, dtype=torch.bool, device=dev)  # cuts into the buffer
     # (N, G) rad^2 from the preferred swivel: the start's, or raise_elbow nearer 0
-    prefer = -psi0.sign().to(f32)[:, None] * raise_elbow
+    raise_elbow = torch.as_tensor(raise_elbow, dtype=f32, device=dev).reshape(-1).expand(n)
+    prefer = -psi0.sign().to(f32)[:, None] * raise_elbow[:, None]
     dist_home = 0.1 * (cell * steps.to(f32) - prefer).square()
     per_path = n_k * grid * (len(swing_sk[0]) if use_obs else 1)
     chunk = max(1, 4_000_000 // per_path)
@@ -298,7 +322,7 @@ def lift_swivel(xy: Tensor, xy_dot: Tensor, height: float, duration: float,
     # 2. smoothing: values at every frame, then the constrained basis fit
     tt = torch.linspace(0.0, 1.0, n_t, dtype=dt, device=dev)
     target = _interp(knots.to(dt) / (n_t - 1), offset.to(dt), tt)  # (N, T)
-    fit, rows0, rows1 = _smoother(swivel_basis, tt, dt, dev)
+    fit, rows0, rows1 = _smoother(swivel_basis, n_t, dt, torch.device(dev))
     w = target @ fit.mT  # (N, nb); the value at t = 0 and both end rates are 0
     swivel = psi0[:, None] + w @ rows0.mT  # (N, T)
     rate = (w @ rows1.mT) / duration
@@ -351,11 +375,12 @@ def _margin(points: tuple[Tensor, Tensor, Tensor], centres: Tensor, radii: Tenso
     return (d - need[:, None]).amin((-2, -1))
 
 
-def _shortest_swivel_path(cost: Tensor, band: int, cell: float, gaps: Tensor
-                          ) -> tuple[Tensor, Tensor]:
+def _shortest_swivel_path(cost: Tensor, band: int | Tensor, cell: float, gaps: Tensor
+                          ) -> tuple[Tensor, Tensor, Tensor]:
     """Dynamic programme over the knots: node costs ``(N, K, G)`` (inf: not allowed) on
     a grid round the circle, the path starting at ``G // 2``, each step moving at most
-    ``band`` cells (the first and the last none: rest at both ends) at the cost of the
+    ``band`` cells (an int, or one per path ``(N,)``; the first and the last step none:
+    rest at both ends) at the cost of the
     squared rate times the step's time ``gaps (K-1,)``. Returns the path as unwrapped
     offsets from its start ``(N, K)`` (radians; zero where no path exists), its grid
     cells ``(N, K)`` and ``found (N,)`` (a path of finite cost exists)."""
@@ -364,13 +389,17 @@ def _shortest_swivel_path(cost: Tensor, band: int, cell: float, gaps: Tensor
     value = torch.full((n, grid), math.inf, dtype=cost.dtype, device=dev)
     home = grid // 2
     value[:, home] = cost[:, 0, home]
-    moves = torch.arange(-band, band + 1, device=dev)
+    band = torch.as_tensor(band, device=dev).reshape(-1, 1)  # (N or 1, 1)
+    widest = int(band.max())
+    moves = torch.arange(-widest, widest + 1, device=dev)
+    too_far = moves.abs() > band  # (N or 1, M): beyond a path's own band
     choice = torch.zeros(n, n_k, grid, dtype=torch.long, device=dev)
     for k in range(1, n_k):
         rate = cell * moves.to(cost.dtype) / gaps[k - 1]
-        move_cost = rate.square() * gaps[k - 1]
+        move_cost = torch.where(too_far, math.inf, rate.square() * gaps[k - 1])
         if k in (1, n_k - 1):
             move_cost = torch.where(moves == 0, move_cost, math.inf)
+        move_cost = move_cost.unsqueeze(-2)  # (N or 1, 1, M)
         # from g - move to g: the value rolled by move (the grid wraps round the circle)
         prev = torch.stack([value.roll(int(mv), -1) for mv in moves], -1)  # (N, G, M)
         best, arg = (prev + move_cost).min(-1)
@@ -399,16 +428,18 @@ def _interp(x: Tensor, y: Tensor, at: Tensor) -> Tensor:
     return y[:, i - 1] * (1 - s) + y[:, i] * s
 
 
-def _smoother(n_basis: int, z: Tensor, dtype: torch.dtype, device) -> tuple[Tensor, Tensor,
-                                                                               Tensor]:
-    """The linear map from swivel offsets on the phase grid ``z (T,)`` to the weights of
-    their least-squares fit ``(nb, T)`` with the value at ``z = 0`` and the slopes at
-    both ends zero (a KKT solve, once per call), and the basis rows ``(T, nb)`` of the
-    values and the phase derivatives."""
+@functools.lru_cache(maxsize=16)
+def _smoother(n_basis: int, n_t: int, dtype: torch.dtype, device: torch.device
+              ) -> tuple[Tensor, Tensor, Tensor]:
+    """The linear map from swivel offsets on the phase grid ``linspace(0, 1, n_t)`` to
+    the weights of their least-squares fit ``(nb, T)`` with the value at ``z = 0`` and
+    the slopes at both ends zero (a KKT solve, once per grid: cached, read only), and
+    the basis rows ``(T, nb)`` of the values and the phase derivatives."""
+    z = torch.linspace(0.0, 1.0, n_t, dtype=dtype, device=device)
     basis = GaussianBasis(n_basis, dtype=dtype, device=device)
     phi, dphi = basis(z), basis.derivative(z)  # (T, nb)
     c = torch.stack([phi[0], dphi[0], dphi[-1]])  # (3, nb) constraints = 0
     kkt = torch.cat([torch.cat([phi.mT @ phi, c.mT], 1),
                      torch.cat([c, torch.zeros(3, 3, dtype=dtype, device=device)], 1)])
-    rhs = torch.cat([phi.mT, torch.zeros(3, z.numel(), dtype=dtype, device=device)])
+    rhs = torch.cat([phi.mT, torch.zeros(3, n_t, dtype=dtype, device=device)])
     return torch.linalg.solve(kkt, rhs)[:n_basis], phi, dphi
