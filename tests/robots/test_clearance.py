@@ -8,6 +8,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from torchpromp.robots.clearance import (
+    nearest_obstacle_distance_xyz,
     obstacle_distance,
     obstacle_distance_grad,
     obstacle_distance_xyz,
@@ -117,6 +118,10 @@ def test_many_obstacles_equal_each_obstacle_alone(shape, one_level):
         torch.testing.assert_close(d[..., o:o + 1], alone, rtol=0, atol=1e-15)
     xyz = obstacle_distance_xyz(*pts.unbind(-1), centres, radii, shape, -0.05, 0.1)
     torch.testing.assert_close(xyz, d, rtol=0, atol=0)
+    # the nearest obstacle's distance (reduced over the horizontal part first where the
+    # cylinders stand at one height): the minimum over the columns, to the bit
+    nearest = nearest_obstacle_distance_xyz(*pts.unbind(-1), centres, radii, shape, -0.05, 0.1)
+    torch.testing.assert_close(nearest, d.amin(-1), rtol=0, atol=0)
     # and the gradient path's distance is the same numbers
     torch.testing.assert_close(obstacle_distance_grad(pts, centres, radii, shape, -0.05, 0.1)[0],
                                d, rtol=0, atol=0)

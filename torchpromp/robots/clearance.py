@@ -13,7 +13,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["obstacle_distance", "obstacle_distance_grad", "obstacle_distance_xyz"]
+__all__ = ["nearest_obstacle_distance_xyz", "obstacle_distance", "obstacle_distance_grad",
+           "obstacle_distance_xyz"]
 
 
 def obstacle_distance(points: Tensor, centres: Tensor, radii: Tensor, shape: str = "sphere",
@@ -99,10 +100,41 @@ def obstacle_distance_xyz(px: Tensor, py: Tensor, pz: Tensor, centres: Tensor, r
     # anywhere near overflow
     dh = torch.sqrt(dx * dx + dy * dy) - r  # > 0 outside the mantle
     level = cz.unsqueeze(-2)  # (*B, 1, O)
-    if cz.numel() and bool((cz == cz.flatten()[0]).all()):
+    if _one_level(cz):
         level = cz.flatten()[:1]  # one height: the band's distance is the point's alone
-    rel = pz.unsqueeze(-1) - level  # (*B, P, O) or (*B, P, 1)
-    dz = torch.maximum(bottom - rel, rel - top)  # > 0 outside the band
+    return _cylinder(dh, _band(pz.unsqueeze(-1) - level, bottom, top))
+
+
+def nearest_obstacle_distance_xyz(px: Tensor, py: Tensor, pz: Tensor, centres: Tensor,
+                                  radii: Tensor, shape: str = "sphere", bottom: float = 0.0,
+                                  top: float = 0.0) -> Tensor:
+    """The distance of each point to its nearest obstacle, ``(*B, P)``: the minimum over
+    obstacles of :func:`obstacle_distance_xyz`. For cylinders standing at one height the
+    minimum is taken over the horizontal distances first (the vertical part is the
+    point's alone and the distance grows with each), so that only the horizontal part
+    is computed per obstacle."""
+    if shape != "cylinder" or not _one_level(centres[..., 2]) or not bottom < top:
+        return obstacle_distance_xyz(px, py, pz, centres, radii, shape, bottom, top).amin(-1)
+    cx, cy = centres[..., 0].unsqueeze(-2), centres[..., 1].unsqueeze(-2)  # (*B, 1, O)
+    dx, dy = px.unsqueeze(-1) - cx, py.unsqueeze(-1) - cy  # (*B, P, O)
+    dh = (torch.sqrt(dx * dx + dy * dy) - radii.unsqueeze(-2)).amin(-1)  # (*B, P)
+    return _cylinder(dh, _band(pz - centres[..., 2].flatten()[:1], bottom, top))
+
+
+def _one_level(cz: Tensor) -> bool:
+    """All obstacles' centres at one height (and at least one obstacle)."""
+    return bool(cz.numel()) and bool((cz == cz.flatten()[0]).all())
+
+
+def _band(rel: Tensor, bottom: float, top: float) -> Tensor:
+    """The signed distance outside the band ``[bottom, top]`` of heights ``rel``."""
+    return torch.maximum(bottom - rel, rel - top)  # > 0 outside the band
+
+
+def _cylinder(dh: Tensor, dz: Tensor) -> Tensor:
+    """A cylinder's signed distance from the mantle's ``dh`` and the band's ``dz``
+    (each > 0 outside; broadcast): the corner's Euclidean distance outside, minus the
+    nearest face's depth inside."""
     inside = torch.maximum(dh, dz)
     out_h, out_z = dh.clamp_min(0), dz.clamp_min(0)
     outside = torch.sqrt(out_h * out_h + out_z * out_z)

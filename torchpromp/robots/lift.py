@@ -35,7 +35,7 @@ import torch
 from torch import Tensor
 
 from ..basis import GaussianBasis
-from .clearance import obstacle_distance_xyz
+from .clearance import nearest_obstacle_distance_xyz
 from .kinematics import LinkPoints
 from .wam import WAM7_D7_MANUAL, WAM7_DH
 from .wam_ik import (
@@ -370,9 +370,9 @@ def _margin(points: tuple[Tensor, Tensor, Tensor], centres: Tensor, radii: Tenso
             need: Tensor, shape: str, bottom: float, top: float) -> Tensor:
     """The smallest ``distance - need`` over points (``x, y, z (..., P)``) and obstacles
     ``centres (..., O, 3)``, ``radii (..., O)`` (broadcast), ``need (P,)``: the arm's
-    margin by :func:`~torchpromp.robots.clearance.obstacle_distance_xyz`."""
-    d = obstacle_distance_xyz(*points, centres, radii, shape, bottom, top)  # (..., P, O)
-    return (d - need[:, None]).amin((-2, -1))
+    margin by :func:`~torchpromp.robots.clearance.nearest_obstacle_distance_xyz`."""
+    d = nearest_obstacle_distance_xyz(*points, centres, radii, shape, bottom, top)  # (..., P)
+    return (d - need).amin(-1)
 
 
 def _shortest_swivel_path(cost: Tensor, band: int | Tensor, cell: float, gaps: Tensor
