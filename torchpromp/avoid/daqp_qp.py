@@ -88,14 +88,20 @@ class _Problem:
         me = m if penalty is not None else 0
         self.me, self.nx = me, n + me
         self.eps = _EPS_SLACK * (1.0 if penalty is None or not m else float(penalty.max()))
+        self.r = 0 if A is None else A.shape[0]
+        self.nb = self.nx if (lb is not None or me) else 0
+        self.f = c if penalty is None else np.concatenate([c, penalty])
+        if not (me or self.r or self.nb):  # the plain QP: the rows as they are
+            self.A, self.bu, self.bl = np.ascontiguousarray(G), np.full(m, np.inf), h
+            self.lam = None if lam0 is None else lam0[1]
+            self.qps = self.iters = 0
+            return
         rows = [np.concatenate([G, np.eye(m)], 1) if me else G]
         upper, lower = [np.full(m, np.inf)], [h]
-        self.r = 0 if A is None else A.shape[0]
         if A is not None:
             rows.append(np.concatenate([A, np.zeros((self.r, me))], 1) if me else A)
             upper.append(hi)
             lower.append(lo)
-        self.nb = self.nx if (lb is not None or me) else 0
         if self.nb:
             upper.insert(0, np.concatenate([np.full(n, np.inf) if ub is None else ub,
                                             np.full(me, np.inf)]))
@@ -103,7 +109,6 @@ class _Problem:
                                             np.zeros(me)]))
         self.A = np.ascontiguousarray(np.concatenate(rows, 0))
         self.bu, self.bl = np.concatenate(upper), np.concatenate(lower)
-        self.f = c if penalty is None else np.concatenate([c, penalty])
         self.lam = None
         if lam0 is not None:  # (box, rows, bounds) -> DAQP's order
             box, lr, lbd = lam0
@@ -115,6 +120,8 @@ class _Problem:
 
     def hess(self, nu: float) -> np.ndarray:
         """The diagonal of the Hessian ``(nx,)`` with the ball's multiplier ``nu``."""
+        if not self.me:
+            return self.diag + nu
         return np.concatenate([self.diag + nu, np.full(self.me, self.eps)])
 
     def solve(self, nu: float, hard_only: bool = False):
@@ -127,18 +134,12 @@ class _Problem:
             if self.me:
                 bl = bl.copy()
                 bl[self.nb:self.nb + self.m] = -np.inf
-        args = (np.diag(hd), f, self.A, self.bu, bl)
         lam0 = None if hard_only else self.lam
-        model = self.daqp.Model()
-        model.settings = {"primal_tol": self.tol}
-        flag, _ = model.setup(*args, dual_start=lam0)
-        if flag < 0 and lam0 is not None:  # a warm start DAQP refuses: start cold
-            model = self.daqp.Model()
-            model.settings = {"primal_tol": self.tol}
-            flag, _ = model.setup(*args)
-        if flag < 0:
-            return np.zeros(self.n), flag, np.zeros(self.bu.shape[0])
-        x, _, flag, info = model.solve()
+        x, _, flag, info = self.daqp.solve(np.diag(hd), f, self.A, self.bu, bl,
+                                           primal_tol=self.tol, dual_start=lam0)
+        if flag != _OPTIMAL and lam0 is not None:  # a warm start that failed: start cold
+            x, _, flag, info = self.daqp.solve(np.diag(hd), f, self.A, self.bu, bl,
+                                               primal_tol=self.tol)
         self.qps += 1
         self.iters += int(info["iterations"])
         lam = np.asarray(info["lam"], dtype=float)

@@ -244,7 +244,7 @@ class _Engine(SubproblemRows):
         self.points_fn = _identity_points if self.linear else points_fn
         self.max_iter, self.tol, self.margin, self.tr = max_iter, tol, margin, trust_radius
         self.qp = qp
-        self._apt = self._amat_np = None
+        self._ell_np = self._amat_np = None
         self.nf = phi.shape[-1]
         self.n = ell.shape[-1]
         self.dd = None
@@ -268,15 +268,15 @@ class _Engine(SubproblemRows):
             return u @ self.ell[0].T
         return (self.ell[pid] @ u[..., None]).squeeze(-1)
 
-    def path(self, pid: Tensor, u: Tensor) -> Tensor:
-        """Joint path ``(R, Ta, d)`` of ``w = mu + L u``."""
-        dw = self.l_times(pid, u).unflatten(-1, (self.d, self.nf))
+    def path(self, pid: Tensor, u: Tensor, lu: Tensor | None = None) -> Tensor:
+        """Joint path ``(R, Ta, d)`` of ``w = mu + L u`` (``lu``: ``L u`` if known)."""
+        dw = (self.l_times(pid, u) if lu is None else lu).unflatten(-1, (self.d, self.nf))
         return self.q0[pid] + torch.einsum("rjf,tf->rtj", dw, self.phi)
 
-    def evaluate(self, pid: Tensor, u: Tensor, on: Tensor):
+    def evaluate(self, pid: Tensor, u: Tensor, on: Tensor, lu: Tensor | None = None):
         """Path, point Jacobians, offsets and metric distances ``f (R, Ta, P, O)``
-        (``inf`` for obstacles switched off)."""
-        q = self.path(pid, u)
+        (``inf`` for obstacles switched off); ``lu``: ``L u`` if known."""
+        q = self.path(pid, u, lu)
         r, ta, d = q.shape
         pts, jac = self.points_fn(q.reshape(r * ta, d))
         if self.dd is None:
@@ -388,9 +388,10 @@ class _Engine(SubproblemRows):
             ua = u[a]
             d2 = 2 * self.wv_of(pa).square()
             common = common_first and step_i == 0
+            sol_lu = None
             if self.qp is None:
-                st, sol_u = self.solve_daqp(pa, ua, jac[a], diff[a], f[a], act[a], common,
-                                            d2, rho[a], pen[a], a, warm)
+                st, sol_u, sol_lu = self.solve_daqp(pa, ua, jac[a], diff[a], f[a], act[a],
+                                                    common, d2, rho[a], pen[a], a, warm)
             else:
                 g, h, mask = self.rows(pa, ua, jac[a], diff[a], f[a], act[a], common=common)
                 kw: dict = {}
@@ -420,7 +421,8 @@ class _Engine(SubproblemRows):
                 continue
             un = sol_u[ok]
             ps = pid[s]
-            qn, jn, dn, fn = self.evaluate(ps, un, on[s])
+            qn, jn, dn, fn = self.evaluate(ps, un, on[s],
+                                           None if sol_lu is None else sol_lu[ok])
             dds = dd[s]
             missed = torch.zeros_like(act[s])
             missed[:, :self.T] = (fn[:, :self.T] < dds) & ~act[s][:, :self.T]

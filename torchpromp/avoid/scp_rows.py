@@ -103,52 +103,60 @@ class SubproblemRows:
 
     def solve_daqp(self, pid, u, jac, diff, f, act, common, d2, rho, pen, loc, warm):
         """The subproblems of problems ``pid`` solved by DAQP one at a time with their
-        real rows (:func:`~torchpromp.avoid.daqp_qp.solve_unit_rows`): the rows are
-        built in torch for all problems at once (``G = cj A_t`` with
-        ``A_t = (I_d (x) phi_t^T) L`` per problem and time, at unit norm), then handed
-        over per problem as slices of numpy arrays. ``loc (R,)`` are the problems'
-        indexes in this run; ``warm`` maps them to their last rows' flat indexes and
-        DAQP's answer, the next solve's warm start. The trust region is the box
+        real rows (:func:`~torchpromp.avoid.daqp_qp.solve_unit_rows`).
+
+        Batched in torch: the rows on the weights, ``cj (x) phi_t`` ``(Q, n)``, and
+        their offsets. Per problem in numpy, with no padding: the rows on ``u`` (that
+        times ``L``: one matrix product, or one for all where ``L`` is shared), at unit
+        norm, and after the solve ``L u``. ``loc (R,)`` are the problems' indexes in
+        this run; ``warm`` maps them to their last rows' flat indexes and DAQP's
+        answer, the next solve's warm start. The trust region is the box
         ``|u - u_k| <= rho`` on this path (DAQP's own bounds).
-        Returns ``status (R,)``, ``u (R, n)``."""
+        Returns ``status (R,)``, ``u (R, n)`` and ``L u (R, n)``."""
         from .daqp_qp import solve_unit_rows
 
         ri, ci, cnt, ti, pi, oi, fr, cj = self.row_terms(jac, diff, f, act,
                                                          self.dd[pid] if common else None)
-        r = pid.numel()
+        r, n = pid.numel(), self.n
         f64 = torch.float64
-        apt = self._time_rows()  # (E, Ta, d, n)
-        at = apt[0, ti] if self.shared else apt[pid[ri], ti]  # (Q, d, n)
-        g = torch.bmm(cj.to(f64).unsqueeze(1), at).squeeze(1)  # (Q, n)
-        h = (self.dd[pid][ri, pi, oi] * (1 + self.margin) - fr).to(f64) + \
-            (g * u.to(f64)[ri]).sum(-1)
+        cw = _np((cj.to(f64)[:, :, None] * self.phi.to(f64)[ti][:, None, :]).reshape(-1, n))
+        hw = _np((self.dd[pid][ri, pi, oi] * (1 + self.margin) - fr).to(f64))
+        ri_n, ci_n, u_n, d_n = _np(ri), _np(ci), _np(u.to(f64)), _np(d2.to(f64))
+        pid_n, loc_n = _np(pid), _np(loc)
+        off = np.concatenate([[0], np.cumsum(_np(cnt))])
+        ell = self._ell_numpy()  # (E, n, n)
+        if self.shared:
+            g = cw @ ell[0]
+        else:  # one product per problem with its own L, into one array
+            g = np.empty_like(cw)
+            for i in range(r):
+                np.matmul(cw[off[i]:off[i + 1]], ell[pid_n[i]], out=g[off[i]:off[i + 1]])
+        h = hw + np.einsum("qn,qn->q", g, u_n[ri_n])
         # unit rows; a vanishing row (the path cannot move there) is vacuous when met
         # and proves the subproblem infeasible when not (hard rows)
-        nrm = g.norm(dim=-1)
-        top = torch.zeros(r, dtype=f64, device=g.device).scatter_reduce(0, ri, nrm, "amax")
-        live = nrm > 1e-12 * (1 + top[ri])
-        dead = torch.zeros(r, dtype=torch.bool, device=g.device)
-        if self.linear:
-            dead[ri[~live & (h > 0)]] = True
-        g, h, nrm, ci = g[live] / nrm[live, None], h[live] / nrm[live], nrm[live], ci[live]
-        cnt = torch.bincount(ri[live], minlength=r)
-        cpu = _np  # torch -> numpy once per step (a view on CPU)
-        g_n, h_n, nrm_n, ci_n = cpu(g), cpu(h), cpu(nrm), cpu(ci)
-        u_n, d_n = cpu(u.to(f64)), cpu(d2.to(f64))
-        off = np.concatenate([[0], np.cumsum(cpu(cnt))])
-        pid_n, loc_n, dead_n = cpu(pid), cpu(loc), cpu(dead)
+        nrm = np.sqrt(np.einsum("qn,qn->q", g, g))
+        top = torch.zeros(r, dtype=f64).scatter_reduce_(0, ri.cpu(), torch.from_numpy(nrm),
+                                                        "amax").numpy()  # per problem
+        live = nrm > 1e-12 * (1 + top[ri_n])
+        dead = np.zeros(r, dtype=bool)
+        if not live.all():
+            if self.linear:
+                dead[ri_n[~live & (h > 0)]] = True
+            g, h, nrm, ci_n, ri_n = g[live], h[live], nrm[live], ci_n[live], ri_n[live]
+            off = np.concatenate([[0], np.cumsum(np.bincount(ri_n, minlength=r))])
+        g, h = g / nrm[:, None], h / nrm
         b = None if self.b is None else float(self.b)
-        rho_n, pen_n = cpu(rho.to(f64)), cpu(pen.to(f64))
+        rho_n, pen_n = _np(rho.to(f64)), _np(pen.to(f64))
         if self.lo is not None:
             amat = self._amat_np if self._amat_np is not None else self._numpy_bounds()
-            q0g = cpu(self.q0[pid, :self.T].reshape(r, -1).to(f64))
-            lo_n, hi_n = cpu(self.lo.reshape(-1).to(f64)) - q0g, \
-                cpu(self.hi.reshape(-1).to(f64)) - q0g
-        out_u = np.zeros((r, self.n))
+            q0g = _np(self.q0[pid, :self.T].reshape(r, -1).to(f64))
+            lo_n, hi_n = _np(self.lo.reshape(-1).to(f64)) - q0g, \
+                _np(self.hi.reshape(-1).to(f64)) - q0g
+        out_u = np.zeros((r, n))
         status = np.full(r, int(QPStatus.INFEASIBLE), dtype=np.int64)
-        zero = np.zeros(self.n)
+        zero = np.zeros(n)
         for i in range(r):  # per problem: its own rows, no padding
-            if dead_n[i]:
+            if dead[i]:
                 continue
             e0, e1 = off[i], off[i + 1]
             idx = ci_n[e0:e1]
@@ -159,24 +167,24 @@ class SubproblemRows:
                 kw.update(A=amat[0 if self.shared else pid_n[i]], lo=lo_n[i], hi=hi_n[i])
             if not self.linear:
                 ui = u_n[i]
-                kw.update(lb=ui - rho_n[i], ub=ui + rho_n[i], penalty=pen_n[i] * nrm_n[e0:e1])
-            res = solve_unit_rows(d_n[i], zero, g_n[e0:e1], h_n[e0:e1], ball=b, lam0=lam0,
+                kw.update(lb=ui - rho_n[i], ub=ui + rho_n[i], penalty=pen_n[i] * nrm[e0:e1])
+            res = solve_unit_rows(d_n[i], zero, g[e0:e1], h[e0:e1], ball=b, lam0=lam0,
                                   nu0=nu0, **kw)
             status[i] = res.status
             out_u[i] = res.u
             if res.status == int(QPStatus.SOLVED):
                 warm[key] = (idx, res)
-        return (torch.as_tensor(status, device=u.device),
-                torch.as_tensor(out_u, device=u.device).to(u.dtype))
+        # L u, the step's path in weights (rows of unsolved problems are never used)
+        lu = out_u @ ell[0].T if self.shared else np.einsum("rnk,rk->rn", ell[pid_n], out_u)
+        t = torch.as_tensor
+        return (t(status, device=u.device), t(out_u, device=u.device).to(u.dtype),
+                t(lu, device=u.device).to(u.dtype))
 
-    def _time_rows(self) -> Tensor:
-        """``A_t = (I_d (x) phi_t^T) L`` for every time of ``phi``: ``(E, Ta, d, n)``
-        float64, made once (a row at time ``t`` on ``u`` is ``cj A_t``)."""
-        if self._apt is None:
-            ell = self.ell.to(torch.float64).unflatten(1, (self.d, self.nf))
-            # [Ta, Nf], [E, d, Nf, n] -> [E, Ta, d, n]
-            self._apt = torch.einsum("tf,ejfn->etjn", self.phi.to(torch.float64), ell)
-        return self._apt
+    def _ell_numpy(self) -> np.ndarray:
+        """``L`` ``(E, n, n)`` as a float64 numpy array, made once."""
+        if self._ell_np is None:
+            self._ell_np = _np(self.ell.to(torch.float64))
+        return self._ell_np
 
     def _numpy_bounds(self) -> np.ndarray:
         """float64 numpy copies of the bound rows for the DAQP path."""
