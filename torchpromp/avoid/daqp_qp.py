@@ -273,7 +273,18 @@ def _newton(pb: _Problem, nu: float, u: np.ndarray, lam: np.ndarray, r: float,
     ``A_a H^-1 A_a^T z = A_a y`` (coordinates at a simple bound do not move). NaN
     where the slope is not positive."""
     hd = pb.hess(nu)
-    free = lam[:pb.nb] == 0 if pb.nb else np.ones(pb.nx, dtype=bool)
+    if not pb.nb:  # no simple bounds: every coordinate is free
+        rows, y = pb.A[lam != 0], u / hd
+        if rows.shape[0]:
+            s = (rows / hd) @ rows.T
+            try:
+                z = np.linalg.solve(s, rows @ y)
+            except np.linalg.LinAlgError:
+                z = np.linalg.lstsq(s, rows @ y, rcond=None)[0]
+            y = y - (rows.T @ z) / hd
+        slope = float(u @ y) / r**3
+        return nu - (1.0 / r - 1.0 / b) / slope if slope > 0 else math.nan
+    free = lam[:pb.nb] == 0
     rows = pb.A[lam[pb.nb:] != 0][:, free]
     hf = hd[free]
     y = np.zeros(pb.nx)

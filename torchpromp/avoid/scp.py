@@ -274,15 +274,21 @@ class _Engine(SubproblemRows):
         return self.q0[pid] + torch.einsum("rjf,tf->rtj", dw, self.phi)
 
     def evaluate(self, pid: Tensor, u: Tensor, on: Tensor, lu: Tensor | None = None):
-        """Path, point Jacobians, offsets and metric distances ``f (R, Ta, P, O)``
-        (``inf`` for obstacles switched off); ``lu``: ``L u`` if known."""
+        """Path, point Jacobians ``(R, Ta, P, k, d)`` (None for the identity map),
+        offsets and metric distances ``f (R, Ta, P, O)`` (``inf`` for obstacles switched
+        off); ``lu``: ``L u`` if known."""
         q = self.path(pid, u, lu)
         r, ta, d = q.shape
-        pts, jac = self.points_fn(q.reshape(r * ta, d))
+        if self.linear:  # the identity map: the path is the point, J = I is never built
+            pts, jac = q.reshape(r * ta, 1, d), None
+        else:
+            pts, jac = self.points_fn(q.reshape(r * ta, d))
         if self.dd is None:
             self._check(pts, jac, q, pid)
         n_p, k = pts.shape[-2:]
-        pts, jac = pts.reshape(r, ta, n_p, k), jac.reshape(r, ta, n_p, k, d).contiguous()
+        pts = pts.reshape(r, ta, n_p, k)
+        if jac is not None:
+            jac = jac.reshape(r, ta, n_p, k, d).contiguous()
         diff = pts.unsqueeze(-2) - self.obs[pid][:, None, None]  # (R, Ta, P, O, k)
         f = _mdist(diff, self.m)
         f = torch.where(on[:, None, None, :], f, torch.full_like(f, math.inf))
@@ -295,7 +301,7 @@ class _Engine(SubproblemRows):
             raise ValueError(f"points_fn must return p of shape ({rt}, P, {k}) (k = the "
                              f"obstacles' dimension), got {tuple(pts.shape)}")
         n_pts = pts.shape[1]
-        if tuple(jac.shape) != (rt, n_pts, k, d):
+        if jac is not None and tuple(jac.shape) != (rt, n_pts, k, d):
             raise ValueError(f"points_fn must return J of shape ({rt}, {n_pts}, {k}, {d}), "
                              f"got {tuple(jac.shape)}")
         cl = self.clearance
@@ -390,10 +396,10 @@ class _Engine(SubproblemRows):
             common = common_first and step_i == 0
             sol_lu = None
             if self.qp is None:
-                st, sol_u, sol_lu = self.solve_daqp(pa, ua, jac[a], diff[a], f[a], act[a],
+                st, sol_u, sol_lu = self.solve_daqp(pa, ua, _at(jac, a), diff[a], f[a], act[a],
                                                     common, d2, rho[a], pen[a], a, warm)
             else:
-                g, h, mask = self.rows(pa, ua, jac[a], diff[a], f[a], act[a], common=common)
+                g, h, mask = self.rows(pa, ua, _at(jac, a), diff[a], f[a], act[a], common=common)
                 kw: dict = {}
                 if self.lo is not None:
                     q0g = self.q0[pa, :self.T].reshape(a.numel(), -1)
@@ -442,8 +448,10 @@ class _Engine(SubproblemRows):
             acc = s[accept]
             rej = s[~accept & ~(self.linear & any_missed)]
             # accepted
-            u[acc], q[acc], jac[acc], diff[acc], f[acc] = un[accept], qn[accept], \
-                jn[accept], dn[accept], fn[accept]
+            u[acc], q[acc], diff[acc], f[acc] = un[accept], qn[accept], dn[accept], \
+                fn[accept]
+            if jac is not None:
+                jac[acc] = jn[accept]
             merit[acc] = merit_n[accept]
             rho[acc] = torch.clamp(2 * rho[acc], max=1e3 * self.tr)
             n_acc[acc] += 1
@@ -515,6 +523,10 @@ class _Engine(SubproblemRows):
             ball_in = (far < dd * (1 - 1e-9)).flatten(1).any(-1) & (code == 0)
             code[ball_in] = 2
         return code
+
+
+def _at(x: Tensor | None, idx: Tensor) -> Tensor | None:
+    return None if x is None else x[idx]
 
 
 def _limits(promp: ProMP, q_min, q_max, n_t: int) -> tuple[Tensor | None, Tensor | None]:

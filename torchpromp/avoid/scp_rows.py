@@ -74,7 +74,8 @@ class SubproblemRows:
             nco, ok = self._lateral_normals(diff, f)
             inside = ok[ri, oi] & (fr < common[ri, pi, oi])
             nrm = torch.where(inside[:, None], nco[ri, oi], nrm)
-        cj = torch.einsum("qk,qkd->qd", nrm, jac[ri, ti, pi])  # (Q, d)
+        # (Q, d); the identity map (no jac): J = I
+        cj = nrm if jac is None else torch.einsum("qk,qkd->qd", nrm, jac[ri, ti, pi])
         return ri, ci, cnt, ti, pi, oi, fr, cj
 
     def _lateral_normals(self, diff, f) -> tuple[Tensor, Tensor]:
