@@ -23,6 +23,7 @@ Usage: python scripts/bench_avoid.py [--quick | --smoke] [--batched] [--json PAT
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import time
@@ -120,10 +121,40 @@ def seven_dof() -> tp.ProMP:
     return tp.from_endpoints(y0, y_t, basis, prior_var=0.05, fixed_t=[0.0, 1.0])
 
 
+@contextlib.contextmanager
+def _solver_clock():
+    """CPU seconds spent inside the per-subproblem solvers while in the block (DAQP's
+    ``solve_unit_rows``, the ball search included; Clarabel's ``ClarabelQP.solve``):
+    ``clock["solver"]``. The rest of a call is the SCP's own work."""
+    from torchpromp.avoid import clarabel_qp, daqp_qp
+
+    clock = {"solver": 0.0}
+
+    def timed(fn):
+        def inner(*a, **kw):
+            c0 = time.process_time()
+            try:
+                return fn(*a, **kw)
+            finally:
+                clock["solver"] += time.process_time() - c0
+        return inner
+
+    saved = daqp_qp.solve_unit_rows, clarabel_qp.ClarabelQP.solve
+    daqp_qp.solve_unit_rows = timed(saved[0])
+    clarabel_qp.ClarabelQP.solve = timed(saved[1])
+    try:
+        yield clock
+    finally:
+        daqp_qp.solve_unit_rows, clarabel_qp.ClarabelQP.solve = saved
+
+
 def _timed(run, solver, k):
-    t0, c0 = time.perf_counter(), time.process_time()
-    res = run(solver, k)
-    return res, time.perf_counter() - t0, time.process_time() - c0
+    """``(result, wall s, CPU s, CPU s inside the subproblem solver)``."""
+    with _solver_clock() as clock:
+        t0, c0 = time.perf_counter(), time.process_time()
+        res = run(solver, k)
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    return res, wall, cpu, clock["solver"]
 
 
 def _compare(name: str, run, n: int, n_ref: int, batched: bool = False) -> dict:
@@ -133,8 +164,8 @@ def _compare(name: str, run, n: int, n_ref: int, batched: bool = False) -> dict:
     too."""
     run(None, min(n, 4))  # warm-up (imports, caches)
     run("clarabel", min(n_ref, 2))
-    ours, wall_o, cpu_o = _timed(run, None, n)
-    ref, wall_r, cpu_r = _timed(run, "clarabel", n_ref)
+    ours, wall_o, cpu_o, sol_o = _timed(run, None, n)
+    ref, wall_r, cpu_r, sol_r = _timed(run, "clarabel", n_ref)
     so, sr = ours.status.reshape(-1)[:n_ref], ref.status.reshape(-1)
     fo, fr = ours.feasible.reshape(-1)[:n_ref], ref.feasible.reshape(-1)
     both = fo & fr
@@ -147,6 +178,13 @@ def _compare(name: str, run, n: int, n_ref: int, batched: bool = False) -> dict:
            "clarabel_per_s": n_ref / wall_r, "clarabel_cpu_per_s": n_ref / max(cpu_r, 1e-9),
            "speedup_wall": (n / wall_o) / (n_ref / wall_r),
            "speedup_cpu": (n / max(cpu_o, 1e-9)) / (n_ref / max(cpu_r, 1e-9)),
+           # CPU ms per problem inside the subproblem solver, and the speed-up the
+           # default path would have if its SCP cost nothing (Clarabel's whole path per
+           # problem over the default's solver time alone)
+           "default_solver_ms": 1e3 * sol_o / n, "default_scp_ms": 1e3 * (cpu_o - sol_o) / n,
+           "clarabel_solver_ms": 1e3 * sol_r / n_ref,
+           "clarabel_scp_ms": 1e3 * (cpu_r - sol_r) / n_ref,
+           "solver_only_ceiling": (cpu_r / n_ref) / max(sol_o / n, 1e-12),
            "status_identical": float((so == sr).float().mean()),
            "feasible_identical": float((fo == fr).float().mean()),
            "objective_rel_max": float(rel.max()) if rel.numel() else math.nan,
@@ -155,7 +193,7 @@ def _compare(name: str, run, n: int, n_ref: int, batched: bool = False) -> dict:
            "status_counts": counts,
            "iterations_mean": float(ours.iterations.float().mean())}
     if batched:
-        bat, wall_b, cpu_b = _timed(run, "batched", n)
+        bat, wall_b, cpu_b, _ = _timed(run, "batched", n)
         row.update(batched_per_s=n / wall_b, batched_cpu_per_s=n / max(cpu_b, 1e-9),
                    batched_status_identical=float((bat.status.reshape(-1)[:n_ref] == sr)
                                                   .float().mean()))
@@ -262,6 +300,10 @@ def main() -> None:
         print(f"    default statuses {r['status_counts']}, mean SCP iterations "
               f"{r['iterations_mean']:.1f}, max objective rel. diff "
               f"{r['objective_rel_max']:.1e} ({r['problems']} default, {r['ref_problems']} ref)")
+        print(f"    CPU ms per problem, solver + SCP: default {r['default_solver_ms']:.2f} + "
+              f"{r['default_scp_ms']:.2f}, clarabel {r['clarabel_solver_ms']:.1f} + "
+              f"{r['clarabel_scp_ms']:.1f}; ceiling with a free SCP: "
+              f"{r['solver_only_ceiling']:.0f}x")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump({"paper": paper, "trajectory": rows, "threads": args.threads,
