@@ -323,9 +323,13 @@ class _Engine(SubproblemRows):
         against ``D``, the other check rows against ``0.99 D``."""
         dd = self.dd[pid][:, None]
         sf = dd - f
-        fine_free = torch.zeros_like(act)
-        fine_free[:, self.T:] = ~act[:, self.T:]
-        return torch.where(fine_free, sf - 0.01 * dd, sf)
+        return torch.where(~act & self._fine(act), sf - 0.01 * dd, sf)
+
+    def _fine(self, like: Tensor) -> Tensor:
+        """``(1, Ta, 1, 1)`` bool: the check times between grid points."""
+        fine = torch.ones(1, like.shape[1], 1, 1, dtype=torch.bool, device=like.device)
+        fine[:, :self.T] = False
+        return fine
 
     def violation(self, pid, q, f, act) -> Tensor:
         viol = self.shortfall(pid, f, act).clamp_min(0).flatten(1).sum(-1)
@@ -366,6 +370,9 @@ class _Engine(SubproblemRows):
         reach = dd * (1 + self.margin) + self.dd[pid].flatten(1).amax(-1)[:, None, None, None]
         act = f < reach
         act[:, self.T:] = f[:, self.T:] < 0.99 * dd
+        fine = self._fine(act)
+        # a row is short of its contract below D on the grid, 0.99 D between
+        need = torch.where(fine, 0.99 * dd, dd).expand_as(f)
         wv = self.wv_of(pid)
         obj = (wv * u).square().sum(-1)
         grid_clear = (dd - f[:, :self.T]).flatten(1).amax(-1) <= 0
@@ -429,15 +436,13 @@ class _Engine(SubproblemRows):
             ps = pid[s]
             qn, jn, dn, fn = self.evaluate(ps, un, on[s],
                                            None if sol_lu is None else sol_lu[ok])
-            dds = dd[s]
-            missed = torch.zeros_like(act[s])
-            missed[:, :self.T] = (fn[:, :self.T] < dds) & ~act[s][:, :self.T]
-            missed[:, self.T:] = (fn[:, self.T:] < 0.99 * dds) & ~act[s][:, self.T:]
+            # rows the step missed (short of D on the grid, of 0.99 D between); where
+            # any was, every grid row within reach joins
+            act_s = act[s]
+            missed = (fn < need[s]) & ~act_s
             any_missed = missed.flatten(1).any(-1)
-            grow = missed.clone()
-            grow[:, :self.T] |= any_missed[:, None, None, None] & (fn[:, :self.T] <
-                                                                   reach[s])
-            act[s] |= grow
+            grow = missed | (any_missed[:, None, None, None] & ~fine & (fn < reach[s]))
+            act[s] = act_s | grow
             merit_n = self.merit(ps, un, qn, fn, act[s], pen[s])
             step = (un - u[s]).norm(dim=-1)
             gain = merit[s] - merit_n
