@@ -120,13 +120,14 @@ class SubproblemRows:
                                                          self.dd[pid] if common else None)
         r, n = pid.numel(), self.n
         f64 = torch.float64
+        # each row on w (Q, n), and its right-hand side at w_k (Q,)
         cw = _np((cj.to(f64)[:, :, None] * self.phi.to(f64)[ti][:, None, :]).reshape(-1, n))
         hw = _np((self.dd[pid][ri, pi, oi] * (1 + self.margin) - fr).to(f64))
         ri_n, ci_n, u_n, d_n = _np(ri), _np(ci), _np(u.to(f64)), _np(d2.to(f64))
         pid_n, loc_n = _np(pid), _np(loc)
         off = np.concatenate([[0], np.cumsum(_np(cnt))])
         ell = self._ell_numpy()  # (E, n, n)
-        if self.shared:
+        if self.shared:  # the rows on u, (Q, n)
             g = cw @ ell[0]
         else:  # one product per problem with its own L, into one array
             g = np.empty_like(cw)
