@@ -244,7 +244,7 @@ class _Engine(SubproblemRows):
         self.points_fn = _identity_points if self.linear else points_fn
         self.max_iter, self.tol, self.margin, self.tr = max_iter, tol, margin, trust_radius
         self.qp = qp
-        self._apt = self._amat_np = None
+        self._ell_np = self._amat_np = None
         self.nf = phi.shape[-1]
         self.n = ell.shape[-1]
         self.dd = None
@@ -268,21 +268,27 @@ class _Engine(SubproblemRows):
             return u @ self.ell[0].T
         return (self.ell[pid] @ u[..., None]).squeeze(-1)
 
-    def path(self, pid: Tensor, u: Tensor) -> Tensor:
-        """Joint path ``(R, Ta, d)`` of ``w = mu + L u``."""
-        dw = self.l_times(pid, u).unflatten(-1, (self.d, self.nf))
+    def path(self, pid: Tensor, u: Tensor, lu: Tensor | None = None) -> Tensor:
+        """Joint path ``(R, Ta, d)`` of ``w = mu + L u`` (``lu``: ``L u`` if known)."""
+        dw = (self.l_times(pid, u) if lu is None else lu).unflatten(-1, (self.d, self.nf))
         return self.q0[pid] + torch.einsum("rjf,tf->rtj", dw, self.phi)
 
-    def evaluate(self, pid: Tensor, u: Tensor, on: Tensor):
-        """Path, point Jacobians, offsets and metric distances ``f (R, Ta, P, O)``
-        (``inf`` for obstacles switched off)."""
-        q = self.path(pid, u)
+    def evaluate(self, pid: Tensor, u: Tensor, on: Tensor, lu: Tensor | None = None):
+        """Path, point Jacobians ``(R, Ta, P, k, d)`` (None for the identity map),
+        offsets and metric distances ``f (R, Ta, P, O)`` (``inf`` for obstacles switched
+        off); ``lu``: ``L u`` if known."""
+        q = self.path(pid, u, lu)
         r, ta, d = q.shape
-        pts, jac = self.points_fn(q.reshape(r * ta, d))
+        if self.linear:  # the identity map: the path is the point, J = I is never built
+            pts, jac = q.reshape(r * ta, 1, d), None
+        else:
+            pts, jac = self.points_fn(q.reshape(r * ta, d))
         if self.dd is None:
             self._check(pts, jac, q, pid)
         n_p, k = pts.shape[-2:]
-        pts, jac = pts.reshape(r, ta, n_p, k), jac.reshape(r, ta, n_p, k, d).contiguous()
+        pts = pts.reshape(r, ta, n_p, k)
+        if jac is not None:
+            jac = jac.reshape(r, ta, n_p, k, d).contiguous()
         diff = pts.unsqueeze(-2) - self.obs[pid][:, None, None]  # (R, Ta, P, O, k)
         f = _mdist(diff, self.m)
         f = torch.where(on[:, None, None, :], f, torch.full_like(f, math.inf))
@@ -295,7 +301,7 @@ class _Engine(SubproblemRows):
             raise ValueError(f"points_fn must return p of shape ({rt}, P, {k}) (k = the "
                              f"obstacles' dimension), got {tuple(pts.shape)}")
         n_pts = pts.shape[1]
-        if tuple(jac.shape) != (rt, n_pts, k, d):
+        if jac is not None and tuple(jac.shape) != (rt, n_pts, k, d):
             raise ValueError(f"points_fn must return J of shape ({rt}, {n_pts}, {k}, {d}), "
                              f"got {tuple(jac.shape)}")
         cl = self.clearance
@@ -317,9 +323,13 @@ class _Engine(SubproblemRows):
         against ``D``, the other check rows against ``0.99 D``."""
         dd = self.dd[pid][:, None]
         sf = dd - f
-        fine_free = torch.zeros_like(act)
-        fine_free[:, self.T:] = ~act[:, self.T:]
-        return torch.where(fine_free, sf - 0.01 * dd, sf)
+        return torch.where(~act & self._fine(act), sf - 0.01 * dd, sf)
+
+    def _fine(self, like: Tensor) -> Tensor:
+        """``(1, Ta, 1, 1)`` bool: the check times between grid points."""
+        fine = torch.ones(1, like.shape[1], 1, 1, dtype=torch.bool, device=like.device)
+        fine[:, :self.T] = False
+        return fine
 
     def violation(self, pid, q, f, act) -> Tensor:
         viol = self.shortfall(pid, f, act).clamp_min(0).flatten(1).sum(-1)
@@ -360,6 +370,9 @@ class _Engine(SubproblemRows):
         reach = dd * (1 + self.margin) + self.dd[pid].flatten(1).amax(-1)[:, None, None, None]
         act = f < reach
         act[:, self.T:] = f[:, self.T:] < 0.99 * dd
+        fine = self._fine(act)
+        # a row is short of its contract below D on the grid, 0.99 D between
+        need = torch.where(fine, 0.99 * dd, dd).expand_as(f)
         wv = self.wv_of(pid)
         obj = (wv * u).square().sum(-1)
         grid_clear = (dd - f[:, :self.T]).flatten(1).amax(-1) <= 0
@@ -388,11 +401,12 @@ class _Engine(SubproblemRows):
             ua = u[a]
             d2 = 2 * self.wv_of(pa).square()
             common = common_first and step_i == 0
+            sol_lu = None
             if self.qp is None:
-                st, sol_u = self.solve_daqp(pa, ua, jac[a], diff[a], f[a], act[a], common,
-                                            d2, rho[a], pen[a], a, warm)
+                st, sol_u, sol_lu = self.solve_daqp(pa, ua, _at(jac, a), diff[a], f[a], act[a],
+                                                    common, d2, rho[a], pen[a], a, warm)
             else:
-                g, h, mask = self.rows(pa, ua, jac[a], diff[a], f[a], act[a], common=common)
+                g, h, mask = self.rows(pa, ua, _at(jac, a), diff[a], f[a], act[a], common=common)
                 kw: dict = {}
                 if self.lo is not None:
                     q0g = self.q0[pa, :self.T].reshape(a.numel(), -1)
@@ -420,16 +434,15 @@ class _Engine(SubproblemRows):
                 continue
             un = sol_u[ok]
             ps = pid[s]
-            qn, jn, dn, fn = self.evaluate(ps, un, on[s])
-            dds = dd[s]
-            missed = torch.zeros_like(act[s])
-            missed[:, :self.T] = (fn[:, :self.T] < dds) & ~act[s][:, :self.T]
-            missed[:, self.T:] = (fn[:, self.T:] < 0.99 * dds) & ~act[s][:, self.T:]
+            qn, jn, dn, fn = self.evaluate(ps, un, on[s],
+                                           None if sol_lu is None else sol_lu[ok])
+            # rows the step missed (short of D on the grid, of 0.99 D between); where
+            # any was, every grid row within reach joins
+            act_s = act[s]
+            missed = (fn < need[s]) & ~act_s
             any_missed = missed.flatten(1).any(-1)
-            grow = missed.clone()
-            grow[:, :self.T] |= any_missed[:, None, None, None] & (fn[:, :self.T] <
-                                                                   reach[s])
-            act[s] |= grow
+            grow = missed | (any_missed[:, None, None, None] & ~fine & (fn < reach[s]))
+            act[s] = act_s | grow
             merit_n = self.merit(ps, un, qn, fn, act[s], pen[s])
             step = (un - u[s]).norm(dim=-1)
             gain = merit[s] - merit_n
@@ -440,8 +453,10 @@ class _Engine(SubproblemRows):
             acc = s[accept]
             rej = s[~accept & ~(self.linear & any_missed)]
             # accepted
-            u[acc], q[acc], jac[acc], diff[acc], f[acc] = un[accept], qn[accept], \
-                jn[accept], dn[accept], fn[accept]
+            u[acc], q[acc], diff[acc], f[acc] = un[accept], qn[accept], dn[accept], \
+                fn[accept]
+            if jac is not None:
+                jac[acc] = jn[accept]
             merit[acc] = merit_n[accept]
             rho[acc] = torch.clamp(2 * rho[acc], max=1e3 * self.tr)
             n_acc[acc] += 1
@@ -513,6 +528,10 @@ class _Engine(SubproblemRows):
             ball_in = (far < dd * (1 - 1e-9)).flatten(1).any(-1) & (code == 0)
             code[ball_in] = 2
         return code
+
+
+def _at(x: Tensor | None, idx: Tensor) -> Tensor | None:
+    return None if x is None else x[idx]
 
 
 def _limits(promp: ProMP, q_min, q_max, n_t: int) -> tuple[Tensor | None, Tensor | None]:
