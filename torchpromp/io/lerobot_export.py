@@ -12,17 +12,19 @@ episode buffer as arrays, but runs the same steps (measured: ~0.8x the time of t
 frame-by-frame path), so lerobot's writer cannot be made several times faster by
 calling it differently.
 
-So this module writes the same files with pyarrow directly, one episode as whole
-arrays: the data table (the schema lerobot derives from the features, with its
+So this module writes the same files with pyarrow directly, a row group of episodes
+as whole arrays: the data table (the schema lerobot derives from the features, with its
 ``huggingface`` metadata), per-episode stats equal to ``compute_episode_stats``'s
-(the same histogram quantiles, vectorised over columns; tested against lerobot's),
-the episodes metadata table (lerobot's columns), ``tasks.parquet`` (lerobot's
-``write_tasks``) and ``info.json`` (lerobot's ``create_empty_dataset_info``); the
-dataset stats are lerobot's ``aggregate_stats`` over the episodes, one row group at a
-time. Files are written when a row group fills (``episodes_per_group``) and at
+(:mod:`torchpromp.io.lerobot_stats`: the same histogram quantiles, batched over the
+row group's episodes; tested against lerobot's), the episodes metadata table
+(lerobot's columns), ``tasks.parquet`` and ``info.json``; the dataset stats are
+lerobot's ``aggregate_stats`` over the episodes, one row group at a time. Files are
+written when a row group fills (``EPISODES_PER_GROUP``) and at
 :meth:`LeRobotWriter.close`; ``stats.json`` has sorted keys (lerobot's iterates a
-set), so the whole folder is a function of the episodes, byte for byte. The result is
-read with lerobot's own ``LeRobotDataset(repo_id, root=...)``.
+set), so the whole folder is a function of the episodes, byte for byte. Writing needs
+no lerobot import (:mod:`torchpromp.io.lerobot_format` restates the few pieces of its
+format that it uses); the result is read with lerobot's own
+``LeRobotDataset(repo_id, root=...)``.
 
 Scale-out: each worker writes its shard's episodes with its own :class:`LeRobotWriter`
 (an ordinary, loadable dataset); :func:`~torchpromp.io.lerobot_merge.merge_lerobot`
@@ -43,6 +45,9 @@ from typing import Any
 import numpy as np
 from torch import Tensor
 
+from . import lerobot_format as fmt
+from .lerobot_stats import aggregate_stats, episode_stats, feature_stats, stack_stats
+
 __all__ = ["Episode", "LeRobotWriter", "export_lerobot", "feature_stats", "lerobot_features"]
 
 DEFAULT_REPO_ID = "torchpromp/generated"
@@ -57,18 +62,6 @@ EPISODES_PER_GROUP = 64
 # Frames per data file (None: lerobot's data_files_size_in_mb over the uncompressed row
 # width); like the row groups, the same for a merge and the export it is to equal.
 FRAMES_PER_FILE: int | None = None
-_QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)  # lerobot's DEFAULT_QUANTILES
-_BINS = 5000  # lerobot's RunningQuantileStats num_quantile_bins
-
-
-def _lerobot_utils():
-    """lerobot's dataset helpers, imported lazily (an optional, heavy dependency)."""
-    try:
-        from lerobot.datasets import compute_stats, utils
-    except ImportError as exc:  # pragma: no cover - exercised only without lerobot
-        raise ImportError("LeRobot I/O needs lerobot's dataset side: "
-                          "pip install 'torchpromp[lerobot]' (see the README)") from exc
-    return utils, compute_stats
 
 
 # --------------------------------------------------------------------- episodes
@@ -139,95 +132,55 @@ def _as_f32(x, name: str) -> np.ndarray:
     return a
 
 
-# ------------------------------------------------------------------------ stats
-def feature_stats(x: np.ndarray) -> dict[str, np.ndarray]:
-    """lerobot's ``get_feature_stats(x, axis=0, keepdims=x.ndim == 1)`` for ``x (T,)`` or
-    ``(T, c)``: min, max, mean, std, count and the histogram quantiles q01..q99 of
-    ``RunningQuantileStats`` (5,000 bins between min and max, linear within a bin),
-    with the same floating-point operations, vectorised over the columns.
-
-    The cumulative histogram is never built: with ``s`` the sorted column and ``e`` the
-    bin edges, ``cumsum[j] = #(s < e[j+1])`` (the last bin is closed), so the bin
-    holding the ``c = q T``-th value is ``#(e[1:B] <= s[ceil(c) - 1])``.
-    """
-    if x.shape[0] < 2:  # lerobot's own small-sample branch (quantiles = mean)
-        return _lerobot_utils()[1].get_feature_stats(x, axis=0, keepdims=x.ndim == 1)
-    b = x.reshape(-1, 1) if x.ndim == 1 else x  # (T, c), as lerobot reshapes it
-    n = b.shape[0]
-    lo, hi = np.min(b, axis=0), np.max(b, axis=0)
-    mean = np.mean(b, axis=0)
-    # lerobot's running update then adds (mean - mean) * 1 = 0: the same values
-    std = np.sqrt(np.maximum(0, np.mean(b**2, axis=0) - mean**2))
-    out = {"min": lo, "max": hi, "mean": mean, "std": std, "count": np.array([n])}
-    target = np.array([q * n for q in _QUANTILES])  # (Q,), Python floats as lerobot's
-    k = np.array([math.ceil(c) for c in target]) - 1
-    sorted_b = np.sort(b, axis=0)
-    qs = np.empty((len(_QUANTILES), b.shape[1]))
-    edges = _edges(lo - 1e-10, hi + 1e-10)  # (B + 1, c)
-    for i in range(b.shape[1]):  # a few columns; every step is a binary search
-        e = edges[:, i]
-        s = sorted_b[:, i]
-        idx = np.searchsorted(e[1:_BINS], s[k], side="right")  # searchsorted(cumsum, c)
-        e_lo, e_hi = e[idx], e[np.minimum(idx + 1, _BINS)]
-        before = np.searchsorted(s, e_lo, side="left").astype(np.float64)  # cumsum[idx-1]
-        upto = np.where(idx <= _BINS - 2, np.searchsorted(s, e_hi, side="left"), n)
-        in_bin = upto - before
-        frac = (target - before) / np.where(in_bin == 0, 1.0, in_bin)
-        val = e_lo.astype(np.float64) + frac * (e_hi - e_lo).astype(np.float64)
-        qs[:, i] = np.where((idx == 0) | (in_bin == 0), e_lo, val)
-    for j, q in enumerate(_QUANTILES):
-        out[f"q{int(q * 100):02d}"] = qs[j]
-    return out
-
-
-def _edges(start: np.ndarray, stop: np.ndarray) -> np.ndarray:
-    """``np.linspace(start[i], stop[i], _BINS + 1)`` for every column ``i`` at once, bit
-    for bit (``(B + 1, c)``): numpy's own steps for scalar ends, ``arange * step + start``
-    with the last edge set to ``stop`` (and its division-first form where a step
-    underflows to 0, which a vector ``linspace`` would apply to every column)."""
-    div = _BINS
-    dt = np.result_type(start, stop, 1.0)
-    delta = np.subtract(stop, start, dtype=dt)
-    step = delta / div
-    y = np.arange(0, _BINS + 1, dtype=dt).reshape(-1, 1)
-    out = y * step
-    zero = step == 0
-    if zero.any():  # gh-5437's denormal handling, per column
-        out = np.where(zero, (y / div) * delta, out)
-    out += start
-    out[-1] = stop
-    return out
-
-
-def _plain(stats: Mapping[str, Mapping[str, np.ndarray]]) -> dict[str, dict[str, np.ndarray]]:
-    """Stats as they read back from the episodes parquet (float64 / int64 arrays): the
-    dataset stats are aggregated from these, so a merge (which only has the stored
-    values) aggregates the same numbers as the direct export."""
-    return {k: {s: np.asarray(v.tolist()) for s, v in d.items()} for k, d in stats.items()}
-
-
 def _sorted_json(data: dict, path: Path) -> None:
     path.write_text(json.dumps(data, indent=4, ensure_ascii=False, sort_keys=True))
 
 
 # ------------------------------------------------------------------------- sink
+#: The three columns a dataset numbers globally; the sink sets them (and their stats).
+_GLOBAL = ("episode_index", "index", "task_index")
+
+
+@dataclass
+class _Pending:
+    """One episode waiting for its row group: its data ``columns`` (``(T,)`` or
+    ``(T, c)``, every feature but the global index columns), the per-episode stats given
+    for some of them (row ``row`` of ``stats[key][stat]``, a block of episodes' stats;
+    the rest are computed at the flush), its ``tasks`` and per-frame
+    ``task_index (T,)``, and where it goes."""
+
+    columns: dict[str, np.ndarray]
+    stats: dict[str, dict[str, np.ndarray]]
+    row: int
+    tasks: list[str]
+    task_index: np.ndarray
+    episode: int
+    start: int
+    chunk: int
+    file: int
+
+    @property
+    def length(self) -> int:
+        return self.task_index.shape[0]
+
+
 class _Sink:
     """The files of one dataset, written in row groups of ``EPISODES_PER_GROUP`` episodes.
-    Takes per-episode data tables (global indices already set) and episodes-metadata
-    rows; :class:`LeRobotWriter` and :func:`merge_lerobot` both feed it."""
+    Takes each episode's data columns (and, where it has them, its per-episode stats);
+    numbers the episodes, frames and tasks; computes the missing stats a row group at a
+    time (:func:`~torchpromp.io.lerobot_stats.episode_stats`, batched over the
+    episodes). :class:`LeRobotWriter` and :func:`merge_lerobot` both feed it."""
 
     def __init__(self, root: Path, fps: int, features: dict, robot_type: str | None) -> None:
-        utils, _ = _lerobot_utils()
         import pyarrow as pa
 
         if root.exists() and any(root.iterdir()):
             raise FileExistsError(f"root {root} exists and is not empty")
-        self._utils, self._pa = utils, pa
-        self.root = root
-        self.features = {**features, **utils.DEFAULT_FEATURES}
-        self.info = utils.create_empty_dataset_info(_codebase_version(), fps, self.features,
-                                                    False, robot_type)
-        self.schema = utils.get_hf_features_from_features(self.features).arrow_schema
+        self._pa = pa
+        self.root, self.fps = root, fps
+        self.features = {**features, **fmt.DEFAULT_FEATURES}
+        self.info = fmt.create_empty_dataset_info(fps, self.features, robot_type)
+        self.schema = fmt.arrow_schema(self.features)
         width = sum(4 * math.prod(f["shape"]) if f["dtype"] == "float32" else
                     8 * math.prod(f["shape"]) for f in self.features.values())
         # lerobot rolls files by measured size; this rule uses the uncompressed row width
@@ -238,9 +191,8 @@ class _Sink:
         self.n_episodes = self.n_frames = 0
         self.chunk = self.file = 0
         self._file_frames = 0
-        self._data: list[Any] = []  # pending per-episode tables
-        self._rows: list[dict] = []  # pending episodes-metadata rows
-        self._stats: list[dict] = []  # pending per-episode stats (plain)
+        self._pending: list[_Pending] = []
+        self._local: dict[int, dict] = {}  # T -> stats of frame_index and timestamp
         self.stats: dict | None = None
         self._writers: tuple[Any, Any] | None = None
         root.mkdir(parents=True, exist_ok=True)
@@ -248,54 +200,151 @@ class _Sink:
     def task_index(self, task: str) -> int:
         return self.tasks.setdefault(task, len(self.tasks))
 
-    def add(self, table, row: dict, stats: dict) -> None:
-        """One episode: its data ``table`` and its metadata ``row`` without the location
-        columns (this sink sets them), ``stats`` plain per-episode stats."""
-        n = table.num_rows
+    def add(self, columns: dict[str, np.ndarray], tasks: list[str],
+            task_index: np.ndarray | None = None,
+            stats: dict[str, dict[str, np.ndarray]] | None = None, row: int = 0) -> None:
+        """One episode: ``columns`` by feature name (``timestamp`` and ``frame_index``
+        may be left out: ``k / fps`` and ``k`` then), its ``tasks`` (registered here) and
+        the frames' task indices in this dataset (default: all the first task's),
+        ``stats[key][stat][row]`` per-episode stats to copy instead of computing them
+        (a block of episodes' stats, ``(E, c)`` arrays, shared by them)."""
+        n = next(iter(columns.values())).shape[0]
         if self._file_frames and self._file_frames + n > self.frames_per_file:
             self._flush()
             self._close_files()
-            self.chunk, self.file = self._utils.update_chunk_file_indices(
+            self.chunk, self.file = fmt.update_chunk_file_indices(
                 self.chunk, self.file, self.info["chunks_size"])
             self._file_frames = 0
-        loc = {"data/chunk_index": self.chunk, "data/file_index": self.file,
-               "dataset_from_index": self.n_frames, "dataset_to_index": self.n_frames + n}
-        head = {k: row[k] for k in ("episode_index", "tasks", "length")}
-        rest = {k: v for k, v in row.items() if k.startswith("stats/")}
-        self._rows.append({**head, **loc, **rest, "meta/episodes/chunk_index": self.chunk,
-                           "meta/episodes/file_index": self.file})
-        self._data.append(table)
-        self._stats.append(stats)
+        ids = [self.task_index(t) for t in tasks]
+        if task_index is None:
+            task_index = np.full(n, ids[0], dtype=np.int64)
+        self._pending.append(_Pending(dict(columns), stats or {}, row, list(tasks),
+                                      task_index, self.n_episodes, self.n_frames,
+                                      self.chunk, self.file))
         self.n_episodes += 1
         self.n_frames += n
         self._file_frames += n
-        if len(self._rows) >= EPISODES_PER_GROUP:
+        if len(self._pending) >= EPISODES_PER_GROUP:
             self._flush()
 
+    def _columns(self, ep: _Pending) -> dict[str, np.ndarray]:
+        """Every data column of ``ep``, in the features' order."""
+        n = ep.length
+        own = ep.columns
+        frame = own.get("frame_index")
+        if frame is None:
+            frame = np.arange(n, dtype=np.int64)
+        glob = {"frame_index": frame,
+                "episode_index": np.full(n, ep.episode, dtype=np.int64),
+                "index": np.arange(ep.start, ep.start + n, dtype=np.int64),
+                "task_index": ep.task_index}
+        if "timestamp" not in own:  # lerobot's k / fps, stored as float32
+            glob["timestamp"] = (frame / self.fps).astype(np.float32)
+        return {k: own[k] if k in own else glob[k] for k in self.features}
+
+    def _episode_stats(self, pending: list[_Pending], columns: list[dict]
+                       ) -> dict[str, dict[str, np.ndarray]]:
+        """The row group's per-episode stats, stacked: ``[key][stat]`` is ``(E, c)``
+        (float64 or int64, as the episodes parquet stores them); the given ones copied,
+        the others computed, batched over the episodes of one length."""
+        out: dict[str, dict[str, np.ndarray]] = {}
+        for k in self.features:
+            given = [i for i, ep in enumerate(pending) if k in ep.stats]
+            local = k in ("timestamp", "frame_index")
+            rows: dict[str, list] = {}
+            todo: dict[int, list[int]] = {}  # length -> episodes
+            for i, ep in enumerate(pending):
+                if k in ep.stats:
+                    continue
+                if local and k not in ep.columns:  # the same for every episode of a length
+                    rows.setdefault("cached", []).append((i, self._local_stats(ep.length)[k]))
+                else:
+                    todo.setdefault(ep.length, []).append(i)
+            parts: list[tuple[list[int], dict[str, np.ndarray]]] = []
+            if given:  # rows of the episodes' blocks, each block's taken at once
+                blocks: dict[int, tuple[dict, list[int]]] = {}
+                for i in given:
+                    blocks.setdefault(id(pending[i].stats), (pending[i].stats[k], []))[1].append(
+                        pending[i].row)
+                parts.append((given, {s: np.concatenate([b[s][r] for b, r in blocks.values()])
+                                      for s in pending[given[0]].stats[k]}))
+            for i, st in rows.get("cached", []):
+                parts.append(([i], {s: v[None] for s, v in st.items()}))
+            for n, idx in todo.items():
+                x = np.stack([columns[i][k] for i in idx]).reshape(len(idx), n, -1)
+                parts.append((idx, {s: _plain(v) for s, v in episode_stats(x).items()}))
+            if len(parts) == 1 and parts[0][0] == list(range(len(pending))):
+                out[k] = parts[0][1]
+                continue
+            order = np.argsort(np.concatenate([idx for idx, _ in parts]), kind="stable")
+            out[k] = {s: np.concatenate([st[s] for _, st in parts])[order] for s in parts[0][1]}
+        return out
+
+    def _local_stats(self, n: int) -> dict:
+        """Stats of ``frame_index`` and ``timestamp`` (from the float64 ``k / fps``, as
+        lerobot's buffer holds them) of an episode of ``n`` frames: the same for every
+        episode of that length."""
+        if n not in self._local:
+            frame = np.arange(n, dtype=np.int64)
+            self._local[n] = {
+                k: {s: _plain(v[0]) for s, v in episode_stats(x.reshape(1, n, 1)).items()}
+                for k, x in (("timestamp", frame / self.fps), ("frame_index", frame))}
+        return self._local[n]
+
     def _flush(self) -> None:
-        if not self._rows:
+        if not self._pending:
             return
         import pyarrow.parquet as pq
 
         pa = self._pa
+        pending = self._pending
+        columns = [self._columns(ep) for ep in pending]
+        stats = self._episode_stats(pending, columns)
+        data = pa.Table.from_arrays(
+            [fmt.arrow_array(np.concatenate([c[k] for c in columns])) for k in self.features],
+            schema=self.schema)
+        meta = self._episodes_table(pending, stats)
         if self._writers is None:
             paths = [self.root / p.format(chunk_index=self.chunk, file_index=self.file)
-                     for p in (self._utils.DEFAULT_DATA_PATH, self._utils.DEFAULT_EPISODES_PATH)]
+                     for p in (fmt.DEFAULT_DATA_PATH, fmt.DEFAULT_EPISODES_PATH)]
             for p in paths:
                 p.parent.mkdir(parents=True, exist_ok=True)
-            episodes_schema = _episodes_table(pa, self._rows[:1]).schema
+            # dictionaries for the integer columns only: on float columns (every value
+            # distinct) they cost 5x the time of the whole write and give larger files
+            ints = [k for k, f in self.features.items() if f["dtype"] != "float32"
+                    and tuple(f["shape"]) == (1,)]
             self._writers = tuple(pq.ParquetWriter(p, schema=s, compression="snappy",
-                                                   use_dictionary=True)
-                                  for p, s in zip(paths, (self.schema, episodes_schema),
-                                                  strict=True))
-        data, meta = self._writers
-        data.write_table(pa.concat_tables(self._data).combine_chunks())
-        meta.write_table(_episodes_table(pa, self._rows, meta.schema))
-        agg = _lerobot_utils()[1].aggregate_stats
-        self.stats = agg(self._stats if self.stats is None else [self.stats, *self._stats])
-        self._data.clear()
-        self._rows.clear()
-        self._stats.clear()
+                                                   use_dictionary=d)
+                                  for p, s, d in zip(paths, (self.schema, meta.schema),
+                                                     (ints, True), strict=True))
+        self._writers[0].write_table(data)
+        self._writers[1].write_table(meta.cast(self._writers[1].schema))
+        if self.stats is not None:  # the dataset so far, then this row group's episodes
+            stats = stack_stats([{k: {s: v[None] for s, v in d.items()}
+                                  for k, d in self.stats.items()}, stats])
+        self.stats = aggregate_stats(stats)
+        self._pending = []
+
+    def _episodes_table(self, pending: list[_Pending], stats: dict):
+        """The episodes metadata rows of a row group, lerobot's columns in its order."""
+        pa = self._pa
+        ints = {"episode_index": [ep.episode for ep in pending], "tasks": None,
+                "length": [ep.length for ep in pending],
+                "data/chunk_index": [ep.chunk for ep in pending],
+                "data/file_index": [ep.file for ep in pending],
+                "dataset_from_index": [ep.start for ep in pending],
+                "dataset_to_index": [ep.start + ep.length for ep in pending]}
+        cols = {k: fmt.arrow_array(np.array(v, dtype=np.int64)) for k, v in ints.items()
+                if v is not None}
+        cols["tasks"] = fmt.arrow_string_lists([ep.tasks for ep in pending])
+        cols = {k: cols[k] for k in ints}
+        for key in self.features:
+            for s, v in stats[key].items():
+                cols[f"stats/{key}/{s}"] = fmt.arrow_lists(v)
+        for k in ("chunk_index", "file_index"):
+            cols[f"meta/episodes/{k}"] = fmt.arrow_array(
+                np.array([getattr(ep, k[:-6]) for ep in pending], dtype=np.int64))
+        return pa.Table.from_arrays(list(cols.values()), names=list(cols))
 
     def _close_files(self) -> None:
         if self._writers is not None:
@@ -307,29 +356,22 @@ class _Sink:
         """Write the pending row group, the parquet footers and the metadata files."""
         self._flush()
         self._close_files()
-        utils = self._utils
         if self.tasks:
-            import pandas as pd
-
-            utils.write_tasks(pd.DataFrame({"task_index": list(self.tasks.values())},
-                                           index=list(self.tasks)), self.root)
+            fmt.write_tasks(self.tasks, self.root)
         self.info.update(total_episodes=self.n_episodes, total_frames=self.n_frames,
                          total_tasks=len(self.tasks),
                          splits={"train": f"0:{self.n_episodes}"} if self.n_episodes else {})
-        utils.write_info(self.info, self.root)  # insertion order: the features' column order
+        # insertion order: the features' column order
+        fmt.write_json(self.info, self.root / fmt.INFO_PATH)
         if self.stats is not None:
-            _sorted_json(utils.serialize_dict(self.stats), self.root / utils.STATS_PATH)
+            _sorted_json(fmt.serialize_stats(self.stats), self.root / fmt.STATS_PATH)
 
 
-def _codebase_version() -> str:
-    from lerobot.datasets.lerobot_dataset import CODEBASE_VERSION
-
-    return CODEBASE_VERSION
-
-
-def _episodes_table(pa, rows: list[dict], schema=None):
-    cols = {k: [r[k] for r in rows] for k in rows[0]}
-    return pa.Table.from_pydict(cols, schema=schema)
+def _plain(v: np.ndarray) -> np.ndarray:
+    """A stat as it reads back from the episodes parquet (float64 or int64): the dataset
+    stats are aggregated from these, so a merge (which only has the stored values)
+    aggregates the same numbers as the direct export."""
+    return v.astype(np.int64 if np.issubdtype(v.dtype, np.integer) else np.float64)
 
 
 # ----------------------------------------------------------------------- writer
@@ -468,33 +510,8 @@ class LeRobotWriter:
             self.add_episode(t, q_all[i], qd_all[i], None if env is None else env[i], tasks[i])
 
     def _add(self, columns: dict[str, np.ndarray], task: str) -> None:
-        sink = self._sink
-        pa = sink._pa
-        n_t = next(iter(columns.values())).shape[0]
-        ep, start = sink.n_episodes, sink.n_frames
-        frame = np.arange(n_t, dtype=np.int64)
-        task_idx = sink.tasks.get(task, len(sink.tasks))  # registered once it is written
-        # lerobot's buffer holds timestamps as Python floats k / fps (float64 for the
-        # stats), stored as float32
-        ts = frame / self.fps
-        extra = {"timestamp": ts, "frame_index": frame,
-                 "episode_index": np.full(n_t, ep, dtype=np.int64),
-                 "index": np.arange(start, start + n_t, dtype=np.int64),
-                 "task_index": np.full(n_t, task_idx, dtype=np.int64)}
-        arrays = [pa.array(x) if x.ndim == 1 else  # (1,) features: scalar columns
-                  pa.FixedSizeListArray.from_arrays(pa.array(x.reshape(-1)), x.shape[1])
-                  for x in columns.values()]
-        arrays.append(pa.array(ts.astype(np.float32)))
-        arrays += [pa.array(extra[k]) for k in ("frame_index", "episode_index", "index",
-                                                 "task_index")]
-        table = pa.Table.from_arrays(arrays, schema=sink.schema)
-        stats = _plain({k: feature_stats(x) for k, x in {**columns, **extra}.items()})
-        row = {"episode_index": ep, "tasks": [task], "length": n_t}
-        for key, st in stats.items():
-            for name, v in st.items():
-                row[f"stats/{key}/{name}"] = v.tolist()
-        sink.add(table, row, stats)
-        sink.task_index(task)
+        # the sink numbers the frames and computes the stats a row group at a time
+        self._sink.add(columns, [task])
 
     def close(self) -> None:
         """Finish the dataset (last row group, parquet footers, metadata); idempotent."""

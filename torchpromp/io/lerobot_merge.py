@@ -17,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .lerobot_export import DEFAULT_REPO_ID, _lerobot_utils, _Sink, feature_stats
+from . import lerobot_format as fmt
+from .lerobot_export import _GLOBAL, DEFAULT_REPO_ID, _Sink
 
 __all__ = ["merge_lerobot"]
 
@@ -32,14 +33,12 @@ def merge_lerobot(shards: Iterable[str | Path], root: str | Path,
     as :class:`LeRobotWriter`, so memory does not grow with the number of episodes and
     the result equals, byte for byte, a direct export of the same episodes in the same
     order (shards written by :class:`LeRobotWriter`; per-episode stats are copied, not
-    recomputed). ``repo_id`` is only a label. A sequence of shards is checked whole
-    before anything is written; an iterator (e.g. shards still being generated) is
-    read lazily, each shard checked when it comes.
+    recomputed, but for the re-numbered columns'). ``repo_id`` is only a label. A
+    sequence of shards is checked whole before anything is written; an iterator (e.g.
+    shards still being generated) is read lazily, each shard checked when it comes.
     """
-    import pyarrow as pa
     import pyarrow.parquet as pq
 
-    utils, _ = _lerobot_utils()
     if isinstance(shards, (str, Path)):
         raise TypeError("shards must be a sequence of dataset folders, not one path")
     checked = _checked(shards)
@@ -49,18 +48,17 @@ def merge_lerobot(shards: Iterable[str | Path], root: str | Path,
     for r, info in checked:
         if sink is None:
             own = {k: {**v, "shape": tuple(v["shape"])} for k, v in info["features"].items()
-                   if k not in utils.DEFAULT_FEATURES}
+                   if k not in fmt.DEFAULT_FEATURES}
             sink = _Sink(Path(root), info["fps"], own, info.get("robot_type"))
-        tasks = pq.read_table(r / utils.DEFAULT_TASKS_PATH).to_pandas()
-        remap = np.zeros(len(tasks), dtype=np.int64)
-        for name, ti in zip(tasks.index, tasks["task_index"], strict=True):
+        tasks = fmt.read_tasks(r)
+        remap = np.zeros(max(tasks.values(), default=-1) + 1, dtype=np.int64)
+        for name, ti in tasks.items():
             remap[int(ti)] = sink.task_index(str(name))
-        frames = _ShardFrames(r, utils)
+        frames = _ShardFrames(r, [k for k in sink.features if k not in _GLOBAL])
         for ep_path in sorted((r / "meta" / "episodes").glob("*/*.parquet")):
             meta = pq.ParquetFile(ep_path)
             for g in range(meta.num_row_groups):
-                for row in meta.read_row_group(g).to_pylist():
-                    _merge_one(sink, pa, frames.take(row), row, remap)
+                _merge_group(sink, frames, meta.read_row_group(g), remap)
     if sink is None:
         raise ValueError("shards is empty: nothing to merge")
     sink.close()
@@ -84,60 +82,57 @@ def _checked(shards: Iterable[str | Path]) -> Iterator[tuple[Path, dict]]:
 
 
 class _ShardFrames:
-    """The frames of one shard's episodes, in order, read one data row group at a time."""
+    """The frames of one shard's episodes, in order, read one data row group at a time
+    as numpy columns (``keys``: the columns to keep)."""
 
-    def __init__(self, root: Path, utils) -> None:
-        self.root, self.utils = root, utils
+    def __init__(self, root: Path, keys: list[str]) -> None:
+        self.root, self.keys = root, keys
         self.key: tuple | None = None
-        self.file = self.table = None
-        self.group = self.offset = 0
+        self.file = None
+        self.table: dict[str, np.ndarray] | None = None
+        self.group = self.offset = self.rows = 0
 
-    def take(self, row: dict):
-        """The data rows of the episode described by ``row`` (its metadata row)."""
-        import pyarrow as pa
+    def take(self, chunk: int, file: int, n: int, episode: int) -> dict[str, np.ndarray]:
+        """The next ``n`` data rows (an episode's) of data file ``(chunk, file)``."""
         import pyarrow.parquet as pq
 
-        key = (row["data/chunk_index"], row["data/file_index"])
-        if self.key != key:
-            path = self.root / self.utils.DEFAULT_DATA_PATH.format(chunk_index=key[0],
-                                                                   file_index=key[1])
-            self.key, self.file, self.group, self.table, self.offset = (
-                key, pq.ParquetFile(path), 0, None, 0)
-        n, parts = row["length"], []
+        if self.key != (chunk, file):
+            path = self.root / fmt.DEFAULT_DATA_PATH.format(chunk_index=chunk, file_index=file)
+            self.key, self.file, self.table = (chunk, file), pq.ParquetFile(path), None
+            self.group = self.offset = self.rows = 0
+        parts = []
         while n:
-            if self.table is None or self.offset == self.table.num_rows:
+            if self.table is None or self.offset == self.rows:
                 if self.group >= self.file.num_row_groups:
                     raise ValueError(f"shard {self.root}: the data ends before episode "
-                                     f"{row['episode_index']}")
-                self.table, self.offset = self.file.read_row_group(self.group), 0
+                                     f"{episode}")
+                t = self.file.read_row_group(self.group, columns=[*self.keys, "task_index"])
+                self.table = {k: fmt.numpy_column(t.column(k)) for k in t.column_names}
+                self.rows, self.offset = t.num_rows, 0
                 self.group += 1
-            k = min(n, self.table.num_rows - self.offset)
-            parts.append(self.table.slice(self.offset, k))
+            k = min(n, self.rows - self.offset)
+            parts.append({c: v[self.offset:self.offset + k] for c, v in self.table.items()})
             self.offset += k
             n -= k
-        return parts[0] if len(parts) == 1 else pa.concat_tables(parts)
+        if len(parts) == 1:
+            return parts[0]
+        return {c: np.concatenate([p[c] for p in parts]) for c in parts[0]}
 
 
-def _merge_one(sink: _Sink, pa, data, row: dict, remap: np.ndarray) -> None:
-    n = data.num_rows
-    ep, start = sink.n_episodes, sink.n_frames
-    task_idx = remap[data.column("task_index").to_numpy()]
-    names = data.column_names
-    cols = [data.column(k).combine_chunks() for k in names]
-    cols[names.index("episode_index")] = pa.array(np.full(n, ep, dtype=np.int64))
-    cols[names.index("index")] = pa.array(np.arange(start, start + n, dtype=np.int64))
-    cols[names.index("task_index")] = pa.array(task_idx)
-    table = pa.Table.from_arrays(cols, schema=sink.schema)
-    # the index columns' stats follow the new indices; the rest are copied
-    redo = {"episode_index": np.full(n, ep, dtype=np.int64),
-            "index": np.arange(start, start + n, dtype=np.int64), "task_index": task_idx}
-    for key, x in redo.items():
-        for name, v in feature_stats(x).items():
-            row[f"stats/{key}/{name}"] = v.tolist()
+def _merge_group(sink: _Sink, frames: _ShardFrames, meta, remap: np.ndarray) -> None:
+    """One row group of a shard's episodes metadata: each episode's frames, and the
+    group's stats as one block, into the sink (the stats of the columns the sink
+    re-numbers are left out)."""
     stats: dict[str, dict[str, np.ndarray]] = {}
-    for k, v in row.items():
+    for k in meta.column_names:
         if k.startswith("stats/"):
             feat, name = k[len("stats/"):].rsplit("/", 1)
-            stats.setdefault(feat, {})[name] = np.asarray(v)
-    row = {**row, "episode_index": ep}
-    sink.add(table, row, stats)
+            if feat not in _GLOBAL:
+                stats.setdefault(feat, {})[name] = fmt.numpy_column(meta.column(k))
+    tasks = meta.column("tasks").to_pylist()
+    where = [meta.column(k).to_pylist() for k in ("data/chunk_index", "data/file_index",
+                                                  "length", "episode_index")]
+    for i, (chunk, file, n, episode) in enumerate(zip(*where, strict=True)):
+        data = frames.take(chunk, file, n, episode)
+        task_index = remap[data.pop("task_index")]
+        sink.add(data, tasks[i], task_index, stats, i)

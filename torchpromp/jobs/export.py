@@ -259,10 +259,8 @@ class OrderedMerge:
             self.metadata, **self.recorder_options)
 
     def _merge_lerobot(self) -> None:
-        if self._threads:  # lerobot's import (2 s: torchvision, datasets) while the
-            from ..io.lerobot_export import _lerobot_utils  # workers start, not later
-
-            _lerobot_utils()
+        if self._threads:  # pyarrow's import (0.3 s) while the workers start, not later
+            import pyarrow.parquet  # noqa: F401
         roots = (d / "lerobot" for d in self._in_order() if shard_episodes(self.model, d))
         first = next(roots, None)
         if first is None:  # a dataset without episodes cannot be loaded: write none
