@@ -1,161 +1,150 @@
-"""The Foxglove JSON schemas of ``io/schemas.py`` against the official definitions, as
-shipped by Foxglove's ``foxglove-schemas-protobuf`` package: field by field (names,
-types, enums, nesting, repetition), and every field of the messages the recorder emits.
-
-Foxglove's JSON encoding writes ``google.protobuf.Timestamp``/``Duration`` as
-``{"sec", "nsec"}`` (its ``time``/``duration``), the rest as the protobuf fields.
+"""The views' protobuf schemas and messages against Foxglove's published definitions
+(the ``foxglove-schemas-protobuf`` package): the descriptor sets stored in the file
+define Foxglove's messages field by field, and every message the recorder emits is
+decoded by Foxglove's own classes into the geometry it was given, with no field
+outside the schema.
 """
 
 from __future__ import annotations
 
-import json
-
 import pytest
 import torch
 
-from torchpromp.io import Recorder
+from torchpromp.io import Recorder, foxglove_descriptors
 from torchpromp.io.schemas import TOPIC_EE_PATH, TOPIC_SCENE, _default_schemas
 
 pytest.importorskip("foxglove_schemas_protobuf")
 from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
+from foxglove_schemas_protobuf.SceneEntityDeletion_pb2 import SceneEntityDeletion
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
-from google.protobuf.descriptor import FieldDescriptor as FD
+from google.protobuf import descriptor_pool, unknown_fields
+from google.protobuf.descriptor_pb2 import FileDescriptorSet
 from mcap.reader import make_reader
 
-_NUMBER = {FD.TYPE_DOUBLE, FD.TYPE_FLOAT}
-_INTEGER = {FD.TYPE_INT32, FD.TYPE_INT64, FD.TYPE_UINT32, FD.TYPE_UINT64, FD.TYPE_FIXED32,
-            FD.TYPE_FIXED64, FD.TYPE_SFIXED32, FD.TYPE_SFIXED64, FD.TYPE_SINT32,
-            FD.TYPE_SINT64}
-_TIME = {"google.protobuf.Timestamp": "time", "google.protobuf.Duration": "duration"}
+F64 = torch.float64
 
 
-def _schema(name: str) -> dict:
-    (data,) = [d for n, enc, d in _default_schemas() if n == name and enc == "jsonschema"]
-    return json.loads(data)
+def _fields(desc) -> list[tuple]:
+    return [(f.name, f.number, f.type, f.is_repeated,
+             f.message_type.full_name if f.message_type else None,
+             f.enum_type.full_name if f.enum_type else None) for f in desc.fields]
 
 
-def _check_field(js: dict, f, where: str, declared_only: list[str]) -> None:
-    """One JSON-schema property against one protobuf field (recursively)."""
-    if f.is_repeated:
-        assert js.get("type") == "array", f"{where}: repeated in Foxglove's schema"
-        items = js["items"]
-        if f.type == FD.TYPE_MESSAGE and "properties" not in items:
-            assert items == {"type": "object"}, where
-            declared_only.append(where)  # declared as an array of objects, never filled
-            return
-        js = items
-    if f.type == FD.TYPE_MESSAGE:
-        _check_message(js, f.message_type, where, declared_only)
-    elif f.type == FD.TYPE_ENUM:
-        # titles are informational: Foxglove's JSON schemas name the enums
-        # foxglove.LineType / SceneEntityDeletionType, protobuf nests them as .Type
-        assert js["title"].endswith("Type"), where
-        assert [(o["title"], o["const"]) for o in js["oneOf"]] == [
-            (v.name, v.number) for v in f.enum_type.values], where
-    elif f.type in _NUMBER:
-        assert js == {"type": "number"}, where
-    elif f.type in _INTEGER:
-        assert js["type"] == "integer", where
-        if f.type in (FD.TYPE_UINT32, FD.TYPE_UINT64, FD.TYPE_FIXED32, FD.TYPE_FIXED64):
-            assert js.get("minimum") == 0, f"{where}: unsigned"
-    elif f.type == FD.TYPE_STRING:
-        assert js == {"type": "string"}, where
-    elif f.type == FD.TYPE_BOOL:
-        assert js == {"type": "boolean"}, where
-    else:  # pragma: no cover - bytes are in no field these schemas spell out
-        raise AssertionError(f"{where}: unexpected protobuf type {f.type}")
+def _messages(desc, seen=None) -> dict:
+    """Every message type reachable from ``desc``, by full name."""
+    seen = {} if seen is None else seen
+    if desc.full_name not in seen:
+        seen[desc.full_name] = desc
+        for f in desc.fields:
+            if f.message_type is not None:
+                _messages(f.message_type, seen)
+    return seen
 
 
-def _check_message(js: dict, desc, where: str, declared_only: list[str]) -> None:
-    assert js["type"] == "object", where
-    if desc.full_name in _TIME:  # Foxglove's JSON time/duration: {sec, nsec}
-        assert js["title"] == _TIME[desc.full_name], where
-        assert sorted(js["properties"]) == ["nsec", "sec"], where
-        assert all(p["type"] == "integer" for p in js["properties"].values()), where
-        assert js["properties"]["nsec"] == {"type": "integer", "minimum": 0,
-                                            "maximum": 999_999_999}, where
-        return
-    assert js.get("title") == desc.full_name, where
-    fields = {f.name: f for f in desc.fields}
-    # the same fields, all required (the recorder writes them all); the stored schema
-    # has sorted keys, so order is not compared
-    assert sorted(js["properties"]) == sorted(fields), where
-    assert sorted(js["required"]) == sorted(fields), where
-    for name, f in fields.items():
-        _check_field(js["properties"][name], f, f"{where}.{name}", declared_only)
+@pytest.mark.parametrize("data,proto", [(foxglove_descriptors.POSES_IN_FRAME, PosesInFrame),
+                                        (foxglove_descriptors.SCENE_UPDATE, SceneUpdate)])
+def test_stored_descriptors_define_foxglove_messages_field_by_field(data, proto):
+    fds = FileDescriptorSet.FromString(data)
+    pool = descriptor_pool.DescriptorPool()
+    for f in fds.file:  # dependencies first, as MCAP readers load them
+        pool.Add(f)
+    name = proto.DESCRIPTOR.full_name
+    mine, ref = _messages(pool.FindMessageTypeByName(name)), _messages(proto.DESCRIPTOR)
+    assert mine.keys() == ref.keys()
+    for k in ref:
+        assert _fields(mine[k]) == _fields(ref[k]), k
+    assert [f.name for f in fds.file][-1] == proto.DESCRIPTOR.file.name
 
 
-@pytest.mark.parametrize("name,proto", [("foxglove.PosesInFrame", PosesInFrame),
-                                        ("foxglove.SceneUpdate", SceneUpdate)])
-def test_json_schema_matches_foxglove_field_by_field(name, proto):
-    declared_only: list[str] = []
-    _check_message(_schema(name), proto.DESCRIPTOR, name, declared_only)
-    if name == "foxglove.SceneUpdate":  # the primitive kinds the recorder never writes
-        assert sorted(p.rsplit(".", 1)[1] for p in declared_only) == [
-            "arrows", "cubes", "models", "texts", "triangles"]
+def test_the_file_declares_the_views_as_foxglove_protobuf():
+    schemas = {n: (enc, d) for n, enc, d in _default_schemas()}
+    assert schemas["foxglove.PosesInFrame"] == ("protobuf", foxglove_descriptors.POSES_IN_FRAME)
+    assert schemas["foxglove.SceneUpdate"] == ("protobuf", foxglove_descriptors.SCENE_UPDATE)
 
 
-def _check_value(value, f, where: str) -> None:
-    if f.is_repeated:
-        assert isinstance(value, list), where
-        for i, v in enumerate(value):
-            _check_scalar_or_message(v, f, f"{where}[{i}]")
-    else:
-        _check_scalar_or_message(value, f, where)
+def _no_unknown_fields(msg, where: str) -> None:
+    assert len(unknown_fields.UnknownFieldSet(msg)) == 0, where
+    for f, v in msg.ListFields():
+        if f.message_type is None:
+            continue
+        for i, m in enumerate(v if f.is_repeated else [v]):
+            _no_unknown_fields(m, f"{where}.{f.name}[{i}]")
 
 
-def _check_scalar_or_message(v, f, where: str) -> None:
-    if f.type == FD.TYPE_MESSAGE:
-        _check_object(v, f.message_type, where)
-    elif f.type == FD.TYPE_ENUM:
-        assert v in [e.number for e in f.enum_type.values], where
-    elif f.type in _NUMBER:
-        assert isinstance(v, int | float) and not isinstance(v, bool), where
-    elif f.type in _INTEGER:
-        assert isinstance(v, int) and not isinstance(v, bool), where
-    elif f.type == FD.TYPE_STRING:
-        assert isinstance(v, str), where
-    elif f.type == FD.TYPE_BOOL:
-        assert isinstance(v, bool), where
+def _read(path) -> list:
+    out = []
+    with open(path, "rb") as f:
+        for schema, channel, msg in make_reader(f).iter_messages(
+                topics=[TOPIC_EE_PATH, TOPIC_SCENE]):
+            assert schema.encoding == channel.message_encoding == "protobuf"
+            m = (PosesInFrame if channel.topic == TOPIC_EE_PATH else SceneUpdate).FromString(
+                msg.data)
+            _no_unknown_fields(m, channel.topic)
+            assert m.timestamp.ToNanoseconds() == msg.log_time if channel.topic == \
+                TOPIC_EE_PATH else m.deletions[0].timestamp.ToNanoseconds() == msg.log_time
+            out.append((channel.topic, m))
+    return out
 
 
-def _check_object(obj: dict, desc, where: str) -> None:
-    """An emitted JSON object: every key a field of the Foxglove message, of its type."""
-    assert isinstance(obj, dict), where
-    if desc.full_name in _TIME:
-        assert set(obj) == {"sec", "nsec"} and 0 <= obj["nsec"] < 10**9, where
-        return
-    fields = {f.name: f for f in desc.fields}
-    assert set(obj) == set(fields), f"{where}: {set(obj) ^ set(fields)}"
-    for k, v in obj.items():
-        _check_value(v, fields[k], f"{where}.{k}")
+def _xyz(v) -> list[float]:
+    return [v.x, v.y, v.z]
 
 
-def test_emitted_messages_use_only_foxglove_fields_with_their_types(tmp_path):
-    path = tmp_path / "r.mcap"
-    t = torch.linspace(0, 1, 8, dtype=torch.float64)
+def test_emitted_messages_decode_with_foxglove_classes_into_the_given_geometry(tmp_path):
+    t = torch.linspace(0, 1, 8, dtype=F64)
     q = torch.stack([t, t**2, -t], -1)
-    with Recorder(path) as rec:
-        rec.write_trajectory(t, q, q, obstacles=torch.tensor([[0.1, 0.2, 0.3]]),
-                             obstacle_radii=torch.tensor([0.05]), ee_path=q,
-                             tube=(q, 0.01 + 0 * q))
+    std = 0.01 + 0.1 * q.abs()
+    obs, radii = torch.tensor([[0.1, 0.2, 0.3]], dtype=F64), torch.tensor([0.05], dtype=F64)
+    with Recorder(path := tmp_path / "r.mcap", frame_id="base") as rec:
+        rec.write_trajectory(t, q, q, obstacles=obs, obstacle_radii=radii, ee_path=q,
+                             tube=(q, std))
         rec.write_trajectory(t, q, q, ee_path=q[:, :2])  # planar: z = 0, no obstacles
+    centres = torch.tensor([[0.1, 0.2], [0.3, 0.1]], dtype=F64)
+    cyl_radii = torch.tensor([0.05, 0.03], dtype=F64)
     with Recorder(path2 := tmp_path / "c.mcap", obstacle_shape="cylinder",
                   obstacle_height=-0.3, obstacle_extent=(-0.05, 0.2)) as rec:
-        rec.write_trajectory(t, q, q, obstacles=torch.tensor([[0.1, 0.2], [0.3, 0.1]]),
-                             obstacle_radii=torch.tensor([0.05, 0.03]), ee_path=q)
-    seen = {TOPIC_EE_PATH: 0, TOPIC_SCENE: 0}
-    kinds = set()
-    for p in (path, path2):
-        with open(p, "rb") as f:
-            for _, channel, msg in make_reader(f).iter_messages(topics=list(seen)):
-                desc = (PosesInFrame if channel.topic == TOPIC_EE_PATH
-                        else SceneUpdate).DESCRIPTOR
-                obj = json.loads(msg.data)
-                _check_object(obj, desc, channel.topic)
-                seen[channel.topic] += 1
-                if channel.topic == TOPIC_SCENE:
-                    kinds |= {k for e in obj["entities"]
-                              for k in ("spheres", "cylinders", "lines") if e[k]}
-    assert kinds == {"spheres", "cylinders", "lines"}
-    assert seen == {TOPIC_EE_PATH: 3, TOPIC_SCENE: 3}
+        rec.write_trajectory(t, q, q, obstacles=centres, obstacle_radii=cyl_radii, ee_path=q)
+    (_, ee0), (_, sc0), (_, ee1), (_, sc1) = _read(path)
+    (_, ee2), (_, sc2) = _read(path2)
+    for ee, want, frame in ((ee0, q, "base"), (ee1, torch.cat([q[:, :2], 0 * q[:, :1]], 1),
+                                               "base"), (ee2, q, "world")):
+        assert ee.frame_id == frame
+        assert [_xyz(p.position) for p in ee.poses] == want.tolist()  # exact doubles
+        assert all([p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w]
+                   == [0, 0, 0, 1] for p in ee.poses)
+    for i, sc in enumerate((sc0, sc1)):  # each scene clears the one before
+        assert [d.type for d in sc.deletions] == [SceneEntityDeletion.ALL]
+        for e in sc.entities:
+            assert e.frame_id == "base" and not e.frame_locked
+            assert e.lifetime.ToNanoseconds() == 0
+            assert [(kv.key, kv.value) for kv in e.metadata] == [("trajectory", str(i))]
+            assert e.timestamp == sc.deletions[0].timestamp
+    obstacles, tube = sc0.entities
+    assert (obstacles.id, tube.id) == ("obstacles", "tube")
+    (sphere,) = obstacles.spheres
+    assert _xyz(sphere.pose.position) == obs[0].tolist()
+    assert _xyz(sphere.size) == [0.1] * 3 and not obstacles.cylinders
+    assert [_xyz(s.pose.position) for s in tube.spheres] == q.tolist()  # <= 40 steps: all
+    assert [_xyz(s.size) for s in tube.spheres] == (4 * std).tolist()
+    (line,) = tube.lines
+    assert [_xyz(p) for p in line.points] == q.tolist() and line.thickness > 0
+    assert all(0 <= c <= 1 for s in tube.spheres for c in (s.color.r, s.color.a))
+    assert [e.id for e in sc1.entities] == []  # nothing to draw
+    (cyl,) = sc2.entities  # centred between bottom and top above the plane's height
+    assert [(_xyz(c.pose.position), _xyz(c.size), c.bottom_scale, c.top_scale)
+            for c in cyl.cylinders] == [
+        ([x, y, -0.3 + (-0.05 + 0.2) / 2], [2 * r, 2 * r, 0.2 - -0.05], 1, 1)
+        for (x, y), r in zip(centres.tolist(), cyl_radii.tolist(), strict=True)]
+    assert [e.id for e in sc2.entities] == ["obstacles"] and not cyl.spheres
+
+
+def test_thinned_tube_keeps_forty_ellipsoids_and_the_last(tmp_path):
+    t = torch.linspace(0, 1, 163, dtype=F64)
+    q = torch.stack([t, t**2, -t], -1)
+    with Recorder(path := tmp_path / "r.mcap") as rec:
+        rec.write_trajectory(t, q, q, tube=(q, 0.01 + 0 * q))
+    ((_, scene),) = _read(path)
+    (tube,) = scene.entities
+    keep = [*range(0, 163, 5), 162]  # every ceil(163 / 40) = 5th step, and the last
+    assert [_xyz(s.pose.position) for s in tube.spheres] == q[keep].tolist()
+    assert len(tube.lines[0].points) == 163

@@ -135,9 +135,15 @@ def test_cylinders_stand_where_the_recipe_says(wam_run):
     o, h = recipe.obstacles, recipe.task_space.height
     rec = read_recording(path)
     scenes = {}
+    pytest.importorskip("foxglove_schemas_protobuf")
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+    from google.protobuf.json_format import MessageToDict
+
     with open(path, "rb") as f:
         for _, _, msg in make_reader(f).iter_messages(topics=[TOPIC_SCENE]):
-            obj = json.loads(msg.data)
+            obj = MessageToDict(SceneUpdate.FromString(msg.data),
+                                preserving_proto_field_name=True,
+                                always_print_fields_with_no_presence=True)
             (ent,) = [e for e in obj["entities"] if e["id"] == "obstacles"]
             scenes[int(ent["metadata"][0]["value"])] = ent
     assert sorted(scenes) == list(range(len(rec)))

@@ -62,7 +62,7 @@ def test_info_and_arrow_schema_are_lerobots(lift, robot):
 
 
 def test_arrow_schema_refuses_what_it_cannot_write():
-    with pytest.raises(ValueError, match="'image'.*shape"):
+    with pytest.raises(ValueError, match=r"'image'.*shape"):
         fmt.arrow_schema({"image": {"dtype": "image", "shape": (3, 8, 8), "names": None}})
 
 

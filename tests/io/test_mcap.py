@@ -398,16 +398,31 @@ def test_json_messages_match_their_declared_schemas(recording):
             assert s["title"] == schema.name
             _validate(json.loads(msg.data), s, s)
             seen.add(schema.name)
-    assert seen == {"foxglove.PosesInFrame", "foxglove.SceneUpdate", "torchpromp.Primitive",
-                    "torchpromp.Trajectory"}
+    assert seen == {"torchpromp.Primitive", "torchpromp.Trajectory"}
+
+
+def _views(path) -> list[dict]:
+    """The ``/ee_path`` and ``/scene`` messages in file order, decoded by Foxglove's
+    published protobuf classes (field names as in the schema)."""
+    pytest.importorskip("foxglove_schemas_protobuf")
+    from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+    from google.protobuf.json_format import MessageToDict
+
+    out = []
+    with open(path, "rb") as f:
+        for _, channel, msg in make_reader(f).iter_messages(topics=[TOPIC_EE_PATH,
+                                                                    TOPIC_SCENE]):
+            cls = PosesInFrame if channel.topic == TOPIC_EE_PATH else SceneUpdate
+            out.append(MessageToDict(cls.FromString(msg.data), preserving_proto_field_name=True,
+                                     always_print_fields_with_no_presence=True))
+    return out
 
 
 def test_foxglove_views_show_the_recorded_geometry(recording):
     path, _ = recording
-    views: dict[str, list] = {TOPIC_EE_PATH: [], TOPIC_SCENE: []}
-    with open(path, "rb") as f:
-        for _, channel, msg in make_reader(f).iter_messages(topics=list(views)):
-            views[channel.topic].append(json.loads(msg.data))
+    decoded = _views(path)
+    views = {TOPIC_EE_PATH: decoded[::2], TOPIC_SCENE: decoded[1::2]}
     for i in range(6):
         src = make(i)
         path_pts = [[p["position"][k] for k in "xyz"] for p in views[TOPIC_EE_PATH][i]["poses"]]
@@ -417,7 +432,7 @@ def test_foxglove_views_show_the_recorded_geometry(recording):
         np.testing.assert_allclose(diam, 2 * src["obstacle_radii"].numpy(), rtol=1e-5)
         size = [[s["size"][k] for k in "xyz"] for s in ents["tube"]["spheres"]]
         np.testing.assert_allclose(size, 4 * src["tube"][1].numpy(), rtol=1e-5, atol=1e-12)
-        assert views[TOPIC_SCENE][i]["deletions"][0]["type"] == 1  # clear the previous one
+        assert views[TOPIC_SCENE][i]["deletions"][0]["type"] == "ALL"  # clear the previous one
 
 
 def test_thinned_views_keep_exact_record_and_last_step(tmp_path):
@@ -427,9 +442,7 @@ def test_thinned_views_keep_exact_record_and_last_step(tmp_path):
     msgs = list(iter_joint_states(path))
     shown = [0, 6, 12, 18, 19]  # and the last step
     assert len(msgs) == 2 * len(shown)
-    with open(path, "rb") as f:
-        views = [json.loads(m.data) for _, _, m in
-                 make_reader(f).iter_messages(topics=[TOPIC_EE_PATH, TOPIC_SCENE])]
+    views = _views(path)
     for i, r in enumerate(rec.trajectories):
         assert_matches_source(r, i)  # the exact record keeps all 20 steps
         for j, k in enumerate(shown):

@@ -53,9 +53,10 @@ def episode_stats(x: np.ndarray) -> dict[str, np.ndarray]:
     out = {"min": lo, "max": hi, "mean": mean, "std": std, "count": count}
     target = np.array([q * n for q in QUANTILES])  # (Q,), Python floats as lerobot's
     k = np.array([math.ceil(c) for c in target]) - 1
-    s = np.sort(x, axis=1)
+    # sorted and compared along a contiguous axis: (E, c, T); exact, so any layout does
+    s = np.sort(x.transpose(0, 2, 1), axis=-1)
     edge = _Edges(lo - 1e-10, hi + 1e-10)  # (E, c) each
-    v = s[:, k]  # (E, Q, c): the target-th values
+    v = s[..., k]  # (E, c, Q): the target-th values
     # idx = #(e[1:B] <= v): the first j in [1, B] with j == B or e[j] > v, less one
     left = np.ones(v.shape, dtype=np.int64)
     right = np.full(v.shape, BINS, dtype=np.int64)
@@ -72,24 +73,24 @@ def episode_stats(x: np.ndarray) -> dict[str, np.ndarray]:
     before = _count_below(s, e_lo).astype(np.float64)  # cumsum[idx - 1]
     upto = np.where(idx <= BINS - 2, _count_below(s, e_hi), n)
     in_bin = upto - before
-    frac = (target[:, None] - before) / np.where(in_bin == 0, 1.0, in_bin)
+    frac = (target - before) / np.where(in_bin == 0, 1.0, in_bin)
     val = e_lo.astype(np.float64) + frac * (e_hi - e_lo).astype(np.float64)
-    qs = np.where((idx == 0) | (in_bin == 0), e_lo, val)  # (E, Q, c)
+    qs = np.where((idx == 0) | (in_bin == 0), e_lo, val)  # (E, c, Q)
     for j, key in enumerate(QUANTILE_KEYS):
-        out[key] = qs[:, j]
+        out[key] = np.ascontiguousarray(qs[..., j])
     return out
 
 
 class _Edges:
-    """``np.linspace(start[i], stop[i], BINS + 1)[j]`` for any ``j (E, Q, c)``, bit for
+    """``np.linspace(start[i], stop[i], BINS + 1)[j]`` for any ``j (E, c, Q)``, bit for
     bit, with ``start``, ``stop (E, c)``: numpy's ``j * step + start`` (its
     ``(j / BINS) * delta + start`` where the step underflows to 0), the last edge
     ``stop``."""
 
     def __init__(self, start: np.ndarray, stop: np.ndarray) -> None:
         self.dt = np.result_type(start, stop, 1.0)
-        self.start, self.stop = start[:, None], stop[:, None]
-        self.delta = np.subtract(stop, start, dtype=self.dt)[:, None]
+        self.start, self.stop = start[..., None], stop[..., None]
+        self.delta = np.subtract(stop, start, dtype=self.dt)[..., None]
         self.step = self.delta / BINS
         self.zero = self.step == 0
 
@@ -103,12 +104,13 @@ class _Edges:
 
 
 def _count_below(s: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """``#(s[e, :, i] < v[e, q, i])`` for sorted ``s (E, T, c)`` and ``v (E, Q, c)``
-    (``np.searchsorted(s, v, side="left")`` per column) -> ``(E, Q, c)``."""
+    """``#(s[e, i] < v[e, i, q])`` for sorted ``s (E, c, T)`` and ``v (E, c, Q)``
+    (``np.searchsorted(s[e, i], v[e, i], side="left")``) -> ``(E, c, Q)``."""
     out = np.empty(v.shape, dtype=np.int64)
-    step = max(1, (1 << 22) // max(1, s[0].size * v.shape[1]))  # bounded temporaries
+    step = max(1, (1 << 22) // max(1, s[0].size * v.shape[-1]))  # bounded temporaries
     for a in range(0, s.shape[0], step):
-        out[a:a + step] = (s[a:a + step, :, None] < v[a:a + step, None]).sum(1)
+        out[a:a + step] = np.count_nonzero(s[a:a + step, :, None] < v[a:a + step, ..., None],
+                                           axis=-1)
     return out
 
 

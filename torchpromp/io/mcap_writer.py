@@ -13,7 +13,6 @@ the very chunks the run's merged file holds, and the merge copies them.
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import os
 import struct
@@ -28,6 +27,7 @@ from torch import Tensor
 
 from ..promp import ProMP
 from .cdr import ChainTransforms, JointStateEncoder, TFMessageEncoder, relative_transforms
+from .foxglove_pb import SceneEncoder, poses_in_frame
 from .mcap_sink import McapSink
 from .schemas import (
     _CHANNELS,
@@ -157,6 +157,7 @@ class Recorder:
         self._chain_tf = None if kinematics is None else ChainTransforms(kinematics)
         self.path = Path(path)
         self.frame_id = str(frame_id)
+        self._scene = SceneEncoder(self.frame_id, _OBSTACLE_RGBA, _TUBE_RGBA, _LINE_RGBA, 0.005)
         self._gap_ns = round(gap * 1e9)
         self._fsync = fsync
         self._names = robot_joint_names
@@ -501,89 +502,54 @@ class Recorder:
         return plan.n_trajectories
 
     # ------------------------------------------------------------- Foxglove views
-    # These messages are for looking at, built from string templates (json.dumps of a
-    # few hundred small dicts costs ~0.5 ms a trajectory) with 6 significant digits;
-    # the exact values are in the trajectory record.
     def _poses_message(self, start: int, ee: Tensor) -> bytes:
-        poses = ",".join(_POSE_TPL % p for p in _rows3(ee))
-        return (f'{{"timestamp":{_stamp(start)},"frame_id":{json.dumps(self.frame_id)},'
-                f'"poses":[{poses}]}}').encode()
+        return poses_in_frame(start, self.frame_id, _xyz3(ee))
 
     def _scene_message(self, start: int, index: int, obs: Tensor | None,
                        radii: Tensor | None, tube: tuple[Tensor, Tensor] | None) -> bytes:
-        stamp = _stamp(start)
-        head = (f'"timestamp":{stamp},"frame_id":{json.dumps(self.frame_id)},'
-                '"lifetime":{"sec":0,"nsec":0},"frame_locked":false,'
-                f'"metadata":[{{"key":"trajectory","value":"{index}"}}],'
-                '"arrows":[],"cubes":[],"triangles":[],"texts":[],"models":[]')
         entities = []
         if obs is not None and obs.shape[1] in (2, 3) and obs.shape[0] > 0:
-            entities.append(f'{{{head},"id":"obstacles",{self._obstacles_json(obs, radii)},'
-                            '"lines":[]}')
+            entities.append(("obstacles", self._obstacles(obs, radii)))
         if tube is not None:
-            mean = _rows3(tube[0])
+            mean = _xyz3(tube[0])
             # the band's ellipsoids overlap at every step: at most _TUBE_SPHERES of them
-            # (and the last) draw the same band for a third of the JSON
+            # (and the last) draw the same band for a third of the bytes
             every = -(-len(mean) // _TUBE_SPHERES)
-            keep = [*range(0, len(mean), every), *([len(mean) - 1] if
-                                                    (len(mean) - 1) % every else [])]
-            two_sd = 4.0 * tube[1].to(torch.float64).abs()[keep]  # +/- 2 std
-            if two_sd.shape[1] == 2:
-                two_sd = torch.cat([two_sd, torch.zeros_like(two_sd[:, :1])], 1)
-            spheres = ",".join(_SPHERE_TPL % (*mean[k], *sz, *_TUBE_RGBA)
-                               for k, sz in zip(keep, two_sd.tolist(), strict=True))
-            points = ",".join(_XYZ_TPL % m for m in mean)
-            line = ('{"type":0,"pose":' + _IDENTITY_POSE + ',"thickness":0.005,'
-                    '"scale_invariant":false,"points":[' + points + '],'
-                    '"color":{"r":0.1,"g":0.2,"b":0.8,"a":1},"colors":[],"indices":[]}')
-            entities.append(f'{{{head},"id":"tube","spheres":[{spheres}],"cylinders":[],'
-                            f'"lines":[{line}]}}')
-        return (f'{{"deletions":[{{"timestamp":{stamp},"type":1,"id":""}}],'
-                f'"entities":[{",".join(entities)}]}}').encode()
+            keep = np.arange(0, len(mean), every)
+            if (len(mean) - 1) % every:
+                keep = np.append(keep, len(mean) - 1)
+            two_sd = 4.0 * np.abs(_xyz3(tube[1]))[keep]  # +/- 2 std (z = 0 when planar)
+            entities.append(("tube", {"spheres": np.concatenate([mean[keep], two_sd], 1),
+                                      "line": mean}))
+        return self._scene.encode(start, index, entities)
 
-
-    def _obstacles_json(self, obs: Tensor, radii: Tensor | None) -> str:
-        """The ``spheres`` and ``cylinders`` fields of the obstacles entity: a vertical
-        cylinder stands from ``z + bottom`` to ``z + top`` (its pose is its centre)."""
+    def _obstacles(self, obs: Tensor, radii: Tensor | None) -> dict[str, np.ndarray]:
+        """The obstacles entity's ``spheres`` or ``cylinders`` ``(O, 6)``: centre and
+        size; a vertical cylinder stands from ``z + bottom`` to ``z + top`` (its pose
+        is its centre)."""
         shape, height, extent = self._obstacle_view
         centres = obs.to(torch.float64).numpy()
         if centres.shape[1] == 2:
             centres = np.concatenate([centres, np.full((centres.shape[0], 1), height)], 1)
-        r = np.full(centres.shape[0], 0.02) if radii is None else \
-            radii.to(torch.float64).numpy()
+        d = 2 * (np.full(centres.shape[0], 0.02) if radii is None else
+                 radii.to(torch.float64).numpy())
         if shape == "sphere":
-            items = ",".join(_SPHERE_TPL % (*c, 2 * ri, 2 * ri, 2 * ri, *_OBSTACLE_RGBA)
-                             for c, ri in zip(centres.tolist(), r.tolist(), strict=True))
-            return f'"spheres":[{items}],"cylinders":[]'
+            return {"spheres": np.stack([*centres.T, d, d, d], 1)}
         bottom, top = extent
-        items = ",".join(_CYLINDER_TPL % (x, y, z + (bottom + top) / 2, 2 * ri, 2 * ri,
-                                          top - bottom, *_OBSTACLE_RGBA)
-                         for (x, y, z), ri in zip(centres.tolist(), r.tolist(), strict=True))
-        return f'"spheres":[],"cylinders":[{items}]'
+        x, y, z = centres.T
+        return {"cylinders": np.stack([x, y, z + (bottom + top) / 2, d, d,
+                                       np.full_like(d, top - bottom)], 1)}
 
 
-_XYZ_TPL = '{"x":%.6g,"y":%.6g,"z":%.6g}'
-_IDENTITY_POSE = '{"position":{"x":0,"y":0,"z":0},"orientation":{"x":0,"y":0,"z":0,"w":1}}'
-_POSE_TPL = '{"position":' + _XYZ_TPL + ',"orientation":{"x":0,"y":0,"z":0,"w":1}}'
-_SPHERE_TPL = ('{"pose":{"position":' + _XYZ_TPL + ',"orientation":{"x":0,"y":0,"z":0,"w":1}},'
-               '"size":' + _XYZ_TPL + ',"color":{"r":%.3g,"g":%.3g,"b":%.3g,"a":%.3g}}')
-# obstacles to 1e-9 m: few numbers, and a test reads them back against the recipe
-_CYLINDER_TPL = ('{"pose":{"position":{"x":%.12g,"y":%.12g,"z":%.12g},'
-                 '"orientation":{"x":0,"y":0,"z":0,"w":1}},'
-                 '"size":{"x":%.12g,"y":%.12g,"z":%.12g},"bottom_scale":1,"top_scale":1,'
-                 '"color":{"r":%.3g,"g":%.3g,"b":%.3g,"a":%.3g}}')
 _OBSTACLE_RGBA = (0.85, 0.2, 0.2, 0.8)
 _TUBE_RGBA = (0.2, 0.4, 0.9, 0.15)
+_LINE_RGBA = (0.1, 0.2, 0.8, 1.0)
 _TUBE_SPHERES = 40
 
 
-def _stamp(ns: int) -> str:
-    return f'{{"sec":{ns // 1_000_000_000},"nsec":{ns % 1_000_000_000}}}'
-
-
-def _rows3(x: Tensor) -> list[tuple[float, float, float]]:
-    """``(N, 2|3)`` -> N ``(x, y, z)`` tuples (``z = 0`` for planar points)."""
+def _xyz3(x: Tensor) -> np.ndarray:
+    """``(N, 2|3)`` -> ``(N, 3)`` float64 (``z = 0`` for planar points)."""
     a = x.to(torch.float64).numpy()
     if a.shape[1] == 2:
         a = np.concatenate([a, np.zeros((a.shape[0], 1))], axis=1)
-    return [tuple(r) for r in a.tolist()]
+    return a

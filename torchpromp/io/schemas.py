@@ -1,8 +1,10 @@
 """The torchpromp MCAP format: topics, message schemas, exact tensor encoding and
 the records a recording reads back into.
 
-The Foxglove schemas (``foxglove.PosesInFrame``, ``foxglove.SceneUpdate``) are JSON
-Schema translations of the official definitions, checked field by field in the tests.
+The views ``/ee_path`` (``foxglove.PosesInFrame``) and ``/scene``
+(``foxglove.SceneUpdate``) are protobuf messages with Foxglove's own schemas
+(:mod:`torchpromp.io.foxglove_descriptors`, checked field by field against Foxglove's
+published package in the tests); torchpromp's own records are JSON with a JSON Schema.
 """
 
 from __future__ import annotations
@@ -20,9 +22,10 @@ from torch import Tensor
 
 from ..basis import GaussianBasis
 from ..promp import ProMP
+from . import foxglove_descriptors
 from .cdr import JOINT_STATE_MSGDEF, TF_MESSAGE_MSGDEF
 
-FORMAT_VERSION = "1"
+FORMAT_VERSION = "2"  # 2: the views in protobuf (1: in JSON)
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 TOPIC_JOINT_STATES = "/joint_states"
@@ -49,68 +52,6 @@ def _obj(title: str | None, props: dict, required: Sequence[str] | None = None) 
     if title:
         out = {"title": title, **out}
     return out
-
-
-def _num() -> dict:
-    return {"type": "number"}
-
-
-def _xyz(title: str) -> dict:
-    return _obj(title, {"x": _num(), "y": _num(), "z": _num()})
-
-
-_TIME = {"type": "object", "title": "time", "properties": {
-    "sec": {"type": "integer", "minimum": 0},
-    "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}}
-_DURATION = {"type": "object", "title": "duration", "properties": {
-    "sec": {"type": "integer"}, "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}}
-_QUAT = _obj("foxglove.Quaternion", {"x": _num(), "y": _num(), "z": _num(), "w": _num()})
-_POSE = _obj("foxglove.Pose", {"position": _xyz("foxglove.Vector3"), "orientation": _QUAT})
-_COLOR = _obj("foxglove.Color", {"r": _num(), "g": _num(), "b": _num(), "a": _num()})
-
-
-def _poses_in_frame_schema() -> dict:
-    """JSON Schema of ``foxglove.PosesInFrame`` (field names and types as Foxglove's)."""
-    return {"title": "foxglove.PosesInFrame",
-            **_obj(None, {"timestamp": _TIME, "frame_id": {"type": "string"},
-                          "poses": {"type": "array", "items": _POSE}})}
-
-
-def _scene_update_schema() -> dict:
-    """JSON Schema of ``foxglove.SceneUpdate``: Foxglove's fields; the primitive kinds this
-    recorder writes (spheres, cylinders, lines) are spelled out, the others are declared
-    arrays."""
-    sphere = _obj("foxglove.SpherePrimitive", {"pose": _POSE, "size": _xyz("foxglove.Vector3"),
-                                               "color": _COLOR})
-    cylinder = _obj("foxglove.CylinderPrimitive", {
-        "pose": _POSE, "size": _xyz("foxglove.Vector3"), "bottom_scale": _num(),
-        "top_scale": _num(), "color": _COLOR})
-    line = _obj("foxglove.LinePrimitive", {
-        "type": {"title": "foxglove.LineType", "oneOf": [
-            {"title": "LINE_STRIP", "const": 0}, {"title": "LINE_LOOP", "const": 1},
-            {"title": "LINE_LIST", "const": 2}]},
-        "pose": _POSE, "thickness": _num(), "scale_invariant": {"type": "boolean"},
-        "points": {"type": "array", "items": _xyz("foxglove.Point3")},
-        "color": _COLOR, "colors": {"type": "array", "items": _COLOR},
-        "indices": {"type": "array", "items": {"type": "integer", "minimum": 0}}})
-    other = {"type": "array", "items": {"type": "object"}}
-    entity = _obj("foxglove.SceneEntity", {
-        "timestamp": _TIME, "frame_id": {"type": "string"}, "id": {"type": "string"},
-        "lifetime": _DURATION, "frame_locked": {"type": "boolean"},
-        "metadata": {"type": "array", "items": _obj("foxglove.KeyValuePair", {
-            "key": {"type": "string"}, "value": {"type": "string"}})},
-        "arrows": other, "cubes": other, "spheres": {"type": "array", "items": sphere},
-        "cylinders": {"type": "array", "items": cylinder},
-        "lines": {"type": "array", "items": line},
-        "triangles": other, "texts": other, "models": other})
-    deletion = _obj("foxglove.SceneEntityDeletion", {
-        "timestamp": _TIME,
-        "type": {"title": "foxglove.SceneEntityDeletionType", "oneOf": [
-            {"title": "MATCHING_ID", "const": 0}, {"title": "ALL", "const": 1}]},
-        "id": {"type": "string"}})
-    return {"title": "foxglove.SceneUpdate",
-            **_obj(None, {"deletions": {"type": "array", "items": deletion},
-                          "entities": {"type": "array", "items": entity}})}
 
 
 _TENSOR_SCHEMA = {
@@ -222,8 +163,8 @@ _CHANNELS: list[tuple[str, str, int]] = [  # (topic, message encoding, schema in
     (TOPIC_PRIMITIVE, "json", 1),
     (TOPIC_TRAJECTORY, "json", 2),
     (TOPIC_JOINT_STATES, "cdr", 3),
-    (TOPIC_EE_PATH, "json", 4),
-    (TOPIC_SCENE, "json", 5),
+    (TOPIC_EE_PATH, "protobuf", 4),
+    (TOPIC_SCENE, "protobuf", 5),
 ]
 # schema ids (1-based positions in _default_schemas) of the optional channels
 SCHEMA_STRING, SCHEMA_TF = 6, 7
@@ -237,8 +178,8 @@ def _default_schemas() -> list[tuple[str, str, bytes]]:
             ("torchpromp.Primitive", "jsonschema", _json_bytes(_primitive_schema())),
             ("torchpromp.Trajectory", "jsonschema", _json_bytes(_trajectory_schema())),
             ("sensor_msgs/msg/JointState", "ros2msg", JOINT_STATE_MSGDEF.encode()),
-            ("foxglove.PosesInFrame", "jsonschema", _json_bytes(_poses_in_frame_schema())),
-            ("foxglove.SceneUpdate", "jsonschema", _json_bytes(_scene_update_schema())),
+            ("foxglove.PosesInFrame", "protobuf", foxglove_descriptors.POSES_IN_FRAME),
+            ("foxglove.SceneUpdate", "protobuf", foxglove_descriptors.SCENE_UPDATE),
             ("std_msgs/msg/String", "ros2msg", b"string data"),
             ("tf2_msgs/msg/TFMessage", "ros2msg", TF_MESSAGE_MSGDEF.encode()),
         ])
