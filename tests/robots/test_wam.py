@@ -174,6 +174,69 @@ def test_wam_link_points_lie_on_the_skeleton_segments(kin):
     np.testing.assert_allclose(x[:, 8], wrist + 0.5 * (flange - wrist), atol=1e-14)
 
 
+def test_urdf_visuals_are_the_clearance_envelope_and_move_with_the_links(kin):
+    """Foxglove draws the shipped URDF's visuals: a cylinder per skeleton segment, of
+    that segment's radius in WAM7_LINK_RADII, from one DH joint to the next, and a
+    sphere at each end; checked at random postures against the DH product (poses of
+    the link frames from the chain, rpy from scipy's extrinsic x-y-z rotation)."""
+    from pytorch_kinematics.urdf_parser_py.urdf import URDF
+    from scipy.spatial.transform import Rotation
+
+    from torchpromp.robots import WAM7_LINK_RADII
+
+    robot = URDF.from_xml_string(wam7_urdf())
+    q = random_q(20, seed=5)
+    frames = dict(zip(kin.frame_names, kin.frame_poses(q).unbind(1), strict=True))
+    ref = dh_frames(q.numpy())
+    ends = [np.zeros((20, 3)), ref[:, 2, :3, 3], ref[:, 4, :3, 3], ref[:, 6, :3, 3]]
+    for k, (link, r) in enumerate(zip(("wam_link3", "wam_link4", "wam_link7"),
+                                      WAM7_LINK_RADII, strict=True)):
+        visuals = robot.link_map[link].visuals
+        cyl = [v for v in visuals if type(v.geometry).__name__ == "Cylinder"]
+        spheres = [v for v in visuals if type(v.geometry).__name__ == "Sphere"]
+        assert len(cyl) == 1 and all(v.geometry.radius == r for v in cyl + spheres), link
+        local = np.eye(4)
+        local[:3, :3] = Rotation.from_euler("xyz", cyl[0].origin.rpy).as_matrix()
+        local[:3, 3] = cyl[0].origin.xyz
+        pose = frames[link].numpy() @ local
+        half = cyl[0].geometry.length / 2
+        for sign, want in ((-1, ends[k]), (1, ends[k + 1])):
+            np.testing.assert_allclose(pose[:, :3, 3] + sign * half * pose[:, :3, 2], want,
+                                       atol=1e-12, err_msg=link)
+        centres = [frames[link].numpy()[:, :3, :3] @ np.array(v.origin.xyz)
+                   + frames[link].numpy()[:, :3, 3] for v in spheres]
+        for c in centres:  # every sphere sits on one of the segment's ends
+            assert any(np.allclose(c, e, atol=1e-12) for e in ends[k:k + 2]), link
+    assert sum(len(link.visuals) for link in robot.links) == 3 + 2 + 2
+
+
+def test_urdf_visuals_leave_pytorch_kinematics_fk_unchanged():
+    """The chain parsed by pytorch-kinematics from the shipped URDF and from the same
+    URDF without its visuals: the same frames, bit for bit."""
+    import re
+
+    from torchpromp.robots.wam import load_serial_chain
+
+    bare = re.sub(r"<visual>.*?</visual>", "", wam7_urdf(), flags=re.S)
+    assert "<visual>" not in bare and "<visual>" in wam7_urdf()
+    q = random_q(50, seed=6)
+    for end, n in (("wam_flange", 7), ("wam_link4", 4)):
+        for build in (load_serial_chain, pk.build_serial_chain_from_urdf):  # ours, pk's own
+            a = build(wam7_urdf(), end).to(dtype=torch.float64).forward_kinematics(
+                q[:, :n], end_only=False)
+            c = build(bare, end).to(dtype=torch.float64).forward_kinematics(
+                q[:, :n], end_only=False)
+            assert a.keys() == c.keys()
+            for k in a:
+                assert torch.equal(a[k].get_matrix(), c[k].get_matrix()), (build, k)
+    # pytorch-kinematics reads the links' (first) visuals: the segments' cylinders
+    b = pk.build_serial_chain_from_urdf(wam7_urdf(), "wam_flange")
+    seen = {n: [(v.geom_type, v.geom_param[0]) for v in b.find_frame(n).link.visuals]
+            for n in ("wam_link3", "wam_link4", "wam_link7")}
+    assert seen == {"wam_link3": [("cylinder", 0.06)], "wam_link4": [("cylinder", 0.045)],
+                    "wam_link7": [("cylinder", 0.045)]}
+
+
 # ------------------------------------------------------------- Jacobians
 def _fd(f, q: torch.Tensor, h: float = 1e-6) -> torch.Tensor:
     """Central differences of ``f: (7,) -> (*out)`` -> ``(*out, 7)``."""

@@ -2,7 +2,14 @@
 <!--
   7-DoF Barrett WAM arm: kinematic model written from Barrett's published
   standard Denavit-Hartenberg table (T_i = Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i)),
-  for torchpromp. Kinematics only: no meshes, inertias or collision geometry.
+  for torchpromp. No meshes, inertias or collision geometry. The visual geometry
+  is the envelope the job keeps clear of obstacles (robots.WAM7_LINK_RADII around
+  the skeleton of robots.wam7_link_points): a cylinder per segment, upper arm
+  (wam_link3, shoulder -> elbow, radius 0.06), forearm (wam_link4, elbow -> wrist
+  centre, 0.045) and hand (wam_link7, wrist centre -> flange, 0.045), and a sphere
+  of the segment's radius at each of its ends, so that Foxglove draws the arm the
+  clearance is measured on. Each cylinder's <origin> is its segment's midpoint,
+  its z axis along the segment (rpy from the segment's direction).
 
   Mapping from DH to URDF: the URDF joint i rotates about the z axis of its
   child link frame; its <origin> is the fixed part of the previous DH row,
@@ -38,11 +45,57 @@
   <link name="wam_shoulder"/>
   <link name="wam_link1"/>
   <link name="wam_link2"/>
-  <link name="wam_link3"/>
-  <link name="wam_link4"/>
+  <material name="wam_envelope"><color rgba="0.72 0.74 0.78 1"/></material>
+  <material name="wam_joint"><color rgba="0.35 0.37 0.42 1"/></material>
+  <link name="wam_link3">
+    <!-- upper arm: (0, 0, 0) -> elbow (a3, 0, d3) = (0.045, 0, 0.55); length
+         hypot(0.045, 0.55), tilted atan2(0.045, 0.55) about y -->
+    <visual>
+      <origin xyz="0.0225 0 0.275" rpy="0 0.08163634212907003 0"/>
+      <geometry><cylinder radius="0.06" length="0.551837838499681"/></geometry>
+      <material name="wam_envelope"/>
+    </visual>
+    <visual>
+      <origin xyz="0 0 0" rpy="0 0 0"/>
+      <geometry><sphere radius="0.06"/></geometry>
+      <material name="wam_joint"/>
+    </visual>
+    <visual>
+      <origin xyz="0.045 0 0.55" rpy="0 0 0"/>
+      <geometry><sphere radius="0.06"/></geometry>
+      <material name="wam_joint"/>
+    </visual>
+  </link>
+  <link name="wam_link4">
+    <!-- forearm: elbow (0, 0, 0) -> wrist centre (a4, -d5, 0) = (-0.045, -0.3, 0);
+         length hypot(0.045, 0.3), z turned into the x-y plane (pitch pi/2), then
+         to atan2(-0.3, -0.045) about z -->
+    <visual>
+      <origin xyz="-0.0225 -0.15 0" rpy="0 1.5707963267948966 -1.719686274404394"/>
+      <geometry><cylinder radius="0.045" length="0.30335622624235026"/></geometry>
+      <material name="wam_envelope"/>
+    </visual>
+    <visual>
+      <origin xyz="-0.045 -0.3 0" rpy="0 0 0"/>
+      <geometry><sphere radius="0.045"/></geometry>
+      <material name="wam_joint"/>
+    </visual>
+  </link>
   <link name="wam_link5"/>
   <link name="wam_link6"/>
-  <link name="wam_link7"/>
+  <link name="wam_link7">
+    <!-- hand: wrist centre (0, 0, 0) -> flange (0, 0, d7) = (0, 0, 0.06) -->
+    <visual>
+      <origin xyz="0 0 0.03" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.045" length="0.06"/></geometry>
+      <material name="wam_envelope"/>
+    </visual>
+    <visual>
+      <origin xyz="0 0 0.06" rpy="0 0 0"/>
+      <geometry><sphere radius="0.045"/></geometry>
+      <material name="wam_joint"/>
+    </visual>
+  </link>
   <link name="wam_flange"/>
 
   <joint name="wam_base_joint" type="fixed">
