@@ -95,6 +95,33 @@ def test_chain_transforms_equal_the_forward_kinematics(seed, base):
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
 
 
+_SLIDER = """<robot name="slider">
+  <link name="base"/><link name="carriage"/><link name="arm"/><link name="tip"/>
+  <joint name="slide" type="prismatic"><parent link="base"/><child link="carriage"/>
+    <origin xyz="0.1 0.2 0.3" rpy="0.3 -0.2 0.1"/><axis xyz="0.6 0 0.8"/>
+    <limit lower="-1" upper="1" effort="1" velocity="1"/></joint>
+  <joint name="turn" type="revolute"><parent link="carriage"/><child link="arm"/>
+    <origin xyz="0 0.5 0" rpy="1.2 0 0"/><axis xyz="0 1 0"/>
+    <limit lower="-3" upper="3" effort="1" velocity="1"/></joint>
+  <joint name="fixed" type="fixed"><parent link="arm"/><child link="tip"/>
+    <origin xyz="0.2 0 0.1" rpy="0 0.4 0"/></joint>
+</robot>"""
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_chain_transforms_of_a_prismatic_chain_equal_the_forward_kinematics(seed):
+    from torchpromp.robots.kinematics import Kinematics
+    from torchpromp.robots.wam import load_serial_chain
+
+    kin = Kinematics(load_serial_chain(_SLIDER, "tip"))
+    g = torch.Generator().manual_seed(seed)
+    q = 2 * torch.rand(30, 2, generator=g, dtype=F64) - 1
+    got = ChainTransforms(kin).relative(q.numpy())
+    ref = relative_transforms(kin.frame_poses(q).numpy())
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
+
+
 # ----------------------------------------------------------- a run read back
 def _compose(tf_msg) -> dict[str, np.ndarray]:
     """Root-frame poses of every child frame of a decoded TFMessage, by walking

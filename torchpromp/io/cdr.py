@@ -133,6 +133,9 @@ class TFMessageEncoder:
             self._pose.append(tpl.mark(7 * 8, 8))  # translation xyz, rotation xyzw
         self._template = tpl.bytes()
         self.size = self._template.size
+        # the byte offsets of each transform's stamp (8) and pose (56), in that order
+        self._where = np.concatenate([np.r_[a:a + 8, b:b + 56]
+                                      for a, b in zip(self._stamp, self._pose, strict=True)])
 
     def encode(self, stamps_ns: np.ndarray, rel: np.ndarray) -> np.ndarray:
         """``stamps_ns (T,)``, ``rel (T, F-1, 7)`` each frame in its parent's (translation
@@ -142,11 +145,12 @@ class TFMessageEncoder:
         if f != len(self.frames) - 1 or rel.shape[2] != 7:
             raise ValueError(f"rel must have shape (T, {len(self.frames) - 1}, 7) for the "
                              f"chain {self.frames}, got {rel.shape}")
+        # every transform's numbers, stamp then pose, as bytes: one scatter into the rows
+        vals = np.empty((n, f, 64), dtype=np.uint8)
+        vals[:, :, :8] = _stamps(stamps_ns).view(np.uint8)[:, None]
+        vals[:, :, 8:] = np.ascontiguousarray(rel, dtype="<f8").view(np.uint8)
         buf = _fill(self._template, n)
-        stamp = _stamps(stamps_ns)
-        for j in range(f):  # a few joints; every row at once
-            _put(buf, self._stamp[j], stamp)
-            _put(buf, self._pose[j], rel[:, j].astype("<f8"))
+        buf[:, self._where] = vals.reshape(n, -1)
         return buf
 
 
@@ -183,27 +187,32 @@ class ChainTransforms:
         axes = chain.axes.detach().to("cpu", torch.float64).numpy()
         self._rev = [(j, d) for j, (d, k) in enumerate(zip(dof, kind, strict=True)) if k == 1]
         self._pri = [(j, d) for j, (d, k) in enumerate(zip(dof, kind, strict=True)) if k == 2]
-        self._rev_axes = np.array([axes[d] for _, d in self._rev]).reshape(-1, 3)
+        rev_axes = np.array([axes[d] for _, d in self._rev]).reshape(-1, 3)
         self._pri_axes = np.array([axes[d] for _, d in self._pri]).reshape(-1, 3)
+        self._rev_frame = [j for j, _ in self._rev]
+        self._rev_dof = [d for _, d in self._rev]
+        base_rev = self._q0[self._rev_frame]  # (J, 4)
+        self._rev_sin = _quat_mul(base_rev, np.concatenate(
+            [rev_axes, np.zeros((len(self._rev), 1))], -1))
+        self._rev_cos = base_rev
 
     def relative(self, q: np.ndarray) -> np.ndarray:
         """``q (T, n)`` -> ``(T, F-1, 7)``: translation xyz and quaternion xyzw (``w >= 0``)
         of every frame in its parent's."""
         n = q.shape[0]
-        trans = np.broadcast_to(self._t0, (n, *self._t0.shape)).copy()
-        quat = np.broadcast_to(self._q0, (n, *self._q0.shape)).copy()
+        out = np.empty((n, *self._t0.shape[:1], 7))
+        out[:, :, :3] = self._t0
+        out[:, :, 3:] = self._q0
         if self._rev:
-            j, d = (list(x) for x in zip(*self._rev, strict=True))
-            half = q[:, d] / 2  # (T, J)
-            motion = np.concatenate([self._rev_axes * np.sin(half)[..., None],
-                                     np.cos(half)[..., None]], -1)  # (T, J, 4)
-            quat[:, j] = _quat_mul(quat[:, j], motion)
+            # q0 (axis sin(h), cos(h)) = sin(h) (q0 (axis, 0)) + cos(h) q0: two constants
+            half = q[:, self._rev_dof] / 2  # (T, J)
+            quat = (np.sin(half)[..., None] * self._rev_sin
+                    + np.cos(half)[..., None] * self._rev_cos)
+            out[:, self._rev_frame, 3:] = quat * np.where(quat[..., 3:] < 0, -1.0, 1.0)
         if self._pri:
             j, d = (list(x) for x in zip(*self._pri, strict=True))
-            rot = _quat_rotate(quat[:, j], self._pri_axes * q[:, d][..., None])
-            trans[:, j] += rot
-        quat = np.where(quat[..., 3:4] < 0, -quat, quat)
-        return np.concatenate([trans, quat], -1)
+            out[:, j, :3] += _quat_rotate(out[:, j, 3:], self._pri_axes * q[:, d][..., None])
+        return out
 
 
 def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -436,24 +436,31 @@ class Recorder:
         steps = np.arange(0, n_t, self._every)  # what the views show
         if steps[-1] != n_t - 1:
             steps = np.append(steps, n_t - 1)
-        joints = self._encoder.encode(stamps[steps], q.to(torch.float64).numpy()[steps],
-                                      qd.to(torch.float64).numpy()[steps])
+        if steps.size == n_t:  # every step: no copies
+            def shown(x):
+                return x
+        else:
+            sel = torch.from_numpy(steps)
+
+            def shown(x):
+                return x[steps] if isinstance(x, np.ndarray) else x[sel]
+        q64 = shown(q.to(torch.float64).numpy())
+        view_stamps = shown(stamps)
+        joints = self._encoder.encode(view_stamps, q64, shown(qd.to(torch.float64).numpy()))
         tf = None
         if self._tf is not None:
-            tf_rel = self._chain_tf.relative(q.to(torch.float64).numpy()[steps]) \
-                if tf_rel is None else tf_rel[steps]
-            tf = self._tf.encode(stamps[steps], tf_rel)
-        sel = torch.from_numpy(steps)
-        ee_msg = None if ee is None else self._poses_message(start, ee[sel])
+            tf_rel = self._chain_tf.relative(q64) if tf_rel is None else shown(tf_rel)
+            tf = self._tf.encode(view_stamps, tf_rel)
+        ee_msg = None if ee is None else self._poses_message(start, shown(ee))
         scene_msg = self._scene_message(start, index, obs, radii, None if tube_t is None
-                                        else (tube_t[0][sel], tube_t[1][sel]))
+                                        else (shown(tube_t[0]), shown(tube_t[1])))
 
         # Every payload is built: from here on nothing can fail half-way through.
         sink = self._sink
         self._write_pending(start)
-        sink.add_batch(TOPIC_JOINT_STATES, stamps[steps], steps, joints)
+        sink.add_batch(TOPIC_JOINT_STATES, view_stamps, steps, joints)
         if tf is not None:
-            sink.add_batch(TOPIC_TF, stamps[steps], steps, tf)
+            sink.add_batch(TOPIC_TF, view_stamps, steps, tf)
         if ee_msg is not None:
             sink.add(TOPIC_EE_PATH, start, ee_msg, index)
         sink.add(TOPIC_SCENE, start, scene_msg, index)
