@@ -7,9 +7,12 @@ One MCAP file per generation run; every trajectory becomes one chunk, with messa
 
 - ``/joint_states``: ``sensor_msgs/msg/JointState`` (ROS 2 ``ros2msg`` schema, CDR), one
   message per time step: what Foxglove's URDF layer and ROS tools play;
-- ``/ee_path``: ``foxglove.PosesInFrame`` (JSON Schema), the end-effector path;
-- ``/scene``: ``foxglove.SceneUpdate`` (JSON Schema), obstacles as spheres and the mean
-  +/- 2 sigma tube as a line with ellipsoids;
+- ``/tf``: ``tf2_msgs/msg/TFMessage`` (CDR), every link in its parent's frame, each
+  step (with a robot's kinematics), so Foxglove moves the URDF on ``/robot_description``;
+- ``/ee_path``: ``foxglove.PosesInFrame`` (protobuf, Foxglove's own schema), the
+  end-effector path;
+- ``/scene``: ``foxglove.SceneUpdate`` (protobuf), obstacles as spheres or vertical
+  cylinders and the mean +/- 2 sigma tube as a line with ellipsoids;
 - ``/torchpromp/primitive``: ``torchpromp.Primitive`` (JSON Schema), each distinct
   primitive once (weight mean and covariance, basis, duration, noise), in the chunk of
   the first trajectory that follows it;
@@ -30,11 +33,13 @@ so a killed writer loses at most the trajectory in progress. Such a file has no 
 keeps every trajectory whose commit record arrived intact (chunk CRCs checked), and can
 rewrite it as a valid, indexed file (byte-identical to what a clean run that stopped
 there would have written).
-LeRobot datasets (imported on use: lerobot is an optional dependency):
-:mod:`torchpromp.io.lerobot` reads them and fits ProMPs from them,
-:mod:`torchpromp.io.lerobot_export` writes them (``LeRobotWriter``, ``export_lerobot``),
-:mod:`torchpromp.io.lerobot_merge` merges per-shard datasets by streaming
-(``merge_lerobot``).
+LeRobot datasets: :mod:`torchpromp.io.lerobot` reads them through lerobot (an optional
+dependency, imported on use) and fits ProMPs from them;
+:mod:`torchpromp.io.lerobot_export` writes them (``LeRobotWriter``, ``export_lerobot``)
+and :mod:`torchpromp.io.lerobot_merge` merges per-shard datasets by streaming
+(``merge_lerobot``), both with pyarrow alone (:mod:`torchpromp.io.lerobot_format` and
+:mod:`torchpromp.io.lerobot_stats` restate the pieces of lerobot's format and
+statistics they need).
 """
 
 from .mcap_reader import iter_joint_states, read_recording, summarize
