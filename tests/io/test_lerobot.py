@@ -229,6 +229,68 @@ def test_loading_a_missing_dataset_fails_without_the_hub(tmp_path):
         lio.load_episodes(tmp_path / "nothing", REPO)
 
 
+def _page_flips(path) -> list[int]:
+    """A byte offset in the middle of each column chunk of a parquet file (in one of its
+    pages: dictionary or data, payload or header)."""
+    import pyarrow.parquet as pq
+
+    md = pq.ParquetFile(path).metadata
+    out = []
+    for g in range(md.num_row_groups):
+        for c in range(md.num_columns):
+            col = md.row_group(g).column(c)
+            start = col.dictionary_page_offset or col.data_page_offset
+            out.append(start + col.total_compressed_size // 2)
+    return out
+
+
+def test_a_flipped_bit_in_any_page_is_an_error_naming_the_file_never_other_numbers(
+        exported, tmp_path):
+    """The export writes a CRC in every parquet page and the readers check it: a bit
+    flipped anywhere in a page gives the clean numbers or an error naming the dataset
+    and the file. Oracle: the same flips read by pyarrow without the check, some of
+    which return other numbers with no error."""
+    import shutil
+
+    import pyarrow.parquet as pq
+
+    clean = lio.load_episodes(exported["root"], REPO, key="action")
+    root = tmp_path / "ds"
+    shutil.copytree(exported["root"], root)
+    # every column of the data and the tasks, every 4th of the episodes' (stats) columns
+    files = [(next(root.glob("data/*/*.parquet")), 1),
+             (next(root.glob("meta/episodes/*/*.parquet")), 4),
+             (root / "meta" / "tasks.parquet", 1)]
+    silent = caught = 0
+    for path, step in files:
+        good = path.read_bytes()
+        want = pq.read_table(path)
+        for offset in _page_flips(path)[::step]:
+            bad = bytearray(good)
+            bad[offset] ^= 0x04
+            path.write_bytes(bytes(bad))
+            try:  # what a reader without page checksums gets
+                other = not pq.read_table(path).equals(want)
+            except (OSError, ValueError):
+                other = False
+            try:
+                got = lio.load_episodes(root, REPO, key="action")
+            except ValueError as exc:
+                msg = str(exc)
+                assert str(root) in msg and str(path.relative_to(root)) in msg, msg
+                assert "\n" not in msg
+                assert lio.count_episodes(root, REPO) is None
+                caught += 1
+            else:  # a flip that changes no value (e.g. a page header's statistics)
+                assert not other, (path.name, offset)
+                for (t0, y0), (t1, y1) in zip(clean, got, strict=True):
+                    assert torch.equal(t0, t1) and torch.equal(y0, y1), (path.name, offset)
+            silent += other
+        path.write_bytes(good)
+    assert silent > 0 and caught >= silent  # the check is what stopped the silent ones
+    assert lio.load_episodes(root, REPO, key="action")[3][1].equal(clean[3][1])
+
+
 def test_fitted_promp_reproduces_the_generating_mean(exported):
     promp, t, w = exported["promp"], exported["t"], exported["w"]
     # phase grid on the frames: no interpolation, so the fit sees the samples exactly

@@ -41,6 +41,7 @@ from .lerobot_export import (
     lerobot_features,
 )
 from .lerobot_merge import merge_lerobot
+from .parquet_pages import verify_parquet
 
 __all__ = [
     "ACTION_KEY",
@@ -104,6 +105,7 @@ def _open(root: str | Path, repo_id: str, episodes: Sequence[int] | None = None)
         if not any(root.glob(rel)):
             raise FileNotFoundError(f"the LeRobot dataset at {root} is incomplete ({rel} is "
                                     "missing)")
+    _verify_pages(root)
     lerobot_dataset = _lerobot_dataset()
     try:
         return lerobot_dataset(repo_id, root=root, episodes=None if episodes is None else
@@ -114,9 +116,29 @@ def _open(root: str | Path, repo_id: str, episodes: Sequence[int] | None = None)
         inner = exc  # the root cause (datasets wraps pyarrow's ArrowInvalid)
         for _ in range(5):
             inner = inner.__cause__ or inner.__context__ or inner
-        cause = (str(inner).strip().splitlines() or [type(inner).__name__])[0][:160]
         raise ValueError(f"the LeRobot dataset at {root} cannot be read (damaged or "
-                         f"truncated: {type(inner).__name__}: {cause})") from exc
+                         f"truncated: {type(inner).__name__}: {_first_line(inner)})") from exc
+
+
+def _first_line(exc: BaseException) -> str:
+    """An error's message, one line of at most 160 characters (its type if empty)."""
+    return (str(exc).strip().splitlines() or [type(exc).__name__])[0][:160]
+
+
+def _verify_pages(root: Path) -> None:
+    """Every page of the dataset's parquet files read once, checking its CRC (lerobot
+    reads without, so a flipped bit in a page would be other numbers): a damaged file
+    is a ValueError naming it."""
+    import pyarrow as pa
+
+    for path in sorted([*root.glob("data/*/*.parquet"), *root.glob("meta/episodes/*/*.parquet"),
+                        root / "meta" / "tasks.parquet"]):
+        try:
+            verify_parquet(path)
+        except (OSError, pa.ArrowException) as exc:
+            raise ValueError(f"the LeRobot dataset at {root} cannot be read: "
+                             f"{path.relative_to(root)} is damaged or truncated "
+                             f"({_first_line(exc)})") from exc
 
 
 def _column(table, key: str) -> np.ndarray:

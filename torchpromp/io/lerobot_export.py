@@ -43,6 +43,8 @@ from typing import Any
 import numpy as np
 from torch import Tensor
 
+from .parquet_pages import PARQUET_WRITE_OPTIONS
+
 __all__ = ["Episode", "LeRobotWriter", "export_lerobot", "feature_stats", "lerobot_features"]
 
 DEFAULT_REPO_ID = "torchpromp/generated"
@@ -284,8 +286,7 @@ class _Sink:
             for p in paths:
                 p.parent.mkdir(parents=True, exist_ok=True)
             episodes_schema = _episodes_table(pa, self._rows[:1]).schema
-            self._writers = tuple(pq.ParquetWriter(p, schema=s, compression="snappy",
-                                                   use_dictionary=True)
+            self._writers = tuple(pq.ParquetWriter(p, schema=s, **PARQUET_WRITE_OPTIONS)
                                   for p, s in zip(paths, (self.schema, episodes_schema),
                                                   strict=True))
         data, meta = self._writers
@@ -311,8 +312,10 @@ class _Sink:
         if self.tasks:
             import pandas as pd
 
-            utils.write_tasks(pd.DataFrame({"task_index": list(self.tasks.values())},
-                                           index=list(self.tasks)), self.root)
+            # lerobot's write_tasks, with the page checksums
+            pd.DataFrame({"task_index": list(self.tasks.values())}, index=list(self.tasks)
+                         ).to_parquet(self.root / utils.DEFAULT_TASKS_PATH,
+                                      **PARQUET_WRITE_OPTIONS)
         self.info.update(total_episodes=self.n_episodes, total_frames=self.n_frames,
                          total_tasks=len(self.tasks),
                          splits={"train": f"0:{self.n_episodes}"} if self.n_episodes else {})
