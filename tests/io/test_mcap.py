@@ -35,6 +35,7 @@ from torchpromp.io import (
     iter_joint_states,
     read_recording,
     recover_recording,
+    summarize,
 )
 from torchpromp.io.cdr import JOINT_STATE_MSGDEF
 from torchpromp.io.cdr import JointStateEncoder as _JointStateEncoder
@@ -241,6 +242,88 @@ def test_corrupted_chunk_fails_crc_and_recovery_keeps_every_other_chunk(tmp_path
     assert len(rec) == 5 and rec.dropped > 0
     for r, i in zip(rec.trajectories, [0, 1, 2, 4, 5], strict=True):
         assert_matches_source(r, i)
+
+
+def _chunks_of(path: Path):
+    """``(offset, length, channels defined, channels used, messages, trajectory indexes)``
+    of every chunk of an intact file, from its own chunk index and the chunks' records."""
+    import io as _io
+
+    from mcap.records import Channel, Message
+    from mcap.stream_reader import StreamReader, breakup_chunk
+
+    data = path.read_bytes()
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    topic = {c.id: c.topic for c in summary.channels.values()}
+    out = []
+    for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+        raw = data[ci.chunk_start_offset:ci.chunk_start_offset + ci.chunk_length]
+        inner = breakup_chunk(next(StreamReader(_io.BytesIO(raw), skip_magic=True,
+                                                emit_chunks=True).records))
+        msgs = [r for r in inner if isinstance(r, Message)]
+        n_traj = sum(topic[m.channel_id] == "/torchpromp/trajectory" for m in msgs)
+        out.append((ci.chunk_start_offset, ci.chunk_length,
+                    {r.id for r in inner if isinstance(r, Channel)},
+                    {m.channel_id for m in msgs}, len(msgs), n_traj))
+    return out, summary
+
+
+@pytest.mark.parametrize("compression", [None, "zstd"])
+@pytest.mark.parametrize("cut", ["no summary", "no chunk index"])
+@pytest.mark.parametrize("where", ["payload", "length"])
+def test_recovery_without_a_summary_finds_the_next_chunk_past_a_damaged_one(
+        tmp_path, compression, cut, where):
+    """A file cut after its data section (or after its summary's schemas and channels),
+    one bit flipped in chunk k: recovery scans past the damage to the next chunk record
+    and keeps every trajectory but chunk k's, and those of later chunks on a channel
+    only chunk k defined where no summary copy of it is left. It counts one skipped part
+    per lost chunk and, where the damaged chunk's length still reads (a payload flip),
+    exactly its messages as dropped. Oracle: the intact file's own chunk index."""
+    src = tmp_path / "ok.mcap"
+    write(src, 5, compression=compression)
+    chunks, _ = _chunks_of(src)
+    data = src.read_bytes()
+    with open(src, "rb") as f:
+        f.seek(-(8 + 20 + 1 + 8) + 9, os.SEEK_END)
+        summary_start = int.from_bytes(f.read(8), "little")
+    if cut == "no summary":
+        end = summary_start
+    else:  # the summary's schemas and channels kept, from its statistics on cut off
+        end = summary_start
+        while data[end] in (0x03, 0x04):  # schema, channel records
+            end += 9 + int.from_bytes(data[end + 1:end + 9], "little")
+        assert data[end] == 0x0B and end > summary_start
+    first_traj = [sum(c[5] for c in chunks[:k]) for k in range(len(chunks))]
+    n_traj = sum(c[5] for c in chunks)
+    for k, (offset, length, defines, _, n_msgs, _) in enumerate(chunks):
+        bad = bytearray(data[:end])
+        bad[offset + (9 + length // 2 if where == "payload" else 4)] ^= 0x20
+        path = tmp_path / f"bad{k}.mcap"
+        path.write_bytes(bytes(bad))
+        # the oracle: chunk k, and later chunks on a channel only chunk k defined
+        lost = {k} | ({j for j, c in enumerate(chunks) if j > k and c[3] & defines}
+                      if cut == "no summary" else set())
+        want = [i for j, c in enumerate(chunks) if j not in lost
+                for i in range(first_traj[j], first_traj[j] + c[5])]
+        rec = recover_recording(path, tmp_path / f"fixed{k}.mcap")
+        assert [r.index for r in rec.trajectories] == want, (k, lost)
+        for r in rec.trajectories:
+            assert_matches_source(r, r.index)
+        assert rec.skipped == len(lost) and not rec.complete
+        n_lost = sum(chunks[j][4] for j in lost)
+        if where == "payload":
+            assert rec.dropped == n_lost
+        else:  # the damaged chunk's end is unknown: its message indexes cannot be found
+            assert rec.dropped == n_lost - n_msgs
+        again = read_recording(tmp_path / f"fixed{k}.mcap")
+        assert [r.index for r in again.trajectories] == want
+        rows = dict(summarize(rec))  # what replay --recover prints
+        assert rows["damaged parts skipped"] == str(len(lost))
+        shown = [n for part in rows.get("trajectories missing", "").split(", ") if part
+                 for a, _, b in [part.partition("-")] for n in range(int(a), int(b or a) + 1)]
+        assert shown == ([i for i in range(want[0], want[-1]) if i not in want] if want else [])
+    assert n_traj == 5
 
 
 def test_damage_outside_chunks_fails_the_data_section_crc(recording, tmp_path):

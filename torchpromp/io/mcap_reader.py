@@ -16,6 +16,7 @@ of the read). Then the decoding of torchpromp's own messages into tensors.
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import struct
@@ -399,11 +400,23 @@ def summarize(recording: Recording) -> list[tuple[str, str]]:
             rows.append((f"status.{status}", str(n)))
         n_obs = [0 if r.obstacles is None else r.obstacles.shape[0] for r in trajs]
         rows.append(("obstacles per trajectory", _range(n_obs)))
+    if recording.skipped:
+        rows.append(("damaged parts skipped", str(recording.skipped)))
+        missing = _missing([r.index for r in trajs])
+        if missing:
+            rows.append(("trajectories missing", missing))
     if recording.dropped:
-        rows.append(("dropped messages (uncommitted)", str(recording.dropped)))
+        rows.append(("dropped messages", str(recording.dropped)))
     for topic in sorted(recording.topics):
         rows.append((f"messages {topic}", str(recording.topics[topic])))
     return rows
+
+
+def _missing(indexes: list[int]) -> str:
+    """The trajectory indexes missing between the first and the last recovered one, as
+    ranges (``"3, 7-9"``); those after the last recovered one cannot be told."""
+    gaps = [(i + 1, j - 1) for i, j in itertools.pairwise(indexes) if j > i + 1]
+    return ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in gaps)
 
 
 def _range(xs: Iterable[float], fmt: str = "{}") -> str:

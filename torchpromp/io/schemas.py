@@ -298,10 +298,12 @@ class Recording:
     (library/format versions), ``primitives`` by id and ``trajectories`` in order.
 
     ``complete`` is False for a recording recovered from an unfinished file;
-    ``dropped`` counts messages recovery discarded because no commit record followed
-    them in their chunk (0 for files this recorder wrote: a chunk reaches the file
-    whole or fails its CRC); ``topics`` counts messages per topic; ``chunks`` counts
-    chunks."""
+    ``dropped`` counts messages recovery discarded: those no commit record followed in
+    their chunk (none in files this recorder wrote: a chunk reaches the file whole or
+    fails its CRC) and those of damaged chunks, where their message indexes say how
+    many; ``skipped`` counts the damaged parts of the file recovery went past (a chunk,
+    or the records between two intact chunks); ``topics`` counts messages per topic;
+    ``chunks`` counts chunks."""
 
     metadata: dict[str, str]
     format: dict[str, str]
@@ -311,6 +313,7 @@ class Recording:
     dropped: int = 0
     topics: dict[str, int] = field(default_factory=dict)
     chunks: int = 0
+    skipped: int = 0
 
     def __len__(self) -> int:
         return len(self.trajectories)
