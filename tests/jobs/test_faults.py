@@ -375,8 +375,30 @@ def test_a_finished_shard_damaged_since_is_run_again_with_one_warning_line(
     assert code == 0 and len(err) == 1, err
     assert err[0].startswith("torchpromp generate: warning: shard 1 ") and "shard_0001" in err[0]
     assert "running it again" in err[0]
+    # without its checksums a shard cannot tell damage from an interruption before them
+    said = "was interrupted before it finished" if damage == "checksums removed" else \
+        "is damaged ("
+    assert said in err[0], err
     _same_outputs(out, reference)
     assert outdir.verify_checksums(out / "shards" / "shard_0001") is None
+
+
+def test_a_shard_interrupted_during_its_export_is_not_called_damaged(
+        reference, recipe_file, tmp_path, capfd):
+    """A shard stopped during its LeRobot export (done.json written, the export and its
+    marker not finished, no checksums yet) is run again with a warning that says so."""
+    out = _copy(reference, tmp_path / "run")
+    shard = out / "shards" / "shard_0001"
+    for name in ("checksums.json", "lerobot_done.json"):
+        (shard / name).unlink()
+    _cut(shard / _PARQUET)  # the export's data file half written
+    code, err = _cli(capfd, "generate", recipe_file, "--out", out, "--quiet", "--resume",
+                     "--no-plots")
+    assert code == 0 and len(err) == 1, err
+    assert err[0] == (f"torchpromp generate: warning: shard 1 in {shard} was interrupted "
+                      "during its LeRobot export before it finished (it has no "
+                      "checksums.json): running it again"), err
+    _same_outputs(out, reference)
 
 
 def test_checksums_name_what_changed(tmp_path):

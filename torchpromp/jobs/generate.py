@@ -49,10 +49,11 @@ from pathlib import Path
 from tqdm import tqdm
 
 from .arguments import DEFAULT_RECIPE, with_overrides
-from .export import OrderedMerge, export_shard_lerobot
+from .export import LEROBOT_DONE, OrderedMerge, export_shard_lerobot
 from .model import Model, build_model
 from .outdir import (
     API_NAMES,
+    CHECKSUMS,
     MANIFEST,
     Names,
     RunFolder,
@@ -98,8 +99,20 @@ class JobInterrupted(KeyboardInterrupt):
 
 
 class ShardRedone(UserWarning):
-    """A finished shard found damaged (a file changed, missing or added since it
-    finished, see :func:`~torchpromp.jobs.outdir.verify_checksums`) is run again."""
+    """A shard with a ``done.json`` is run again: it was interrupted before its last
+    write (the checksums: e.g. during its LeRobot export, or while a Ray shard's files
+    were copied), or it is damaged (a file changed, missing or added since it
+    finished, see :func:`~torchpromp.jobs.outdir.verify_checksums`)."""
+
+
+def _why_redo(shard_dir: Path) -> str | None:
+    """None for a finished, intact shard; else what the :class:`ShardRedone` warning
+    says happened to it."""
+    if not (shard_dir / CHECKSUMS).exists():  # its last write never happened
+        where = "" if (shard_dir / LEROBOT_DONE).exists() else " during its LeRobot export"
+        return f"was interrupted{where} before it finished (it has no {CHECKSUMS})"
+    damaged = verify_checksums(shard_dir)
+    return None if damaged is None else f"is damaged ({damaged})"
 
 
 class _Terminated(KeyboardInterrupt):
@@ -278,14 +291,14 @@ def _generate(model: Model, seeds: list[int], sizes: list[int], out: Path, progr
             shard_dir = shard_dirs[i]
             done = _load_done(shard_dir)
             if done is not None:
-                damaged = verify_checksums(shard_dir)
-                if damaged is None:
+                why = _why_redo(shard_dir)
+                if why is None:
                     results.append(done)
                     merge.shard_done(i)
                     bar.update(done.n)
                     continue
-                warnings.warn(ShardRedone(f"shard {i} in {shard_dir} is damaged ({damaged}): "
-                                          "running it again"), stacklevel=1)
+                warnings.warn(ShardRedone(f"shard {i} in {shard_dir} {why}: running it again"),
+                              stacklevel=1)
             if shard_dir.exists():  # an interrupted or damaged shard: redo it from its seed
                 shutil.rmtree(shard_dir)
             tasks.append(ShardTask(i, k, s, shard_dir))
