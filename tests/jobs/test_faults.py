@@ -25,7 +25,7 @@ import pytest
 from torchpromp.io import Recorder, RecordingError, read_recording, recover_recording
 from torchpromp.jobs import export as export_mod
 from torchpromp.jobs import generate as gen_mod
-from torchpromp.jobs import outdir
+from torchpromp.jobs import outdir, parallel
 from torchpromp.jobs.cli import main
 from torchpromp.jobs.generate import JobInterrupted, generate
 from torchpromp.jobs.outdir import (
@@ -767,6 +767,76 @@ def test_sigterm_of_a_two_worker_run_is_one_line_with_the_resume_hint(recipe_fil
     assert "terminated (SIGTERM) while generating the shards" in line
     assert line.endswith(f"--out {out} --resume")
     assert _gone(p.pid) == []
+
+
+_MARKED_TREE = """
+import os, subprocess, sys, time
+from torchpromp.jobs import parallel
+# as ray.init starts the raylet: a marked child, which starts an unmarked one (an agent)
+agent = ("import subprocess, sys, time; subprocess.Popen([sys.executable, '-c', "
+         "'import time; time.sleep(600)'], env={}); time.sleep(600)")
+subprocess.Popen([sys.executable, "-c", agent],
+                 env={**os.environ, parallel._RAY_MARK: sys.argv[1]})
+parallel._start_reaper(sys.argv[1], sys.argv[2])
+subprocess.Popen(["sleep", "600"])  # an unmarked child of the driver: not the instance's
+time.sleep(600)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc")
+def test_the_ray_reaper_kills_the_marked_processes_and_their_children_after_the_driver(
+        tmp_path):
+    """What keeps a local Ray instance from outliving its driver, without Ray: a
+    SIGKILLed driver's marked child and that child's unmarked child (as the raylet's
+    agents are) are killed and the tasks' folder removed; an unmarked child of the
+    driver is left alone."""
+    import time
+
+    folder = tmp_path / "tasks"
+    (folder / "torchpromp-shard-x").mkdir(parents=True)
+    p = subprocess.Popen([sys.executable, "-c", _MARKED_TREE, "m-1", str(folder)], env=ENV,
+                         start_new_session=True)
+    deadline = time.monotonic() + 60
+    while len(_session(p.pid)) < 5:  # driver, marked child, its child, reaper, sleep
+        assert time.monotonic() < deadline and p.poll() is None
+        time.sleep(0.1)
+    time.sleep(1.5)  # the reaper lists them once a second
+    p.kill()
+    p.wait()
+    deadline = time.monotonic() + 10
+    while len(left := _session(p.pid)) > 1 and time.monotonic() < deadline:
+        time.sleep(0.1)
+    names = [Path(f"/proc/{pid}/cmdline").read_bytes() for pid in left]
+    _gone(p.pid, 0)
+    assert names == [b"sleep\x00600\x00"], names
+    assert not folder.exists()
+
+
+@pytest.mark.skipif(not (sys.platform.startswith("linux") and parallel.ray_available()
+                         and os.environ.get("TORCHPROMP_SLOW")),
+                    reason="Ray's local start takes ~45 s here: TORCHPROMP_SLOW=1 runs it")
+def test_sigkill_of_a_ray_run_leaves_no_process_and_writes_nothing_after(recipe_file,
+                                                                          tmp_path):
+    import time
+
+    out = tmp_path / "run"
+    p = subprocess.Popen([sys.executable, "-m", "torchpromp.jobs.cli", "generate",
+                          str(recipe_file), "--out", str(out), "--n", "40", "--ray", "local",
+                          "--workers", "2", "--quiet", "--no-plots"], env=ENV,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         start_new_session=True)
+    deadline = time.monotonic() + 300
+    while not list(out.glob("shards/shard_*/done.json")):
+        assert p.poll() is None and time.monotonic() < deadline
+        time.sleep(0.05)
+    assert len(_session(p.pid)) >= 6  # driver, GCS, raylet, agents, workers, reaper
+    p.kill()
+    p.wait()
+    assert _gone(p.pid) == [], "processes of the killed Ray run survive"
+    time.sleep(0.3)
+    before = _files(out)
+    time.sleep(3.0)
+    assert _files(out) == before
 
 
 # ----------------------------------- 10. one line, naming the key or the path (28.3-4)

@@ -22,7 +22,10 @@ which worker ran it, its wall and CPU time and the worker's peak memory).
 Local workers die with their driver, whatever kills it (SIGKILL included): the fork
 server and every worker ask the kernel for a SIGKILL when their parent dies
 (:func:`die_with_parent`, Linux' ``PR_SET_PDEATHSIG``), so no shard is written after
-the driver is gone and no process holds the caller's pipes. Neither takes Ctrl-C: the
+the driver is gone and no process holds the caller's pipes. A local Ray instance dies
+with its driver as well (its agents through a reaper, :data:`_RAY_REAPER`); Ray tasks
+never write in the shards folder (the driver does), so nothing is written there after
+the driver is gone. Neither takes Ctrl-C: the
 driver alone handles it (and stops the workers).
 
 Seam for a per-worker export: every executor takes ``shard_export``, a picklable
@@ -344,10 +347,11 @@ def ray_available() -> bool:
     return importlib.util.find_spec("ray") is not None
 
 
-def _ray_shard(model: Model, task: ShardTask, shard_export: ShardExport | None
-               ) -> tuple[ShardRun, dict[str, bytes]]:
-    """A Ray task: the shard in a temporary folder of its node, returned as its files."""
-    with tempfile.TemporaryDirectory(prefix="torchpromp-shard-") as tmp:
+def _ray_shard(model: Model, task: ShardTask, shard_export: ShardExport | None,
+               folder: str | None = None) -> tuple[ShardRun, dict[str, bytes]]:
+    """A Ray task: the shard in a temporary folder of its node (in ``folder``, that of a
+    local instance), returned as its files."""
+    with tempfile.TemporaryDirectory(prefix="torchpromp-shard-", dir=folder) as tmp:
         shard_dir = Path(tmp) / task.shard_dir.name
         run = run_task(model, task, shard_dir, shard_export=shard_export)
         files = {p.relative_to(shard_dir).as_posix(): p.read_bytes()
@@ -364,6 +368,91 @@ def _write_shard_files(shard_dir: Path, files: dict[str, bytes]) -> None:
         path = shard_dir / rel
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_bytes(files[rel])
+
+
+# A local Ray instance dies with its driver too. Ray's head processes (GCS, raylet) ask
+# for a parent-death signal and its workers exit with the raylet, but the raylet's agents
+# (dashboard, runtime env) outlived a SIGKILLed driver (measured with Ray 2.61: alive 90 s
+# after the kill, holding pipes; they try to report the raylet's death to the GCS, which
+# is gone). So the instance's processes start with a mark in their environment, and a
+# reaper started with them keeps a list of them and of their descendants (the agents
+# carry no mark: the raylet gives them their own environment) until the end of a pipe
+# only the driver holds is closed (by the kernel, whatever ends the driver), then
+# SIGKILLs those still alive (the same process: the same start time).
+_RAY_MARK = "TORCHPROMP_RAY_INSTANCE"
+_RAY_REAPER = """
+import os, select, signal, sys
+signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the driver's
+mark, driver, me = sys.argv[1].encode(), os.getppid(), os.getpid()
+ours = {}  # pid -> start time: the instance's processes and their descendants
+
+def scan():
+    procs = {}
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            with open(f"/proc/{pid}/stat", "rb") as f:
+                fields = f.read().rsplit(b")", 1)[1].split()
+            procs[int(pid)] = (int(fields[1]), fields[19])  # parent, start time
+        except (OSError, IndexError):
+            pass
+    for pid, (parent, start) in procs.items():
+        if parent == driver and pid != me and pid not in ours:
+            try:
+                with open(f"/proc/{pid}/environ", "rb") as f:
+                    if mark in f.read().split(b"\\0"):
+                        ours[pid] = start
+            except OSError:
+                pass
+    grew = True
+    while grew:
+        grew = False
+        for pid, (parent, start) in procs.items():
+            if parent in ours and pid not in ours:
+                ours[pid] = start
+                grew = True
+    return procs
+
+while not select.select([sys.stdin], [], [], 1.0)[0]:
+    scan()
+while sys.stdin.buffer.read1(65536):  # EOF: the driver is gone or done
+    pass
+procs = scan()
+for pid, start in ours.items():
+    if procs.get(pid, (0, None))[1] == start:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except OSError:
+            pass
+if len(sys.argv) > 2:  # the tasks' folders (a killed task leaves its own)
+    import shutil
+    shutil.rmtree(sys.argv[2], ignore_errors=True)
+"""
+
+
+def _start_reaper(mark: str, folder: str | None = None):
+    """A reaper (see :data:`_RAY_REAPER`) of this process's children whose environment
+    holds ``_RAY_MARK=mark``, and of their descendants; it also removes ``folder``. None
+    where there is no /proc to find them in. Close its ``stdin`` to have it reap now."""
+    import subprocess
+
+    if not os.path.isdir("/proc"):
+        return None
+    return subprocess.Popen([sys.executable, "-c", _RAY_REAPER, f"{_RAY_MARK}={mark}",
+                             *([folder] if folder else [])],
+                            stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+
+
+def _ray_init_local(num_cpus: int, folder: str):
+    """Start a private local Ray instance; returns its reaper (:func:`_start_reaper`),
+    which also removes ``folder`` (the tasks' temporary folders)."""
+    import ray
+
+    mark = f"{os.getpid()}-{os.urandom(8).hex()}"
+    with _environ({_RAY_MARK: mark}):  # inherited by the instance's processes only
+        ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False,
+                 configure_logging=False)
+    return _start_reaper(mark, folder)
 
 
 class RayTasks:
@@ -390,9 +479,10 @@ class RayTasks:
         import ray
 
         self._owned = not ray.is_initialized()  # else: the caller's own connection
-        if self._owned and self.address == "local":
-            ray.init(num_cpus=self.workers or default_workers(), include_dashboard=False,
-                     log_to_driver=False, configure_logging=False)
+        self._reaper, self._tmp = None, None
+        if self._owned and self.address == "local":  # its tasks' folders in one of ours
+            self._tmp = tempfile.mkdtemp(prefix="torchpromp-ray-")
+            self._reaper = _ray_init_local(self.workers or default_workers(), self._tmp)
         elif self._owned:
             ray.init(address=self.address, log_to_driver=False, configure_logging=False)
         self._started = True
@@ -415,6 +505,14 @@ class RayTasks:
         self._refs = []
         if self._owned:
             ray.shutdown()  # stops a local instance; only disconnects from a cluster
+        if self._reaper is not None:  # and what of the instance outlives its shutdown
+            self._reaper.stdin.close()
+            with contextlib.suppress(Exception):
+                self._reaper.wait(10)
+            self._reaper = None
+        if self._tmp is not None:
+            shutil.rmtree(self._tmp, ignore_errors=True)
+            self._tmp = None
         self._started = False
 
     def imap(self, tasks: Iterable[ShardTask], progress: tqdm | None = None
@@ -427,7 +525,7 @@ class RayTasks:
         while todo or self._refs:
             while todo and len(self._refs) < window:
                 task = todo.pop()
-                ref = self._remote.remote(self._model_ref, task, self.shard_export)
+                ref = self._remote.remote(self._model_ref, task, self.shard_export, self._tmp)
                 shard_dirs[ref] = task.shard_dir
                 self._refs.append(ref)
             done, self._refs = ray.wait(self._refs, num_returns=1)
