@@ -557,7 +557,11 @@ def test_a_real_sigint_during_the_lerobot_export_is_one_line_and_resumes(
                        timeout=300)
     assert r.returncode == 130
     assert "exporting the LeRobot dataset" in _one_line(r.stderr)
-    generate(recipe_file, out, resume=True, progress=False, plots=False)
+    with pytest.warns(gen_mod.ShardRedone) as said:  # the shard whose export was cut short
+        generate(recipe_file, out, resume=True, progress=False, plots=False)
+    assert [str(w.message).split(": ")[0].split(" was ")[1] for w in said] == [
+        "interrupted during its LeRobot export before it finished (it has no "
+        "checksums.json)"], [str(w.message) for w in said]
     _same_outputs(out, reference)
 
 

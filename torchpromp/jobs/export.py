@@ -152,8 +152,11 @@ def shard_episodes(model: Model, shard_dir: Path) -> int:
     done = read_json(shard_dir / LEROBOT_DONE)
     if done is None or not isinstance(done.get("episodes"), int) or (
             done["episodes"] and not (shard_dir / "lerobot").is_dir()):
-        from .outdir import write_checksums
+        from .outdir import CHECKSUMS, write_checksums
 
+        # the shard changes: unfinished (not damaged, if this is interrupted) until its
+        # checksums are written again
+        remove_path(shard_dir / CHECKSUMS)
         n = export_shard_lerobot(model, shard_dir)
         write_checksums(shard_dir)  # still the shard's last write: it checks as whole
         return n
