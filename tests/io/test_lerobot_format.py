@@ -70,10 +70,14 @@ def test_arrow_schema_refuses_what_it_cannot_write():
 def test_tasks_parquet_is_what_pandas_writes_and_reads_back(tmp_path, tasks):
     mapping = {t: i for i, t in enumerate(tasks)}
     fmt.write_tasks(mapping, tmp_path / "mine")
-    utils.write_tasks(pd.DataFrame({"task_index": list(mapping.values())}, index=tasks),
-                      tmp_path / "ref")
+    frame = pd.DataFrame({"task_index": list(mapping.values())}, index=tasks)
+    utils.write_tasks(frame, tmp_path / "ref")
     path = fmt.DEFAULT_TASKS_PATH
-    assert (tmp_path / "mine" / path).read_bytes() == (tmp_path / "ref" / path).read_bytes()
+    # lerobot's write_tasks is pandas' to_parquet; ours adds the page checksums
+    (tmp_path / "crc" / path).parent.mkdir(parents=True)
+    frame.to_parquet(tmp_path / "crc" / path, write_page_checksum=True)
+    assert (tmp_path / "mine" / path).read_bytes() == (tmp_path / "crc" / path).read_bytes()
+    assert fmt.read_tasks(tmp_path / "mine") == fmt.read_tasks(tmp_path / "ref")
     loaded = utils.load_tasks(tmp_path / "mine")
     assert list(loaded.index) == tasks and list(loaded["task_index"]) == list(range(len(tasks)))
     assert fmt.read_tasks(tmp_path / "ref") == mapping

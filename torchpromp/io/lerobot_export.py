@@ -47,6 +47,7 @@ from torch import Tensor
 
 from . import lerobot_format as fmt
 from .lerobot_stats import aggregate_stats, episode_stats, feature_stats, stack_stats
+from .parquet_pages import PARQUET_WRITE_OPTIONS
 
 __all__ = ["Episode", "LeRobotWriter", "export_lerobot", "feature_stats", "lerobot_features"]
 
@@ -313,8 +314,8 @@ class _Sink:
             # distinct) they cost 5x the time of the whole write and give larger files
             ints = [k for k, f in self.features.items() if f["dtype"] != "float32"
                     and tuple(f["shape"]) == (1,)]
-            self._writers = tuple(pq.ParquetWriter(p, schema=s, compression="snappy",
-                                                   use_dictionary=d)
+            self._writers = tuple(pq.ParquetWriter(p, schema=s, use_dictionary=d,
+                                                   **PARQUET_WRITE_OPTIONS)
                                   for p, s, d in zip(paths, (self.schema, meta.schema),
                                                      (ints, True), strict=True))
         self._writers[0].write_table(data)

@@ -18,6 +18,8 @@ from typing import Any
 
 import numpy as np
 
+from .parquet_pages import PARQUET_WRITE_OPTIONS
+
 CODEBASE_VERSION = "v3.0"  # lerobot.datasets.lerobot_dataset.CODEBASE_VERSION
 DEFAULT_CHUNK_SIZE = 1000  # files per chunk folder
 DEFAULT_DATA_FILE_SIZE_IN_MB = 100
@@ -118,7 +120,8 @@ def write_tasks(tasks: dict[str, int], root: Path) -> None:
          arrow_strings(list(tasks), large=True)], names=["task_index", "__index_level_0__"])
     path = root / DEFAULT_TASKS_PATH
     path.parent.mkdir(parents=True, exist_ok=True)
-    pq.write_table(table.replace_schema_metadata({"pandas": json.dumps(meta)}), path)
+    pq.write_table(table.replace_schema_metadata({"pandas": json.dumps(meta)}), path,
+                   **PARQUET_WRITE_OPTIONS)
 
 
 def read_tasks(root: Path) -> dict[str, int]:
@@ -126,7 +129,8 @@ def read_tasks(root: Path) -> dict[str, int]:
     dict; the task names are the pandas index, whatever its column is called)."""
     import pyarrow.parquet as pq
 
-    table = pq.ParquetFile(root / DEFAULT_TASKS_PATH).read()  # read_table imports pandas
+    # ParquetFile: read_table imports pandas
+    table = pq.ParquetFile(root / DEFAULT_TASKS_PATH, page_checksum_verification=True).read()
     meta = json.loads((table.schema.metadata or {}).get(b"pandas", b"{}"))
     index = (meta.get("index_columns") or ["__index_level_0__"])[0]
     if not isinstance(index, str):  # a RangeIndex: the names are a column of their own

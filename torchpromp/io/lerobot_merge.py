@@ -56,7 +56,7 @@ def merge_lerobot(shards: Iterable[str | Path], root: str | Path,
             remap[int(ti)] = sink.task_index(str(name))
         frames = _ShardFrames(r, [k for k in sink.features if k not in _GLOBAL])
         for ep_path in sorted((r / "meta" / "episodes").glob("*/*.parquet")):
-            meta = pq.ParquetFile(ep_path)
+            meta = pq.ParquetFile(ep_path, page_checksum_verification=True)
             for g in range(meta.num_row_groups):
                 _merge_group(sink, frames, meta.read_row_group(g), remap)
     if sink is None:
@@ -98,7 +98,8 @@ class _ShardFrames:
 
         if self.key != (chunk, file):
             path = self.root / fmt.DEFAULT_DATA_PATH.format(chunk_index=chunk, file_index=file)
-            self.key, self.file, self.table = (chunk, file), pq.ParquetFile(path), None
+            self.file = pq.ParquetFile(path, page_checksum_verification=True)
+            self.key, self.table = (chunk, file), None
             self.group = self.offset = self.rows = 0
         parts = []
         while n:
