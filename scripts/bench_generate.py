@@ -222,33 +222,47 @@ def _revision(checkout: Path) -> str:
     return out.stdout.strip() or checkout.name
 
 
+def _stage_groups(per: dict[str, float]) -> list[tuple[str, float]]:
+    """A run's per-trajectory milliseconds by stage group (:data:`BAR_GROUPS`, then the
+    rest of the run as "other")."""
+    groups = [(name, 1e3 * sum(per.get(k, 0.0) for k in keys)) for name, keys in BAR_GROUPS]
+    rest = 1e3 * per["per_trajectory_total"] - sum(ms for _, ms in groups)
+    return [(name, max(ms, 0.0)) for name, ms in (*groups, ("other", rest))]
+
+
 def plot_stages(base: dict, new: dict, path: Path, labels: tuple[str, str]) -> None:
-    """Stacked bars of the per-trajectory milliseconds by stage group, one per run."""
+    """Stacked bars of the per-trajectory milliseconds by stage group: both runs on one
+    scale (left), and this checkout's alone on its own scale (right), every stage
+    labelled."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7.5, 4.8))
+    fig, (ax, zoom) = plt.subplots(1, 2, figsize=(10, 4.8), width_ratios=(2, 1))
     colours = plt.get_cmap("tab10").colors
-    for x, summary in enumerate((base, new)):
-        per = per_trajectory(summary)
-        bottom = 0.0
-        for i, (name, keys) in enumerate((*BAR_GROUPS, ("other", ()))):
-            ms = 1e3 * (sum(per.get(k, 0.0) for k in keys) if keys else
-                        per["per_trajectory_total"] - sum(per.get(k, 0.0) for _, g in BAR_GROUPS
-                                                          for k in g))
-            ms = max(ms, 0.0)
-            ax.bar(x, ms, bottom=bottom, color=colours[i], width=0.55,
-                   label=name if x == 0 else None)
-            if ms > 0.03 * 1e3 * per_trajectory(base)["per_trajectory_total"]:
-                ax.text(x, bottom + ms / 2, f"{ms:.1f}", ha="center", va="center", fontsize=8)
-            bottom += ms
-        ax.text(x, bottom, f"{bottom:.1f} ms", ha="center", va="bottom", fontsize=9)
+    runs = [_stage_groups(per_trajectory(s)) for s in (base, new)]
+    for panel, xs, threshold in ((ax, (0, 1), 0.03), (zoom, (1,), 0.02)):
+        for x in xs:
+            bottom = 0.0
+            total = sum(ms for _, ms in runs[x])
+            for i, (name, ms) in enumerate(runs[x]):
+                panel.bar(0 if panel is zoom else x, ms, bottom=bottom, color=colours[i],
+                          width=0.55, label=name if panel is ax and x == 0 else None)
+                if ms > threshold * (sum(m for _, m in runs[0]) if panel is ax else total):
+                    panel.text(0 if panel is zoom else x, bottom + ms / 2, f"{ms:.1f}",
+                               ha="center", va="center", fontsize=8)
+                bottom += ms
+            panel.text(0 if panel is zoom else x, bottom, f"{bottom:.1f} ms", ha="center",
+                       va="bottom", fontsize=9)
     ax.set_xticks([0, 1], labels)
     ax.set_ylabel("ms per trajectory (one worker, model build excluded)")
     ax.set_title(f"torchpromp generate, default recipe, n = {new['n_trajectories']}")
     ax.legend(fontsize=8, loc="upper right")
+    zoom.set_xticks([0], [labels[1]])
+    zoom.set_xlim(-0.6, 0.6)
+    zoom.set_ylim(0, 1.12 * sum(ms for _, ms in runs[1]))
+    zoom.set_title("the same, its own scale", fontsize=10)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
