@@ -116,7 +116,7 @@ def verdicts(res: dict, recipe) -> list[tuple[str, str, bool]]:
          res["solved_fraction"] >= 0.995),
         ("least gap between bottles", f"{100 * res['least_obstacle_gap_m']:.2f} cm",
          res["least_obstacle_gap_m"] >= recipe.obstacles.min_gap - 1e-12),
-        ("start within 1 mm", f"{1e3 * res['max_start_error_m']:.2g} mm",
+        ("start within 1 mm", f"{res['max_start_error_m']:.1e} m",
          res["max_start_error_m"] <= 1e-3),
         ("one start posture per branch", f"{res['start_posture_spread_rad']:.1e} rad",
          res["start_posture_spread_rad"] <= 1e-9),

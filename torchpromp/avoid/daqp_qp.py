@@ -265,6 +265,21 @@ def solve_unit_rows(diag: np.ndarray, c: np.ndarray, G: np.ndarray, h: np.ndarra
     return pb.result(best[0], best[1], QPStatus.SOLVED, hi)
 
 
+
+def _off_rows(rows: np.ndarray, y: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """``y - H^-1 A^T z`` with ``A H^-1 A^T z = A y`` (``H = diag(h)``, ``A`` the active
+    ``rows``): ``y`` with its part along the active rows, in the ``H`` metric, taken off
+    (least squares where those rows are dependent)."""
+    if not rows.shape[0]:
+        return y
+    s = (rows / h) @ rows.T
+    try:
+        z = np.linalg.solve(s, rows @ y)
+    except np.linalg.LinAlgError:
+        z = np.linalg.lstsq(s, rows @ y, rcond=None)[0]
+    return y - (rows.T @ z) / h
+
+
 def _newton(pb: _Problem, nu: float, u: np.ndarray, lam: np.ndarray, r: float,
             b: float) -> float:
     """The Newton step on ``psi(nu) = 1/||u(nu)|| - 1/b`` for the active set of ``u``
@@ -274,14 +289,7 @@ def _newton(pb: _Problem, nu: float, u: np.ndarray, lam: np.ndarray, r: float,
     where the slope is not positive."""
     hd = pb.hess(nu)
     if not pb.nb:  # no simple bounds: every coordinate is free
-        rows, y = pb.A[lam != 0], u / hd
-        if rows.shape[0]:
-            s = (rows / hd) @ rows.T
-            try:
-                z = np.linalg.solve(s, rows @ y)
-            except np.linalg.LinAlgError:
-                z = np.linalg.lstsq(s, rows @ y, rcond=None)[0]
-            y = y - (rows.T @ z) / hd
+        y = _off_rows(pb.A[lam != 0], u / hd, hd)
         slope = float(u @ y) / r**3
         return nu - (1.0 / r - 1.0 / b) / slope if slope > 0 else math.nan
     free = lam[:pb.nb] == 0
@@ -289,14 +297,7 @@ def _newton(pb: _Problem, nu: float, u: np.ndarray, lam: np.ndarray, r: float,
     hf = hd[free]
     y = np.zeros(pb.nx)
     y[:pb.n] = u / hd[:pb.n]
-    y = y[free]
-    if rows.shape[0]:
-        s = (rows / hf) @ rows.T
-        try:
-            z = np.linalg.solve(s, rows @ y)
-        except np.linalg.LinAlgError:
-            z = np.linalg.lstsq(s, rows @ y, rcond=None)[0]
-        y = y - (rows.T @ z) / hf
+    y = _off_rows(rows, y[free], hf)
     du = np.zeros(pb.nx)
     du[free] = -y
     slope = -float(u @ du[:pb.n]) / r**3
