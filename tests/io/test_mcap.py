@@ -326,6 +326,29 @@ def test_recovery_without_a_summary_finds_the_next_chunk_past_a_damaged_one(
     assert n_traj == 5
 
 
+def test_replay_recover_fails_when_a_damaged_file_gives_nothing_back(tmp_path, capsys):
+    """No summary and chunk 0 (which defines every channel) damaged: nothing can be
+    recovered, and replay --recover says so with exit code 2 after its summary; a
+    damaged chunk later on keeps the rest and exits 0."""
+    src = tmp_path / "ok.mcap"
+    write(src, 5)
+    chunks, _ = _chunks_of(src)
+    data = src.read_bytes()
+    with open(src, "rb") as f:
+        f.seek(-(8 + 20 + 1 + 8) + 9, os.SEEK_END)
+        summary_start = int.from_bytes(f.read(8), "little")
+    for k, code in ((0, 2), (len(chunks) - 1, 0)):
+        bad = bytearray(data[:summary_start])
+        offset, length = chunks[k][:2]
+        bad[offset + 9 + length // 2] ^= 0x20
+        path = tmp_path / f"bad{k}.mcap"
+        path.write_bytes(bytes(bad))
+        assert _cli(str(path), "--recover") == code
+        out, err = capsys.readouterr()
+        assert "damaged parts skipped" in out and "Traceback" not in err
+        assert ("nothing could be recovered" in err) == (code == 2)
+
+
 def test_damage_outside_chunks_fails_the_data_section_crc(recording, tmp_path):
     path, _ = recording
     data = bytearray(path.read_bytes())

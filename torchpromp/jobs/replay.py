@@ -102,6 +102,10 @@ def run(args: argparse.Namespace) -> int:
     width = max(len(k) for k, _ in rows)
     for k, v in rows:
         print(f"{k:<{width}}  {v}")
+    if args.recover and not rec.trajectories and (rec.skipped or rec.dropped):
+        # a damaged file that gave nothing back is a failure, not an empty recording
+        return _error(f"nothing could be recovered from {args.file} (damaged parts "
+                      f"skipped: {rec.skipped}, dropped messages: {rec.dropped})")
     if args.plot is not None:
         if not rec.trajectories:
             return _error("nothing to plot (no trajectories)")
