@@ -242,26 +242,27 @@ def plot_stages(base: dict, new: dict, path: Path, labels: tuple[str, str]) -> N
     fig, (ax, zoom) = plt.subplots(1, 2, figsize=(10, 4.8), width_ratios=(2, 1))
     colours = plt.get_cmap("tab10").colors
     runs = [_stage_groups(per_trajectory(s)) for s in (base, new)]
-    for panel, xs, threshold in ((ax, (0, 1), 0.03), (zoom, (1,), 0.02)):
-        for x in xs:
-            bottom = 0.0
-            total = sum(ms for _, ms in runs[x])
-            for i, (name, ms) in enumerate(runs[x]):
-                panel.bar(0 if panel is zoom else x, ms, bottom=bottom, color=colours[i],
-                          width=0.55, label=name if panel is ax and x == 0 else None)
-                if ms > threshold * (sum(m for _, m in runs[0]) if panel is ax else total):
-                    panel.text(0 if panel is zoom else x, bottom + ms / 2, f"{ms:.1f}",
-                               ha="center", va="center", fontsize=8)
-                bottom += ms
-            panel.text(0 if panel is zoom else x, bottom, f"{bottom:.1f} ms", ha="center",
-                       va="bottom", fontsize=9)
+    totals = [sum(ms for _, ms in run) for run in runs]
+    # (panel, run, where its bar stands, the smallest segment labelled)
+    for panel, x, pos, label_min in ((ax, 0, 0, 0.03 * totals[0]),
+                                     (ax, 1, 1, 0.03 * totals[0]),
+                                     (zoom, 1, 0, 0.02 * totals[1])):
+        bottom = 0.0
+        for i, (name, ms) in enumerate(runs[x]):
+            panel.bar(pos, ms, bottom=bottom, color=colours[i], width=0.55,
+                      label=name if panel is ax and x == 0 else None)
+            if ms > label_min:
+                panel.text(pos, bottom + ms / 2, f"{ms:.1f}", ha="center", va="center",
+                           fontsize=8)
+            bottom += ms
+        panel.text(pos, bottom, f"{bottom:.1f} ms", ha="center", va="bottom", fontsize=9)
     ax.set_xticks([0, 1], labels)
     ax.set_ylabel("ms per trajectory (one worker, model build excluded)")
     ax.set_title(f"torchpromp generate, default recipe, n = {new['n_trajectories']}")
     ax.legend(fontsize=8, loc="upper right")
     zoom.set_xticks([0], [labels[1]])
     zoom.set_xlim(-0.6, 0.6)
-    zoom.set_ylim(0, 1.12 * sum(ms for _, ms in runs[1]))
+    zoom.set_ylim(0, 1.12 * totals[1])
     zoom.set_title("the same, its own scale", fontsize=10)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)

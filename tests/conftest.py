@@ -36,6 +36,8 @@ settings.register_profile(
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "torchpromp"))
 
 F64 = torch.float64
+#: the default recipe's q_home (datasets/wam_reach.toml), fixed here for the WAM tests
+WAM_Q_HOME = torch.tensor([-0.57, 1.768, 0.816, 2.505, -2.314, 1.327, 0.0], dtype=F64)
 
 
 # ---------------------------------------------------------------------- basis

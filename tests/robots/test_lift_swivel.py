@@ -7,6 +7,7 @@ import math
 
 import pytest
 import torch
+from conftest import WAM_Q_HOME
 
 from torchpromp.robots import wam7, wam7_arm_points, wam7_mirror_posture
 from torchpromp.robots.clearance import obstacle_distance
@@ -22,7 +23,7 @@ from torchpromp.robots.lift import (
 from torchpromp.robots.wam_ik import elbow_points, flange_heading, wam7_ik_down, wam7_swivel
 
 F64 = torch.float64
-Q_HOME = torch.tensor([-0.57, 1.768, 0.816, 2.505, -2.314, 1.327, 0.0], dtype=F64)
+Q_HOME = WAM_Q_HOME
 START = torch.tensor([0.30, 0.0, -0.30], dtype=F64)
 DURATION = 8.0
 

@@ -5,6 +5,7 @@ import math
 
 import pytest
 import torch
+from conftest import WAM_Q_HOME
 
 from torchpromp.robots import WAM7_DH, WAM7_JOINT_LIMITS, LinkPoints, wam7, wam7_mirror_posture
 from torchpromp.robots.wam_ik import (
@@ -19,7 +20,7 @@ from torchpromp.robots.wam_ik import (
 )
 
 F64 = torch.float64
-Q_HOME = torch.tensor([-0.57, 1.768, 0.816, 2.505, -2.314, 1.327, 0.0], dtype=F64)
+Q_HOME = WAM_Q_HOME
 DOWN = torch.tensor([0.0, 0.0, -1.0], dtype=F64)
 
 

@@ -436,14 +436,10 @@ class Recorder:
         steps = np.arange(0, n_t, self._every)  # what the views show
         if steps[-1] != n_t - 1:
             steps = np.append(steps, n_t - 1)
-        if steps.size == n_t:  # every step: no copies
-            def shown(x):
-                return x
-        else:
-            sel = torch.from_numpy(steps)
+        every_step, sel = steps.size == n_t, torch.from_numpy(steps)
 
-            def shown(x):
-                return x[steps] if isinstance(x, np.ndarray) else x[sel]
+        def shown(x):  # the shown steps of an array or tensor (every step: no copy)
+            return x if every_step else x[steps] if isinstance(x, np.ndarray) else x[sel]
         q64 = shown(q.to(torch.float64).numpy())
         view_stamps = shown(stamps)
         joints = self._encoder.encode(view_stamps, q64, shown(qd.to(torch.float64).numpy()))

@@ -238,14 +238,14 @@ def _lift_all(model: Model, plane: Tensor, plane_dot: Tensor, obs3: Tensor, radi
         return out
     # every variant of every failure in one batched lift (variant-major), each path's
     # search with its own branch, buffer, swivel rate and raised elbow
-    n_v, n_r = len(RETRIES), redo.numel()
+    n_v, n_r, dev = len(RETRIES), redo.numel(), plane.device
     rows = redo.repeat(n_v)
 
-    def per_row(key: str, default: float) -> Tensor:
-        return torch.tensor([v.get(key, default) for v in RETRIES],
-                            dtype=plane.dtype).repeat_interleave(n_r)
+    def per_row(key: str, default, dtype: torch.dtype = plane.dtype) -> Tensor:
+        return torch.tensor([v.get(key, default) for v in RETRIES], dtype=dtype,
+                            device=dev).repeat_interleave(n_r)
 
-    other = torch.tensor([bool(v.get("other_side")) for v in RETRIES]).repeat_interleave(n_r)
+    other = per_row("other_side", False, torch.bool)
     again_branch = torch.where(other, 1 - branch[rows], branch[rows])
     again = _lift(model, plane[rows], plane_dot[rows], obs3[rows], radii[rows], again_branch,
                   per_row("buffer", LIFT_BUFFER), per_row("max_rate", LIFT_MAX_RATE),
@@ -254,7 +254,7 @@ def _lift_all(model: Model, plane: Tensor, plane_dot: Tensor, obs3: Tensor, radi
     # each failure keeps the first variant of the best score, if it beats its first lift
     best, pick = score.max(0)
     better = best > out["score"][redo]
-    src = (pick * n_r + torch.arange(n_r))[better]  # rows of the batched lift
+    src = (pick * n_r + torch.arange(n_r, device=dev))[better]  # rows of the batched lift
     dst = redo[better]
     out = {key: v.clone() for key, v in out.items()}
     out["q"][dst], out["qd"][dst], out["swivel"][dst] = again.q[src], again.qd[src], \

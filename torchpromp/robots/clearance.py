@@ -40,15 +40,13 @@ def obstacle_distance_grad(points: Tensor, centres: Tensor, radii: Tensor,
 
 def _distance(points: Tensor, centres: Tensor, radii: Tensor, shape: str, bottom: float,
               top: float, grad: bool) -> tuple[Tensor, Tensor | None]:
-    if shape not in ("sphere", "cylinder"):
-        raise ValueError(f"shape must be 'sphere' or 'cylinder', got {shape!r}")
     if points.shape[-1] != 3 or centres.shape[-1] != 3:
         raise ValueError(f"points (*B, P, 3) and centres (*B, O, 3) must be 3-D, got "
                          f"{tuple(points.shape)} and {tuple(centres.shape)}")
     if radii.shape[-1:] != centres.shape[-2:-1]:
         raise ValueError(f"radii must have shape (*B, O) = (*B, {centres.shape[-2]}), got "
                          f"{tuple(radii.shape)}")
-    dist = _distance_only(points, centres, radii, shape, bottom, top)
+    dist = obstacle_distance_xyz(*points.unbind(-1), centres, radii, shape, bottom, top)
     if not grad:
         return dist, None
     # the gradient from the (*B, P, O, 3) differences; the distance is the one above
@@ -70,11 +68,6 @@ def _distance(points: Tensor, centres: Tensor, radii: Tensor, shape: str, bottom
         / outside.clamp_min(1e-300).unsqueeze(-1)
     g_in = torch.where((dh >= dz).unsqueeze(-1), u_h, u_z)
     return dist, torch.where(is_out.unsqueeze(-1), g_out, g_in)
-
-
-def _distance_only(points: Tensor, centres: Tensor, radii: Tensor, shape: str, bottom: float,
-                   top: float) -> Tensor:
-    return obstacle_distance_xyz(*points.unbind(-1), centres, radii, shape, bottom, top)
 
 
 def obstacle_distance_xyz(px: Tensor, py: Tensor, pz: Tensor, centres: Tensor, radii: Tensor,

@@ -141,7 +141,7 @@ def skeleton_coordinates(elbow: Tensor, wrist: Tensor, seg: Tensor, frac: Tensor
                          ) -> tuple[Tensor, Tensor, Tensor]:
     """:func:`skeleton_points` one coordinate at a time: ``x, y, z (..., P)``, each a
     broadcast of the elbow's and the wrist's coordinate (the form that
-    :func:`~torchpromp.robots.clearance.obstacle_distance_xyz` takes)."""
+    :func:`~torchpromp.robots.clearance.nearest_obstacle_distance_xyz` takes)."""
     frac = frac.to(elbow)
     seg = seg.to(elbow.device)
     a = torch.where(seg == 0, frac, torch.where(seg == 1, 1 - frac, 0.0))  # (P,)
@@ -304,10 +304,10 @@ def lift_swivel(xy: Tensor, xy_dot: Tensor, height: float, duration: float,
                 o = obs[rows].to(f32)[:, None, None]  # (m, 1, 1, O, 3)
                 r = o_rad[rows].to(f32)[:, None, None]
                 m = torch.minimum(
-                    _margin(skeleton_coordinates(elbow, wrist, *swing_sk[:2]),
-                                 o, r, swing_sk[2] + clearance, shape, bottom, top),
+                    _margin(skeleton_coordinates(elbow, wrist, *swing_sk[:2]), o, r,
+                            swing_sk[2] + clearance, shape, bottom, top),
                     _margin(skeleton_coordinates(wrist, wrist, *hand_sk[:2]), o, r,
-                                 hand_sk[2] + clearance, shape, bottom, top))
+                            hand_sk[2] + clearance, shape, bottom, top))
                 need = buffer[rows].to(f32)[:, None, None]
                 # a penalty for passing within twice the buffer (room for the smoothing)
                 # and a steep one below the buffer: where no grid path keeps the buffer,
@@ -342,8 +342,8 @@ def lift_swivel(xy: Tensor, xy_dot: Tensor, height: float, duration: float,
         q[rows], qd[rows] = qb, (ahead - qb) / EPS
         if use_obs:
             pts = skeleton_coordinates(elbow, f + d7 * _UP.to(f), seg, frac)  # (m, T, P) x 3
-            margin[rows] = _margin(pts, obs[rows][:, None], o_rad[rows][:, None],
-                                        fine_need, shape, bottom, top)
+            margin[rows] = _margin(pts, obs[rows][:, None], o_rad[rows][:, None], fine_need,
+                                   shape, bottom, top)
     in_limits = within_limits(q)
     shape_bt = (*batch, n_t)
     return SwivelLift(q.reshape(*shape_bt, 7), qd.reshape(*shape_bt, 7),
