@@ -13,7 +13,7 @@ from test_avoid import two_link
 from test_qp import make_batch
 
 import torchpromp as tp
-from torchpromp.avoid import avoid
+from torchpromp.avoid import avoid, scp_rows
 from torchpromp.avoid import daqp_qp as D
 from torchpromp.avoid.clarabel_qp import solve_qp_clarabel
 from torchpromp.avoid.qp import QPStatus
@@ -118,11 +118,13 @@ def two_obstacles(p: tp.ProMP, n: int, seed: int) -> torch.Tensor:
 
 
 @pytest.mark.parametrize("bound", [None, 3.0, 0.8])
-def test_captured_scp_subproblems_match_clarabel(fig4_like, bound):
-    """Every subproblem the SCP hands DAQP (the pure QP, and with the ball the sequence
-    of QPs; with b = 0.8 some are infeasible), solved again by Clarabel: the same
-    status, the same objective, DAQP's answer feasible; and warm starts change
-    nothing but the work."""
+def test_captured_scp_subproblems_match_clarabel(fig4_like, bound, monkeypatch):
+    """Every subproblem the SCP hands DAQP one at a time (the pure QP, and with the
+    ball the sequence of QPs; with b = 0.8 some are infeasible), solved again by
+    Clarabel: the same status, the same objective, DAQP's answer feasible; and warm
+    starts change nothing but the work. (The SCP hands these plain subproblems to
+    the batched path by default: test_active_set.py; here the one-problem path.)"""
+    monkeypatch.setattr(scp_rows, "_BATCHED", False)
     obs = two_obstacles(fig4_like, 12, seed=3)
     t = torch.linspace(0, 1, 60, dtype=F64)
     radii = torch.tensor([0.06, 0.04], dtype=F64)

@@ -12,6 +12,10 @@ from .qp import QPStatus, solve_qp
 
 __all__ = ["SubproblemRows"]
 
+#: plain subproblems with the ball through :mod:`~torchpromp.avoid.active_set` (False:
+#: one problem at a time, for comparisons)
+_BATCHED = True
+
 
 class SubproblemRows:
     """The rows of :class:`~torchpromp.avoid.scp._Engine`'s subproblems (a mixin: it uses
@@ -157,7 +161,12 @@ class SubproblemRows:
         out_u = np.zeros((r, n))
         status = np.full(r, int(QPStatus.INFEASIBLE), dtype=np.int64)
         zero = np.zeros(n)
-        for i in range(r):  # per problem: its own rows, no padding
+        # plain subproblems with the ball: all at once, on their last active sets (one
+        # QP each without the ball is what DAQP alone does as fast, warm-started)
+        batched = _BATCHED and self.lo is None and self.linear and b is not None
+        if batched:
+            self._solve_plain(g, h, off, ci_n, d_n, b, dead, loc_n, warm, out_u, status)
+        for i in range(0 if batched else r):  # per problem: its own rows, no padding
             if dead[i]:
                 continue
             e0, e1 = off[i], off[i + 1]
@@ -181,6 +190,32 @@ class SubproblemRows:
         t = torch.as_tensor
         return (t(status, device=u.device), t(out_u, device=u.device).to(u.dtype),
                 t(lu, device=u.device).to(u.dtype))
+
+    def _solve_plain(self, g, h, off, ci, diag, ball, dead, loc, warm, out_u,
+                     status) -> None:
+        """The plain subproblems (rows and the ball only) of the live problems at once
+        on their last active sets (:func:`~torchpromp.avoid.active_set.solve_plain_batch`),
+        into ``out_u`` and ``status``."""
+        from .active_set import solve_plain_batch
+
+        alive = np.flatnonzero(~dead)
+        if not alive.size:
+            return
+        rows = np.repeat(~dead, np.diff(off)) if dead.any() else slice(None)
+        cnt = np.diff(off)[alive]
+        sub = np.concatenate([[0], np.cumsum(cnt)])
+        lam0, nu0 = np.zeros(int(sub[-1])), np.zeros(alive.size)
+        for j, i in enumerate(alive):
+            prev = warm.get(int(loc[i]))
+            if prev is not None:
+                start, nu0[j] = _warm_start(prev, ci[off[i]:off[i + 1]])
+                lam0[sub[j]:sub[j + 1]] = start[1]
+        res = solve_plain_batch(diag[alive], g[rows], h[rows], sub, ball, lam0, nu0)
+        for j, i in enumerate(alive):
+            status[i] = res[j].status
+            out_u[i] = res[j].u
+            if res[j].status == int(QPStatus.SOLVED):
+                warm[int(loc[i])] = (ci[off[i]:off[i + 1]], res[j])
 
     def _ell_numpy(self) -> np.ndarray:
         """``L`` ``(E, n, n)`` as a float64 numpy array, made once."""

@@ -1,0 +1,163 @@
+"""The batched plain subproblems on known active sets (torchpromp.avoid.active_set)
+against Clarabel per problem, on random problems with random warm starts and on the
+subproblems the SCP hands over; the fallbacks (DAQP, the one-problem search) give the
+same answers; infeasible balls are reported."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from test_daqp import assert_feasible, clarabel_one, fig4_like, objective, two_obstacles
+
+from torchpromp.avoid import active_set as AS
+from torchpromp.avoid import avoid, scp_rows
+from torchpromp.avoid import daqp_qp as D
+from torchpromp.avoid.qp import QPStatus
+
+F64 = torch.float64
+__all__ = ["fig4_like"]  # a fixture, imported for its use here
+
+
+def plain_batch(seed: int, r: int, n: int, m: int, b: float | None, warm: bool):
+    """``r`` plain problems (unit rows, a planted point inside them, ``D`` over seven
+    decades like the SCP's) in the batched layout, with a random warm start."""
+    rng = np.random.default_rng(seed)
+    diag = 10.0 ** rng.uniform(-7, 0.3, (r, n))
+    cnt = rng.integers(0, m + 1, r)
+    off = np.concatenate([[0], np.cumsum(cnt)])
+    g = rng.standard_normal((int(off[-1]), n))
+    g /= np.linalg.norm(g, axis=1, keepdims=True)
+    u0 = rng.standard_normal((r, n))
+    u0 *= (rng.uniform(0.2, 2.5, r) / np.linalg.norm(u0, axis=1))[:, None]
+    ri = np.repeat(np.arange(r), cnt)
+    h = np.einsum("qn,qn->q", g, u0[ri]) - rng.uniform(0, 0.5, g.shape[0])
+    lam0 = np.where(rng.random(g.shape[0]) < 0.2, -rng.uniform(0.01, 2, g.shape[0]), 0.0) \
+        if warm else np.zeros(g.shape[0])
+    nu0 = rng.uniform(0, 1e-2, r) * (rng.random(r) < 0.5) if warm else np.zeros(r)
+    return diag, g, h, off, b, lam0, nu0
+
+
+def check_against_clarabel(diag, g, h, off, b, out) -> set:
+    statuses = set()
+    for i, got in enumerate(out):
+        args = (diag[i], np.zeros(diag.shape[1]), g[off[i]:off[i + 1]], h[off[i]:off[i + 1]])
+        kw = {"ball": b}
+        ref_st, ref_u = clarabel_one(*args, **kw)
+        statuses.add(got.status)
+        assert got.status == ref_st, (i, got.status, ref_st)
+        if ref_st != QPStatus.SOLVED:
+            continue
+        assert_feasible(got.u, args[2], args[3], kw)
+        o, o_ref = objective(*args, got.u), objective(*args, ref_u)
+        assert abs(o - o_ref) <= 1e-7 * (1 + abs(o_ref)), (i, o, o_ref)
+    return statuses
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 10_000), r=st.integers(1, 12), n=st.integers(1, 24),
+       m=st.integers(0, 30), b=st.sampled_from([None, 0.3, 1.0, 3.0]), warm=st.booleans())
+def test_batch_matches_clarabel_per_problem(seed, r, n, m, b, warm):
+    """Status, objective and feasibility of every problem equal Clarabel's, for any
+    warm start (a wrong one costs work, not answers); the ball at 0.3 is often
+    disjoint from the rows (INFEASIBLE)."""
+    diag, g, h, off, b, lam0, nu0 = plain_batch(seed, r, n, m, b, warm)
+    out = AS.solve_plain_batch(diag, g, h, off, b, lam0, nu0)
+    assert len(out) == r
+    check_against_clarabel(diag, g, h, off, b, out)
+
+
+def test_warm_start_and_fallbacks_change_nothing_but_the_work(monkeypatch):
+    """Cold, warm, every active-set change left to DAQP, and everything left to the
+    one-problem search: the same answers to the tolerances; the warm start from the
+    answer itself needs no QP at all."""
+    diag, g, h, off, b, lam0, nu0 = plain_batch(7, 40, 16, 25, 1.5, warm=True)
+    ref = AS.solve_plain_batch(diag, g, h, off, b, lam0, nu0)
+    statuses = check_against_clarabel(diag, g, h, off, b, ref)
+    assert QPStatus.SOLVED in statuses
+    cold = AS.solve_plain_batch(diag, g, h, off, b, np.zeros_like(lam0), np.zeros_like(nu0))
+    again = AS.solve_plain_batch(diag, g, h, off, b,
+                                 np.concatenate([x.lam_rows for x in ref]),
+                                 np.array([x.nu for x in ref]))
+    monkeypatch.setattr(AS, "MAX_UPDATES", 0)
+    by_daqp = AS.solve_plain_batch(diag, g, h, off, b, lam0, nu0)
+    monkeypatch.setattr(AS, "MAX_ROUNDS", 0)
+    by_search = AS.solve_plain_batch(diag, g, h, off, b, lam0, nu0)
+    for i, x in enumerate(ref):
+        args = (diag[i], np.zeros(diag.shape[1]), g[off[i]:off[i + 1]], h[off[i]:off[i + 1]])
+        for other in (cold[i], again[i], by_daqp[i], by_search[i]):
+            assert other.status == x.status
+            if x.status == QPStatus.SOLVED:
+                o, o2 = objective(*args, x.u), objective(*args, other.u)
+                assert abs(o - o2) <= 1e-8 * (1 + abs(o))
+        if x.status == QPStatus.SOLVED:
+            assert again[i].qps == 0
+    assert sum(x.qps for x in by_daqp) > sum(x.qps for x in ref)
+
+
+def test_infeasible_cases():
+    """Rows that exclude each other (DAQP says so), rows whose min-norm point lies
+    outside the ball (the compiled loop's emptiness test says so), and their feasible
+    twins."""
+    diag = np.ones((3, 2))
+    g = np.array([[1.0, 0.0], [-1.0, 0.0], [1.0, 1.0], [1.0, 1.0]])
+    g /= np.linalg.norm(g, axis=1, keepdims=True)
+    h = np.array([1.0, 0.0, 3.0 / np.sqrt(2), 3.0 / np.sqrt(2)])
+    off = np.array([0, 2, 3, 4])
+    out = AS.solve_plain_batch(diag, g, h, off, 2.0, np.zeros(4), np.zeros(3))
+    assert [x.status for x in out[:2]] == [QPStatus.INFEASIBLE] * 2
+    assert out[2].status == QPStatus.INFEASIBLE
+    ok = AS.solve_plain_batch(diag[1:], g[2:], h[2:], off[1:] - 2, 2.2, np.zeros(2),
+                              np.zeros(2))
+    for x in ok:
+        assert x.status == QPStatus.SOLVED
+        np.testing.assert_allclose(x.u, [1.5, 1.5], atol=1e-9)
+
+
+@pytest.mark.parametrize("bound", [3.0, 0.8])
+def test_scp_hands_its_plain_subproblems_to_the_batch(fig4_like, bound, monkeypatch):
+    """Every plain subproblem with the ball the SCP hands over (identity map, no
+    bounds), solved again by Clarabel: the same status and objective; and the SCP's
+    verdicts and answers equal those of the one-problem path and of the same SCP on
+    Clarabel."""
+    obs = two_obstacles(fig4_like, 12, seed=3)
+    t = torch.linspace(0, 1, 60, dtype=F64)
+    radii = torch.tensor([0.06, 0.04], dtype=F64)
+    calls = []
+    orig = AS.solve_plain_batch
+
+    def spy(*args, **kw):
+        res = orig(*args, **kw)
+        calls.append((args, res))
+        return res
+    monkeypatch.setattr(AS, "solve_plain_batch", spy)
+
+    def run(solver="daqp"):
+        return avoid(fig4_like, obs, radii, mode="trajectory", t=t, mahalanobis=bound,
+                     solver=solver)
+    res = run()
+    assert len(calls) >= 3
+    statuses = set()
+    for (diag, g, h, off, b, _, _), out in calls:
+        statuses |= check_against_clarabel(diag, g, h, off, b, out)
+    if bound == 0.8:
+        assert QPStatus.INFEASIBLE in statuses
+    monkeypatch.setattr(scp_rows, "_BATCHED", False)
+    one = run()
+    assert res.status.tolist() == one.status.tolist()
+    both = res.feasible & one.feasible
+    torch.testing.assert_close(res.weights[both], one.weights[both], atol=1e-7, rtol=0)
+    assert res.status.tolist() == run("clarabel").status.tolist()
+
+
+def test_daqp_path_is_the_reference_for_one_problem():
+    """The compiled loop and the one-problem search agree on a problem with many
+    active rows near a vertex (the ball active, D over seven decades)."""
+    diag, g, h, off, b, lam0, nu0 = plain_batch(11, 1, 24, 60, 3.0, warm=False)
+    got = AS.solve_plain_batch(diag, g, h, off, b, lam0, nu0)[0]
+    ref = D.solve_unit_rows(diag[0], np.zeros(24), g, h, ball=b)
+    assert got.status == ref.status
+    if ref.status == QPStatus.SOLVED:
+        np.testing.assert_allclose(got.u, ref.u, atol=1e-6 * (1 + np.abs(ref.u).max()))
