@@ -124,9 +124,10 @@ def seven_dof() -> tp.ProMP:
 @contextlib.contextmanager
 def _solver_clock():
     """CPU seconds spent inside the per-subproblem solvers while in the block (DAQP's
-    ``solve_unit_rows``, the ball search included; Clarabel's ``ClarabelQP.solve``):
-    ``clock["solver"]``. The rest of a call is the SCP's own work."""
-    from torchpromp.avoid import clarabel_qp, daqp_qp
+    ``solve_unit_rows``, the ball search included; the batched subproblems'
+    ``solve_batch``; Clarabel's ``ClarabelQP.solve``): ``clock["solver"]``. The
+    rest of a call is the SCP's own work."""
+    from torchpromp.avoid import active_set, clarabel_qp, daqp_qp
 
     clock = {"solver": 0.0}
 
@@ -139,13 +140,15 @@ def _solver_clock():
                 clock["solver"] += time.process_time() - c0
         return inner
 
-    saved = daqp_qp.solve_unit_rows, clarabel_qp.ClarabelQP.solve
+    saved = daqp_qp.solve_unit_rows, clarabel_qp.ClarabelQP.solve, active_set.solve_batch
     daqp_qp.solve_unit_rows = timed(saved[0])
     clarabel_qp.ClarabelQP.solve = timed(saved[1])
+    active_set.solve_batch = timed(saved[2])
     try:
         yield clock
     finally:
-        daqp_qp.solve_unit_rows, clarabel_qp.ClarabelQP.solve = saved
+        daqp_qp.solve_unit_rows, clarabel_qp.ClarabelQP.solve, \
+            active_set.solve_batch = saved
 
 
 def _timed(run, solver, k):

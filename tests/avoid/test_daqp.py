@@ -156,10 +156,11 @@ def test_captured_scp_subproblems_match_clarabel(fig4_like, bound, monkeypatch):
     assert res.status.tolist() == ref.status.tolist()
 
 
-def test_captured_elastic_subproblems_with_a_box_match_clarabel(fig4_like):
+def test_captured_elastic_subproblems_with_a_box_match_clarabel(fig4_like, monkeypatch):
     """Task-space clearance through a 2-link arm: elastic rows, the box trust region
     and the ball; penalties are huge (1e7), so objectives are compared from ``u``
     (DAQP may only be better, by Clarabel's own tolerance times the penalty)."""
+    monkeypatch.setattr(scp_rows, "_BATCHED", False)  # the batched path: test_active_set
     t = torch.linspace(0, 1, 50, dtype=F64)
     pts, _ = two_link(fig4_like.mean_trajectory(t))
     obs = (pts[15, 1] + torch.tensor([0.0, 0.02], dtype=F64))[None]

@@ -4,6 +4,8 @@ batched solvers or handed to DAQP per problem with their real rows."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import torch
 from torch import Tensor
@@ -12,8 +14,8 @@ from .qp import QPStatus, solve_qp
 
 __all__ = ["SubproblemRows"]
 
-#: plain subproblems with the ball through :mod:`~torchpromp.avoid.active_set` (False:
-#: one problem at a time, for comparisons)
+#: subproblems with the ball through :mod:`~torchpromp.avoid.active_set` (False: one
+#: problem at a time, for comparisons)
 _BATCHED = True
 
 
@@ -161,11 +163,20 @@ class SubproblemRows:
         out_u = np.zeros((r, n))
         status = np.full(r, int(QPStatus.INFEASIBLE), dtype=np.int64)
         zero = np.zeros(n)
-        # plain subproblems with the ball: all at once, on their last active sets (one
-        # QP each without the ball is what DAQP alone does as fast, warm-started)
-        batched = _BATCHED and self.lo is None and self.linear and b is not None
+        # with the ball: all at once, on their last active sets (one QP each without
+        # the ball is what DAQP alone does as fast, warm-started)
+        batched = _BATCHED and b is not None and (self.lo is None or self.shared)
         if batched:
-            self._solve_plain(g, h, off, ci_n, d_n, b, dead, loc_n, warm, out_u, status)
+            from .active_set import Extra
+
+            ex = Extra()
+            if self.lo is not None:
+                ex.A, ex.lo, ex.hi = amat[0], lo_n, hi_n
+            if not self.linear:
+                ex.lb, ex.ub = u_n - rho_n[:, None], u_n + rho_n[:, None]
+                ex.penalty = pen_n[ri_n] * nrm
+            self._solve_batched(g, h, off, ci_n, d_n, b, ex, dead, loc_n, warm, out_u,
+                                status)
         for i in range(0 if batched else r):  # per problem: its own rows, no padding
             if dead[i]:
                 continue
@@ -191,12 +202,12 @@ class SubproblemRows:
         return (t(status, device=u.device), t(out_u, device=u.device).to(u.dtype),
                 t(lu, device=u.device).to(u.dtype))
 
-    def _solve_plain(self, g, h, off, ci, diag, ball, dead, loc, warm, out_u,
-                     status) -> None:
-        """The plain subproblems (rows and the ball only) of the live problems at once
-        on their last active sets (:func:`~torchpromp.avoid.active_set.solve_plain_batch`),
-        into ``out_u`` and ``status``."""
-        from .active_set import solve_plain_batch
+    def _solve_batched(self, g, h, off, ci, diag, ball, ex, dead, loc, warm, out_u,
+                       status) -> None:
+        """The subproblems of the live problems at once on their last active sets
+        (:func:`~torchpromp.avoid.active_set.solve_batch`; ``ex`` their box, bound rows
+        and penalties), into ``out_u`` and ``status``."""
+        from .active_set import solve_batch
 
         alive = np.flatnonzero(~dead)
         if not alive.size:
@@ -204,13 +215,19 @@ class SubproblemRows:
         rows = np.repeat(~dead, np.diff(off)) if dead.any() else slice(None)
         cnt = np.diff(off)[alive]
         sub = np.concatenate([[0], np.cumsum(cnt)])
+        n, nr = diag.shape[1], 0 if ex.A is None else ex.A.shape[0]
         lam0, nu0 = np.zeros(int(sub[-1])), np.zeros(alive.size)
+        box0, bounds0 = np.zeros((alive.size, n)), np.zeros((alive.size, nr))
         for j, i in enumerate(alive):
             prev = warm.get(int(loc[i]))
             if prev is not None:
                 start, nu0[j] = _warm_start(prev, ci[off[i]:off[i + 1]])
-                lam0[sub[j]:sub[j + 1]] = start[1]
-        res = solve_plain_batch(diag[alive], g[rows], h[rows], sub, ball, lam0, nu0)
+                box0[j], lam0[sub[j]:sub[j + 1]], bounds0[j] = start
+        ex = replace(ex, **{k: getattr(ex, k)[alive] for k in ("lb", "ub", "lo", "hi")
+                            if getattr(ex, k) is not None},
+                     penalty=None if ex.penalty is None else ex.penalty[rows])
+        res = solve_batch(diag[alive], g[rows], h[rows], sub, ball, lam0, nu0, ex,
+                          box0=box0, bounds0=bounds0)
         for j, i in enumerate(alive):
             status[i] = res[j].status
             out_u[i] = res[j].u
