@@ -147,11 +147,23 @@ def solve_batch(diag: np.ndarray, g: np.ndarray, h: np.ndarray, off: np.ndarray,
                 continue
             flags[i, 2] = True  # DAQP's set: evaluated next, at the same nu
             state[i] = _OPEN
-        for i in np.flatnonzero(state == _NEED_CHECK):  # does the ball meet the rest?
-            pb = problem(i)
-            u_mn, flag, _ = pb.solve(0.0, hard_only=True)  # their min-norm point
-            qps[i] += pb.qps
-            iters[i] += pb.iters
+        check = state == _NEED_CHECK
+        if check.any() and not elastic:  # does the ball meet the rest? Their min-norm
+            mn_state = np.where(check, _OPEN, _DONE)  # point, by the same loop
+            mn_u = np.zeros((r_n, n))
+            _newton_on_sets(np.ones((r_n, n)), *data, lam.copy(), lbox.copy(), lbnd.copy(),
+                            lslack.copy(), np.zeros(r_n), np.zeros(r_n),
+                            np.full(r_n, math.inf), np.zeros((r_n, 3), dtype=np.bool_),
+                            mn_state, mn_u, -1.0, has_box, False, tol, BALL_TOL, _EPS_SLACK,
+                            MAX_STEPS, MAX_UPDATES)
+        for i in np.flatnonzero(check):
+            if not elastic and mn_state[i] == _DONE:
+                u_mn, flag = mn_u[i], _OPTIMAL
+            else:  # (with elastic rows: the min-norm point of the box and bound rows)
+                pb = problem(i)
+                u_mn, flag, _ = pb.solve(0.0, hard_only=True)
+                qps[i] += pb.qps
+                iters[i] += pb.iters
             if flag == _INFEASIBLE or float(np.linalg.norm(u_mn)) > b * (1 + 1e-9):
                 e0, e1 = off[i], off[i + 1]
                 out[i] = DaqpResult(u[i].copy(), lbox[i].copy(), lam[e0:e1].copy(),
