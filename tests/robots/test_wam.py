@@ -277,8 +277,12 @@ def test_point_jacobians_match_autograd_and_finite_differences(kin):
         torch.testing.assert_close(jac, auto, atol=1e-13, rtol=0)
         torch.testing.assert_close(jac, _fd(lambda qq: kin.points(qq, pts), q), atol=1e-8,
                                    rtol=0)
-    # a point on link k does not move with the joints after it
-    assert (jac[:4, :, 3:] == 0).all()  # upper arm (wam_link3): joints 4..7 do nothing
+    # a point on link k does not move with the joints after it (exact zeros)
+    assert pts.links[:3] == ("wam_link3",) * 3 and pts.links[3] == "wam_link4"
+    assert (jac[:3, :, 3:] == 0).all()  # upper arm (wam_link3): joints 4..7 do nothing
+    assert (jac[3, :, 4:] == 0).all()  # the elbow (wam_link4's origin): joints 5..7
+    # and the elbow lies on joint 4's axis: that column vanishes up to round-off
+    assert jac[3, :, 3].abs().max() < 1e-15
 
 
 def test_jacobian_transpose_is_the_sum_of_jt_f_and_matches_autograd(kin):

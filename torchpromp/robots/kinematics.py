@@ -1,21 +1,32 @@
 """Forward kinematics and Jacobians of a serial arm on joint trajectories.
 
-:class:`Kinematics` wraps a pytorch-kinematics ``SerialChain`` (e.g.
+:class:`Kinematics` takes a pytorch-kinematics ``SerialChain`` (e.g.
 :func:`torchpromp.robots.wam7`) and evaluates, for configurations
 ``q (*batch, n_joints)`` (typically ``(*B, T, 7)`` trajectories), the flange pose,
 the positions of chosen points on the links and their Jacobians. Everything is
-batched (one flattened FK call), differentiable, and follows the dtype and
-device of ``q``.
+batched, differentiable (plain torch operations, so autograd to any order), and
+follows the dtype and device of ``q``.
+
+The forward pass is compiled from the chain once (:class:`_Plan`): every joint
+frame is rotated so that its axis is its ``z`` axis, the fixed transforms between
+joints are multiplied out ahead of time, and each joint then costs one small
+matrix product with a constant plus the ``cos``/``sin`` mixing of two columns (no
+generic axis-angle matrices, no fixed frames unless asked for). Poses are kept
+as their four columns ``(4, 3, N)`` (axes ``x, y, z`` and origin, ``N`` the
+flattened batch): each joint's step is one GEMM over the whole batch.
 
 Point Jacobians use the geometric formula: a point ``p`` rigidly attached to
 link ``f`` moves with revolute joint ``j`` (an ancestor of ``f``, axis ``z_j``
-through ``o_j`` in the base frame) as ``dp/dq_j = z_j x (p - o_j)``, and with a
-prismatic joint as ``z_j``.
+through ``o_j`` in the base frame) as ``dp/dq_j = z_j x (p - o_j)
+= z_j x p + o_j x z_j``, and with a prismatic joint as ``z_j``. That is linear in
+``(p, 1)``, so the Jacobians of all points are one batched product
+``(N, P, 4) @ (N, 4, 3 n)``, written straight into the ``(N, P, 3, n)`` layout.
 """
 
 from __future__ import annotations
 
-import copy
+import math
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -72,6 +83,116 @@ class LinkPoints:
                           torch.cat([self.offsets, other.offsets.to(self.offsets)]))
 
 
+# ------------------------------------------------------------ the compiled chain
+def _z_to(axis: Tensor) -> Tensor:
+    """A rotation ``(3, 3)`` taking ``e_z`` to the unit vector ``axis`` (the identity
+    for ``e_z`` itself, so z-axis joints keep their numbers exactly)."""
+    a = axis / axis.norm()
+    if bool((a == torch.tensor([0.0, 0.0, 1.0], dtype=a.dtype)).all()):
+        return torch.eye(3, dtype=a.dtype)
+    helper = torch.tensor([1.0, 0.0, 0.0] if abs(float(a[0])) < 0.9 else [0.0, 1.0, 0.0],
+                          dtype=a.dtype)
+    x = torch.linalg.cross(helper, a)
+    x = x / x.norm()
+    return torch.stack([x, torch.linalg.cross(a, x), a], 1)
+
+
+def _homogeneous(rot: Tensor) -> Tensor:
+    m = torch.eye(4, dtype=rot.dtype)
+    m[:3, :3] = rot
+    return m
+
+
+# The second half of a joint's step matrix: the columns that cos/sin (revolute) or the
+# displacement (prismatic) multiply. Revolute about z: x' = c x + s y, y' = c y - s x;
+# prismatic along z: o' = o + d z.
+_MIX_REVOLUTE = torch.tensor([[0.0, 1.0, 0.0, 0.0], [-1.0, 0.0, 0.0, 0.0],
+                              [0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
+_MIX_PRISMATIC = torch.zeros(4, 4, dtype=torch.float64)
+_MIX_PRISMATIC[3, 2] = 1.0
+
+
+class _Plan:
+    """The chain compiled for :class:`Frames`, float64 on the CPU.
+
+    Poses live in *slots*: slot 0 is the base (the identity), slot ``i + 1`` the
+    ``i``-th joint frame (in frame order) with its axis turned onto ``z``, so that
+    ``T'_i = T'_anchor M_i J_z(q)``. Every frame ``f`` (fixed ones included) is
+    ``T_f = T'_slot(f) local_f``.
+
+    Attributes: ``anchor (J,)`` slot each joint frame hangs from, ``dof (J,)`` its
+    joint's index in ``q``, ``step (J, 8, 4)``: ``[M^T; mix M^T]`` (the step is
+    ``X' = (step @ X)[:4] * C + (step @ X)[4:] * S`` on column stacks ``X (4, 3, N)``),
+    ``revolute (J,)``, ``slot (F,)``, ``local (F, 4, 4)``, ``moves (J + 1, n)`` which
+    joints move each slot.
+    """
+
+    def __init__(self, chain: pk.SerialChain, n_joints: int) -> None:
+        n_frames = chain._num_frames
+        static = chain._static_offsets.detach().to("cpu", torch.float64)
+        axes = chain.axes.detach().to("cpu", torch.float64)
+        anchor, dof, step, revolute = [], [], [], []
+        slot = [0] * n_frames
+        local: list[Tensor] = [torch.eye(4, dtype=torch.float64)] * n_frames
+        for f in range(n_frames):
+            anc = [int(a) for a in chain.parents_indices[f]]
+            parent = anc[-2] if len(anc) > 1 else -1
+            if parent >= f:
+                raise ValueError("the chain's frames must come after their parents")
+            # T_f = T_parent S_f J_f(q) = T'_slot(parent) (local_parent S_f) J_f(q)
+            pre = static[f] if parent < 0 else local[parent] @ static[f]
+            base = 0 if parent < 0 else slot[parent]
+            kind = int(chain.joint_type_indices[f])
+            if kind == 0:  # fixed: folded into whatever hangs from it
+                slot[f], local[f] = base, pre
+                continue
+            if kind not in (1, 2):
+                raise ValueError(f"frame {chain.idx_to_frame[f]!r} has an unsupported "
+                                 f"joint type index {kind}")
+            j = int(chain.joint_indices[f])
+            align = _homogeneous(_z_to(axes[j]))
+            m_t = (pre @ align).mT
+            mix = _MIX_REVOLUTE if kind == 1 else _MIX_PRISMATIC
+            anchor.append(base)
+            dof.append(j)
+            step.append(torch.cat([m_t, mix @ m_t]))
+            revolute.append(kind == 1)
+            slot[f], local[f] = len(anchor), align.mT
+        if sorted(dof) != list(range(n_joints)):
+            raise ValueError("every joint of the chain must drive exactly one frame")
+        self.anchor, self.dof, self.revolute = anchor, dof, revolute
+        self.order = [dof.index(j) for j in range(n_joints)]  # joint -> its joint frame
+        self.step = torch.stack(step) if step else torch.zeros(0, 8, 4, dtype=torch.float64)
+        self.slot = slot
+        self.local = torch.stack(local)
+        moves = torch.zeros(len(anchor) + 1, n_joints, dtype=torch.bool)
+        for i, (a, j) in enumerate(zip(anchor, dof, strict=True)):
+            moves[i + 1] = moves[a]
+            moves[i + 1, j] = True
+        self.moves = moves
+
+
+@dataclass(frozen=True)
+class _Consts:
+    """A :class:`_Plan`'s tensors in one dtype/device."""
+
+    step: Tensor  # (J, 8, 4)
+    base: Tensor  # (4, 3, 1): the base slot's columns (identity rotation, zero origin)
+    revolute: Tensor  # (n,) bool, by joint index
+
+
+@dataclass(frozen=True)
+class _Placement:
+    """How a point set (or a set of frames) is read off the slots: rows
+    ``mat (R, 4 A) @ stack(X[slots]) (4 A, 3 N)``; ``mask (P, 3 n)`` zeroes the
+    Jacobian columns of joints that do not move a point (None: all move all)."""
+
+    slots: tuple[int, ...]
+    mat: Tensor
+    mask: Tensor | None
+    moves: Tensor  # (P, n) bool
+
+
 class Kinematics:
     """Batched forward kinematics of a pytorch-kinematics ``SerialChain``.
 
@@ -81,15 +202,16 @@ class Kinematics:
         The arm (a ``SerialChain``, or a ``Kinematics`` whose chain is shared); its end
         frame is the flange. Build it in float64 for float64 work
         (a float32 chain is refused for float64 inputs: its offsets are already
-        rounded). Copies for other dtypes/devices are made on first use.
+        rounded). pytorch-kinematics parses the chain; the forward pass is this
+        class's own (:class:`_Plan`).
     enforce_limits:
         Default for every method's ``enforce_limits``: raise ValueError for
         configurations outside the chain's joint limits (by more than ``limit_tol``).
     limit_tol:
         Slack on the limits, radians (or metres for prismatic joints).
     analytical_grad:
-        Passed to ``forward_kinematics_tensor``: pytorch-kinematics' analytical
-        backward is faster but first-order only; use False for second derivatives.
+        Kept for compatibility, no effect: the forward pass is plain torch
+        operations, differentiated by autograd (second derivatives included).
     """
 
     def __init__(self, chain: pk.SerialChain, enforce_limits: bool = False,
@@ -103,8 +225,6 @@ class Kinematics:
         self.enforce_limits = bool(enforce_limits)
         self.limit_tol = float(limit_tol)
         self.analytical_grad = bool(analytical_grad)
-        self._chains: dict[tuple[torch.dtype, torch.device], pk.SerialChain] = {
-            (chain.dtype, torch.device(chain.device)): chain}
         self.joint_names: list[str] = list(chain.get_joint_parameter_names())
         self.n_joints = len(self.joint_names)
         self.frame_names: list[str] = [chain.idx_to_frame[i] for i in range(chain._num_frames)]
@@ -112,21 +232,11 @@ class Kinematics:
         lo, hi = chain.get_joint_limits()
         self.lower = torch.tensor(lo, dtype=torch.float64)
         self.upper = torch.tensor(hi, dtype=torch.float64)
-        # frame index of each DoF, and which DoF move which frame (ancestor mask)
-        dof_frame = [0] * self.n_joints
-        for f in range(chain._num_frames):
-            j = int(chain.joint_indices[f])
-            if j >= 0:
-                dof_frame[j] = f
-        self._dof_frame = torch.tensor(dof_frame, dtype=torch.long)
-        mask = torch.zeros(chain._num_frames, self.n_joints, dtype=torch.bool)
-        for f in range(chain._num_frames):
-            anc = {int(a) for a in chain.parents_indices[f]}
-            for j, fj in enumerate(dof_frame):
-                mask[f, j] = fj in anc
-        self._moves = mask  # (F, n): joint j moves frame f
-        types = [chain.joint_type_indices[f].item() for f in dof_frame]
-        self._revolute = torch.tensor([t == 1 for t in types], dtype=torch.bool)
+        self._plan = _Plan(chain, self.n_joints)
+        self._consts: dict[tuple[torch.dtype, torch.device], _Consts] = {}
+        # placements of the point sets and frame lists asked for, most recent last
+        self._placements: OrderedDict[tuple, tuple[object, _Placement]] = OrderedDict()
+        self._end = LinkPoints.origins(self.end_frame)
 
     def get_joint_limits(self) -> tuple[list[float], list[float]]:
         """The chain's joint limits ``(lower, upper)``, as ``SerialChain`` gives them."""
@@ -137,18 +247,22 @@ class Kinematics:
                 f"dtype={self.chain.dtype})")
 
     # ------------------------------------------------------------------ inputs
-    def _chain_for(self, q: Tensor) -> pk.SerialChain:
+    def _consts_for(self, q: Tensor) -> _Consts:
         key = (q.dtype, q.device)
-        chain = self._chains.get(key)
-        if chain is None:
-            src = self.chain
-            if torch.finfo(q.dtype).bits > torch.finfo(src.dtype).bits:
+        c = self._consts.get(key)
+        if c is None:
+            if torch.finfo(q.dtype).bits > torch.finfo(self.chain.dtype).bits:
                 raise TypeError(
-                    f"q has dtype {q.dtype} but the chain was built in {src.dtype}; build "
-                    f"the chain in {q.dtype} (e.g. tp.robots.wam7(dtype={q.dtype}))")
-            chain = copy.deepcopy(src).to(dtype=q.dtype, device=q.device)
-            self._chains[key] = chain
-        return chain
+                    f"q has dtype {q.dtype} but the chain was built in {self.chain.dtype}; "
+                    f"build the chain in {q.dtype} (e.g. tp.robots.wam7(dtype={q.dtype}))")
+            plan = self._plan
+            base = torch.zeros(4, 3, 1, dtype=torch.float64)
+            base[:3, :, 0] = torch.eye(3, dtype=torch.float64)
+            rev = torch.tensor([plan.revolute[i] for i in plan.order], dtype=torch.bool)
+            c = _Consts(plan.step.to(q.device, q.dtype), base.to(q.device, q.dtype),
+                        rev.to(q.device))
+            self._consts[key] = c
+        return c
 
     def check_limits(self, q: Tensor, name: str = "q") -> None:
         """Raise ValueError naming the first joint of ``q (*batch, n)`` that is
@@ -178,29 +292,52 @@ class Kinematics:
             self.check_limits(q.detach(), name)
         return q
 
-    def _frame_index(self, links: Sequence[str]) -> Tensor:
+    def _frame_index(self, links: Sequence[str]) -> list[int]:
         unknown = [n for n in links if n not in self.frame_names]
         if unknown:
             raise ValueError(f"unknown link name(s) {unknown}; the chain's links are "
                              f"{self.frame_names}")
-        return torch.tensor([self.frame_names.index(n) for n in links], dtype=torch.long)
+        return [self.frame_names.index(n) for n in links]
 
-    def _transforms(self, q: Tensor) -> Tensor:
-        """All frame poses: ``q (*batch, n)`` -> ``(F, N, 4, 4)``, ``N = prod(batch)``."""
-        chain = self._chain_for(q)
-        flat = q.reshape(-1, self.n_joints)  # pytorch-kinematics wants (N, n)
-        return chain.forward_kinematics_tensor(flat, analytical_grad=self.analytical_grad)
+    def _placement(self, what: LinkPoints | tuple[str, ...], q: Tensor) -> _Placement:
+        """The placement of a point set (one row per point) or of a tuple of frame
+        names (four rows per frame: its columns), in ``q``'s dtype/device; cached
+        per object (points) or per names (frames)."""
+        is_points = isinstance(what, LinkPoints)
+        key = (id(what) if is_points else what, q.dtype, q.device)
+        hit = self._placements.get(key)
+        if hit is not None and hit[0] is what:
+            self._placements.move_to_end(key)
+            return hit[1]
+        if is_points:
+            frames = self._frame_index(what.links)
+            off = torch.cat([what.offsets.detach().to("cpu", torch.float64),
+                             torch.ones(len(what), 1, dtype=torch.float64)], 1)
+            # (P, 4): the point in its slot's columns
+            rows = torch.einsum("pab,pb->pa", self._plan.local[frames], off)[:, None]
+        else:
+            frames = self._frame_index(what)
+            rows = self._plan.local[frames].mT  # (L, 4, 4): frame columns from slot columns
+        slot = [self._plan.slot[f] for f in frames]
+        slots = tuple(sorted(set(slot)))
+        per = rows.shape[1]
+        mat = torch.zeros(len(frames), per, len(slots), 4, dtype=torch.float64)
+        mat[torch.arange(len(frames)), :, torch.tensor([slots.index(s) for s in slot])] = rows
+        moves = self._plan.moves[slot]  # (P, n)
+        mask = None if bool(moves.all()) else moves.repeat(1, 3).to(q.device, q.dtype)
+        pl = _Placement(slots, mat.reshape(len(frames) * per, -1).to(q.device, q.dtype), mask,
+                        moves.to(q.device))
+        self._placements[key] = (what, pl)
+        if len(self._placements) > 32:
+            self._placements.popitem(last=False)
+        return pl
 
     # ------------------------------------------------------------------ poses
     def frame_poses(self, q: Tensor, links: Sequence[str] | None = None,
                     enforce_limits: bool | None = None) -> Tensor:
         """Base-frame poses of link frames: ``q (*batch, n)`` -> ``(*batch, L, 4, 4)``
         (all frames of the chain, root first, when ``links`` is None)."""
-        q = self._validate(q, "q", enforce_limits)
-        tf = self._transforms(q)
-        if links is not None:
-            tf = tf[self._frame_index(links).to(q.device)]
-        return tf.movedim(0, 1).reshape(*q.shape[:-1], tf.shape[0], 4, 4)
+        return self.frames(q, enforce_limits).poses(links)
 
     def flange_pose(self, q: Tensor, enforce_limits: bool | None = None) -> Tensor:
         """End-frame pose ``(*batch, 4, 4)`` of ``q (*batch, n)``."""
@@ -222,18 +359,15 @@ class Kinematics:
         rows ``[v; omega]`` (linear velocity of the frame origin, angular velocity).
         With ``return_pose``, also the end-frame pose ``(*batch, 4, 4)`` from the same
         FK pass."""
-        q = self._validate(q, "q", enforce_limits)
-        tf = self._transforms(q)
-        z, o = self._axes(tf, q)
-        pose = tf[self.chain._serial_eef_frame_idx]  # (N, 4, 4)
-        p = pose[:, :3, 3]
-        rev = self._revolute.to(q.device)[:, None, None]
-        lin = torch.where(rev, torch.cross(z, p - o, dim=-1), z)  # (n, N, 3)
-        ang = torch.where(rev, z, torch.zeros_like(z))
-        jac = torch.cat([lin, ang], dim=-1).permute(1, 2, 0)  # (N, 6, n)
-        jac = jac.reshape(*q.shape[:-1], 6, self.n_joints)
+        fr = self.frames(q, enforce_limits)
+        _, lin = fr.point_jacobians(self._end)  # (*batch, 1, 3, n)
+        pl = self._placement(self._end, fr.q)
+        z, _ = fr._axes()  # (n, 3, N)
+        ang = z * (fr.consts.revolute & pl.moves[0]).to(z.dtype)[:, None, None]
+        ang = ang.permute(2, 1, 0).reshape(*fr.batch, 3, self.n_joints)
+        jac = torch.cat([lin[..., 0, :, :], ang], -2)
         if return_pose:
-            return jac, pose.reshape(*q.shape[:-1], 4, 4)
+            return jac, fr.poses([self.end_frame])[..., 0, :, :]
         return jac
 
     def point_jacobians(self, q: Tensor, points: LinkPoints,
@@ -246,80 +380,122 @@ class Kinematics:
         """One FK pass of ``q (*batch, n)``, queried for several point sets (positions,
         Jacobians, Jacobian-transpose products) without recomputing it."""
         q = self._validate(q, "q", enforce_limits)
-        return Frames(self, self._transforms(q), q)
-
-    def _axes(self, tf: Tensor, q: Tensor) -> tuple[Tensor, Tensor]:
-        """Joint axes ``z_j`` and origins ``o_j`` in the base frame, ``(n, N, 3)`` each."""
-        chain = self._chain_for(q)
-        tj = tf[self._dof_frame.to(q.device)]  # (n, N, 4, 4)
-        # the joint rotates about its axis after the static offset, so z_j = R_j a_j
-        z = torch.einsum("jnab,jb->jna", tj[..., :3, :3], chain.axes)
-        return z, tj[..., :3, 3]
+        return Frames(self, q)
 
 
 class Frames:
-    """The frame poses of one FK pass (:meth:`Kinematics.frames`) and what follows
+    """The joint frames of one FK pass (:meth:`Kinematics.frames`) and what follows
     from them for points on the links. ``q (*batch, n)``; outputs keep ``*batch``."""
 
-    def __init__(self, kin: Kinematics, tf: Tensor, q: Tensor) -> None:
-        self.kin, self.tf, self.q = kin, tf, q  # tf (F, N, 4, 4), N = prod(batch)
-        self._axes: tuple[Tensor, Tensor] | None = None
-        # per point set asked for (kept alive with it): frame indices, positions
-        self._placed: dict[int, tuple[LinkPoints, Tensor, Tensor]] = {}
+    def __init__(self, kin: Kinematics, q: Tensor) -> None:
+        self.kin, self.q, self.batch = kin, q, q.shape[:-1]
+        self.n = math.prod(self.batch)
+        self.consts = kin._consts_for(q)
+        self._x = self._forward(q.reshape(-1, kin.n_joints))  # slot -> (4, 3, N)
+        self._zo: tuple[Tensor, Tensor] | None = None
+        self._placed: dict[int, tuple[LinkPoints, Tensor]] = {}  # positions (P, 3, N)
 
-    def _flat_points(self, points: LinkPoints) -> tuple[Tensor, Tensor]:
-        """Frame indices ``(P,)`` and base-frame positions ``(P, N, 3)``, computed once
-        per point set (positions, then a Jacobian product, reuse them)."""
-        hit = self._placed.get(id(points))
-        if hit is not None and hit[0] is points:
-            return hit[1], hit[2]
+    def _forward(self, q: Tensor) -> list[Tensor]:
+        """Column stacks ``(4, 3, N)`` of the base and every joint frame (axis on z)."""
+        plan, c = self.kin._plan, self.consts
+        qt = q.mT  # (n, N)
+        rev = c.revolute[:, None]
+        cos, sin = torch.cos(qt), torch.sin(qt)
+        one, zero = torch.ones_like(cos), torch.zeros_like(cos)
+        cr = torch.where(rev, cos, one)
+        sr = torch.where(rev, sin, zero)
+        # per joint, the multipliers of the step's two halves: (n, 4, 1, N)
+        mul_c = torch.stack([cr, cr, one, one], 1)[:, :, None]
+        mul_s = torch.stack([sr, sr, zero, torch.where(rev, zero, qt)], 1)[:, :, None]
+        x = [c.base]
+        for i, (a, j) in enumerate(zip(plan.anchor, plan.dof, strict=True)):
+            prev = x[a]
+            h = (c.step[i] @ prev.reshape(4, -1)).reshape(8, 3, prev.shape[-1])
+            x.append(h[:4] * mul_c[j] + h[4:] * mul_s[j])
+        return x  # the base stays (4, 3, 1): what hangs from it broadcasts
+
+    def _gather(self, pl: _Placement) -> Tensor:
+        """``pl.mat @ stack(X[slots])`` -> ``(R, 3, N)``."""
+        n = self.n
+        xs = [self._x[s].expand(4, 3, n) for s in pl.slots]
+        stack = xs[0] if len(xs) == 1 else torch.cat(xs)
+        return (pl.mat @ stack.reshape(-1, 3 * n)).reshape(-1, 3, n)
+
+    def _axes(self) -> tuple[Tensor, Tensor]:
+        """Joint axes ``z_j`` and origins ``o_j`` in the base frame, ``(n, 3, N)`` each,
+        by joint index."""
+        if self._zo is None:
+            zo = torch.stack([self._x[i + 1][2:].expand(2, 3, self.n)
+                              for i in self.kin._plan.order])  # (n, 2, 3, N)
+            self._zo = (zo[:, 0], zo[:, 1])
+        return self._zo
+
+    def _positions(self, points: LinkPoints) -> tuple[_Placement, Tensor]:
+        """The placement and base-frame positions ``(P, 3, N)``, computed once per point
+        set (positions, then a Jacobian product, reuse them)."""
         if not isinstance(points, LinkPoints):
             raise TypeError(f"points must be LinkPoints, got {type(points).__name__}")
-        fidx = self.kin._frame_index(points.links).to(self.q.device)
-        tp_ = self.tf[fidx]  # (P, N, 4, 4)
-        pos = torch.einsum("pnab,pb->pna", tp_[..., :3, :3], points.offsets.to(self.q)) \
-            + tp_[..., :3, 3]
-        self._placed[id(points)] = (points, fidx, pos)
-        return fidx, pos
+        pl = self.kin._placement(points, self.q)
+        hit = self._placed.get(id(points))
+        if hit is not None and hit[0] is points:
+            return pl, hit[1]
+        pos = self._gather(pl)
+        self._placed[id(points)] = (points, pos)
+        return pl, pos
 
-    def _joint_axes(self) -> tuple[Tensor, Tensor]:
-        if self._axes is None:
-            self._axes = self.kin._axes(self.tf, self.q)
-        return self._axes
+    def poses(self, links: Sequence[str] | None = None) -> Tensor:
+        """Base-frame poses ``(*batch, L, 4, 4)`` of the named frames (all, root first,
+        when None)."""
+        names = tuple(self.kin.frame_names if links is None else links)
+        cols = self._gather(self.kin._placement(names, self.q))  # (4 L, 3, N)
+        n = cols.shape[-1]
+        top = cols.reshape(len(names), 4, 3, n).permute(3, 0, 2, 1)  # (N, L, 3, 4)
+        bottom = torch.zeros(4, dtype=cols.dtype, device=cols.device)
+        bottom[3] = 1.0
+        tf = torch.cat([top, bottom.expand(n, len(names), 1, 4)], -2)
+        return tf.reshape(*self.batch, len(names), 4, 4)
 
     def points(self, points: LinkPoints) -> Tensor:
         """Base-frame positions ``(*batch, P, 3)``."""
-        _, pos = self._flat_points(points)
-        return pos.movedim(0, 1).reshape(*self.q.shape[:-1], len(points), 3)
+        _, pos = self._positions(points)
+        return pos.permute(2, 0, 1).reshape(*self.batch, len(points), 3)
 
     def point_jacobians(self, points: LinkPoints) -> tuple[Tensor, Tensor]:
         """Positions ``(*batch, P, 3)`` and position Jacobians ``(*batch, P, 3, n)``."""
-        kin, batch = self.kin, self.q.shape[:-1]
-        fidx, pos = self._flat_points(points)
-        z, o = self._joint_axes()  # (n, N, 3)
-        # (1, n, N, 3) x (P, 1, N, 3) -> (P, n, N, 3)
-        lin = torch.cross(z.unsqueeze(0).expand(len(points), -1, -1, -1),
-                          pos.unsqueeze(1) - o.unsqueeze(0), dim=-1)
-        lin = torch.where(kin._revolute.to(self.q.device)[None, :, None, None], lin,
-                          z.unsqueeze(0))
-        lin = lin * kin._moves.to(self.q.device)[fidx][:, :, None, None].to(lin.dtype)
-        # (P, n, N, 3) -> (N, P, 3, n)
-        jac = lin.permute(2, 0, 3, 1).reshape(*batch, len(points), 3, kin.n_joints)
-        return pos.movedim(0, 1).reshape(*batch, len(points), 3), jac
+        n_j = self.kin.n_joints
+        pl, pos = self._positions(points)
+        n_p, n = pos.shape[0], pos.shape[-1]
+        x = pos.permute(2, 0, 1).contiguous()  # (N, P, 3)
+        xh = torch.cat([x, torch.ones_like(x[..., :1])], -1)  # (N, P, 4)
+        z, o = self._axes()
+        rev = self.consts.revolute[:, None].to(z.dtype)
+        zx, zy, zz = (z * rev[:, None]).unbind(1)  # (n, N) each; prismatic: no z x p
+        ox, oy, oz = o.unbind(1)
+        w = torch.where(self.consts.revolute[:, None, None],
+                        torch.stack([oy * zz - oz * zy, oz * zx - ox * zz, ox * zy - oy * zx], 1),
+                        z)  # o x z, or z itself for a prismatic joint
+        nul = torch.zeros_like(zx)
+        # (N, 4, 3 n): row k multiplies (x, y, z, 1)[k], column (c, j) is J[c, j]
+        rows = [nul, zz, -zy, -zz, nul, zx, zy, -zx, nul, *w.unbind(1)]
+        b = torch.stack([r.mT for r in rows], 1).reshape(n, 4, 3 * n_j)
+        jac = torch.bmm(xh, b)  # (N, P, 3 n)
+        if pl.mask is not None:
+            jac = jac * pl.mask
+        return (x.reshape(*self.batch, n_p, 3),
+                jac.reshape(*self.batch, n_p, 3, n_j))
 
     def jacobian_transpose(self, points: LinkPoints, forces: Tensor) -> Tensor:
         """``sum_p J_p^T f_p``: forces ``(*batch, P, 3)`` on the points -> ``(*batch, n)``
         joint torques, without forming the Jacobians. For a revolute joint
         ``f . (z x (p - o)) = z . (p x f - o x f)``, so only the sums of ``p x f`` and
         ``f`` over the points each joint moves are needed."""
-        kin, batch = self.kin, self.q.shape[:-1]
-        fidx, pos = self._flat_points(points)  # (P, N, 3)
-        f = forces.reshape(-1, len(points), 3).movedim(1, 0)  # (P, N, 3)
-        moves = kin._moves.to(self.q.device)[fidx].to(f.dtype)  # (P, n)
-        sum_f = torch.einsum("pj,pnc->jnc", moves, f)  # (n, N, 3)
-        sum_m = torch.einsum("pj,pnc->jnc", moves, torch.cross(pos, f, dim=-1))
-        z, o = self._joint_axes()
-        rev = kin._revolute.to(self.q.device)[:, None]
-        tau = torch.where(rev, (z * (sum_m - torch.cross(o, sum_f, dim=-1))).sum(-1),
-                          (z * sum_f).sum(-1))  # (n, N)
-        return tau.mT.reshape(*batch, kin.n_joints)
+        pl, pos = self._positions(points)  # (P, 3, N)
+        f = forces.reshape(-1, len(points), 3).permute(1, 2, 0)  # (P, 3, N)
+        moves = pl.moves.to(f.dtype)  # (P, n)
+        sum_f = torch.einsum("pj,pcn->jcn", moves, f)  # (n, 3, N)
+        sum_m = torch.einsum("pj,pcn->jcn", moves, torch.linalg.cross(pos, f, dim=1))
+        z, o = self._axes()
+        rev = self.consts.revolute[:, None]
+        tau = torch.where(rev, (z * (sum_m - torch.linalg.cross(o, sum_f, dim=1))).sum(1),
+                          (z * sum_f).sum(1))  # (n, N)
+        return tau.mT.reshape(*self.batch, self.kin.n_joints)
