@@ -162,7 +162,7 @@ class _Plan:
             raise ValueError("every joint of the chain must drive exactly one frame")
         self.anchor, self.dof, self.revolute = anchor, dof, revolute
         self.order = [dof.index(j) for j in range(n_joints)]  # joint -> its joint frame
-        self.step = torch.stack(step) if step else torch.zeros(0, 8, 4, dtype=torch.float64)
+        self.step = step  # per joint frame (8, 4)
         self.slot = slot
         self.local = torch.stack(local)
         moves = torch.zeros(len(anchor) + 1, n_joints, dtype=torch.bool)
@@ -176,9 +176,10 @@ class _Plan:
 class _Consts:
     """A :class:`_Plan`'s tensors in one dtype/device."""
 
-    step: Tensor  # (J, 8, 4)
+    step: list[Tensor]  # per joint frame: (8, 4), or, hung on the base, (2, 4, 3, 1) halves
     base: Tensor  # (4, 3, 1): the base slot's columns (identity rotation, zero origin)
     revolute: Tensor  # (n,) bool, by joint index
+    all_revolute: bool
 
 
 @dataclass(frozen=True)
@@ -259,8 +260,11 @@ class Kinematics:
             base = torch.zeros(4, 3, 1, dtype=torch.float64)
             base[:3, :, 0] = torch.eye(3, dtype=torch.float64)
             rev = torch.tensor([plan.revolute[i] for i in plan.order], dtype=torch.bool)
-            c = _Consts(plan.step.to(q.device, q.dtype), base.to(q.device, q.dtype),
-                        rev.to(q.device))
+            # a joint frame hung on the base has a constant step product
+            step = [(m @ base.reshape(4, 3)).reshape(2, 4, 3, 1) if a == 0 else m
+                    for m, a in zip(plan.step, plan.anchor, strict=True)]
+            c = _Consts([m.to(q.device, q.dtype) for m in step], base.to(q.device, q.dtype),
+                        rev.to(q.device), bool(rev.all()))
             self._consts[key] = c
         return c
 
@@ -345,7 +349,7 @@ class Kinematics:
 
     def flange_position(self, q: Tensor, enforce_limits: bool | None = None) -> Tensor:
         """End-frame position ``(*batch, 3)``."""
-        return self.flange_pose(q, enforce_limits)[..., :3, 3]
+        return self.points(q, self._end, enforce_limits)[..., 0, :]
 
     def points(self, q: Tensor, points: LinkPoints,
                enforce_limits: bool | None = None) -> Tensor:
@@ -391,35 +395,46 @@ class Frames:
         self.kin, self.q, self.batch = kin, q, q.shape[:-1]
         self.n = math.prod(self.batch)
         self.consts = kin._consts_for(q)
-        self._x = self._forward(q.reshape(-1, kin.n_joints))  # slot -> (4, 3, N)
+        self._x = self._forward(q.reshape(self.n, kin.n_joints))  # slot -> (4, 3, N)
         self._zo: tuple[Tensor, Tensor] | None = None
         self._placed: dict[int, tuple[LinkPoints, Tensor]] = {}  # positions (P, 3, N)
 
     def _forward(self, q: Tensor) -> list[Tensor]:
         """Column stacks ``(4, 3, N)`` of the base and every joint frame (axis on z)."""
         plan, c = self.kin._plan, self.consts
-        qt = q.mT  # (n, N)
-        rev = c.revolute[:, None]
+        qt = q.mT.contiguous()  # (n, N)
         cos, sin = torch.cos(qt), torch.sin(qt)
         one, zero = torch.ones_like(cos), torch.zeros_like(cos)
-        cr = torch.where(rev, cos, one)
-        sr = torch.where(rev, sin, zero)
-        # per joint, the multipliers of the step's two halves: (n, 4, 1, N)
-        mul_c = torch.stack([cr, cr, one, one], 1)[:, :, None]
-        mul_s = torch.stack([sr, sr, zero, torch.where(rev, zero, qt)], 1)[:, :, None]
+        if c.all_revolute:
+            mix = torch.stack([cos, cos, one, one, sin, sin, zero, zero], 1)
+        else:
+            rev = c.revolute[:, None]
+            cr, sr = torch.where(rev, cos, one), torch.where(rev, sin, zero)
+            mix = torch.stack([cr, cr, one, one, sr, sr, zero, torch.where(rev, zero, qt)], 1)
+        # per joint, the multipliers of the step's two halves: (2, 4, 1, N) each
+        mix = mix.reshape(qt.shape[0], 2, 4, 1, qt.shape[1]).unbind(0)
         x = [c.base]
-        for i, (a, j) in enumerate(zip(plan.anchor, plan.dof, strict=True)):
-            prev = x[a]
-            h = (c.step[i] @ prev.reshape(4, -1)).reshape(8, 3, prev.shape[-1])
-            x.append(h[:4] * mul_c[j] + h[4:] * mul_s[j])
+        for step, a, j in zip(c.step, plan.anchor, plan.dof, strict=True):
+            if a == 0:
+                h_c, h_s = step.unbind(0)
+            else:
+                prev = x[a]
+                n = prev.shape[-1]
+                h_c, h_s = (step @ prev.reshape(4, 3 * n)).reshape(2, 4, 3, n).unbind(0)
+            m_c, m_s = mix[j].unbind(0)
+            x.append(h_c * m_c + h_s * m_s)
         return x  # the base stays (4, 3, 1): what hangs from it broadcasts
 
-    def _gather(self, pl: _Placement) -> Tensor:
-        """``pl.mat @ stack(X[slots])`` -> ``(R, 3, N)``."""
+    def _gather(self, pl: _Placement, rows_last: bool = False) -> Tensor:
+        """``pl.mat @ stack(X[slots])`` -> ``(R, 3, N)``, or ``(3, N, R)`` with
+        ``rows_last`` (the same products, laid out for per-configuration matrices)."""
         n = self.n
         xs = [self._x[s].expand(4, 3, n) for s in pl.slots]
-        stack = xs[0] if len(xs) == 1 else torch.cat(xs)
-        return (pl.mat @ stack.reshape(-1, 3 * n)).reshape(-1, 3, n)
+        stack = (xs[0] if len(xs) == 1 else torch.cat(xs)).reshape(4 * len(xs), 3 * n)
+        rows = pl.mat.shape[0]
+        if rows_last:
+            return (stack.mT @ pl.mat.mT).reshape(3, n, rows)
+        return (pl.mat @ stack).reshape(rows, 3, n)
 
     def _axes(self) -> tuple[Tensor, Tensor]:
         """Joint axes ``z_j`` and origins ``o_j`` in the base frame, ``(n, 3, N)`` each,
@@ -447,9 +462,9 @@ class Frames:
         """Base-frame poses ``(*batch, L, 4, 4)`` of the named frames (all, root first,
         when None)."""
         names = tuple(self.kin.frame_names if links is None else links)
-        cols = self._gather(self.kin._placement(names, self.q))  # (4 L, 3, N)
-        n = cols.shape[-1]
-        top = cols.reshape(len(names), 4, 3, n).permute(3, 0, 2, 1)  # (N, L, 3, 4)
+        cols = self._gather(self.kin._placement(names, self.q), rows_last=True)
+        n = cols.shape[1]
+        top = cols.reshape(3, n, len(names), 4).permute(1, 2, 0, 3)  # (N, L, 3, 4)
         bottom = torch.zeros(4, dtype=cols.dtype, device=cols.device)
         bottom[3] = 1.0
         tf = torch.cat([top, bottom.expand(n, len(names), 1, 4)], -2)
@@ -462,26 +477,27 @@ class Frames:
 
     def point_jacobians(self, points: LinkPoints) -> tuple[Tensor, Tensor]:
         """Positions ``(*batch, P, 3)`` and position Jacobians ``(*batch, P, 3, n)``."""
-        n_j = self.kin.n_joints
+        n_j, c = self.kin.n_joints, self.consts
         pl, pos = self._positions(points)
         n_p, n = pos.shape[0], pos.shape[-1]
-        x = pos.permute(2, 0, 1).contiguous()  # (N, P, 3)
-        xh = torch.cat([x, torch.ones_like(x[..., :1])], -1)  # (N, P, 4)
+        ones = torch.ones(n, n_p, 1, dtype=pos.dtype, device=pos.device)
+        xh = torch.cat([pos.permute(2, 0, 1), ones], -1)  # (N, P, 4): (x, y, z, 1)
         z, o = self._axes()
-        rev = self.consts.revolute[:, None].to(z.dtype)
-        zx, zy, zz = (z * rev[:, None]).unbind(1)  # (n, N) each; prismatic: no z x p
-        ox, oy, oz = o.unbind(1)
-        w = torch.where(self.consts.revolute[:, None, None],
-                        torch.stack([oy * zz - oz * zy, oz * zx - ox * zz, ox * zy - oy * zx], 1),
-                        z)  # o x z, or z itself for a prismatic joint
+        w = torch.linalg.cross(o, z, dim=1)  # (n, 3, N)
+        if not c.all_revolute:  # a prismatic joint moves every point by z: no z x p
+            rev = c.revolute[:, None, None]
+            w = torch.where(rev, w, z)
+            z = z * rev.to(z.dtype)
+        zx, zy, zz = z.unbind(1)  # (n, N) each
+        mx, my, mz = (-z).unbind(1)
         nul = torch.zeros_like(zx)
         # (N, 4, 3 n): row k multiplies (x, y, z, 1)[k], column (c, j) is J[c, j]
-        rows = [nul, zz, -zy, -zz, nul, zx, zy, -zx, nul, *w.unbind(1)]
+        rows = [nul, zz, my, mz, nul, zx, zy, mx, nul, *w.unbind(1)]
         b = torch.stack([r.mT for r in rows], 1).reshape(n, 4, 3 * n_j)
         jac = torch.bmm(xh, b)  # (N, P, 3 n)
         if pl.mask is not None:
-            jac = jac * pl.mask
-        return (x.reshape(*self.batch, n_p, 3),
+            jac.mul_(pl.mask)
+        return (xh[..., :3].reshape(*self.batch, n_p, 3),
                 jac.reshape(*self.batch, n_p, 3, n_j))
 
     def jacobian_transpose(self, points: LinkPoints, forces: Tensor) -> Tensor:
@@ -490,7 +506,7 @@ class Frames:
         ``f . (z x (p - o)) = z . (p x f - o x f)``, so only the sums of ``p x f`` and
         ``f`` over the points each joint moves are needed."""
         pl, pos = self._positions(points)  # (P, 3, N)
-        f = forces.reshape(-1, len(points), 3).permute(1, 2, 0)  # (P, 3, N)
+        f = forces.reshape(self.n, len(points), 3).permute(1, 2, 0)  # (P, 3, N)
         moves = pl.moves.to(f.dtype)  # (P, n)
         sum_f = torch.einsum("pj,pcn->jcn", moves, f)  # (n, 3, N)
         sum_m = torch.einsum("pj,pcn->jcn", moves, torch.linalg.cross(pos, f, dim=1))

@@ -10,7 +10,8 @@ pytorch-kinematics 0.10 parses URDF origins in float32 and keeps them in float32
 even after ``chain.to(torch.float64)``, so its float64 forward kinematics is off
 the DH product by ~2e-8. :func:`load_serial_chain` rebuilds every static offset in
 float64 from the URDF's own numbers, so float64 kinematics matches the DH product
-to round-off (and float32 chains get correctly rounded offsets).
+to round-off (and float32 chains get correctly rounded offsets); the joint axes are
+rebuilt the same way.
 """
 
 from __future__ import annotations
@@ -138,8 +139,8 @@ def load_serial_chain(
 
     The chain is built (in float32, as the parser does), moved to ``dtype`` and
     ``device``, and then every frame's static offset (link origin times joint
-    origin) is recomputed in float64 from the URDF text and rounded once to
-    ``dtype``.
+    origin) and every joint axis (normalised) is recomputed in float64 from the
+    URDF text and rounded once to ``dtype``.
 
     Parameters
     ----------
@@ -188,7 +189,23 @@ def load_serial_chain(
                                                device=chain.device)
         chain.link_offsets[i] = None
         chain.joint_offsets[i] = exact[i].unsqueeze(0)
+    # the joint axes too: parsed in float32 and normalised there, so (0.6, 0, 0.8) is
+    # off the unit axis by ~1e-8; normalised in float64 from the URDF's own numbers
+    axis = {j.name: _unit_axis(j) for j in robot.joints}
+    names = chain.get_joint_parameter_names()
+    chain.axes = torch.stack([axis[n] for n in names]).to(dtype=chain.dtype,
+                                                          device=chain.device)
+    moving = [f for f in chain._serial_frames if f.joint.joint_type != "fixed"]
+    for f in moving:
+        f.joint.axis = axis[f.joint.name].to(dtype=chain.dtype, device=chain.device)
+    if moving:
+        chain._serial_dof_axes = torch.stack([f.joint.axis for f in moving])
     return chain
+
+
+def _unit_axis(joint) -> Tensor:
+    a = torch.tensor([float(v) for v in (joint.axis or (0.0, 0.0, 1.0))], dtype=torch.float64)
+    return a / a.norm()
 
 
 def _base_matrix(base_offset) -> Tensor:
