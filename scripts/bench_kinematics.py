@@ -9,7 +9,13 @@ and the latency of task-space obstacle avoidance in the Fig. 5 scenario.
    positions and Jacobians of 13 link points (what link clearance needs), and the
    accuracy of each against an independent numpy DH product (float64 offsets
    recomputed by torchpromp; pytorch-kinematics keeps its parser's float32 ones).
-2. Task-space avoidance (``taskspace.avoid_task``) for the Fig. 5 scenario
+2. Link-point positions and Jacobians at the sizes task-space avoidance asks for
+   (one SCP iteration of the ``bench_avoid.py`` WAM case: 420 configurations x 9
+   active points typically, 2,512 x 13 at most), one thread, float64:
+   ``Kinematics.point_jacobians`` against pytorch-kinematics' forward kinematics
+   followed by the geometric formula ``z_j x (p - o_j)`` with ``torch.cross`` (what
+   ``Kinematics`` did before it had its own forward pass), same chain, same process.
+3. Task-space avoidance (``taskspace.avoid_task``) for the Fig. 5 scenario
    (``scripts/fig5_wam.py``): a joint-space 7-DoF ProMP, two bottles kept clear of
    the flange and 13 link points at 40 time steps, joint limits on; the first
    call (the solvers are set up) and the warm calls are reported separately,
@@ -112,6 +118,60 @@ def bench_fk(n: int, repeats: int) -> list[dict]:
     return rows
 
 
+def pk_point_jacobians(chain, q, pts):
+    """The peer: pytorch-kinematics' poses of every frame, then ``z_j x (p - o_j)``
+    (``torch.cross``) for the joints ``j`` that move each point's frame."""
+    import torch
+
+    n_frames = chain._num_frames
+    names = [chain.idx_to_frame[i] for i in range(n_frames)]
+    dof = {int(chain.joint_indices[f]): f for f in range(n_frames)
+           if int(chain.joint_indices[f]) >= 0}
+    dof_frame = [dof[j] for j in range(len(dof))]
+    fidx = [names.index(n) for n in pts.links]
+    moves = torch.tensor([[fj in {int(a) for a in chain.parents_indices[f]} for fj in dof_frame]
+                          for f in fidx], dtype=q.dtype)  # (P, n)
+    tf = chain.forward_kinematics_tensor(q)  # (F, N, 4, 4)
+    tp_ = tf[fidx]  # (P, N, 4, 4)
+    pos = torch.einsum("pnab,pb->pna", tp_[..., :3, :3], pts.offsets.to(q)) + tp_[..., :3, 3]
+    tj = tf[dof_frame]  # (n, N, 4, 4)
+    z = torch.einsum("jnab,jb->jna", tj[..., :3, :3], chain.axes)
+    o = tj[..., :3, 3]
+    lin = torch.cross(z.unsqueeze(0).expand(len(fidx), -1, -1, -1),
+                      pos.unsqueeze(1) - o.unsqueeze(0), dim=-1)  # (P, n, N, 3)
+    lin = lin * moves[:, :, None, None]
+    return pos.movedim(0, 1), lin.permute(2, 0, 3, 1)  # (N, P, 3), (N, P, 3, n)
+
+
+def bench_points(repeats: int, calls: int) -> list[dict]:
+    import torch
+
+    from torchpromp.robots import WAM7_JOINT_LIMITS, wam7, wam7_link_points
+    from torchpromp.robots.kinematics import LinkPoints
+
+    kin = wam7()
+    every = wam7_link_points()
+    active = LinkPoints(every.links[2:11], every.offsets[2:11])  # a typical active set
+    lim = torch.tensor(WAM7_JOINT_LIMITS, dtype=torch.float64)
+    gen = torch.Generator().manual_seed(1)
+    rows = []
+    for n, pts in ((420, active), (2512, every)):
+        q = lim[:, 0] + torch.rand(n, 7, generator=gen, dtype=torch.float64) \
+            * (lim[:, 1] - lim[:, 0])
+        ours, peer = kin.point_jacobians(q, pts), pk_point_jacobians(kin.chain, q, pts)
+        err = max(float((a - b).abs().max()) for a, b in zip(ours, peer, strict=True))
+
+        def many(fn):
+            return lambda: [fn() for _ in range(calls)]
+        t_ours = _timeit(many(lambda q=q, pts=pts: kin.point_jacobians(q, pts)), repeats)
+        t_peer = _timeit(many(lambda q=q, pts=pts: pk_point_jacobians(kin.chain, q, pts)),
+                         repeats)
+        rows.append({"configurations": n, "points": len(pts),
+                     "ours_us": 1e6 * min(t_ours) / calls, "peer_us": 1e6 * min(t_peer) / calls,
+                     "speedup": min(t_peer) / min(t_ours), "max_abs_diff": err})
+    return rows
+
+
 def bench_avoid(repeats: int, n_samples: int) -> dict:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import fig5_wam
@@ -149,6 +209,7 @@ def main(argv: list[str] | None = None) -> int:
     n = 100 if args.smoke else 10_000 if args.quick else 100_000
     repeats = 1 if args.smoke else 3 if args.quick else 7
     fk = bench_fk(n, repeats)
+    pts = bench_points(repeats, 2 if args.smoke else 20)
     av = bench_avoid(1 if args.smoke else 3 if args.quick else 15,
                      5 if args.smoke else 100 if args.quick else 500)
 
@@ -161,6 +222,12 @@ def main(argv: list[str] | None = None) -> int:
         err = "" if r["max_pose_err_vs_dh"] is None else f"{r['max_pose_err_vs_dh']:.2e}"
         print(f"{r['dtype']:8} {r['what']:52} {r['median_ms']:10.1f} {r['best_ms']:9.1f} "
               f"{r['ratio_to_pk']:6.2f} {err:>16}")
+    print("\nLink points, positions + Jacobians (N, P, 3, 7), float64: Kinematics vs "
+          "pytorch-kinematics FK + torch.cross (best per call)")
+    print(f"{'N x P':>10} {'ours us':>9} {'peer us':>9} {'speed-up':>9} {'max |diff|':>11}")
+    for r in pts:
+        print(f"{str(r['configurations']) + ' x ' + str(r['points']):>10} {r['ours_us']:9.0f} "
+              f"{r['peer_us']:9.0f} {r['speedup']:8.1f}x {r['max_abs_diff']:11.1e}")
     print(f"\nTask-space avoidance, Fig. 5 scenario: joint-space 7-DoF ProMP, 13 link points, "
           f"40 steps, joint limits ({av['repeats']} warm runs; target < "
           f"{av['target_ms']:.0f} ms median)")
@@ -173,8 +240,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'2-D task-space ProMP, paper mode (Eq. 18)':44} "
           f"{av['paper_2d_median_ms']:9.1f} ms median")
     if args.json is not None:
-        args.json.write_text(json.dumps({"fk": fk, "avoid": av, "threads": args.threads,
-                                         "torch": torch.__version__}, indent=2))
+        args.json.write_text(json.dumps({"fk": fk, "points": pts, "avoid": av,
+                                         "threads": args.threads, "torch": torch.__version__},
+                                        indent=2))
     return 0
 
 

@@ -120,11 +120,13 @@ class _Plan:
     ``T'_i = T'_anchor M_i J_z(q)``. Every frame ``f`` (fixed ones included) is
     ``T_f = T'_slot(f) local_f``.
 
-    Attributes: ``anchor (J,)`` slot each joint frame hangs from, ``dof (J,)`` its
-    joint's index in ``q``, ``step (J, 8, 4)``: ``[M^T; mix M^T]`` (the step is
-    ``X' = (step @ X)[:4] * C + (step @ X)[4:] * S`` on column stacks ``X (4, 3, N)``),
-    ``revolute (J,)``, ``slot (F,)``, ``local (F, 4, 4)``, ``moves (J + 1, n)`` which
-    joints move each slot.
+    Attributes, per joint frame (``J`` of them): ``anchor`` the slot it hangs from,
+    ``dof`` its joint's index in ``q``, ``step`` the ``(8, 4)`` matrix
+    ``[M^T; mix M^T]`` (on column stacks ``X (4, 3, N)``, ``H = step @ X`` and
+    ``X' = H[:4] * C + H[4:] * S`` with ``C, S`` the joint's cos/sin or 1/displacement),
+    ``revolute``; ``order`` the joint frame of each joint; per frame ``slot`` and
+    ``local (F, 4, 4)``; ``moves (J + 1, n)``: which joints move each slot. The chain
+    is read once, at construction.
     """
 
     def __init__(self, chain: pk.SerialChain, n_joints: int) -> None:
