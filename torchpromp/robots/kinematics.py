@@ -312,7 +312,8 @@ class Kinematics:
         is_points = isinstance(what, LinkPoints)
         key = (id(what) if is_points else what, q.dtype, q.device)
         hit = self._placements.get(key)
-        if hit is not None and hit[0] is what:
+        # a point set is known by its identity (kept alive here), frame names by value
+        if hit is not None and (hit[0] is what or not is_points):
             self._placements.move_to_end(key)
             return hit[1]
         if is_points:
@@ -417,14 +418,13 @@ class Frames:
         mix = mix.reshape(qt.shape[0], 2, 4, 1, qt.shape[1]).unbind(0)
         x = [c.base]
         for step, a, j in zip(c.step, plan.anchor, plan.dof, strict=True):
-            if a == 0:
-                h_c, h_s = step.unbind(0)
+            if a == 0:  # a constant product: broadcast it
+                h = step * mix[j]
             else:
-                prev = x[a]
-                n = prev.shape[-1]
-                h_c, h_s = (step @ prev.reshape(4, 3 * n)).reshape(2, 4, 3, n).unbind(0)
-            m_c, m_s = mix[j].unbind(0)
-            x.append(h_c * m_c + h_s * m_s)
+                n = x[a].shape[-1]
+                h = (step @ x[a].reshape(4, 3 * n)).reshape(2, 4, 3, n)
+                h.mul_(mix[j])
+            x.append(h[0] + h[1])
         return x  # the base stays (4, 3, 1): what hangs from it broadcasts
 
     def _gather(self, pl: _Placement, rows_last: bool = False) -> Tensor:
