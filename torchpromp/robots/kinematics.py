@@ -182,6 +182,7 @@ class _Consts:
     base: Tensor  # (4, 3, 1): the base slot's columns (identity rotation, zero origin)
     revolute: Tensor  # (n,) bool, by joint index
     all_revolute: bool
+    b_rows: Tensor  # (12,) long: B's rows (k, c) from (0, z, -z, w), see point_jacobians
 
 
 @dataclass(frozen=True)
@@ -265,8 +266,11 @@ class Kinematics:
             # a joint frame hung on the base has a constant step product
             step = [(m @ base.reshape(4, 3)).reshape(2, 4, 3, 1) if a == 0 else m
                     for m, a in zip(plan.step, plan.anchor, strict=True)]
+            # (0, zx, zy, zz, -zx, -zy, -zz, wx, wy, wz) -> [0, zz, -zy; -zz, 0, zx;
+            # zy, -zx, 0; wx, wy, wz]
+            b_rows = torch.tensor([0, 3, 5, 6, 0, 1, 2, 4, 0, 7, 8, 9], device=q.device)
             c = _Consts([m.to(q.device, q.dtype) for m in step], base.to(q.device, q.dtype),
-                        rev.to(q.device), bool(rev.all()))
+                        rev.to(q.device), bool(rev.all()), b_rows)
             self._consts[key] = c
         return c
 
@@ -442,8 +446,7 @@ class Frames:
         """Joint axes ``z_j`` and origins ``o_j`` in the base frame, ``(n, 3, N)`` each,
         by joint index."""
         if self._zo is None:
-            zo = torch.stack([self._x[i + 1][2:].expand(2, 3, self.n)
-                              for i in self.kin._plan.order])  # (n, 2, 3, N)
+            zo = torch.stack([self._x[i + 1][2:] for i in self.kin._plan.order])  # (n, 2, 3, N)
             self._zo = (zo[:, 0], zo[:, 1])
         return self._zo
 
@@ -490,12 +493,10 @@ class Frames:
             rev = c.revolute[:, None, None]
             w = torch.where(rev, w, z)
             z = z * rev.to(z.dtype)
-        zx, zy, zz = z.unbind(1)  # (n, N) each
-        mx, my, mz = (-z).unbind(1)
-        nul = torch.zeros_like(zx)
-        # (N, 4, 3 n): row k multiplies (x, y, z, 1)[k], column (c, j) is J[c, j]
-        rows = [nul, zz, my, mz, nul, zx, zy, mx, nul, *w.unbind(1)]
-        b = torch.stack([r.mT for r in rows], 1).reshape(n, 4, 3 * n_j)
+        # (N, 4, 3 n): row k multiplies (x, y, z, 1)[k], column (c, j) is J[c, j]; rows
+        # 0-2 are z x (the skew matrix of z, transposed), row 3 is w
+        parts = torch.cat([torch.zeros_like(z[:, :1]), z, -z, w], 1)  # (n, 10, N)
+        b = parts.index_select(1, c.b_rows).permute(2, 1, 0).reshape(n, 4, 3 * n_j)
         jac = torch.bmm(xh, b)  # (N, P, 3 n)
         if pl.mask is not None:
             jac.mul_(pl.mask)
