@@ -13,7 +13,10 @@ joints are multiplied out ahead of time, and each joint then costs one small
 matrix product with a constant plus the ``cos``/``sin`` mixing of two columns (no
 generic axis-angle matrices, no fixed frames unless asked for). Poses are kept
 as their four columns ``(4, 3, N)`` (axes ``x, y, z`` and origin, ``N`` the
-flattened batch): each joint's step is one GEMM over the whole batch.
+flattened batch): each joint's step is one GEMM over the whole batch. The same
+batch gives the same bytes on any thread count; the same configuration in a batch
+of another size can differ in the last bit (a few 1e-16 m: the BLAS kernels
+handle a GEMM's last columns their own way).
 
 Point Jacobians use the geometric formula: a point ``p`` rigidly attached to
 link ``f`` moves with revolute joint ``j`` (an ancestor of ``f``, axis ``z_j``
