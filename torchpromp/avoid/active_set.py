@@ -216,6 +216,9 @@ def _newton_on_sets(diag, g, h, off, lb, ub, amat, alo, ahi, pen, lam, lbox, lbn
     ball, the ball was checked, the set is DAQP's)``."""
     r_n, n = diag.shape
     nr = amat.shape[0]
+    anorm = np.empty(nr)
+    for t in range(nr):
+        anorm[t] = math.sqrt((amat[t] * amat[t]).sum())
     for i in range(r_n):
         if state[i] != _OPEN:
             continue
@@ -247,6 +250,8 @@ def _newton_on_sets(diag, g, h, off, lb, ub, amat, alo, ahi, pen, lam, lbox, lbn
         free = np.ones(nx, dtype=np.bool_)
         xfix = np.zeros(nx)
         updates = 0
+        ref_x = np.zeros(nx)  # where the rows' slacks were last checked, and lower
+        ref_sl = np.full(m + nr, -np.inf)  # bounds of them (none yet)
         for _ in range(max_steps):
             for j in range(n):
                 mult[j] = lbox[i, j] if has_box else 0.0
@@ -329,24 +334,46 @@ def _newton_on_sets(diag, g, h, off, lb, ub, amat, alo, ahi, pen, lam, lbox, lbn
                             add, side, viol = j, -1.0, lower[j] - x[j]
                         elif x[j] - upper[j] > viol:
                             add, side, viol = j, 1.0, x[j] - upper[j]
+                # rows move by at most |du| (unit rows; the bound rows by |a| |du|) from
+                # their slack at the last check: only those that could now fall short
+                # are computed, the others keep a lower bound of their slack
+                du = 0.0
+                for j in range(n):
+                    du += (x[j] - ref_x[j]) ** 2
+                du = math.sqrt(du)
                 for q in range(e0, e1):
-                    if lam[q] == 0.0:
-                        s = h[q] - (x[n + q - e0] if elastic else 0.0)
-                        for j in range(n):
-                            s -= g[q, j] * x[j]
-                        if s > viol:
-                            add, side, viol = nx + q, -1.0, s
+                    c = q - e0
+                    if lam[q] != 0.0:
+                        ref_sl[c] = 0.0
+                        continue
+                    bound = ref_sl[c] - du - (abs(x[n + c] - ref_x[n + c]) if elastic else 0.0)
+                    if bound >= -tol:
+                        ref_sl[c] = bound
+                        continue
+                    s = h[q] - (x[n + c] if elastic else 0.0)
+                    for j in range(n):
+                        s -= g[q, j] * x[j]
+                    ref_sl[c] = -s
+                    if s > viol:
+                        add, side, viol = nx + q, -1.0, s
                 for t in range(nr):
-                    if lbnd[i, t] == 0.0:
-                        s, nn = 0.0, 0.0
-                        for j in range(n):
-                            s += amat[t, j] * x[j]
-                            nn += amat[t, j] * amat[t, j]
-                        nn = math.sqrt(nn)
-                        if (alo[i, t] - s) > viol * nn:
-                            add, side, viol = nx + e1 + t, -1.0, (alo[i, t] - s) / nn
-                        elif (s - ahi[i, t]) > viol * nn:
-                            add, side, viol = nx + e1 + t, 1.0, (s - ahi[i, t]) / nn
+                    if lbnd[i, t] != 0.0:
+                        ref_sl[m + t] = 0.0
+                        continue
+                    nn = anorm[t]
+                    bound = ref_sl[m + t] - du * nn
+                    if bound >= -tol * nn:
+                        ref_sl[m + t] = bound
+                        continue
+                    s = 0.0
+                    for j in range(n):
+                        s += amat[t, j] * x[j]
+                    ref_sl[m + t] = min(s - alo[i, t], ahi[i, t] - s)
+                    if (alo[i, t] - s) > viol * nn:
+                        add, side, viol = nx + e1 + t, -1.0, (alo[i, t] - s) / nn
+                    elif (s - ahi[i, t]) > viol * nn:
+                        add, side, viol = nx + e1 + t, 1.0, (s - ahi[i, t]) / nn
+                ref_x[:] = x
             if drop >= 0 or release >= 0 or add >= 0:  # the active set changes here
                 if flags[i, 2]:  # DAQP's own set fails the check (tolerance-level)
                     state[i] = _STUCK
