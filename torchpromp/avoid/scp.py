@@ -234,11 +234,17 @@ class _Engine(SubproblemRows):
     """The batched SCP over problems ``pid`` of one call (see module docstring).
 
     Data: ``q0 (nb, Ta, d)`` the mean path on the grid (first ``T``) and the check
-    times, ``ell (E, n, n)`` (``E = 1``: shared), ``phi (Ta, Nf)``, ``obs (nb, O, k)``."""
+    times, ``ell (E, n, n)`` (``E = 1``: shared), ``phi (Ta, Nf)``, ``obs (nb, O, k)``.
+
+    Layout: the per-row tensors ``f``, ``act`` are ``(R, Ta, P, O)`` (the rows' order
+    is DAQP's constraint order); their per-problem constants (``D`` and the
+    thresholds) are made full-size once per run, because a broadcast along ``Ta``
+    over the few trailing ``(P, O)`` entries runs torch's slowest inner loops."""
 
     def __init__(self, q0, ell, wv, phi, n_grid, d, obs, m, clearance, b, lo, hi, points_fn,
                  max_iter, tol, margin, trust_radius, qp) -> None:
         self.q0, self.ell, self.wv, self.phi, self.T, self.d = q0, ell, wv, phi, n_grid, d
+        self.q0c = q0.transpose(1, 2).contiguous()  # (nb, d, Ta): the layout of path()
         self.obs, self.m, self.b, self.lo, self.hi = obs, m, b, lo, hi
         self.linear = points_fn is None
         self.points_fn = _identity_points if self.linear else points_fn
@@ -269,30 +275,60 @@ class _Engine(SubproblemRows):
         return (self.ell[pid] @ u[..., None]).squeeze(-1)
 
     def path(self, pid: Tensor, u: Tensor, lu: Tensor | None = None) -> Tensor:
-        """Joint path ``(R, Ta, d)`` of ``w = mu + L u`` (``lu``: ``L u`` if known)."""
+        """Joint path of ``w = mu + L u`` (``lu``: ``L u`` if known), dof-major
+        ``(R, d, Ta)``."""
         dw = (self.l_times(pid, u) if lu is None else lu).unflatten(-1, (self.d, self.nf))
-        return self.q0[pid] + torch.einsum("rjf,tf->rtj", dw, self.phi)
+        # (R, d, Nf), (Ta, Nf) -> (R, Ta, d), read as (R, d, Ta)
+        return self.q0c[pid] + torch.einsum("rjf,tf->rtj", dw, self.phi).transpose(1, 2)
 
-    def evaluate(self, pid: Tensor, u: Tensor, on: Tensor, lu: Tensor | None = None):
-        """Path, point Jacobians ``(R, Ta, P, k, d)`` (None for the identity map),
-        offsets and metric distances ``f (R, Ta, P, O)`` (``inf`` for obstacles switched
-        off); ``lu``: ``L u`` if known."""
-        q = self.path(pid, u, lu)
+    def evaluate(self, pid: Tensor, u: Tensor, on: Tensor, lu: Tensor | None = None,
+                 obs: Tensor | None = None, on_all: bool | None = None):
+        """Path ``q (R, Ta, d)`` (a view of a dof-major array), points ``(R, Ta, P, k)``
+        (None for the identity map: the path is the point, :meth:`points`), their
+        Jacobians ``(R, Ta, P, k, d)`` (None for the identity map) and metric distances
+        ``f (R, Ta, P, O)`` (``inf`` for obstacles switched off); ``lu``: ``L u`` if
+        known, ``obs``: ``self.obs[pid]`` if known, ``on_all``: whether ``on`` is all
+        True, if known."""
+        qc = self.path(pid, u, lu)
+        q = qc.transpose(1, 2)
         r, ta, d = q.shape
-        if self.linear:  # the identity map: the path is the point, J = I is never built
-            pts, jac = q.reshape(r * ta, 1, d), None
+        if self.linear:  # the identity map: J = I is never built
+            pts = jac = None
+            if self.dd is None:
+                self._check(q.reshape(r * ta, 1, d), None, q, pid)
+            pts_c = qc.unsqueeze(-1)  # (R, k, Ta, 1)
         else:
             pts, jac = self.points_fn(q.reshape(r * ta, d))
-        if self.dd is None:
-            self._check(pts, jac, q, pid)
-        n_p, k = pts.shape[-2:]
-        pts = pts.reshape(r, ta, n_p, k)
-        if jac is not None:
+            if self.dd is None:
+                self._check(pts, jac, q, pid)
+            n_p, k = pts.shape[-2:]
+            pts = pts.reshape(r, ta, n_p, k)
             jac = jac.reshape(r, ta, n_p, k, d).contiguous()
-        diff = pts.unsqueeze(-2) - self.obs[pid][:, None, None]  # (R, Ta, P, O, k)
-        f = _mdist(diff, self.m)
-        f = torch.where(on[:, None, None, :], f, torch.full_like(f, math.inf))
-        return q, jac, diff, f
+            pts_c = pts.permute(0, 3, 1, 2).contiguous()  # (R, k, Ta, P)
+        obs = self.obs[pid] if obs is None else obs
+        f = self._distances(pts_c, obs)  # (R, O, Ta, P)
+        if not (bool(on.all()) if on_all is None else on_all):
+            f.masked_fill_(~on[:, :, None, None], math.inf)
+        return q, pts, jac, f.permute(0, 2, 3, 1).contiguous()
+
+    def _distances(self, pts_c: Tensor, obs: Tensor) -> Tensor:
+        """Metric distances ``(R, O, Ta, P)`` of points ``(R, k, Ta, P)`` to obstacles
+        ``(R, O, k)``: coordinate by coordinate, over whole ``(Ta, P)`` planes (the
+        same operations, in the same order, as :func:`~torchpromp.avoid.paper._mdist`
+        of the offsets)."""
+        sq = (pts_c.unsqueeze(1) - obs[..., None, None]).square_()  # (R, O, k, Ta, P)
+        sq.mul_(self.m[:, None, None])
+        k = sq.shape[2]
+        f = sq[:, :, 0] if k == 1 else sq[:, :, 0] + sq[:, :, 1]
+        for j in range(2, k):
+            f.add_(sq[:, :, j])
+        return f.sqrt_()  # a sum of non-negative terms: no clamp needed
+
+    @staticmethod
+    def points(q: Tensor, pts: Tensor | None) -> Tensor:
+        """The points ``(R, Ta, P, k)``: ``pts``, or for the identity map the path
+        ``q (R, Ta, d)`` itself (a view)."""
+        return q.unsqueeze(2) if pts is None else pts
 
     def _check(self, pts, jac, q, pid) -> None:
         rt, d = q.shape[0] * q.shape[1], q.shape[2]
@@ -318,183 +354,294 @@ class _Engine(SubproblemRows):
         self.dd = dd  # (nb, P, O)
 
     # ---- SCP pieces
-    def shortfall(self, pid, f, act):
+    def thresholds(self, pid: Tensor, ta: int) -> dict:
+        """Per-problem constants of a run, full-size ``(R, Ta, P, O)`` where they meet
+        the per-row tensors: ``dd`` the clearance ``D (R, 1, P, O)``, ``dd_full``
+        ``D`` on every row, ``need`` the contract (``D`` on the grid, ``0.99 D``
+        between), ``dd01`` ``0.01 D`` on the check rows ``(R, Ta - T, P, O)``, ``top``
+        the largest ``D (R,)``."""
+        dd = self.dd[pid][:, None]  # (R, 1, P, O)
+        r, _, n_p, n_o = dd.shape
+        full = (r, ta, n_p, n_o)
+        need = torch.cat([dd.expand(r, self.T, n_p, n_o),
+                          (0.99 * dd).expand(r, ta - self.T, n_p, n_o)], 1)
+        return {"dd": dd, "dd_full": dd.expand(full).contiguous(), "need": need,
+                "dd01": (0.01 * dd).expand(r, ta - self.T, n_p, n_o).contiguous(),
+                "top": self.dd[pid].flatten(1).amax(-1)}
+
+    def shortfall(self, c: dict, f: Tensor, act: Tensor) -> Tensor:
         """Per-row shortfall ``(R, Ta, P, O)``: grid rows and enforced check rows
-        against ``D``, the other check rows against ``0.99 D``."""
-        dd = self.dd[pid][:, None]
-        sf = dd - f
-        return torch.where(~act & self._fine(act), sf - 0.01 * dd, sf)
+        against ``D``, the other check rows against ``0.99 D`` (``c``:
+        :meth:`thresholds`)."""
+        sf = c["dd_full"] - f
+        chk = sf[:, self.T:]
+        chk.copy_(torch.where(act[:, self.T:], chk, chk - c["dd01"]))
+        return sf
 
-    def _fine(self, like: Tensor) -> Tensor:
-        """``(1, Ta, 1, 1)`` bool: the check times between grid points."""
-        fine = torch.ones(1, like.shape[1], 1, 1, dtype=torch.bool, device=like.device)
-        fine[:, :self.T] = False
-        return fine
-
-    def violation(self, pid, q, f, act) -> Tensor:
-        viol = self.shortfall(pid, f, act).clamp_min(0).flatten(1).sum(-1)
+    def violation(self, sf: Tensor, q: Tensor) -> Tensor:
+        """The L1 violation ``(R,)`` of shortfall ``sf`` (:meth:`shortfall`) and of the
+        bounds at path ``q``."""
+        viol = sf.clamp_min(0).flatten(1).sum(-1)
         if self.lo is not None:
             qg = q[:, :self.T]
             viol = viol + ((self.lo - qg).clamp_min(0) + (qg - self.hi).clamp_min(0)) \
                 .flatten(1).sum(-1)
         return viol
 
-    def merit(self, pid, u, q, f, act, pen) -> Tensor:
-        """The objective ``||wv u||^2`` plus ``pen`` times the violation."""
-        return (self.wv_of(pid) * u).square().sum(-1) + pen * self.violation(pid, q, f, act)
-
-    def feasible(self, pid, q, f, act, u) -> tuple[Tensor, Tensor]:
-        sf = self.shortfall(pid, f, act).flatten(1).amax(-1)
-        ok = sf <= 1e-7 * self.dd[pid].flatten(1).amax(-1)
+    def feasible(self, sf: Tensor, top: Tensor, q: Tensor, u: Tensor) -> Tensor:
+        """Whether each iterate keeps its contract: shortfall ``sf`` at most ``1e-7``
+        times the largest clearance ``top (R,)``, the bounds, the ball ``(R,)``."""
+        ok = sf.flatten(1).amax(-1) <= 1e-7 * top
         if self.lo is not None:
             qg = q[:, :self.T]
             ok = ok & ((qg >= self.lo - 1e-7) & (qg <= self.hi + 1e-7)).flatten(1).all(-1)
         if self.b is not None:
             ok = ok & (u.norm(dim=-1) <= float(self.b) * (1 + 1e-6))
-        grid = (self.dd[pid][:, None] - f[:, :self.T]).flatten(1).amax(-1)
-        return ok, grid
+        return ok
 
     def run(self, pid: Tensor, u0: Tensor, on: Tensor, from_mean: bool,
             common_first: bool = False) -> dict:
         """SCP for problems ``pid`` from ``u0``, obstacles ``on (R, O)``; with
-        ``common_first`` the first linearisation uses one normal per obstacle."""
+        ``common_first`` the first linearisation uses one normal per obstacle.
+
+        The unfinished problems' state is kept compact (indexed by their place ``gl``
+        in this run): a step where every problem solved and accepted replaces it
+        whole, and it shrinks only when problems finish."""
         r = u0.shape[0]
         dev, dt = u0.device, u0.dtype
+        T, linear = self.T, self.linear
         status = torch.full((r,), int(AvoidStatus.NOT_CONVERGED), dtype=torch.long,
                             device=dev)
         iters = torch.zeros(r, dtype=torch.long, device=dev)
         hist = torch.full((r, self.max_iter + 1), math.nan, dtype=dt, device=dev)
+        out = {"u": u0.clone(), "feasible": torch.zeros(r, dtype=torch.bool, device=dev),
+               "short": torch.zeros(r, dtype=dt, device=dev)}
+        on_all = bool(on.all())
+        obs = self.obs[pid]
         u = u0.clone()
-        q, jac, diff, f = self.evaluate(pid, u, on)
-        dd = self.dd[pid][:, None]  # (R, 1, P, O)
-        reach = dd * (1 + self.margin) + self.dd[pid].flatten(1).amax(-1)[:, None, None, None]
-        act = f < reach
-        act[:, self.T:] = f[:, self.T:] < 0.99 * dd
-        fine = self._fine(act)
-        # a row is short of its contract below D on the grid, 0.99 D between
-        need = torch.where(fine, 0.99 * dd, dd).expand_as(f)
+        q, pts, jac, f = self.evaluate(pid, u, on, obs=obs, on_all=on_all)
+        c = self.thresholds(pid, f.shape[1])
+        dd, top = c["dd"], c["top"]
+        reach = dd * (1 + self.margin) + top[:, None, None, None]
+        act = torch.cat([f[:, :T] < reach, f[:, T:] < c["need"][:, T:]], 1)
         wv = self.wv_of(pid)
         obj = (wv * u).square().sum(-1)
-        grid_clear = (dd - f[:, :self.T]).flatten(1).amax(-1) <= 0
+        sf = self.shortfall(c, f, act)
+        grid_clear = sf[:, :T].flatten(1).amax(-1) <= 0
         if self.lo is not None:
-            qg = q[:, :self.T]
+            qg = q[:, :T]
             grid_clear &= ((qg >= self.lo) & (qg <= self.hi)).flatten(1).all(-1)
         done = grid_clear & from_mean
         status[done] = int(AvoidStatus.CLEAR)
         scale = torch.maximum(torch.ones_like(obj), obj)
         if self.b is not None:
             scale = torch.maximum(scale, torch.full_like(obj, float(self.b) ** 2))
-        pen = _PENALTY * scale / self.dd[pid].flatten(1).amax(-1)
-        merit = obj + pen * self.violation(pid, q, f, act)
+        pen = _PENALTY * scale / top
+        merit = obj + pen * self.violation(sf, q)
         hist[:, 0] = merit
-        rho = torch.full((r,), self.tr, dtype=dt, device=dev)
-        n_acc = torch.zeros(r, dtype=torch.long, device=dev)
         acc_hist = torch.full((r, _STALL_STEPS + 1), math.inf, dtype=dt, device=dev)
         acc_hist[:, -1] = merit
+        # the unfinished problems' state, compact
+        s = {"gl": torch.arange(r, device=dev), "pid": pid, "u": u, "q": q, "pts": pts,
+             "jac": jac, "f": f, "act": act, "on": on, "obs": obs, "reach": reach,
+             "rho": torch.full((r,), self.tr, dtype=dt, device=dev), "pen": pen,
+             "merit": merit, "n_acc": torch.zeros(r, dtype=torch.long, device=dev),
+             "acc_hist": acc_hist, "it": iters.clone(), "d2": 2 * wv.square(), **c}
+        s = self._retire(s, done, out, iters)
         warm: dict = {}  # DAQP: per problem of this run, its last rows and multipliers
         for step_i in range(self.max_iter):
-            a = (~done).nonzero().squeeze(-1)
-            if a.numel() == 0:
+            n_a = s["gl"].numel()
+            if n_a == 0:
                 break
-            iters[a] += 1
-            pa = pid[a]
-            ua = u[a]
-            d2 = 2 * self.wv_of(pa).square()
-            common = common_first and step_i == 0
-            sol_lu = None
-            if self.qp is None:
-                st, sol_u, sol_lu = self.solve_daqp(pa, ua, _at(jac, a), diff[a], f[a], act[a],
-                                                    common, d2, rho[a], pen[a], a, warm)
-            else:
-                g, h, mask = self.rows(pa, ua, _at(jac, a), diff[a], f[a], act[a], common=common)
-                kw: dict = {}
-                if self.lo is not None:
-                    q0g = self.q0[pa, :self.T].reshape(a.numel(), -1)
-                    kw.update(A=self.amat[0] if self.shared else self.amat[pa],
-                              lo=self.lo.reshape(-1) - q0g, hi=self.hi.reshape(-1) - q0g)
-                if self.b is not None:
-                    kw["ball"] = float(self.b)
-                if not self.linear:
-                    kw.update(trust_center=ua, trust_radius=rho[a], penalty=pen[a])
-                sol = self.qp(d2, torch.zeros_like(ua), g, h, mask, **kw)
-                st, sol_u = sol.status, sol.u
+            s["it"] += 1
+            done = torch.zeros(n_a, dtype=torch.bool, device=dev)
+            st, sol_u, sol_lu = self._subproblems(s, common_first and step_i == 0, warm)
             # infeasible subproblem: widen the trust region (bounds out of its reach), or stop
             inf = st == int(QPStatus.INFEASIBLE)
-            widen = inf & (not self.linear) & (rho[a] < 1e3 * self.tr)
-            rho[a[widen]] *= 4.0
-            stop = inf & ~widen
-            status[a[stop]] = int(AvoidStatus.INFEASIBLE)
-            done[a[stop]] = True
+            if bool(inf.any()):
+                rho = s["rho"]
+                widen = inf & (not linear) & (rho < 1e3 * self.tr)
+                rho[widen] *= 4.0
+                stop = inf & ~widen
+                status[s["gl"][stop]] = int(AvoidStatus.INFEASIBLE)
+                done |= stop
             fail = st == int(QPStatus.MAX_ITER)
-            status[a[fail]] = int(AvoidStatus.SOLVER_FAILED)
-            done[a[fail]] = True
+            if bool(fail.any()):
+                status[s["gl"][fail]] = int(AvoidStatus.SOLVER_FAILED)
+                done |= fail
             ok = st == int(QPStatus.SOLVED)
-            s = a[ok]
-            if s.numel() == 0:
-                continue
-            un = sol_u[ok]
-            ps = pid[s]
-            qn, jn, dn, fn = self.evaluate(ps, un, on[s],
-                                           None if sol_lu is None else sol_lu[ok])
-            # rows the step missed (short of D on the grid, of 0.99 D between); where
-            # any was, every grid row within reach joins
-            act_s = act[s]
-            missed = (fn < need[s]) & ~act_s
-            any_missed = missed.flatten(1).any(-1)
-            grow = missed | (any_missed[:, None, None, None] & ~fine & (fn < reach[s]))
-            act[s] = act_s | grow
-            merit_n = self.merit(ps, un, qn, fn, act[s], pen[s])
-            step = (un - u[s]).norm(dim=-1)
-            gain = merit[s] - merit_n
-            if self.linear:  # every iterate keeps the clearance: take it, unless rows were
-                accept = ~any_missed  # missed (then solve again with them)
-            else:
-                accept = merit_n <= merit[s] + 1e-12 * (1 + merit[s].abs())
-            acc = s[accept]
-            rej = s[~accept & ~(self.linear & any_missed)]
-            # accepted
-            u[acc], q[acc], diff[acc], f[acc] = un[accept], qn[accept], dn[accept], \
-                fn[accept]
-            if jac is not None:
-                jac[acc] = jn[accept]
-            merit[acc] = merit_n[accept]
-            rho[acc] = torch.clamp(2 * rho[acc], max=1e3 * self.tr)
-            n_acc[acc] += 1
-            # the check rows that the mean violated steady the first step; after it only
-            # those the iterate itself violates stay (kept, they held the solution to
-            # D at points where 0.99 D is the contract, and were most of the rows)
-            fresh = acc[n_acc[acc] == 1]
-            if fresh.numel():
-                act[fresh, self.T:] = f[fresh, self.T:] < 0.99 * dd[fresh]
-                merit[fresh] = self.merit(pid[fresh], u[fresh], q[fresh], f[fresh], act[fresh],
-                                          pen[fresh])
-            acc_hist[acc] = torch.cat([acc_hist[acc][:, 1:], merit_n[accept][:, None]], -1)
-            hist[acc, iters[acc]] = merit_n[accept]
-            small = (step[accept] <= self.tol * (1 + un[accept].norm(dim=-1))) | (
-                (iters[acc] > 1) & (gain[accept].abs() <= self.tol
-                                    * merit_n[accept].abs().clamp_min(1e-12)))
-            feas_now, _ = self.feasible(pid[acc], q[acc], f[acc], act[acc], u[acc])
-            fin = small & (feas_now | self.linear)
-            status[acc[fin]] = int(AvoidStatus.SOLVED)
-            done[acc[fin]] = True
-            # stalled: little merit gain over the last accepted steps, still infeasible
-            old = acc_hist[acc][:, 0]
-            stall = (n_acc[acc] >= _STALL_STEPS) & ~feas_now & ~fin & (
-                old - merit[acc] <= _STALL_GAIN * merit[acc].abs().clamp_min(1e-12))
-            done[acc[stall]] = True
-            # rejected: shrink the trust region
-            rho[rej] *= 0.5
-            hist[rej, iters[rej]] = merit[rej]
-            dead = rej[rho[rej] < 1e-10]  # no descent left within any trust region
-            done[dead] = True
-        feas, grid = self.feasible(pid, q, f, act, u)
+            n_ok = int(ok.sum())
+            if n_ok:
+                sel = None if n_ok == n_a else ok.nonzero().squeeze(-1)
+                done = self._step(s, sel, sol_u, sol_lu, on_all, status, hist, done)
+            s = self._retire(s, done, out, iters)
+        self._retire(s, torch.ones(s["gl"].numel(), dtype=torch.bool, device=dev), out, iters)
+        feas = out["feasible"]
         status = torch.where((status == int(AvoidStatus.SOLVED)) & ~feas,
                              int(AvoidStatus.NOT_CONVERGED), status)
         clear = status == int(AvoidStatus.CLEAR)
         good = (status == int(AvoidStatus.SOLVED)) | (status == int(AvoidStatus.NOT_CONVERGED))
         feas = (feas & good) | clear
-        return {"u": u, "status": status, "feasible": feas, "iterations": iters,
-                "short": grid, "history": hist}
+        return {"u": out["u"], "status": status, "feasible": feas, "iterations": iters,
+                "short": out["short"], "history": hist}
+
+    def _subproblems(self, s: dict, common: bool, warm: dict):
+        """Solve the subproblems of the unfinished problems ``s`` at their iterates:
+        ``status (R,)``, ``u (R, n)``, ``L u (R, n)`` (None where not known)."""
+        pa, ua = s["pid"], s["u"]
+        pts = self.points(s["q"], s["pts"])
+        if self.qp is None:
+            return self.solve_daqp(pa, ua, s["jac"], pts, s["obs"], s["f"], s["act"], common,
+                                   s["d2"], s["rho"], s["pen"], s["gl"], warm)
+        g, h, mask = self.rows(pa, ua, s["jac"], pts, s["obs"], s["f"], s["act"],
+                               common=common)
+        kw: dict = {}
+        if self.lo is not None:
+            q0g = self.q0[pa, :self.T].reshape(pa.numel(), -1)
+            kw.update(A=self.amat[0] if self.shared else self.amat[pa],
+                      lo=self.lo.reshape(-1) - q0g, hi=self.hi.reshape(-1) - q0g)
+        if self.b is not None:
+            kw["ball"] = float(self.b)
+        if not self.linear:
+            kw.update(trust_center=ua, trust_radius=s["rho"], penalty=s["pen"])
+        sol = self.qp(s["d2"], torch.zeros_like(ua), g, h, mask, **kw)
+        return sol.status, sol.u, None
+
+    def _step(self, s: dict, sel: Tensor | None, sol_u: Tensor, sol_lu: Tensor | None,
+              on_all: bool, status: Tensor, hist: Tensor, done: Tensor) -> Tensor:
+        """One SCP step for the problems ``sel`` of ``s`` (None: all) whose subproblem
+        solved (answers ``sol_u``, ``sol_lu`` for all of ``s``): the new iterate's rows,
+        merit, acceptance, trust regions and convergence; ``s``, ``status``, ``hist``
+        updated in place. Returns ``done (R,)``, the problems of ``s`` that finish."""
+        T, linear = self.T, self.linear
+
+        def take(x):
+            return x if sel is None or x is None else x[sel]
+
+        un, lu, ps = take(sol_u), take(sol_lu), take(s["pid"])
+        qn, pn, jn, fn = self.evaluate(ps, un, take(s["on"]), lu, obs=take(s["obs"]),
+                                       on_all=on_all)
+        c = {key: take(s[key]) for key in ("dd_full", "need", "dd01", "top")}
+        # rows the step missed (short of D on the grid, of 0.99 D between); where any
+        # was, every grid row within reach joins
+        act_s = take(s["act"])
+        missed = (fn < c["need"]) & ~act_s
+        any_missed = missed.flatten(1).any(-1)
+        if bool(any_missed.any()):
+            act_s = act_s | missed
+            act_s[:, :T] |= any_missed[:, None, None, None] & (fn[:, :T] < take(s["reach"]))
+            if sel is None:
+                s["act"] = act_s
+            else:
+                s["act"][sel] = act_s
+        sf_n = self.shortfall(c, fn, act_s)
+        merit_n = (self.wv_of(ps) * un).square().sum(-1) + take(s["pen"]) * \
+            self.violation(sf_n, qn)
+        merit_s = take(s["merit"])
+        step = (un - take(s["u"])).norm(dim=-1)
+        gain = merit_s - merit_n
+        if linear:  # every iterate keeps the clearance: take it, unless rows were
+            accept = ~any_missed  # missed (then solve again with them)
+            rej = None
+        else:
+            accept = merit_n <= merit_s + 1e-12 * (1 + merit_s.abs())
+            rej = ~accept
+        n_take = int(accept.sum())
+        everyone = sel is None and n_take == accept.numel()
+        # accepted: the new iterates replace the old ones
+        acc_i = None if everyone else accept.nonzero().squeeze(-1)  # in sel
+        acc = None if everyone else (acc_i if sel is None else sel[acc_i])  # in s
+        if everyone:
+            s.update(u=un, q=qn, pts=pn, jac=jn, f=fn, merit=merit_n)
+        elif n_take:
+            for key, new in (("u", un), ("q", qn), ("pts", pn), ("jac", jn), ("f", fn),
+                             ("merit", merit_n)):
+                if new is not None:
+                    s[key][acc] = new[acc_i]
+
+        def acc_of(x):
+            return x if acc is None else x[acc]
+
+        if n_take:
+            rho, n_acc = s["rho"], s["n_acc"]
+            if acc is None:
+                rho.mul_(2).clamp_(max=1e3 * self.tr)
+                n_acc += 1
+                nn = n_acc
+            else:
+                rho[acc] = torch.clamp(2 * rho[acc], max=1e3 * self.tr)
+                n_acc[acc] += 1
+                nn = n_acc[acc]
+            mn = merit_n if acc_i is None else merit_n[acc_i]
+            sf_a = sf_n if acc_i is None else sf_n[acc_i]
+            # the check rows that the mean violated steady the first step; after it only
+            # those the iterate itself violates stay (kept, they held the solution to
+            # D at points where 0.99 D is the contract, and were most of the rows)
+            fresh_i = (nn == 1).nonzero().squeeze(-1)  # in the accepted
+            if fresh_i.numel():
+                fresh = fresh_i if acc is None else acc[fresh_i]  # in s
+                act_f = s["act"][fresh]
+                act_f[:, T:] = s["f"][fresh, T:] < s["need"][fresh, T:]
+                s["act"][fresh] = act_f
+                cf = {key: s[key][fresh] for key in ("dd_full", "dd01")}
+                sf_f = self.shortfall(cf, s["f"][fresh], act_f)
+                merit = s["merit"]
+                if merit is merit_n:  # merit_n is read below as it was
+                    merit = s["merit"] = merit.clone()
+                merit[fresh] = (self.wv_of(s["pid"][fresh]) * s["u"][fresh]).square() \
+                    .sum(-1) + s["pen"][fresh] * self.violation(sf_f, s["q"][fresh])
+                sf_a = sf_a.clone() if acc_i is None else sf_a
+                sf_a[fresh_i] = sf_f
+            ah = acc_of(s["acc_hist"])
+            ah = torch.cat([ah[:, 1:], mn[:, None]], -1)
+            if acc is None:
+                s["acc_hist"] = ah
+            else:
+                s["acc_hist"][acc] = ah
+            it_a = acc_of(s["it"])
+            hist[acc_of(s["gl"]), it_a] = mn
+            un_a = un if acc_i is None else un[acc_i]
+            step_a, gain_a = (step, gain) if acc_i is None else (step[acc_i], gain[acc_i])
+            small = (step_a <= self.tol * (1 + un_a.norm(dim=-1))) | (
+                (it_a > 1) & (gain_a.abs() <= self.tol * mn.abs().clamp_min(1e-12)))
+            feas_now = self.feasible(sf_a, acc_of(s["top"]), acc_of(s["q"]), un_a)
+            fin = small & (feas_now | linear)
+            if bool(fin.any()):
+                status[acc_of(s["gl"])[fin]] = int(AvoidStatus.SOLVED)
+            # stalled: little merit gain over the last accepted steps, still infeasible
+            m_a = acc_of(s["merit"])
+            stall = (nn >= _STALL_STEPS) & ~feas_now & ~fin & (
+                ah[:, 0] - m_a <= _STALL_GAIN * m_a.abs().clamp_min(1e-12))
+            if acc is None:
+                done = done | fin | stall
+            else:
+                done[acc] |= fin | stall
+        if rej is not None and bool(rej.any()):  # rejected: shrink the trust region
+            rj = rej.nonzero().squeeze(-1) if sel is None else sel[rej]
+            rho = s["rho"]
+            rho[rj] *= 0.5
+            hist[s["gl"][rj], s["it"][rj]] = s["merit"][rj]
+            done[rj[rho[rj] < 1e-10]] = True  # no descent left within any trust region
+        return done
+
+    def _retire(self, s: dict, done: Tensor, out: dict, iters: Tensor) -> dict:
+        """Write the answers of the problems of ``s`` that are ``done (R,)`` into
+        ``out`` (``u``, raw ``feasible``, grid shortfall ``short``) and ``iters``; the
+        others' state, compact."""
+        if not bool(done.any()):
+            return s
+        d = done.nonzero().squeeze(-1)
+        gl = s["gl"][d]
+        q, f = s["q"][d], s["f"][d]
+        sf = self.shortfall({key: s[key][d] for key in ("dd_full", "dd01")}, f, s["act"][d])
+        out["u"][gl] = s["u"][d]
+        out["feasible"][gl] = self.feasible(sf, s["top"][d], q, s["u"][d])
+        out["short"][gl] = sf[:, :self.T].flatten(1).amax(-1)
+        iters[gl] = s["it"][d]
+        if d.numel() == done.numel():
+            return {"gl": s["gl"][:0]}
+        keep = (~done).nonzero().squeeze(-1)
+        return {key: None if v is None else v[keep] for key, v in s.items()}
 
     def proof(self, promp: ProMP, tt: Tensor, mean: Tensor) -> Tensor:
         """Reason codes ``(nb,)`` where infeasibility is proven: 1, a fixed point

@@ -17,7 +17,7 @@ class SubproblemRows:
     """The rows of :class:`~torchpromp.avoid.scp._Engine`'s subproblems (a mixin: it uses
     the engine's ``phi``, ``ell``, ``dd``, ``m``, ``T``, ``n``, ``qp`` and limits)."""
 
-    def rows(self, pid, u, jac, diff, f, act, common: bool = False):
+    def rows(self, pid, u, jac, pts, obs, f, act, common: bool = False):
         """Tangent half-spaces ``G u >= h`` of ``||p(u) - c||_M >= D (1 + margin)`` for
         the active rows, padded: ``G (R, m, n)``, ``h (R, m)``, ``mask (R, m)``.
 
@@ -27,9 +27,10 @@ class SubproblemRows:
         direction gives such a half-space (``||x||_M >= (M n)^T x / ||n||_M``):
         ``common`` uses one per obstacle, that of its closest point of the path, for
         all of its rows (it pushes a whole stretch of the path aside, where the
-        rows' own normals ask to stretch it around a close obstacle)."""
+        rows' own normals ask to stretch it around a close obstacle). ``pts
+        (R, Ta, P, k)`` the points, ``obs (R, O, k)`` the obstacles."""
         r = pid.numel()
-        ri, _, cnt, ti, pi, oi, fr, cj = self.row_terms(jac, diff, f, act,
+        ri, _, cnt, ti, pi, oi, fr, cj = self.row_terms(jac, pts, obs, f, act,
                                                         self.dd[pid] if common else None)
         # G_row = (c (x) phi_t)^T L: coefficient on the weights, then through L
         cw = (cj[:, :, None] * self.phi[ti][:, None, :]).reshape(-1, self.n)
@@ -46,7 +47,7 @@ class SubproblemRows:
         h[ri, slot] = (self.dd[pid][ri, pi, oi] * (1 + self.margin) - fr + gu[ri, slot])
         return g, h, mask
 
-    def row_terms(self, jac, diff, f, act, common: Tensor | None = None):
+    def row_terms(self, jac, pts, obs, f, act, common: Tensor | None = None):
         """The rows of :meth:`rows`, flat: problem ``ri (Q,)``, flat index ``ci`` into
         ``act[r]``, counts ``(R,)``, time, point and obstacle indexes, the distances
         ``fr (Q,)`` and the coefficients on the joint position at the row's time,
@@ -62,8 +63,8 @@ class SubproblemRows:
         n_p, n_o = act.shape[-2:]
         ti, rest = ci // (n_p * n_o), ci % (n_p * n_o)
         pi, oi = rest // n_o, rest % n_o
-        fr = f[ri, ti, pi, oi]
-        dv = diff[ri, ti, pi, oi]  # (Q, k)
+        fr = f.flatten(1)[ri, ci]
+        dv = pts[ri, ti, pi] - obs[ri, oi]  # (Q, k): the row's point minus the centre
         nrm = self.m * dv / fr.clamp_min(1e-12)[:, None]
         degenerate = fr < 1e-12
         if bool(degenerate.any()):  # the path runs through a centre: any normal will do
@@ -71,14 +72,14 @@ class SubproblemRows:
             e[int(self.m.argmax())] = 1.0 / self.m.max().sqrt()
             nrm = torch.where(degenerate[:, None], self.m * e, nrm)
         if common is not None:  # per (problem, obstacle): one sideways normal
-            nco, ok = self._lateral_normals(diff, f)
+            nco, ok = self._lateral_normals(pts, obs, f)
             inside = ok[ri, oi] & (fr < common[ri, pi, oi])
             nrm = torch.where(inside[:, None], nco[ri, oi], nrm)
         # (Q, d); the identity map (no jac): J = I
         cj = nrm if jac is None else torch.einsum("qk,qkd->qd", nrm, jac[ri, ti, pi])
         return ri, ci, cnt, ti, pi, oi, fr, cj
 
-    def _lateral_normals(self, diff, f) -> tuple[Tensor, Tensor]:
+    def _lateral_normals(self, pts, obs, f) -> tuple[Tensor, Tensor]:
         """Per (problem, obstacle) one normal ``(R, O, k)`` for all of its rows: at the
         path's grid point closest to the obstacle, the offset from the centre with its
         component along the path removed (sideways: a path through an obstacle is pushed
@@ -92,9 +93,10 @@ class SubproblemRows:
         ti, pi = arg // n_p, arg % n_p
         r_idx = torch.arange(f.shape[0], device=f.device)[:, None]
         o_idx = torch.arange(f.shape[3], device=f.device)[None, :]
-        dvo = diff[r_idx, ti, pi, o_idx]  # (R, O, k): the closest point minus the centre
-        ahead = diff[r_idx, (ti + 1).clamp_max(n_t - 1), pi, o_idx]
-        behind = diff[r_idx, (ti - 1).clamp_min(0), pi, o_idx]
+        c = obs[r_idx, o_idx]  # (R, O, k)
+        dvo = pts[r_idx, ti, pi] - c  # (R, O, k): the closest point minus the centre
+        ahead = pts[r_idx, (ti + 1).clamp_max(n_t - 1), pi] - c
+        behind = pts[r_idx, (ti - 1).clamp_min(0), pi] - c
         tangent = ahead - behind  # the path's direction there (the centre cancels)
         tangent = tangent / tangent.norm(dim=-1, keepdim=True).clamp_min(1e-300)
         side = dvo - (dvo * tangent).sum(-1, keepdim=True) * tangent
@@ -102,7 +104,7 @@ class SubproblemRows:
         ok = size > 1e-9 * dvo.norm(dim=-1).clamp_min(1e-300)
         return self.m * side / size.clamp_min(1e-300)[..., None], ok
 
-    def solve_daqp(self, pid, u, jac, diff, f, act, common, d2, rho, pen, loc, warm):
+    def solve_daqp(self, pid, u, jac, pts, obs, f, act, common, d2, rho, pen, loc, warm):
         """The subproblems of problems ``pid`` solved by DAQP one at a time with their
         real rows (:func:`~torchpromp.avoid.daqp_qp.solve_unit_rows`).
 
@@ -116,7 +118,7 @@ class SubproblemRows:
         Returns ``status (R,)``, ``u (R, n)`` and ``L u (R, n)``."""
         from .daqp_qp import solve_unit_rows
 
-        ri, ci, cnt, ti, pi, oi, fr, cj = self.row_terms(jac, diff, f, act,
+        ri, ci, cnt, ti, pi, oi, fr, cj = self.row_terms(jac, pts, obs, f, act,
                                                          self.dd[pid] if common else None)
         r, n = pid.numel(), self.n
         f64 = torch.float64
