@@ -112,8 +112,9 @@ class SubproblemRows:
         their offsets. Per problem in numpy, with no padding: the rows on ``u`` (that
         times ``L``: one matrix product, or one for all where ``L`` is shared), at unit
         norm, and after the solve ``L u``. ``loc (R,)`` are the problems' indexes in
-        this run; ``warm`` maps them to their last rows' flat indexes and DAQP's
-        answer, the next solve's warm start. The trust region is the box
+        this run; ``warm`` maps them to their last rows' keys (:func:`_warm_rows`)
+        and DAQP's answer, the next solve's warm start (the box, the bound rows and
+        the ball keep their multipliers). The trust region is the box
         ``|u - u_k| <= rho`` on this path (DAQP's own bounds).
         Returns ``status (R,)``, ``u (R, n)`` and ``L u (R, n)``."""
         from .daqp_qp import solve_unit_rows
@@ -123,32 +124,41 @@ class SubproblemRows:
         r, n = pid.numel(), self.n
         f64 = torch.float64
         # each row on w (Q, n), and its right-hand side at w_k (Q,)
-        cw = _np((cj.to(f64)[:, :, None] * self.phi.to(f64)[ti][:, None, :]).reshape(-1, n))
+        cw = _np(_outer(cj.to(f64), self.phi.to(f64).index_select(0, ti)))
         hw = _np((self.dd[pid][ri, pi, oi] * (1 + self.margin) - fr).to(f64))
         ri_n, ci_n, u_n, d_n = _np(ri), _np(ci), _np(u.to(f64)), _np(d2.to(f64))
-        pid_n, loc_n = _np(pid), _np(loc)
-        off = np.concatenate([[0], np.cumsum(_np(cnt))])
+        cnt_n = _np(cnt)
+        pid_l, loc_l = _np(pid).tolist(), _np(loc).tolist()
+        off = np.concatenate([[0], np.cumsum(cnt_n)])
         ell = self._ell_numpy()  # (E, n, n)
         if self.shared:  # the rows on u, (Q, n)
             g = cw @ ell[0]
         else:  # one product per problem with its own L, into one array
             g = np.empty_like(cw)
+            o = off.tolist()
             for i in range(r):
-                np.matmul(cw[off[i]:off[i + 1]], ell[pid_n[i]], out=g[off[i]:off[i + 1]])
-        h = hw + np.einsum("qn,qn->q", g, u_n[ri_n])
+                np.matmul(cw[o[i]:o[i + 1]], ell[pid_l[i]], out=g[o[i]:o[i + 1]])
+        # (ri is sorted: u_n[ri] is each problem's u repeated over its rows)
+        h = hw + np.einsum("qn,qn->q", g, np.repeat(u_n, cnt_n, axis=0))
         # unit rows; a vanishing row (the path cannot move there) is vacuous when met
         # and proves the subproblem infeasible when not (hard rows)
         nrm = np.sqrt(np.einsum("qn,qn->q", g, g))
         top = torch.zeros(r, dtype=f64).scatter_reduce_(0, ri.cpu(), torch.from_numpy(nrm),
                                                         "amax").numpy()  # per problem
-        live = nrm > 1e-12 * (1 + top[ri_n])
+        live = nrm > 1e-12 * (1 + np.repeat(top, cnt_n))
         dead = np.zeros(r, dtype=bool)
         if not live.all():
             if self.linear:
                 dead[ri_n[~live & (h > 0)]] = True
             g, h, nrm, ci_n, ri_n = g[live], h[live], nrm[live], ci_n[live], ri_n[live]
-            off = np.concatenate([[0], np.cumsum(np.bincount(ri_n, minlength=r))])
-        g, h = g / nrm[:, None], h / nrm
+            cnt_n = np.bincount(ri_n, minlength=r)
+            off = np.concatenate([[0], np.cumsum(cnt_n)])
+        g /= nrm[:, None]
+        h /= nrm
+        # the rows' keys in this run (problem, flat index into act[r]), sorted, and the
+        # multipliers that the same rows had at each problem's last solve
+        keys = np.repeat(np.asarray(loc_l, dtype=np.int64) * act[0].numel(), cnt_n) + ci_n
+        lam_rows = _warm_rows(warm, loc_l, keys)
         b = None if self.b is None else float(self.b)
         rho_n, pen_n = _np(rho.to(f64)), _np(pen.to(f64))
         if self.lo is not None:
@@ -157,18 +167,21 @@ class SubproblemRows:
             lo_n, hi_n = _np(self.lo.reshape(-1).to(f64)) - q0g, \
                 _np(self.hi.reshape(-1).to(f64)) - q0g
         out_u = np.zeros((r, n))
-        status = np.full(r, int(QPStatus.INFEASIBLE), dtype=np.int64)
+        status = [int(QPStatus.INFEASIBLE)] * r
+        solved = int(QPStatus.SOLVED)
         zero = np.zeros(n)
+        o, dead_l = off.tolist(), dead.tolist()
         for i in range(r):  # per problem: its own rows, no padding
-            if dead[i]:
+            if dead_l[i]:
                 continue
-            e0, e1 = off[i], off[i + 1]
-            idx = ci_n[e0:e1]
-            key = int(loc_n[i])
-            lam0, nu0 = _warm_start(warm.get(key), idx)
+            e0, e1 = o[i], o[i + 1]
+            key = loc_l[i]
+            prev = warm.get(key)
+            lam0, nu0 = (None, 0.0) if prev is None else \
+                ((prev[1].lam_box, lam_rows[e0:e1], prev[1].lam_bounds), prev[1].nu)
             kw = {}
             if self.lo is not None:
-                kw.update(A=amat[0 if self.shared else pid_n[i]], lo=lo_n[i], hi=hi_n[i])
+                kw.update(A=amat[0 if self.shared else pid_l[i]], lo=lo_n[i], hi=hi_n[i])
             if not self.linear:
                 ui = u_n[i]
                 kw.update(lb=ui - rho_n[i], ub=ui + rho_n[i], penalty=pen_n[i] * nrm[e0:e1])
@@ -176,13 +189,13 @@ class SubproblemRows:
                                   nu0=nu0, **kw)
             status[i] = res.status
             out_u[i] = res.u
-            if res.status == int(QPStatus.SOLVED):
-                warm[key] = (idx, res)
+            if res.status == solved:
+                warm[key] = (keys[e0:e1], res)
         # L u, the step's path in weights (rows of unsolved problems are never used)
-        lu = out_u @ ell[0].T if self.shared else np.einsum("rnk,rk->rn", ell[pid_n], out_u)
+        lu = out_u @ ell[0].T if self.shared else np.einsum("rnk,rk->rn", ell[pid_l], out_u)
         t = torch.as_tensor
-        return (t(status, device=u.device), t(out_u, device=u.device).to(u.dtype),
-                t(lu, device=u.device).to(u.dtype))
+        return (torch.tensor(status, dtype=torch.long, device=u.device),
+                t(out_u, device=u.device).to(u.dtype), t(lu, device=u.device).to(u.dtype))
 
     def _ell_numpy(self) -> np.ndarray:
         """``L`` ``(E, n, n)`` as a float64 numpy array, made once."""
@@ -200,20 +213,33 @@ def _np(x: Tensor) -> np.ndarray:
     return x.detach().cpu().numpy()
 
 
-def _warm_start(prev, idx: np.ndarray):
-    """DAQP multipliers ``(box, rows, bound rows)`` for rows ``idx`` (flat indexes into
-    the activity mask) from a problem's last solve ``(idx, DaqpResult)``: rows it had
-    keep their multipliers, new rows start inactive, the box and the bound rows keep
-    theirs; and its ball multiplier. ``(None, 0.0)`` without one."""
-    if prev is None:
-        return None, 0.0
-    p_idx, res = prev
-    rows = np.zeros(idx.shape[0])
-    if p_idx.shape[0] and idx.shape[0]:
-        pos = np.minimum(np.searchsorted(p_idx, idx), p_idx.shape[0] - 1)
-        hit = p_idx[pos] == idx
-        rows[hit] = res.lam_rows[pos[hit]]
-    return (res.lam_box, rows, res.lam_bounds), res.nu
+def _outer(cj: Tensor, ph: Tensor) -> Tensor:
+    """The rows on the weights ``cj (x) phi_t`` ``(Q, d Nf)`` of ``cj (Q, d)``, ``ph
+    (Q, Nf)``: one product per dof into its slice (a broadcast over the trailing
+    ``(d, Nf)`` would run torch's short inner loops)."""
+    q, d = cj.shape
+    out = cj.new_empty(q, d, ph.shape[1])
+    for j in range(d):
+        torch.mul(ph, cj[:, j, None], out=out[:, j])
+    return out.reshape(q, -1)
+
+
+def _warm_rows(warm: dict, loc: list, keys: np.ndarray) -> np.ndarray:
+    """DAQP's multipliers for the rows ``keys (Q,)`` (sorted; ``loc * width + flat
+    index``) of problems ``loc`` from each one's last solve (``warm[loc] = (its rows'
+    keys, DaqpResult)``): rows it had keep their multipliers, new rows start at 0."""
+    prev = [warm[k] for k in loc if k in warm]
+    out = np.zeros(keys.shape[0])
+    if not prev or not keys.shape[0]:
+        return out
+    p_keys = np.concatenate([p[0] for p in prev])
+    if not p_keys.shape[0]:
+        return out
+    p_lam = np.concatenate([p[1].lam_rows for p in prev])
+    pos = np.minimum(np.searchsorted(p_keys, keys), p_keys.shape[0] - 1)
+    hit = p_keys[pos] == keys
+    out[hit] = p_lam[pos[hit]]
+    return out
 
 
 def _row_bucket(k: int, few: bool = True) -> int:
