@@ -57,14 +57,22 @@ class SubproblemRows:
         normal (:meth:`_lateral_normals`), the others keep their own (a pinned start
         or end behind the obstacle could not keep one half-plane for the whole
         path)."""
-        flat = act.flatten(1)
+        r, ta, n_p, n_o = act.shape
+        k = pts.shape[-1]
+        flat = act.reshape(r, -1)
         cnt = flat.sum(-1)
-        ri, ci = flat.nonzero(as_tuple=True)
-        n_p, n_o = act.shape[-2:]
-        ti, rest = ci // (n_p * n_o), ci % (n_p * n_o)
-        pi, oi = rest // n_o, rest % n_o
-        fr = f.flatten(1)[ri, ci]
-        dv = pts[ri, ti, pi] - obs[ri, oi]  # (Q, k): the row's point minus the centre
+        # flat indexes: gi into act, pt into the points (R Ta P), then their parts
+        gi = flat.reshape(-1).nonzero().squeeze(-1)
+        pt = gi // n_o
+        oi = gi - pt * n_o
+        ri = pt // (ta * n_p)
+        ci = gi - ri * flat.shape[1]
+        ti = pt // n_p - ri * ta
+        pi = pt - (pt // n_p) * n_p
+        fr = f.reshape(-1).take(gi)
+        # (Q, k): the row's point minus the centre
+        dv = pts.reshape(-1, k).index_select(0, pt) - \
+            obs.reshape(-1, k).index_select(0, ri * n_o + oi)
         nrm = self.m * dv / fr.clamp_min(1e-12)[:, None]
         degenerate = fr < 1e-12
         if bool(degenerate.any()):  # the path runs through a centre: any normal will do
@@ -76,7 +84,8 @@ class SubproblemRows:
             inside = ok[ri, oi] & (fr < common[ri, pi, oi])
             nrm = torch.where(inside[:, None], nco[ri, oi], nrm)
         # (Q, d); the identity map (no jac): J = I
-        cj = nrm if jac is None else torch.einsum("qk,qkd->qd", nrm, jac[ri, ti, pi])
+        cj = nrm if jac is None else torch.einsum(
+            "qk,qkd->qd", nrm, jac.reshape(-1, *jac.shape[-2:]).index_select(0, pt))
         return ri, ci, cnt, ti, pi, oi, fr, cj
 
     def _lateral_normals(self, pts, obs, f) -> tuple[Tensor, Tensor]:
