@@ -279,7 +279,8 @@ class _Engine(SubproblemRows):
         ``(R, d, Ta)``."""
         dw = (self.l_times(pid, u) if lu is None else lu).unflatten(-1, (self.d, self.nf))
         # (R, d, Nf), (Ta, Nf) -> (R, Ta, d), read as (R, d, Ta)
-        return self.q0c[pid] + torch.einsum("rjf,tf->rtj", dw, self.phi).transpose(1, 2)
+        return self.q0c.index_select(0, pid) + torch.einsum("rjf,tf->rtj", dw, self.phi) \
+            .transpose(1, 2)
 
     def evaluate(self, pid: Tensor, u: Tensor, on: Tensor, lu: Tensor | None = None,
                  obs: Tensor | None = None, on_all: bool | None = None):
@@ -305,7 +306,7 @@ class _Engine(SubproblemRows):
             pts = pts.reshape(r, ta, n_p, k)
             jac = jac.reshape(r, ta, n_p, k, d).contiguous()
             pts_c = pts.permute(0, 3, 1, 2).contiguous()  # (R, k, Ta, P)
-        obs = self.obs[pid] if obs is None else obs
+        obs = self.obs.index_select(0, pid) if obs is None else obs
         f = self._distances(pts_c, obs)  # (R, O, Ta, P)
         if not (bool(on.all()) if on_all is None else on_all):
             f.masked_fill_(~on[:, :, None, None], math.inf)
@@ -516,7 +517,7 @@ class _Engine(SubproblemRows):
         T, linear = self.T, self.linear
 
         def take(x):
-            return x if sel is None or x is None else x[sel]
+            return x if sel is None or x is None else x.index_select(0, sel)
 
         un, lu, ps = take(sol_u), take(sol_lu), take(s["pid"])
         qn, pn, jn, fn = self.evaluate(ps, un, take(s["on"]), lu, obs=take(s["obs"]),
@@ -557,10 +558,10 @@ class _Engine(SubproblemRows):
             for key, new in (("u", un), ("q", qn), ("pts", pn), ("jac", jn), ("f", fn),
                              ("merit", merit_n)):
                 if new is not None:
-                    s[key][acc] = new[acc_i]
+                    s[key][acc] = new.index_select(0, acc_i)
 
         def acc_of(x):
-            return x if acc is None else x[acc]
+            return x if acc is None else x.index_select(0, acc)
 
         if n_take:
             rho, n_acc = s["rho"], s["n_acc"]
@@ -573,23 +574,24 @@ class _Engine(SubproblemRows):
                 n_acc[acc] += 1
                 nn = n_acc[acc]
             mn = merit_n if acc_i is None else merit_n[acc_i]
-            sf_a = sf_n if acc_i is None else sf_n[acc_i]
+            sf_a = sf_n if acc_i is None else sf_n.index_select(0, acc_i)
             # the check rows that the mean violated steady the first step; after it only
             # those the iterate itself violates stay (kept, they held the solution to
             # D at points where 0.99 D is the contract, and were most of the rows)
             fresh_i = (nn == 1).nonzero().squeeze(-1)  # in the accepted
             if fresh_i.numel():
                 fresh = fresh_i if acc is None else acc[fresh_i]  # in s
-                act_f = s["act"][fresh]
-                act_f[:, T:] = s["f"][fresh, T:] < s["need"][fresh, T:]
+                fs = {key: s[key].index_select(0, fresh)
+                      for key in ("act", "f", "need", "dd_full", "dd01", "pid", "u", "pen", "q")}
+                act_f = fs["act"]
+                act_f[:, T:] = fs["f"][:, T:] < fs["need"][:, T:]
                 s["act"][fresh] = act_f
-                cf = {key: s[key][fresh] for key in ("dd_full", "dd01")}
-                sf_f = self.shortfall(cf, s["f"][fresh], act_f)
+                sf_f = self.shortfall(fs, fs["f"], act_f)
                 merit = s["merit"]
                 if merit is merit_n:  # merit_n is read below as it was
                     merit = s["merit"] = merit.clone()
-                merit[fresh] = (self.wv_of(s["pid"][fresh]) * s["u"][fresh]).square() \
-                    .sum(-1) + s["pen"][fresh] * self.violation(sf_f, s["q"][fresh])
+                merit[fresh] = (self.wv_of(fs["pid"]) * fs["u"]).square().sum(-1) + \
+                    fs["pen"] * self.violation(sf_f, fs["q"])
                 sf_a = sf_a.clone() if acc_i is None else sf_a
                 sf_a[fresh_i] = sf_f
             ah = acc_of(s["acc_hist"])
@@ -631,17 +633,18 @@ class _Engine(SubproblemRows):
         if not bool(done.any()):
             return s
         d = done.nonzero().squeeze(-1)
-        gl = s["gl"][d]
-        q, f = s["q"][d], s["f"][d]
-        sf = self.shortfall({key: s[key][d] for key in ("dd_full", "dd01")}, f, s["act"][d])
-        out["u"][gl] = s["u"][d]
-        out["feasible"][gl] = self.feasible(sf, s["top"][d], q, s["u"][d])
+        gone = {key: s[key].index_select(0, d) for key in ("gl", "q", "f", "act", "u", "it",
+                                                             "top", "dd_full", "dd01")}
+        gl = gone["gl"]
+        sf = self.shortfall(gone, gone["f"], gone["act"])
+        out["u"][gl] = gone["u"]
+        out["feasible"][gl] = self.feasible(sf, gone["top"], gone["q"], gone["u"])
         out["short"][gl] = sf[:, :self.T].flatten(1).amax(-1)
-        iters[gl] = s["it"][d]
+        iters[gl] = gone["it"]
         if d.numel() == done.numel():
             return {"gl": s["gl"][:0]}
         keep = (~done).nonzero().squeeze(-1)
-        return {key: None if v is None else v[keep] for key, v in s.items()}
+        return {key: None if v is None else v.index_select(0, keep) for key, v in s.items()}
 
     def proof(self, promp: ProMP, tt: Tensor, mean: Tensor) -> Tensor:
         """Reason codes ``(nb,)`` where infeasibility is proven: 1, a fixed point
