@@ -355,20 +355,18 @@ class _Engine(SubproblemRows):
         self.dd = dd  # (nb, P, O)
 
     # ---- SCP pieces
-    def thresholds(self, pid: Tensor, ta: int) -> dict:
-        """Per-problem constants of a run, full-size ``(R, Ta, P, O)`` where they meet
-        the per-row tensors: ``dd`` the clearance ``D (R, 1, P, O)``, ``dd_full``
+    def thresholds(self, dd: Tensor, ta: int) -> dict:
+        """Per-problem constants of a run from the clearances ``dd = D (R, 1, P, O)``,
+        full-size ``(R, Ta, P, O)`` where they meet the per-row tensors: ``dd_full``
         ``D`` on every row, ``need`` the contract (``D`` on the grid, ``0.99 D``
         between), ``dd01`` ``0.01 D`` on the check rows ``(R, Ta - T, P, O)``, ``top``
         the largest ``D (R,)``."""
-        dd = self.dd[pid][:, None]  # (R, 1, P, O)
         r, _, n_p, n_o = dd.shape
-        full = (r, ta, n_p, n_o)
         need = torch.cat([dd.expand(r, self.T, n_p, n_o),
                           (0.99 * dd).expand(r, ta - self.T, n_p, n_o)], 1)
-        return {"dd": dd, "dd_full": dd.expand(full).contiguous(), "need": need,
+        return {"dd_full": dd.expand(r, ta, n_p, n_o).contiguous(), "need": need,
                 "dd01": (0.01 * dd).expand(r, ta - self.T, n_p, n_o).contiguous(),
-                "top": self.dd[pid].flatten(1).amax(-1)}
+                "top": dd.flatten(1).amax(-1)}
 
     def shortfall(self, c: dict, f: Tensor, act: Tensor) -> Tensor:
         """Per-row shortfall ``(R, Ta, P, O)``: grid rows and enforced check rows
@@ -418,11 +416,12 @@ class _Engine(SubproblemRows):
         out = {"u": u0.clone(), "feasible": torch.zeros(r, dtype=torch.bool, device=dev),
                "short": torch.zeros(r, dtype=dt, device=dev)}
         on_all = bool(on.all())
-        obs = self.obs[pid]
+        obs = self.obs.index_select(0, pid)
         u = u0.clone()
         q, pts, jac, f = self.evaluate(pid, u, on, obs=obs, on_all=on_all)
-        c = self.thresholds(pid, f.shape[1])
-        dd, top = c["dd"], c["top"]
+        dd = self.dd[pid][:, None]  # (R, 1, P, O)
+        c = self.thresholds(dd, f.shape[1])
+        top = c["top"]
         reach = dd * (1 + self.margin) + top[:, None, None, None]
         act = torch.cat([f[:, :T] < reach, f[:, T:] < c["need"][:, T:]], 1)
         wv = self.wv_of(pid)
