@@ -356,17 +356,22 @@ class _Engine(SubproblemRows):
 
     # ---- SCP pieces
     def thresholds(self, dd: Tensor, ta: int) -> dict:
-        """Per-problem constants of a run from the clearances ``dd = D (R, 1, P, O)``,
-        full-size ``(R, Ta, P, O)`` where they meet the per-row tensors: ``dd_full``
-        ``D`` on every row, ``need`` the contract (``D`` on the grid, ``0.99 D``
-        between), ``dd01`` ``0.01 D`` on the check rows ``(R, Ta - T, P, O)``, ``top``
-        the largest ``D (R,)``."""
-        r, _, n_p, n_o = dd.shape
-        need = torch.cat([dd.expand(r, self.T, n_p, n_o),
-                          (0.99 * dd).expand(r, ta - self.T, n_p, n_o)], 1)
-        return {"dd_full": dd.expand(r, ta, n_p, n_o).contiguous(), "need": need,
-                "dd01": (0.01 * dd).expand(r, ta - self.T, n_p, n_o).contiguous(),
-                "top": dd.flatten(1).amax(-1)}
+        """The row thresholds of a run from the clearances ``dd = D (R, 1, P, O)``,
+        made full-size along ``Ta`` (where they meet the per-row tensors): ``dd_full``
+        ``D`` on every row ``(E, Ta, P, O)``, ``need`` the contract (``D`` on the grid,
+        ``0.99 D`` between), ``dd01`` ``0.01 D`` on the check rows
+        ``(E, Ta - T, P, O)``; ``E = 1`` where every problem has the same clearances
+        (``each`` False), else ``R``. Select them with :func:`_thr_rows`."""
+        each = not (self.dd.stride(0) == 0 or dd.shape[0] <= 1
+                    or bool((dd == dd[:1]).all()))
+        if not each:
+            dd = dd[:1]
+        e, _, n_p, n_o = dd.shape
+        need = torch.cat([dd.expand(e, self.T, n_p, n_o),
+                          (0.99 * dd).expand(e, ta - self.T, n_p, n_o)], 1)
+        return {"each": each, "dd_full": dd.expand(e, ta, n_p, n_o).contiguous(),
+                "need": need,
+                "dd01": (0.01 * dd).expand(e, ta - self.T, n_p, n_o).contiguous()}
 
     def shortfall(self, c: dict, f: Tensor, act: Tensor) -> Tensor:
         """Per-row shortfall ``(R, Ta, P, O)``: grid rows and enforced check rows
@@ -421,7 +426,7 @@ class _Engine(SubproblemRows):
         q, pts, jac, f = self.evaluate(pid, u, on, obs=obs, on_all=on_all)
         dd = self.dd[pid][:, None]  # (R, 1, P, O)
         c = self.thresholds(dd, f.shape[1])
-        top = c["top"]
+        top = dd.flatten(1).amax(-1)  # the largest D (R,)
         reach = dd * (1 + self.margin) + top[:, None, None, None]
         act = torch.cat([f[:, :T] < reach, f[:, T:] < c["need"][:, T:]], 1)
         wv = self.wv_of(pid)
@@ -446,7 +451,8 @@ class _Engine(SubproblemRows):
              "jac": jac, "f": f, "act": act, "on": on, "obs": obs, "reach": reach,
              "rho": torch.full((r,), self.tr, dtype=dt, device=dev), "pen": pen,
              "merit": merit, "n_acc": torch.zeros(r, dtype=torch.long, device=dev),
-             "acc_hist": acc_hist, "it": iters.clone(), "d2": 2 * wv.square(), **c}
+             "acc_hist": acc_hist, "it": iters.clone(), "d2": 2 * wv.square(), "top": top,
+             "thr": c}
         s = self._retire(s, done, out, iters)
         warm: dict = {}  # DAQP: per problem of this run, its last rows and multipliers
         for step_i in range(self.max_iter):
@@ -521,7 +527,7 @@ class _Engine(SubproblemRows):
         un, lu, ps = take(sol_u), take(sol_lu), take(s["pid"])
         qn, pn, jn, fn = self.evaluate(ps, un, take(s["on"]), lu, obs=take(s["obs"]),
                                        on_all=on_all)
-        c = {key: take(s[key]) for key in ("dd_full", "need", "dd01", "top")}
+        c = s["thr"] if sel is None else _thr_rows(s["thr"], sel)
         # rows the step missed (short of D on the grid, of 0.99 D between); where any
         # was, every grid row within reach joins
         act_s = take(s["act"])
@@ -581,11 +587,12 @@ class _Engine(SubproblemRows):
             if fresh_i.numel():
                 fresh = fresh_i if acc is None else acc[fresh_i]  # in s
                 fs = {key: s[key].index_select(0, fresh)
-                      for key in ("act", "f", "need", "dd_full", "dd01", "pid", "u", "pen", "q")}
+                      for key in ("act", "f", "pid", "u", "pen", "q")}
+                cf = _thr_rows(s["thr"], fresh)
                 act_f = fs["act"]
-                act_f[:, T:] = fs["f"][:, T:] < fs["need"][:, T:]
+                act_f[:, T:] = fs["f"][:, T:] < cf["need"][:, T:]
                 s["act"][fresh] = act_f
-                sf_f = self.shortfall(fs, fs["f"], act_f)
+                sf_f = self.shortfall(cf, fs["f"], act_f)
                 merit = s["merit"]
                 if merit is merit_n:  # merit_n is read below as it was
                     merit = s["merit"] = merit.clone()
@@ -633,9 +640,9 @@ class _Engine(SubproblemRows):
             return s
         d = done.nonzero().squeeze(-1)
         gone = {key: s[key].index_select(0, d) for key in ("gl", "q", "f", "act", "u", "it",
-                                                             "top", "dd_full", "dd01")}
+                                                             "top")}
         gl = gone["gl"]
-        sf = self.shortfall(gone, gone["f"], gone["act"])
+        sf = self.shortfall(_thr_rows(s["thr"], d), gone["f"], gone["act"])
         out["u"][gl] = gone["u"]
         out["feasible"][gl] = self.feasible(sf, gone["top"], gone["q"], gone["u"])
         out["short"][gl] = sf[:, :self.T].flatten(1).amax(-1)
@@ -643,7 +650,8 @@ class _Engine(SubproblemRows):
         if d.numel() == done.numel():
             return {"gl": s["gl"][:0]}
         keep = (~done).nonzero().squeeze(-1)
-        return {key: None if v is None else v.index_select(0, keep) for key, v in s.items()}
+        return {key: _thr_rows(v, keep) if key == "thr" else
+                None if v is None else v.index_select(0, keep) for key, v in s.items()}
 
     def proof(self, promp: ProMP, tt: Tensor, mean: Tensor) -> Tensor:
         """Reason codes ``(nb,)`` where infeasibility is proven: 1, a fixed point
@@ -679,8 +687,13 @@ class _Engine(SubproblemRows):
         return code
 
 
-def _at(x: Tensor | None, idx: Tensor) -> Tensor | None:
-    return None if x is None else x[idx]
+def _thr_rows(c: dict, idx: Tensor) -> dict:
+    """The thresholds (:meth:`_Engine.thresholds`) of problems ``idx``: themselves
+    where they are shared."""
+    if not c["each"]:
+        return c
+    return {key: v.index_select(0, idx) if isinstance(v, Tensor) else v
+            for key, v in c.items()}
 
 
 def _limits(promp: ProMP, q_min, q_max, n_t: int) -> tuple[Tensor | None, Tensor | None]:
