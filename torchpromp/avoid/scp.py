@@ -307,23 +307,10 @@ class _Engine(SubproblemRows):
             jac = jac.reshape(r, ta, n_p, k, d).contiguous()
             pts_c = pts.permute(0, 3, 1, 2).contiguous()  # (R, k, Ta, P)
         obs = self.obs.index_select(0, pid) if obs is None else obs
-        f = self._distances(pts_c, obs)  # (R, O, Ta, P)
+        f = _metric_distances(pts_c, obs, self.m)  # (R, O, Ta, P)
         if not (bool(on.all()) if on_all is None else on_all):
             f.masked_fill_(~on[:, :, None, None], math.inf)
         return q, pts, jac, f.permute(0, 2, 3, 1).contiguous()
-
-    def _distances(self, pts_c: Tensor, obs: Tensor) -> Tensor:
-        """Metric distances ``(R, O, Ta, P)`` of points ``(R, k, Ta, P)`` to obstacles
-        ``(R, O, k)``: coordinate by coordinate, over whole ``(Ta, P)`` planes (the
-        same operations, in the same order, as :func:`~torchpromp.avoid.paper._mdist`
-        of the offsets)."""
-        sq = (pts_c.unsqueeze(1) - obs[..., None, None]).square_()  # (R, O, k, Ta, P)
-        sq.mul_(self.m[:, None, None])
-        k = sq.shape[2]
-        f = sq[:, :, 0] if k == 1 else sq[:, :, 0] + sq[:, :, 1]
-        for j in range(2, k):
-            f.add_(sq[:, :, j])
-        return f.sqrt_()  # a sum of non-negative terms: no clamp needed
 
     @staticmethod
     def points(q: Tensor, pts: Tensor | None) -> Tensor:
@@ -685,6 +672,21 @@ class _Engine(SubproblemRows):
             ball_in = (far < dd * (1 - 1e-9)).flatten(1).any(-1) & (code == 0)
             code[ball_in] = 2
         return code
+
+
+def _metric_distances(pts_c: Tensor, obs: Tensor, m: Tensor) -> Tensor:
+    """Metric distances ``(R, O, Ta, P)`` of points ``(R, k, Ta, P)`` to obstacles
+    ``(R, O, k)`` with metric weights ``m (k,)``: coordinate by coordinate, over whole
+    ``(Ta, P)`` planes (the same operations, in the same order, as
+    :func:`~torchpromp.avoid.paper._mdist` of the offsets, whose broadcast over the
+    trailing ``(O, k)`` runs torch's short inner loops)."""
+    sq = (pts_c.unsqueeze(1) - obs[..., None, None]).square_()  # (R, O, k, Ta, P)
+    sq.mul_(m[:, None, None])
+    k = sq.shape[2]
+    f = sq[:, :, 0] if k == 1 else sq[:, :, 0] + sq[:, :, 1]
+    for j in range(2, k):
+        f.add_(sq[:, :, j])
+    return f.sqrt_()  # a sum of non-negative terms: no clamp needed
 
 
 def _thr_rows(c: dict, idx: Tensor) -> dict:
