@@ -365,8 +365,8 @@ class _Engine(SubproblemRows):
         against ``D``, the other check rows against ``0.99 D`` (``c``:
         :meth:`thresholds`)."""
         sf = c["dd_full"] - f
-        chk = sf[:, self.T:]
-        chk.copy_(torch.where(act[:, self.T:], chk, chk - c["dd01"]))
+        # the check rows not enforced: less 0.01 D (the others less an exact 0)
+        sf[:, self.T:] -= torch.where(act[:, self.T:], 0.0, c["dd01"])
         return sf
 
     def violation(self, sf: Tensor, q: Tensor) -> Tensor:
