@@ -1,7 +1,8 @@
-"""The trajectory-mode SCP's own bookkeeping (torchpromp.avoid.scp): its metric
-distances against the offsets' (paper._mdist), its warm-start lookup against each
-problem's own, and a batch against its problems solved one at a time (the compact
-per-run state must keep every problem's own iterate, rows and thresholds)."""
+"""The trajectory-mode SCP's own bookkeeping (torchpromp.avoid.scp and its
+scp_iterates, scp_rows): its metric distances against the offsets' (paper._mdist),
+its warm-start lookup against each problem's own, and a batch against its problems
+solved one at a time (the compact per-run state must keep every problem's own
+iterate, rows and thresholds)."""
 
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ from test_avoid import fig4_like  # noqa: F401  (a fixture)
 from torchpromp.avoid import AvoidStatus, avoid
 from torchpromp.avoid.paper import _mdist
 
-scp = importlib.import_module("torchpromp.avoid.scp")
+scp_iterates = importlib.import_module("torchpromp.avoid.scp_iterates")
 scp_rows = importlib.import_module("torchpromp.avoid.scp_rows")
 F64 = torch.float64
 
@@ -34,7 +35,7 @@ def test_metric_distances_plane_by_plane_equal_those_of_the_offsets(r, n_o, k, t
     m = torch.rand(k, generator=gen, dtype=F64) * 3
     m[0] = 0.0 if k > 1 else m[0]  # a zero weight, as a slab metric has
     want = _mdist(pts.unsqueeze(-2) - obs[:, None, None], m)  # (R, Ta, P, O)
-    got = scp._metric_distances(pts.permute(0, 3, 1, 2).contiguous(), obs, m)
+    got = scp_iterates._metric_distances(pts.permute(0, 3, 1, 2).contiguous(), obs, m)
     assert torch.equal(got.permute(0, 2, 3, 1), want)  # the same operations: bit for bit
 
 
