@@ -146,8 +146,8 @@ def avoid(
         batched either way): ``"daqp"``: DAQP (a dual active-set method in C) on one
         subproblem at a time with its real rows, float64 on the CPU
         (:mod:`torchpromp.avoid.daqp_qp`; the Mahalanobis bound by a search on its
-        multiplier, for the identity map without bounds in a compiled loop over all
-        problems on their last active sets, :mod:`torchpromp.avoid.active_set`; with
+        multiplier, in a compiled loop over all problems on their last active sets,
+        :mod:`torchpromp.avoid.active_set`, DAQP where a set changes; with
         ``points_fn`` the trust region as the box ``|u - u_k|_inf <= rho``);
         ``"batched"``: all unfinished problems'
         subproblems in one call of :func:`torchpromp.avoid.qp.solve_qp` (CPU or

@@ -7,7 +7,7 @@ All problems of a batch advance together: one evaluation of the points (and thei
 Jacobians) for every unfinished problem, one linearisation in torch, then the
 subproblems: one at a time by DAQP with each problem's real rows handed over as
 numpy arrays and warm-started from its previous step
-(:mod:`~torchpromp.avoid.daqp_qp`, the CPU default; plain ones with the Mahalanobis
+(:mod:`~torchpromp.avoid.daqp_qp`, the CPU default; those with the Mahalanobis
 ball all at once on their last active sets, :mod:`~torchpromp.avoid.active_set`,
 DAQP only where a set changes), all at once padded
 (:func:`~torchpromp.avoid.qp.solve_qp`), or one at a time by Clarabel
