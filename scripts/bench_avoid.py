@@ -263,6 +263,8 @@ def main() -> None:
                     help="also time solver='batched' (the batched IPM) on every problem")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    # run from another checkout, this script still imports the installed torchpromp
+    print(f"measuring torchpromp from {tp.__file__.rsplit('/', 2)[0]}")
     n, n_peer, reps = (1000, 100, 2) if args.quick else (10_000, 1000, 3)
 
     paper = None
