@@ -27,6 +27,7 @@ import contextlib
 import json
 import math
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -264,7 +265,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     # run from another checkout, this script still imports the installed torchpromp
-    print(f"measuring torchpromp from {tp.__file__.rsplit('/', 2)[0]}")
+    print(f"measuring torchpromp from {Path(tp.__file__).parents[1]}")
     n, n_peer, reps = (1000, 100, 2) if args.quick else (10_000, 1000, 3)
 
     paper = None
