@@ -65,8 +65,10 @@ def check_against_clarabel(diag, g, h, off, b, out, ex=None) -> set:
         o, o_ref = objective(*args, got.u, pen), objective(*args, ref_u, pen)
         if pen is None:
             assert abs(o - o_ref) <= 1e-7 * (1 + abs(o_ref)), (i, o, o_ref)
-        else:
-            assert o <= o_ref + 1e-7 * abs(o_ref), (i, o, o_ref)
+        else:  # the slacks' curvature (daqp_qp's) costs at most eps |e|^2 / 2
+            eps = D._EPS_SLACK * pen.max()
+            e_ref = np.maximum(args[3] - args[2] @ ref_u, 0)
+            assert o <= o_ref + 1e-7 * (1 + abs(o_ref)) + eps * e_ref @ e_ref, (i, o, o_ref)
     return statuses
 
 

@@ -312,6 +312,19 @@ def _newton_on_sets(diag, g, h, off, lb, ub, amat, alo, ahi, pen, lam, lbox, lbn
                     for a in range(k):
                         s += y[a] * vec[a, j]
                     x[j] = s / hx[j]
+            # the held constraints hold (a nearly dependent set can pass the factorisation
+            # and miss them): else DAQP decides
+            held = True
+            for a in range(k):
+                s, nn = -beta[a], 0.0
+                for j in range(nx):
+                    s += vec[a, j] * x[j]
+                    nn += vec[a, j] * vec[a, j]
+                if abs(s) > tol * math.sqrt(nn):
+                    held = False
+            if not held:
+                state[i] = _STUCK if flags[i, 2] else _NEED_QP
+                break
             # KKT: the most negative multiplier leaves (a row's, or a held coordinate's)
             drop, worst = -1, 0.0
             for a in range(k):
