@@ -72,7 +72,7 @@ def check_against_clarabel(diag, g, h, off, b, out, ex=None) -> set:
     return statuses
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 10_000), r=st.integers(1, 12), n=st.integers(1, 24),
        m=st.integers(0, 30), b=st.sampled_from([None, 0.3, 1.0, 3.0]), warm=st.booleans())
 def test_batch_matches_clarabel_per_problem(seed, r, n, m, b, warm):
@@ -200,7 +200,7 @@ def extras(seed: int, diag, g, h, off, kind: str):
     return ex
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 10_000), r=st.integers(1, 8), n=st.integers(1, 16),
        m=st.integers(0, 20), b=st.sampled_from([None, 0.5, 3.0]),
        kind=st.sampled_from(["box", "bounds", "box bounds", "box elastic",
