@@ -312,15 +312,32 @@ def _newton_on_sets(diag, g, h, off, lb, ub, amat, alo, ahi, pen, lam, lbox, lbn
                     for a in range(k):
                         s += y[a] * vec[a, j]
                     x[j] = s / hx[j]
+            # one step of iterative refinement on the held constraints (their system is
+            # ill-conditioned where slacks' small curvature meets large multipliers)
+            res = np.empty(k)
+            for a in range(k):
+                s = beta[a]
+                for j in range(nx):
+                    s -= vec[a, j] * x[j]
+                res[a] = s
+            dy = _cho_solve(chol, res)
+            for a in range(k):
+                y[a] += dy[a]
+            for j in range(nx):
+                if free[j]:
+                    s = 0.0
+                    for a in range(k):
+                        s += dy[a] * vec[a, j]
+                    x[j] += s / hx[j]
             # the held constraints hold (a nearly dependent set can pass the factorisation
             # and miss them): else DAQP decides
             held = True
-            for a in range(k):
-                s, nn = -beta[a], 0.0
+            for a in range(k):  # to rounding: the residual against the terms' size
+                s, size = -beta[a], abs(beta[a])
                 for j in range(nx):
                     s += vec[a, j] * x[j]
-                    nn += vec[a, j] * vec[a, j]
-                if abs(s) > tol * math.sqrt(nn):
+                    size += abs(vec[a, j] * x[j])
+                if abs(s) > tol + 1e-9 * size:
                     held = False
             if not held:
                 state[i] = _STUCK if flags[i, 2] else _NEED_QP
