@@ -267,12 +267,20 @@ def _start_fork_server() -> None:
         with _environ(ONE_THREAD_ENV):
             forkserver.ensure_running()
         return
+    # ignored for the server's sake, and blocked meanwhile for this process's: a Ctrl-C
+    # in that window stays pending (Linux keeps a blocked signal even while it is
+    # ignored) and is taken once the handler and the mask are back; ignored alone, it
+    # was lost and the job ran on
+    mask = hasattr(signal, "pthread_sigmask")
+    old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT}) if mask else None
     old = signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         with _environ({**ONE_THREAD_ENV, _DRIVER_PID_ENV: str(os.getpid())}):
             forkserver.ensure_running()
     finally:
         signal.signal(signal.SIGINT, signal.default_int_handler if old is None else old)
+        if mask:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old_mask)
 
 
 def prestart_workers() -> None:
