@@ -248,3 +248,15 @@ def test_scp_hands_its_elastic_subproblems_with_a_box_to_the_batch(fig4_like, mo
     monkeypatch.setattr(scp_rows, "_BATCHED", False)
     one = run()
     assert res.status.tolist() == one.status.tolist()
+
+
+def test_the_compiled_loop_runs_where_its_cache_cannot_be_written():
+    """numba refuses ``cache=True`` where it has nowhere to write (here: code with no
+    source file): the loop is then compiled without a cache instead of failing."""
+    from numba import njit
+
+    ns: dict = {}
+    exec("def f(x):\n    return x + 1\n", ns)
+    with pytest.raises(RuntimeError, match="cannot cache"):
+        njit(cache=True)(ns["f"])
+    assert AS._compiled(ns["f"])(2) == 3

@@ -48,6 +48,15 @@ _OPTIMAL, _INFEASIBLE = 1, -1
 _OPEN, _DONE, _NEED_QP, _NEED_CHECK, _STUCK = 0, 1, 2, 3, 4
 
 
+def _compiled(fn):
+    """``numba.njit``, its machine code cached next to this module (or in the user's
+    cache folder); compiled in every process where neither can be written."""
+    try:
+        return njit(cache=True, nogil=True)(fn)
+    except RuntimeError:  # numba: no writable place for its cache
+        return njit(nogil=True)(fn)
+
+
 @dataclass
 class Extra:
     """The other constraints of a batch's problems, each optional: the box
@@ -199,7 +208,7 @@ def solve_batch(diag: np.ndarray, g: np.ndarray, h: np.ndarray, off: np.ndarray,
     return out  # type: ignore[return-value]
 
 
-@njit(cache=True, nogil=True)
+@_compiled
 def _newton_on_sets(diag, g, h, off, lb, ub, amat, alo, ahi, pen, lam, lbox, lbnd, lslack,
                     nu, lo, hi, flags, state, u_out, b, has_box, elastic, tol, ball_tol,
                     eps_slack, max_steps, max_updates):  # pragma: no cover - compiled
@@ -501,7 +510,7 @@ def _newton_on_sets(diag, g, h, off, lb, ub, amat, alo, ahi, pen, lam, lbox, lbn
             nu[i] = step
 
 
-@njit(cache=True, nogil=True)
+@_compiled
 def _set_bound(lbox, lslack, i, n, e0, j, value):  # pragma: no cover - compiled
     """Simple bound ``j`` of problem ``i``'s ``x = (u, e)``: the box's, or a slack's."""
     if j < n:
@@ -510,7 +519,7 @@ def _set_bound(lbox, lslack, i, n, e0, j, value):  # pragma: no cover - compiled
         lslack[e0 + j - n] = value
 
 
-@njit(cache=True, nogil=True)
+@_compiled
 def _cholesky(mat):  # pragma: no cover - compiled
     """Lower Cholesky factor of a small symmetric matrix, and whether it is positive
     definite (relative to its diagonal)."""
@@ -533,7 +542,7 @@ def _cholesky(mat):  # pragma: no cover - compiled
     return low, True
 
 
-@njit(cache=True, nogil=True)
+@_compiled
 def _cho_solve(low, rhs):  # pragma: no cover - compiled
     k = rhs.shape[0]
     x = rhs.copy()
