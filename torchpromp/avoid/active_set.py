@@ -143,6 +143,12 @@ def solve_batch(diag: np.ndarray, g: np.ndarray, h: np.ndarray, off: np.ndarray,
         qps[i] += pb.qps
         iters[i] += pb.iters
 
+    def result(i: int, status: int, nu_i: float) -> DaqpResult:
+        """Problem ``i``'s answer as the loop leaves it."""
+        e0, e1 = off[i], off[i + 1]
+        return DaqpResult(u[i].copy(), lbox[i].copy(), lam[e0:e1].copy(), lbnd[i].copy(),
+                          int(status), int(qps[i]), int(iters[i]), float(nu_i))
+
     for _ in range(MAX_ROUNDS):
         _newton_on_sets(diag, *data, lam, lbox, lbnd, lslack, nu, lo, hi, flags, state, u,
                         b, has_box, elastic, tol, BALL_TOL, _EPS_SLACK, MAX_STEPS,
@@ -174,10 +180,7 @@ def solve_batch(diag: np.ndarray, g: np.ndarray, h: np.ndarray, off: np.ndarray,
                 qps[i] += pb.qps
                 iters[i] += pb.iters
             if flag == _INFEASIBLE or float(np.linalg.norm(u_mn)) > b * (1 + 1e-9):
-                e0, e1 = off[i], off[i + 1]
-                out[i] = DaqpResult(u[i].copy(), lbox[i].copy(), lam[e0:e1].copy(),
-                                    lbnd[i].copy(), int(QPStatus.INFEASIBLE), int(qps[i]),
-                                    int(iters[i]), float(lo[i]))
+                out[i] = result(i, QPStatus.INFEASIBLE, lo[i])
                 state[i] = _DONE
             else:
                 flags[i, 1] = True
@@ -187,12 +190,10 @@ def solve_batch(diag: np.ndarray, g: np.ndarray, h: np.ndarray, off: np.ndarray,
     for i in range(r_n):
         if out[i] is not None:
             continue
-        e0, e1 = off[i], off[i + 1]
         if state[i] == _DONE:
-            out[i] = DaqpResult(u[i].copy(), lbox[i].copy(), lam[e0:e1].copy(),
-                                lbnd[i].copy(), int(QPStatus.SOLVED), int(qps[i]),
-                                int(iters[i]), float(nu[i]))
+            out[i] = result(i, QPStatus.SOLVED, nu[i])
             continue
+        e0, e1 = off[i], off[i + 1]
         # what the loop could not settle: the one-problem search, from here
         kw = {} if not nr else {"A": amat, "lo": alo[i], "hi": ahi[i]}
         if has_box:
@@ -238,9 +239,10 @@ def _newton_on_sets(diag, g, h, off, lb, ub, amat, alo, ahi, pen, lam, lbox, lbn
         scale, eps = 0.0, 0.0
         for j in range(n):
             scale = max(scale, diag[i, j])
-        for q in range(e0, e1):
-            eps = max(eps, pen[q])
-        eps = eps_slack * (eps if m else 1.0)
+        if elastic:  # the slacks' curvature, as daqp_qp's
+            for q in range(e0, e1):
+                eps = max(eps, pen[q])
+            eps = eps_slack * (eps if m else 1.0)
         hx = np.empty(nx)  # the Hessian's diagonal, and the linear term
         fx = np.zeros(nx)
         for q in range(me):

@@ -265,7 +265,6 @@ def solve_unit_rows(diag: np.ndarray, c: np.ndarray, G: np.ndarray, h: np.ndarra
     return pb.result(best[0], best[1], QPStatus.SOLVED, hi)
 
 
-
 def _off_rows(rows: np.ndarray, y: np.ndarray, h: np.ndarray) -> np.ndarray:
     """``y - H^-1 A^T z`` with ``A H^-1 A^T z = A y`` (``H = diag(h)``, ``A`` the active
     ``rows``): ``y`` with its part along the active rows, in the ``H`` metric, taken off
