@@ -33,9 +33,6 @@ class Iterates:
     ``T``, ``d``, ``nf``, ``b``, ``lo``, ``hi``, ``points_fn`` and ``linear``)."""
 
     # ---- linear maps
-    def ell_of(self, pid: Tensor) -> Tensor:
-        return self.ell if self.shared else self.ell[pid]
-
     def wv_of(self, pid: Tensor) -> Tensor:
         return self.wv.expand(pid.numel(), -1) if self.shared else self.wv[pid]
 
