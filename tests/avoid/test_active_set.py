@@ -114,22 +114,28 @@ def test_warm_start_and_fallbacks_change_nothing_but_the_work(monkeypatch):
 
 
 def test_infeasible_cases():
-    """Rows that exclude each other (DAQP says so), rows whose min-norm point lies
-    outside the ball (the compiled loop's emptiness test says so), and their feasible
-    twins."""
-    diag = np.ones((3, 2))
-    g = np.array([[1.0, 0.0], [-1.0, 0.0], [1.0, 1.0], [1.0, 1.0]])
+    """Rows that exclude each other (DAQP says so), a row beyond the ball's reach
+    (proved before any solve), rows whose min-norm point lies outside the ball though
+    each row alone meets it (the compiled loop's emptiness test says so), and their
+    feasible twins."""
+    diag = np.ones((4, 2))
+    g = np.array([[1.0, 0.0], [-1.0, 0.0], [1.0, 1.0], [1.0, 0.0], [0.0, 1.0]])
     g /= np.linalg.norm(g, axis=1, keepdims=True)
-    h = np.array([1.0, 0.0, 3.0 / np.sqrt(2), 3.0 / np.sqrt(2)])
-    off = np.array([0, 2, 3, 4])
-    out = AS.solve_batch(diag, g, h, off, 2.0, np.zeros(4), np.zeros(3))
-    assert [x.status for x in out[:2]] == [QPStatus.INFEASIBLE] * 2
-    assert out[2].status == QPStatus.INFEASIBLE
-    ok = AS.solve_batch(diag[1:], g[2:], h[2:], off[1:] - 2, 2.2, np.zeros(2),
-                              np.zeros(2))
-    for x in ok:
+    h = np.array([1.0, 0.0, 2.0 + 1e-6, 1.5, 1.5])
+    off = np.array([0, 2, 3, 5])
+    out = AS.solve_batch(diag[:3], g, h, off, 2.0, np.zeros(5), np.zeros(3))
+    assert [x.status for x in out] == [QPStatus.INFEASIBLE] * 3
+    assert out[1].qps == 0  # the one row alone proves it
+    ok = AS.solve_batch(diag[1:3], g[2:], np.array([2.0 - 1e-6, 1.5, 1.5]), off[1:] - 2,
+                        2.2, np.zeros(3), np.zeros(2))
+    for x, want in zip(ok, ([(2 - 1e-6) / np.sqrt(2)] * 2, [1.5, 1.5]), strict=True):
         assert x.status == QPStatus.SOLVED
-        np.testing.assert_allclose(x.u, [1.5, 1.5], atol=1e-9)
+        np.testing.assert_allclose(x.u, want, atol=1e-9)
+    for i, got in enumerate(out):  # the one-problem search agrees
+        e0, e1 = off[i], off[i + 1]
+        ref = D.solve_unit_rows(diag[i], np.zeros(2), g[e0:e1], h[e0:e1], ball=2.0)
+        assert ref.status == got.status
+        assert (ref.qps == 0) == (i == 1)
 
 
 @pytest.mark.parametrize("bound", [3.0, 0.8])

@@ -32,7 +32,15 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from .daqp_qp import _EPS_SLACK, BALL_TOL, PRIMAL_TOL, DaqpResult, _Problem, solve_unit_rows
+from .daqp_qp import (
+    _EPS_SLACK,
+    BALL_TOL,
+    PRIMAL_TOL,
+    DaqpResult,
+    _Problem,
+    row_past_ball,
+    solve_unit_rows,
+)
 from .qp import QPStatus
 
 __all__ = ["Extra", "solve_batch"]
@@ -149,6 +157,10 @@ def solve_batch(diag: np.ndarray, g: np.ndarray, h: np.ndarray, off: np.ndarray,
         return DaqpResult(u[i].copy(), lbox[i].copy(), lam[e0:e1].copy(), lbnd[i].copy(),
                           int(status), int(qps[i]), int(iters[i]), float(nu_i))
 
+    if ball is not None and not elastic:  # one row beyond the ball's reach proves it
+        for i in np.flatnonzero(row_past_ball(g, h, off, b, tol)):
+            out[i] = result(i, QPStatus.INFEASIBLE, 0.0)
+            state[i] = _DONE
     for _ in range(MAX_ROUNDS):
         _newton_on_sets(diag, *data, lam, lbox, lbnd, lslack, nu, lo, hi, flags, state, u,
                         b, has_box, elastic, tol, BALL_TOL, _EPS_SLACK, MAX_STEPS,

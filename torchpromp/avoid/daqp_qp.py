@@ -200,6 +200,17 @@ def solve_one(diag: np.ndarray, c: np.ndarray, G: np.ndarray, h: np.ndarray, *,
     return res
 
 
+def row_past_ball(g: np.ndarray, h: np.ndarray, off: np.ndarray, b: float,
+                   tol: float) -> np.ndarray:
+    """``(R,)``: problems with a hard row ``g u >= h`` that no ``||u|| <= b`` meets,
+    ``h > ||g|| b`` (beyond the tolerances the solvers hold rows and ball to). Most
+    first SCP steps through an obstacle are infeasible so, and proved at once."""
+    r_n = off.shape[0] - 1
+    reach = np.sqrt(np.einsum("qn,qn->q", g, g)) * b * (1 + 1e-9) + tol
+    owner = np.repeat(np.arange(r_n), np.diff(off))
+    return np.bincount(owner[h > reach], minlength=r_n) > 0
+
+
 def solve_unit_rows(diag: np.ndarray, c: np.ndarray, G: np.ndarray, h: np.ndarray, *,
                     A=None, lo=None, hi=None, lb=None, ub=None, ball: float | None = None,
                     penalty: np.ndarray | None = None, lam0=None, nu0: float = 0.0,
@@ -208,6 +219,10 @@ def solve_unit_rows(diag: np.ndarray, c: np.ndarray, G: np.ndarray, h: np.ndarra
     elastic ``penalty`` per row ``(m,)`` (that of the row before it was scaled, times
     its norm). The SCP builds its rows so, for all problems at once."""
     pb = _Problem(diag, c, G, h, A, lo, hi, lb, ub, penalty, lam0, tol)
+    if ball is not None and penalty is None and \
+            row_past_ball(G, h, np.array([0, G.shape[0]]), float(ball), tol)[0]:
+        return pb.result(np.zeros(diag.shape[0]), np.zeros(pb.nb + pb.m + pb.r),
+                         QPStatus.INFEASIBLE, 0.0)
     # a known multiplier (the last SCP step's) is tried first: most steps keep the ball
     # active, and then u(0) is never needed
     first = nu0 if ball is not None and nu0 > 0 else 0.0
