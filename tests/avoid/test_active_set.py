@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from test_daqp import assert_feasible, clarabel_one, fig4_like, objective, two_obstacles
 
 from torchpromp.avoid import active_set as AS
-from torchpromp.avoid import avoid, scp_rows
+from torchpromp.avoid import avoid, scp_compiled, scp_rows
 from torchpromp.avoid import daqp_qp as D
 from torchpromp.avoid.qp import QPStatus
 
@@ -166,11 +166,21 @@ def test_scp_hands_its_plain_subproblems_to_the_batch(fig4_like, bound, monkeypa
         statuses |= check_against_clarabel(diag, g, h, off, b, out)
     if bound == 0.8:
         assert QPStatus.INFEASIBLE in statuses
+    # the compiled SCP (the default here), the torch SCP on the same batched
+    # subproblems, and on the one-problem path: the same verdicts and answers
+    monkeypatch.setattr(scp_compiled, "ENABLED", False)
+    n_calls = len(calls)
+    torch_scp = run()
+    assert len(calls) > n_calls  # (the torch SCP hands them to the same batch)
     monkeypatch.setattr(scp_rows, "_BATCHED", False)
     one = run()
-    assert res.status.tolist() == one.status.tolist()
-    both = res.feasible & one.feasible
-    torch.testing.assert_close(res.weights[both], one.weights[both], atol=1e-7, rtol=0)
+    for other in (torch_scp, one):
+        assert res.status.tolist() == other.status.tolist()
+        assert res.iterations.tolist() == other.iterations.tolist()
+        both = res.feasible & other.feasible
+        assert bool(both.any())
+        torch.testing.assert_close(res.weights[both], other.weights[both], atol=1e-7,
+                                   rtol=0)
     assert res.status.tolist() == run("clarabel").status.tolist()
 
 

@@ -13,7 +13,7 @@ from test_avoid import two_link
 from test_qp import make_batch
 
 import torchpromp as tp
-from torchpromp.avoid import avoid, scp_rows
+from torchpromp.avoid import avoid, scp_compiled, scp_rows
 from torchpromp.avoid import daqp_qp as D
 from torchpromp.avoid.clarabel_qp import solve_qp_clarabel
 from torchpromp.avoid.qp import QPStatus
@@ -125,6 +125,7 @@ def test_captured_scp_subproblems_match_clarabel(fig4_like, bound, monkeypatch):
     starts change nothing but the work. (The SCP hands these plain subproblems to
     the batched path by default: test_active_set.py; here the one-problem path.)"""
     monkeypatch.setattr(scp_rows, "_BATCHED", False)
+    monkeypatch.setattr(scp_compiled, "ENABLED", False)
     obs = two_obstacles(fig4_like, 12, seed=3)
     t = torch.linspace(0, 1, 60, dtype=F64)
     radii = torch.tensor([0.06, 0.04], dtype=F64)

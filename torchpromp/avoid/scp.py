@@ -27,6 +27,7 @@ from torch import Tensor
 
 from .._linalg import one_thread, symmetrize
 from ..promp import ProMP
+from . import scp_compiled
 from .paper import _mdist
 from .qp import QPStatus, solve_qp
 from .result import AvoidResult, AvoidStatus
@@ -265,6 +266,9 @@ class _Engine(SubproblemRows, Iterates):
         The unfinished problems' state is kept compact (indexed by their place ``gl``
         in this run): a step where every problem solved and accepted replaces it
         whole, and it shrinks only when problems finish."""
+        if scp_compiled.eligible(self):
+            return _verdicts(scp_compiled.run(self, pid, u0, on, from_mean, common_first,
+                                              _PENALTY, _STALL_GAIN, _STALL_STEPS))
         r = u0.shape[0]
         dev, dt = u0.device, u0.dtype
         T, linear = self.T, self.linear
@@ -336,14 +340,8 @@ class _Engine(SubproblemRows, Iterates):
                 done = self._step(s, sel, sol_u, sol_lu, on_all, status, hist, done)
             s = self._retire(s, done, out, iters)
         self._retire(s, torch.ones(s["gl"].numel(), dtype=torch.bool, device=dev), out, iters)
-        feas = out["feasible"]
-        status = torch.where((status == int(AvoidStatus.SOLVED)) & ~feas,
-                             int(AvoidStatus.NOT_CONVERGED), status)
-        clear = status == int(AvoidStatus.CLEAR)
-        good = (status == int(AvoidStatus.SOLVED)) | (status == int(AvoidStatus.NOT_CONVERGED))
-        feas = (feas & good) | clear
-        return {"u": out["u"], "status": status, "feasible": feas, "iterations": iters,
-                "short": out["short"], "history": hist}
+        return _verdicts({"u": out["u"], "status": status, "feasible": out["feasible"],
+                          "iterations": iters, "short": out["short"], "history": hist})
 
     def _subproblems(self, s: dict, common: bool, warm: dict):
         """Solve the subproblems of the unfinished problems ``s`` at their iterates:
@@ -539,6 +537,18 @@ class _Engine(SubproblemRows, Iterates):
             ball_in = (far < dd * (1 - 1e-9)).flatten(1).any(-1) & (code == 0)
             code[ball_in] = 2
         return code
+
+
+def _verdicts(out: dict) -> dict:
+    """A run's answers (``u``, ``status``, raw ``feasible``, ...) with its verdicts: a
+    converged answer that misses its contract is NOT_CONVERGED; feasible are the
+    CLEAR and the solved or unconverged that keep it."""
+    status, feas = out["status"], out["feasible"]
+    status = torch.where((status == int(AvoidStatus.SOLVED)) & ~feas,
+                         int(AvoidStatus.NOT_CONVERGED), status)
+    clear = status == int(AvoidStatus.CLEAR)
+    good = (status == int(AvoidStatus.SOLVED)) | (status == int(AvoidStatus.NOT_CONVERGED))
+    return {**out, "status": status, "feasible": (feas & good) | clear}
 
 
 def _limits(promp: ProMP, q_min, q_max, n_t: int) -> tuple[Tensor | None, Tensor | None]:

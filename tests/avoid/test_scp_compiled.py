@@ -1,0 +1,144 @@
+"""The compiled SCP (torchpromp.avoid.scp_compiled) against the engine's torch code on
+the same problems: the same verdicts, iterations, starts and merit histories, answers
+equal to rounding; and it serves exactly the problems it is made for."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from test_avoid import fig4_like  # noqa: F401  (a fixture)
+
+import torchpromp as tp
+from torchpromp.avoid import AvoidStatus, avoid, scp_compiled
+
+F64 = torch.float64
+
+
+def both_ways(monkeypatch, run):
+    """``run()`` by the compiled SCP and by the torch code, and whether the compiled
+    one ran."""
+    ran = []
+    orig = scp_compiled.run
+
+    def spy(*args, **kw):
+        ran.append(True)
+        return orig(*args, **kw)
+    monkeypatch.setattr(scp_compiled, "run", spy)
+    fast = run()
+    monkeypatch.setattr(scp_compiled, "ENABLED", False)
+    slow = run()
+    monkeypatch.setattr(scp_compiled, "ENABLED", True)
+    return fast, slow, bool(ran)
+
+
+def assert_same(fast, slow, atol=1e-8):
+    assert fast.status.tolist() == slow.status.tolist()
+    assert fast.feasible.tolist() == slow.feasible.tolist()
+    assert fast.iterations.tolist() == slow.iterations.tolist()
+    assert fast.info["starts"].tolist() == slow.info["starts"].tolist()
+    assert fast.info["reason"] == slow.info["reason"]
+    f = fast.feasible
+    torch.testing.assert_close(fast.weights[f], slow.weights[f], atol=atol, rtol=0)
+    torch.testing.assert_close(fast.objective[f], slow.objective[f], atol=atol, rtol=1e-9)
+    h1, h2 = fast.info["merit_history"], slow.info["merit_history"]
+    assert torch.equal(h1.isnan(), h2.isnan())
+    torch.testing.assert_close(h1.nan_to_num(), h2.nan_to_num(), atol=atol, rtol=1e-9)
+
+
+def problems(p: tp.ProMP, n: int, n_obs: int, spread: float, seed: int) -> torch.Tensor:
+    gen = torch.Generator().manual_seed(seed)
+    ts = torch.rand(n, n_obs, generator=gen, dtype=F64) * 0.6 + 0.2
+    ym = p.mean_trajectory(ts.reshape(-1)).reshape(n, n_obs, p.n_dof)
+    return ym + spread * torch.randn(n, n_obs, p.n_dof, generator=gen, dtype=F64)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow,
+                                                                 HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 10_000), n_obs=st.integers(1, 3),
+       b=st.sampled_from([0.5, 1.0, 3.0, 10.0]), spread=st.sampled_from([0.0, 0.03, 0.1]),
+       metric=st.sampled_from([None, [8.0, 1.0]]), objective=st.sampled_from(
+           ["euclidean", "mahalanobis"]), max_iter=st.sampled_from([2, 30]),
+       n_t=st.sampled_from([20, 60]))
+def test_the_compiled_scp_equals_the_torch_scp(fig4_like, monkeypatch, seed, n_obs, b,  # noqa: F811
+                                               spread, metric, objective, max_iter, n_t):
+    """Random batches: every verdict (CLEAR, SOLVED, NOT_CONVERGED at a small
+    ``max_iter``, INFEASIBLE with and without a proof, LOCALLY_INFEASIBLE after the
+    multi-start), iteration count, start count and merit history equal."""
+    obs = problems(fig4_like, 6, n_obs, spread, seed)
+    radii = torch.linspace(0.03, 0.07, n_obs, dtype=F64)
+    t = torch.linspace(0, 1, n_t, dtype=F64)
+
+    def run():
+        return avoid(fig4_like, obs, radii, metric=metric, mode="trajectory", t=t,
+                     mahalanobis=b, objective=objective, max_iter=max_iter)
+    fast, slow, ran = both_ways(monkeypatch, run)
+    assert ran
+    assert_same(fast, slow)
+
+
+def test_the_compiled_scp_meets_every_verdict(fig4_like, monkeypatch):  # noqa: F811
+    """One batch with all of them (so the comparison above is not vacuous for any)."""
+    obs = problems(fig4_like, 40, 2, 0.03, 3)
+    obs[0] = torch.tensor([[5.0, 5.0], [6.0, 6.0]], dtype=F64)  # far away: CLEAR
+    obs[1, 0] = fig4_like.mean_trajectory(torch.tensor([0.5], dtype=F64))[0]  # on a via-point
+    radii = torch.tensor([0.06, 0.04], dtype=F64)
+    t = torch.linspace(0, 1, 100, dtype=F64)
+    fast, slow, ran = both_ways(monkeypatch, lambda: avoid(
+        fig4_like, obs, radii, mode="trajectory", t=t, mahalanobis=3.0))
+    assert ran
+    assert_same(fast, slow)
+    seen = set(fast.status.tolist())
+    for s in (AvoidStatus.CLEAR, AvoidStatus.SOLVED, AvoidStatus.INFEASIBLE,
+              AvoidStatus.LOCALLY_INFEASIBLE):
+        assert int(s) in seen, fast.status_names()
+    assert fast.info["reason"][1]  # proved before the SCP, in both
+    assert (fast.info["starts"] > 1).any()
+
+
+def test_float32_problems_take_the_compiled_scp(fig4_like, monkeypatch):  # noqa: F811
+    """A float32 ProMP: the compiled SCP works in float64 and answers in float32, as
+    close to the float64 answer as the torch code's float32 one is."""
+    p32 = copy.deepcopy(fig4_like).to(torch.float32)  # (Module.to is in place)
+    obs = problems(fig4_like, 8, 2, 0.03, 5)
+    radii = torch.tensor([0.06, 0.04])
+    fast, slow, ran = both_ways(monkeypatch, lambda: avoid(
+        p32, obs.float(), radii, mode="trajectory", mahalanobis=3.0))
+    assert ran and fast.weights.dtype == torch.float32
+    ref = avoid(fig4_like, obs, radii.double(), mode="trajectory", mahalanobis=3.0)
+    assert fast.status.tolist() == ref.status.tolist()
+    f = fast.feasible & ref.feasible
+    err_fast = (fast.weights[f].double() - ref.weights[f]).abs().max()
+    err_slow = (slow.weights[f & slow.feasible].double() - ref.weights[f & slow.feasible]) \
+        .abs().max()
+    assert err_fast <= 10 * err_slow + 1e-6
+
+
+@pytest.mark.parametrize("case", ["no ball", "points_fn", "limits", "own covariances",
+                                  "clarabel", "batched"])
+def test_the_compiled_scp_serves_only_its_problems(fig4_like, monkeypatch, case):  # noqa: F811
+    """Without the ball, with a points map, joint limits, a covariance per problem or
+    another solver, the torch code runs."""
+    from test_avoid import two_link
+
+    obs = problems(fig4_like, 3, 2, 0.03, 7)
+    kw = {"mode": "trajectory", "mahalanobis": 3.0}
+    p = fig4_like
+    if case == "no ball":
+        kw["mahalanobis"] = None
+    elif case == "points_fn":
+        kw["points_fn"] = two_link
+    elif case == "limits":
+        kw["q_max"] = torch.full((2,), 0.5, dtype=F64)
+    elif case == "own covariances":
+        scale = torch.tensor([1.0, 2.0, 0.5], dtype=F64)[:, None, None]
+        p = tp.ProMP(fig4_like.mean.expand(3, -1), fig4_like.cov * scale, fig4_like.basis)
+    else:
+        kw["solver"] = case
+    called = []
+    monkeypatch.setattr(scp_compiled, "run", lambda *a, **k: called.append(1))
+    avoid(p, obs, torch.tensor([0.06, 0.04], dtype=F64), **kw)
+    assert not called

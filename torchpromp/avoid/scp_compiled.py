@@ -1,0 +1,480 @@
+"""The trajectory-mode SCP (:class:`~torchpromp.avoid.scp._Engine`) compiled for the
+problems it serves most often: the path itself as the points (no ``points_fn``), the
+Mahalanobis ball, no joint limits, one covariance for the batch, DAQP's subproblems.
+
+The same algorithm as the engine's torch code, step for step (the same rows,
+thresholds, merit, acceptance, convergence and stall tests, the same warm starts);
+only where the work runs differs. Per SCP step the torch code is a few hundred small
+tensor operations whatever the number of problems, which is most of the time where
+few problems remain (the tail of every run, and every multi-start run), and it hands
+the rows to the subproblem solver through numpy. Here each step is three calls: the
+rows of every open problem in one compiled loop, their subproblems at once
+(:func:`~torchpromp.avoid.active_set.solve_batch`), and one compiled loop that takes
+the answers, evaluates the new iterates and decides acceptance and convergence.
+Answers equal the torch code's to rounding (the same operations in another order).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from . import active_set
+from .active_set import _compiled
+from .qp import QPStatus
+from .result import AvoidStatus
+
+__all__ = ["eligible", "run"]
+
+#: the compiled SCP where it applies (False: the torch code, for comparisons)
+ENABLED = True
+
+
+def eligible(eng) -> bool:
+    """Whether :func:`run` serves this engine's problems (module docstring)."""
+    return (ENABLED and eng.linear and eng.b is not None and eng.lo is None and eng.shared
+            and eng.qp is None)
+
+
+class _Data:
+    """The engine's data as float64 numpy arrays, made once per engine: ``phi (Ta, Nf)``
+    and its transpose, ``ell (n, n)``, the mean paths dof-major ``q0 (nb, d, Ta)``,
+    ``obs (nb, O, k)``, ``m (k,)``, the clearances
+    ``dd (nb, O)``, the rows' map ``amat (Ta, d, n)`` (``phi_t^T L_j``: a row on ``u``
+    is ``sum_j c_j amat[t, j]``), the objective's weights ``wv (n,)``."""
+
+    def __init__(self, eng) -> None:
+        f64 = torch.float64
+
+        def np_(x: Tensor) -> np.ndarray:
+            return np.ascontiguousarray(x.detach().to(f64).cpu().numpy())
+
+        self.phi, self.ell = np_(eng.phi), np_(eng.ell[0])
+        self.phi_t, self.q0 = np.ascontiguousarray(self.phi.T), np_(eng.q0c)
+        self.obs, self.m = np_(eng.obs), np_(eng.m)
+        self.dd = np_(eng.dd[:, 0, :])  # the identity map has one point
+        nf, d = eng.nf, eng.d
+        self.amat = np.ascontiguousarray(np.einsum(
+            "tf,jfn->tjn", self.phi, self.ell.reshape(d, nf, -1)))
+        self.wv = np_(eng.wv[0])
+        self.d2 = 2 * self.wv**2
+
+
+def run(eng, pid: Tensor, u0: Tensor, on: Tensor, from_mean: bool,
+        common_first: bool, penalty: float, stall_gain: float, stall_steps: int) -> dict:
+    """:meth:`~torchpromp.avoid.scp._Engine.run` for problems ``pid``, from ``u0
+    (R, n)``, obstacles ``on (R, O)``; the same dictionary of answers, the verdicts
+    not yet mapped (the caller does)."""
+    if eng.dd is None:  # the clearances are checked and laid out by the first evaluation
+        eng.evaluate(pid[:1], u0[:1], on[:1])
+    if getattr(eng, "_cdata", None) is None:
+        eng._cdata = _Data(eng)
+    dt, dev = u0.dtype, u0.device
+    data = eng._cdata
+    r, n = u0.shape
+    ta, d, n_o = data.phi.shape[0], eng.d, data.dd.shape[1]
+    b = float(eng.b)
+    pidx = pid.cpu().numpy().astype(np.int64)
+    on_n = on.cpu().numpy().astype(np.bool_)
+    u = np.ascontiguousarray(u0.detach().to(torch.float64).cpu().numpy())
+    st = _State(r, n, ta, d, n_o, eng.max_iter, stall_steps)
+    params = np.array([eng.margin, eng.tol, b, penalty, stall_gain])
+    _start(pidx, u, on_n, data.phi_t, data.ell, data.q0, data.obs, data.m, data.dd, data.wv,
+           eng.T, from_mean, params, *st.arrays())
+    for step_i in range(eng.max_iter):
+        open_idx = np.flatnonzero(st.open)
+        if not open_idx.size:
+            break
+        st.it[open_idx] += 1
+        g, h, cnt, cell, lam0, dead = _rows(
+            open_idx, pidx, st.u, st.q, st.f, st.act, st.lamw, data.obs, data.m, data.dd,
+            data.amat, eng.T, eng.margin, common_first and step_i == 0)
+        n_open = open_idx.size
+        status = np.full(n_open, int(QPStatus.INFEASIBLE), dtype=np.int64)
+        u_new, nu_new, lam = np.zeros((n_open, n)), np.zeros(n_open), np.zeros(g.shape[0])
+        alive = np.flatnonzero(~dead)
+        if alive.size:
+            off = np.concatenate([[0], np.cumsum(cnt[alive])])
+            diag = np.repeat(data.d2[None], alive.size, 0)
+            res = active_set.solve_batch(diag, g, h, off, b, lam0, st.nu[open_idx[alive]])
+            for a, x in zip(alive.tolist(), res, strict=True):
+                status[a], u_new[a], nu_new[a] = x.status, x.u, x.nu
+            if g.shape[0]:
+                lam = np.concatenate([x.lam_rows for x in res])
+        _advance(open_idx, pidx, status, u_new, nu_new, lam, cnt, cell, on_n, data.phi_t,
+                 data.ell, data.q0, data.obs, data.m, data.dd, data.wv, eng.T, params,
+                 *st.arrays())
+    _retire_all(np.flatnonzero(st.open), data.dd, pidx, eng.T, params, *st.arrays())
+
+    def t(x, dtype=None):
+        return torch.as_tensor(x, device=dev, dtype=dtype)
+
+    return {"u": t(st.out_u, dt), "status": t(st.status, torch.long),
+            "feasible": t(st.feasible, torch.bool), "iterations": t(st.iters, torch.long),
+            "short": t(st.short, dt), "history": t(st.hist, dt)}
+
+
+class _State:
+    """A run's per-problem state (``R`` problems): the iterate ``u (R, n)``, its path
+    ``q (R, d, Ta)`` and distances ``f (R, O, Ta)``, the rows held ``act (R, O, Ta)``,
+    the last solve's multipliers per row ``lamw (R, O, Ta)`` and the ball's ``nu``,
+    merit, penalty, largest clearance ``top`` and reach ``(R, O)``, accepted steps and
+    their merits, iterations, status, whether open; the answers ``out_u``,
+    ``feasible``, ``short``, ``iters`` and the merit history."""
+
+    def __init__(self, r, n, ta, d, n_o, max_iter, stall_steps) -> None:
+        self.u, self.q = np.zeros((r, n)), np.zeros((r, d, ta))
+        self.f, self.act = np.zeros((r, n_o, ta)), np.zeros((r, n_o, ta), dtype=np.bool_)
+        self.lamw, self.nu = np.zeros((r, n_o, ta)), np.zeros(r)
+        self.merit, self.pen, self.top = np.zeros(r), np.zeros(r), np.zeros(r)
+        self.reach = np.zeros((r, n_o))
+        self.n_acc, self.it = np.zeros(r, dtype=np.int64), np.zeros(r, dtype=np.int64)
+        self.acc_hist = np.full((r, stall_steps + 1), math.inf)
+        self.status = np.full(r, int(AvoidStatus.NOT_CONVERGED), dtype=np.int64)
+        self.open = np.ones(r, dtype=np.bool_)
+        self.out_u, self.feasible = np.zeros((r, n)), np.zeros(r, dtype=np.bool_)
+        self.short, self.iters = np.zeros(r), np.zeros(r, dtype=np.int64)
+        self.hist = np.full((r, max_iter + 1), math.nan)
+
+    def arrays(self) -> tuple:
+        return (self.u, self.q, self.f, self.act, self.lamw, self.nu, self.merit, self.pen,
+                self.top, self.reach, self.n_acc, self.it, self.acc_hist, self.status,
+                self.open, self.out_u, self.feasible, self.short, self.iters, self.hist)
+
+
+# AvoidStatus and QPStatus codes, for the compiled code
+_SOLVED, _CLEAR = int(AvoidStatus.SOLVED), int(AvoidStatus.CLEAR)
+_INFEASIBLE, _FAILED = int(AvoidStatus.INFEASIBLE), int(AvoidStatus.SOLVER_FAILED)
+_QP_SOLVED, _QP_INFEASIBLE = int(QPStatus.SOLVED), int(QPStatus.INFEASIBLE)
+
+
+@_compiled
+def _evaluate(u_i, p, on_i, phi_t, ell, q0, obs, m, q_i, f_i):  # pragma: no cover - compiled
+    """The path ``q_i (d, Ta)`` of ``w = mu + L u_i`` for problem ``p`` (``L u`` first,
+    then the basis ``phi_t (Nf, Ta)``), and its metric distances ``f_i (O, Ta)``
+    (``inf`` for obstacles switched off). Loops run along ``Ta``, the long axis."""
+    n = u_i.shape[0]
+    nf, ta = phi_t.shape
+    d, n_o, k = q_i.shape[0], f_i.shape[0], obs.shape[2]
+    lu = np.zeros(n)
+    for a in range(n):
+        s = 0.0
+        for c in range(n):
+            s += ell[a, c] * u_i[c]
+        lu[a] = s
+    for j in range(d):
+        for t in range(ta):
+            q_i[j, t] = 0.0
+        for c in range(nf):
+            w = lu[j * nf + c]
+            for t in range(ta):
+                q_i[j, t] += w * phi_t[c, t]
+        for t in range(ta):
+            q_i[j, t] += q0[p, j, t]
+    for o in range(n_o):
+        if not on_i[o]:
+            f_i[o, :] = np.inf
+            continue
+        f_i[o, :] = 0.0
+        for c in range(k):
+            for t in range(ta):
+                dv = q_i[c, t] - obs[p, o, c]
+                f_i[o, t] += dv * dv * m[c]
+        for t in range(ta):
+            f_i[o, t] = math.sqrt(f_i[o, t])
+
+
+@_compiled
+def _shortfall(f_i, act_i, dd_p, n_grid):  # pragma: no cover - compiled
+    """The L1 violation, the largest shortfall and the largest on the grid of an
+    iterate: rows on the grid and enforced check rows against ``D``, the other check
+    rows against ``0.99 D``."""
+    viol, top, grid = 0.0, -np.inf, -np.inf
+    for o in range(f_i.shape[0]):
+        for t in range(f_i.shape[1]):
+            s = dd_p[o] - f_i[o, t]
+            if t >= n_grid and not act_i[o, t]:
+                s -= 0.01 * dd_p[o]
+            if s > 0.0:
+                viol += s
+            top = max(top, s)
+            if t < n_grid:
+                grid = max(grid, s)
+    return viol, top, grid
+
+
+@_compiled
+def _norm2(x):  # pragma: no cover - compiled
+    s = 0.0
+    for j in range(x.shape[0]):
+        s += x[j] * x[j]
+    return s
+
+
+@_compiled
+def _retire(i, p, dd, n_grid, params, u, q, f, act, lamw, nu, merit, pen, top, reach, n_acc,
+            it, acc_hist, status, open_, out_u, feasible, short, iters,
+            hist):  # pragma: no cover - compiled
+    """Problem ``i``'s answer as it stands: ``u``, whether it keeps its contract
+    (shortfall at most ``1e-7`` of its largest clearance, the ball), the grid's
+    shortfall, its iterations."""
+    _, worst, grid = _shortfall(f[i], act[i], dd[p], n_grid)
+    b = params[2]
+    out_u[i] = u[i]
+    feasible[i] = worst <= 1e-7 * top[i] and math.sqrt(_norm2(u[i])) <= b * (1 + 1e-6)
+    short[i] = grid
+    iters[i] = it[i]
+    open_[i] = False
+
+
+@_compiled
+def _retire_all(idx, dd, pidx, n_grid, params, u, q, f, act, lamw, nu, merit, pen, top, reach,
+                n_acc, it, acc_hist, status, open_, out_u, feasible, short, iters,
+                hist):  # pragma: no cover - compiled
+    for i in idx:
+        _retire(i, pidx[i], dd, n_grid, params, u, q, f, act, lamw, nu, merit, pen, top,
+                reach, n_acc, it, acc_hist, status, open_, out_u, feasible, short, iters, hist)
+
+
+@_compiled
+def _start(pidx, u0, on, phi_t, ell, q0, obs, m, dd, wv, n_grid, from_mean, params, u, q, f,
+           act, lamw, nu, merit, pen, top, reach, n_acc, it, acc_hist, status, open_, out_u,
+           feasible, short, iters, hist):  # pragma: no cover - compiled
+    """The run's first iterates: rows within reach of the grid (``D (1 + margin)`` plus
+    the largest ``D``) and check rows short of ``0.99 D`` held, the merit's penalty
+    (``penalty`` times the objective's scale over the largest ``D``); from the mean, a
+    path clear on the grid is CLEAR at once."""
+    margin, b, penalty = params[0], params[2], params[3]
+    n_o = dd.shape[1]
+    for i in range(u0.shape[0]):
+        p = pidx[i]
+        u[i] = u0[i]
+        _evaluate(u[i], p, on[i], phi_t, ell, q0, obs, m, q[i], f[i])
+        tp = -np.inf
+        for o in range(n_o):
+            tp = max(tp, dd[p, o])
+        top[i] = tp
+        for o in range(n_o):
+            reach[i, o] = dd[p, o] * (1 + margin) + tp
+        for o in range(n_o):
+            for t in range(f.shape[2]):
+                act[i, o, t] = f[i, o, t] < (reach[i, o] if t < n_grid else 0.99 * dd[p, o])
+        obj = 0.0
+        for j in range(wv.shape[0]):
+            obj += (wv[j] * u[i, j]) ** 2
+        viol, _, grid = _shortfall(f[i], act[i], dd[p], n_grid)
+        pen[i] = penalty * max(1.0, obj, b * b) / tp
+        merit[i] = obj + pen[i] * viol
+        hist[i, 0] = merit[i]
+        acc_hist[i, -1] = merit[i]
+        if grid <= 0.0 and from_mean:
+            status[i] = _CLEAR
+            _retire(i, p, dd, n_grid, params, u, q, f, act, lamw, nu, merit, pen, top, reach,
+                    n_acc, it, acc_hist, status, open_, out_u, feasible, short, iters, hist)
+
+
+@_compiled
+def _lateral(q_i, f_i, c_p, m, n_grid):  # pragma: no cover - compiled
+    """Per obstacle one sideways normal ``(O, k)`` and whether it exists (see
+    :meth:`~torchpromp.avoid.scp_rows.SubproblemRows._lateral_normals`)."""
+    n_o, k = f_i.shape[0], c_p.shape[1]
+    out = np.zeros((n_o, k))
+    ok = np.zeros(n_o, dtype=np.bool_)
+    for o in range(n_o):
+        ti = 0
+        for t in range(1, n_grid):
+            if f_i[o, t] < f_i[o, ti]:
+                ti = t
+        ahead, behind = min(ti + 1, n_grid - 1), max(ti - 1, 0)
+        tn, dn = 0.0, 0.0
+        tan = np.empty(k)
+        dvo = np.empty(k)
+        for c in range(k):
+            tan[c] = q_i[c, ahead] - q_i[c, behind]
+            dvo[c] = q_i[c, ti] - c_p[o, c]
+            tn += tan[c] * tan[c]
+            dn += dvo[c] * dvo[c]
+        tn = max(math.sqrt(tn), 1e-300)
+        along = 0.0
+        for c in range(k):
+            tan[c] /= tn
+            along += dvo[c] * tan[c]
+        size = 0.0
+        for c in range(k):
+            dvo[c] -= along * tan[c]
+            size += dvo[c] * dvo[c]
+        size = math.sqrt(size)
+        ok[o] = size > 1e-9 * max(math.sqrt(dn), 1e-300)
+        for c in range(k):
+            out[o, c] = m[c] * dvo[c] / max(size, 1e-300)
+    return out, ok
+
+
+@_compiled
+def _rows(open_idx, pidx, u, q, f, act, lamw, obs, m, dd, amat, n_grid, margin,
+          common):  # pragma: no cover - compiled
+    """The subproblems' rows of the open problems, as
+    :meth:`~torchpromp.avoid.scp_rows.SubproblemRows.solve_daqp` builds them: the
+    tangent half-spaces ``g u >= h`` of the held rows at unit norm, problem after
+    problem, with each row's cell ``t O + o`` and its last multiplier; the rows'
+    counts and which problems a vanishing row left infeasible."""
+    n_open = open_idx.shape[0]
+    n, k, n_o = u.shape[1], m.shape[0], dd.shape[1]
+    d = amat.shape[1]
+    cnt = np.zeros(n_open, dtype=np.int64)
+    for a in range(n_open):
+        cnt[a] = act[open_idx[a]].sum()
+    total = cnt.sum()
+    g, h = np.empty((total, n)), np.empty(total)
+    cell, lam0, size = np.empty(total, dtype=np.int64), np.empty(total), np.empty(total)
+    dead = np.zeros(n_open, dtype=np.bool_)
+    e = np.zeros(k)  # a normal where the path runs through a centre: any will do
+    j_top = 0
+    for c in range(k):
+        if m[c] > m[j_top]:
+            j_top = c
+    e[j_top] = m[j_top] / math.sqrt(m[j_top])
+    nv = np.empty(k)
+    lat, lat_ok = np.zeros((n_o, k)), np.zeros(n_o, dtype=np.bool_)
+    pos = 0
+    for a in range(n_open):
+        i = open_idx[a]
+        p = pidx[i]
+        if common:
+            lat, lat_ok = _lateral(q[i], f[i], obs[p], m, n_grid)
+        start = pos
+        big = 0.0
+        for t in range(f.shape[2]):
+            for o in range(n_o):
+                if not act[i, o, t]:
+                    continue
+                fr = f[i, o, t]
+                if common and lat_ok[o] and fr < dd[p, o]:
+                    nv[:] = lat[o]
+                elif fr < 1e-12:
+                    nv[:] = e
+                else:
+                    for c in range(k):
+                        nv[c] = m[c] * (q[i, c, t] - obs[p, o, c]) / fr
+                for c in range(n):
+                    g[pos, c] = nv[0] * amat[t, 0, c]
+                for j in range(1, d):
+                    for c in range(n):
+                        g[pos, c] += nv[j] * amat[t, j, c]
+                s2, gu = 0.0, 0.0
+                for c in range(n):
+                    s2 += g[pos, c] * g[pos, c]
+                    gu += g[pos, c] * u[i, c]
+                h[pos] = dd[p, o] * (1 + margin) - fr + gu
+                size[pos] = math.sqrt(s2)
+                big = max(big, size[pos])
+                cell[pos] = t * n_o + o
+                lam0[pos] = lamw[i, o, t]
+                pos += 1
+        # unit rows; a vanishing row (the path cannot move there) is vacuous when met
+        # and proves the subproblem infeasible when not
+        w = start
+        for r_ in range(start, pos):
+            if size[r_] > 1e-12 * (1 + big):
+                for c in range(n):
+                    g[w, c] = g[r_, c] / size[r_]
+                h[w] = h[r_] / size[r_]
+                cell[w], lam0[w] = cell[r_], lam0[r_]
+                w += 1
+            elif h[r_] > 0.0:
+                dead[a] = True
+        pos = start if dead[a] else w
+        cnt[a] = pos - start
+    return g[:pos], h[:pos], cnt, cell[:pos], lam0[:pos], dead
+
+
+@_compiled
+def _advance(open_idx, pidx, qp_status, u_new, nu_new, lam, cnt, cell, on, phi_t, ell, q0, obs,
+             m, dd, wv, n_grid, params, u, q, f, act, lamw, nu, merit, pen, top, reach, n_acc,
+             it, acc_hist, status, open_, out_u, feasible, short, iters,
+             hist):  # pragma: no cover - compiled
+    """One SCP step of the open problems from their subproblems' answers (as the
+    engine's ``_step``, the identity map's case): an infeasible subproblem ends the
+    run INFEASIBLE, a failed one SOLVER_FAILED; a solved one's iterate is evaluated,
+    rows it missed join (and then every grid row within reach; it is solved again),
+    else it is taken; converged (a small step or merit change) or stalled problems
+    finish."""
+    tol, b, stall_gain = params[1], params[2], params[4]
+    n_o, ta = f.shape[1], f.shape[2]
+    n = u.shape[1]
+    n_stall = acc_hist.shape[1] - 1
+    qn, fn = np.empty((q.shape[1], ta)), np.empty((n_o, ta))
+    pos = 0
+    for a in range(open_idx.shape[0]):
+        i = open_idx[a]
+        p = pidx[i]
+        rows = cnt[a]
+        done = False
+        if qp_status[a] == _QP_INFEASIBLE:
+            status[i] = _INFEASIBLE
+            done = True
+        elif qp_status[a] != _QP_SOLVED:
+            status[i] = _FAILED
+            done = True
+        else:
+            lamw[i] = 0.0  # the warm start: this solve's multipliers, by row
+            for r_ in range(pos, pos + rows):
+                lamw[i, cell[r_] % n_o, cell[r_] // n_o] = lam[r_]
+            nu[i] = nu_new[a]
+            un = u_new[a]
+            _evaluate(un, p, on[i], phi_t, ell, q0, obs, m, qn, fn)
+            missed = False
+            for o in range(n_o):
+                for t in range(ta):
+                    need = dd[p, o] if t < n_grid else 0.99 * dd[p, o]
+                    if fn[o, t] < need and not act[i, o, t]:
+                        act[i, o, t] = True
+                        missed = True
+            if missed:  # every grid row within reach joins
+                for o in range(n_o):
+                    for t in range(n_grid):
+                        if fn[o, t] < reach[i, o]:
+                            act[i, o, t] = True
+            viol, worst, _ = _shortfall(fn, act[i], dd[p], n_grid)
+            obj = 0.0
+            for j in range(n):
+                obj += (wv[j] * un[j]) ** 2
+            merit_n = obj + pen[i] * viol
+            step = 0.0
+            for j in range(n):
+                step += (un[j] - u[i, j]) ** 2
+            step = math.sqrt(step)
+            gain = merit[i] - merit_n
+            if not missed:  # the identity map keeps the clearance: take the step
+                u[i] = un
+                q[i] = qn
+                f[i] = fn
+                merit[i] = merit_n
+                n_acc[i] += 1
+                if n_acc[i] == 1:  # only the check rows the iterate violates stay
+                    for o in range(n_o):
+                        for t in range(n_grid, ta):
+                            act[i, o, t] = f[i, o, t] < 0.99 * dd[p, o]
+                    viol, worst, _ = _shortfall(f[i], act[i], dd[p], n_grid)
+                    merit[i] = obj + pen[i] * viol
+                for c in range(n_stall):
+                    acc_hist[i, c] = acc_hist[i, c + 1]
+                acc_hist[i, n_stall] = merit_n
+                hist[i, it[i]] = merit_n
+                r_n = math.sqrt(_norm2(un))
+                small = step <= tol * (1 + r_n) or (
+                    it[i] > 1 and abs(gain) <= tol * max(abs(merit_n), 1e-12))
+                feas_now = worst <= 1e-7 * top[i] and r_n <= b * (1 + 1e-6)
+                if small:
+                    status[i] = _SOLVED
+                    done = True
+                elif n_acc[i] >= n_stall and not feas_now and (
+                        acc_hist[i, 0] - merit[i] <= stall_gain * max(abs(merit[i]), 1e-12)):
+                    done = True
+        pos += rows
+        if done:
+            _retire(i, p, dd, n_grid, params, u, q, f, act, lamw, nu, merit, pen, top, reach,
+                    n_acc, it, acc_hist, status, open_, out_u, feasible, short, iters, hist)
