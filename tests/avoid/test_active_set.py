@@ -148,13 +148,13 @@ def test_scp_hands_its_plain_subproblems_to_the_batch(fig4_like, bound, monkeypa
     t = torch.linspace(0, 1, 60, dtype=F64)
     radii = torch.tensor([0.06, 0.04], dtype=F64)
     calls = []
-    orig = AS.solve_batch
+    orig = AS.solve_arrays
 
     def spy(*args, **kw):
-        res = orig(*args, **kw)
-        calls.append((args, res))
-        return res
-    monkeypatch.setattr(AS, "solve_batch", spy)
+        ans = orig(*args, **kw)
+        calls.append((args, [ans.result(i) for i in range(ans.status.shape[0])]))
+        return ans
+    monkeypatch.setattr(AS, "solve_arrays", spy)
 
     def run(solver="daqp"):
         return avoid(fig4_like, obs, radii, mode="trajectory", t=t, mahalanobis=bound,

@@ -43,7 +43,7 @@ from .daqp_qp import (
 )
 from .qp import QPStatus
 
-__all__ = ["Extra", "solve_batch"]
+__all__ = ["BatchAnswer", "Extra", "solve_arrays", "solve_batch"]
 
 #: rounds of (compiled Newton steps, DAQP where the active set changed)
 MAX_ROUNDS = 40
@@ -81,11 +81,49 @@ class Extra:
     penalty: np.ndarray | None = None
 
 
+@dataclass
+class BatchAnswer:
+    """The answers of :func:`solve_arrays`' ``R`` problems: ``status (R,)``
+    (:class:`QPStatus`), ``u (R, n)``, DAQP's multipliers (its signs) of the rows
+    ``lam_rows (Q,)`` (problem ``i``'s at ``off[i]:off[i + 1]``), of the box
+    ``lam_box (R, n)`` and of the bound rows ``lam_bounds (R, r)``, the ball's ``nu
+    (R,)``, DAQP's QPs ``qps (R,)`` and iterations ``iterations (R,)``."""
+
+    off: np.ndarray
+    status: np.ndarray
+    u: np.ndarray
+    lam_rows: np.ndarray
+    lam_box: np.ndarray
+    lam_bounds: np.ndarray
+    nu: np.ndarray
+    qps: np.ndarray
+    iterations: np.ndarray
+
+    def result(self, i: int) -> DaqpResult:
+        """Problem ``i``'s answer alone."""
+        e0, e1 = self.off[i], self.off[i + 1]
+        return DaqpResult(self.u[i].copy(), self.lam_box[i].copy(),
+                          self.lam_rows[e0:e1].copy(), self.lam_bounds[i].copy(),
+                          int(self.status[i]), int(self.qps[i]), int(self.iterations[i]),
+                          float(self.nu[i]))
+
+
 def solve_batch(diag: np.ndarray, g: np.ndarray, h: np.ndarray, off: np.ndarray,
                 ball: float | None, lam0: np.ndarray, nu0: np.ndarray,
                 extra: Extra | None = None, box0: np.ndarray | None = None,
                 bounds0: np.ndarray | None = None,
                 tol: float = PRIMAL_TOL) -> list[DaqpResult]:
+    """:func:`solve_arrays`, one :class:`DaqpResult` per problem, as
+    :func:`~torchpromp.avoid.daqp_qp.solve_unit_rows` would answer it."""
+    ans = solve_arrays(diag, g, h, off, ball, lam0, nu0, extra, box0, bounds0, tol)
+    return [ans.result(i) for i in range(ans.status.shape[0])]
+
+
+def solve_arrays(diag: np.ndarray, g: np.ndarray, h: np.ndarray, off: np.ndarray,
+                 ball: float | None, lam0: np.ndarray, nu0: np.ndarray,
+                 extra: Extra | None = None, box0: np.ndarray | None = None,
+                 bounds0: np.ndarray | None = None,
+                 tol: float = PRIMAL_TOL) -> BatchAnswer:
     """The subproblems of ``R`` problems (module docstring).
 
     ``diag (R, n)`` positive; rows ``g (Q, n)`` of unit norm, ``h (Q,)``, problem ``i``
@@ -93,9 +131,8 @@ def solve_batch(diag: np.ndarray, g: np.ndarray, h: np.ndarray, off: np.ndarray,
     rows and penalties (:class:`Extra`). Warm start, in DAQP's signs (negative where
     a lower side is active, positive an upper, zero elsewhere): ``lam0 (Q,)`` the
     rows', ``box0 (R, n)`` the box's, ``bounds0 (R, r)`` the bound rows'; ``nu0 (R,)``
-    the ball's multipliers (the previous SCP step's). Returns one :class:`DaqpResult`
-    per problem, as :func:`~torchpromp.avoid.daqp_qp.solve_unit_rows` would (``qps``
-    counts DAQP's QPs)."""
+    the ball's multipliers (the previous SCP step's). The answers as arrays
+    (:class:`BatchAnswer`; ``qps`` counts DAQP's QPs)."""
     ex = Extra() if extra is None else extra
     r_n, n = diag.shape
     f64 = np.float64
@@ -123,7 +160,8 @@ def solve_batch(diag: np.ndarray, g: np.ndarray, h: np.ndarray, off: np.ndarray,
     state = np.full(r_n, _OPEN, dtype=np.int64)
     u = np.zeros((r_n, n))
     qps, iters = np.zeros(r_n, dtype=np.int64), np.zeros(r_n, dtype=np.int64)
-    out: list[DaqpResult | None] = [None] * r_n
+    status = np.full(r_n, -1, dtype=np.int64)  # -1: not decided yet
+    nu_out = np.zeros(r_n)
     data = (g, h, off, lb, ub, amat, alo, ahi, pen)
     b = -1.0 if ball is None else float(ball)
 
@@ -151,16 +189,13 @@ def solve_batch(diag: np.ndarray, g: np.ndarray, h: np.ndarray, off: np.ndarray,
         qps[i] += pb.qps
         iters[i] += pb.iters
 
-    def result(i: int, status: int, nu_i: float) -> DaqpResult:
-        """Problem ``i``'s answer as the loop leaves it."""
-        e0, e1 = off[i], off[i + 1]
-        return DaqpResult(u[i].copy(), lbox[i].copy(), lam[e0:e1].copy(), lbnd[i].copy(),
-                          int(status), int(qps[i]), int(iters[i]), float(nu_i))
+    def decide(i: int, st: int, nu_i: float) -> None:
+        """Problem ``i``'s answer is as the loop leaves it."""
+        status[i], nu_out[i], state[i] = st, nu_i, _DONE
 
     if ball is not None and not elastic:  # one row beyond the ball's reach proves it
         for i in np.flatnonzero(row_past_ball(g, h, off, b, tol)):
-            out[i] = result(i, QPStatus.INFEASIBLE, 0.0)
-            state[i] = _DONE
+            decide(i, QPStatus.INFEASIBLE, 0.0)
     for _ in range(MAX_ROUNDS):
         _newton_on_sets(diag, *data, lam, lbox, lbnd, lslack, nu, lo, hi, flags, state, u,
                         b, has_box, elastic, tol, BALL_TOL, _EPS_SLACK, MAX_STEPS,
@@ -192,18 +227,15 @@ def solve_batch(diag: np.ndarray, g: np.ndarray, h: np.ndarray, off: np.ndarray,
                 qps[i] += pb.qps
                 iters[i] += pb.iters
             if flag == _INFEASIBLE or float(np.linalg.norm(u_mn)) > b * (1 + 1e-9):
-                out[i] = result(i, QPStatus.INFEASIBLE, lo[i])
-                state[i] = _DONE
+                decide(i, QPStatus.INFEASIBLE, lo[i])
             else:
                 flags[i, 1] = True
                 state[i] = _OPEN
         if not (state == _OPEN).any():
             break
-    for i in range(r_n):
-        if out[i] is not None:
-            continue
+    for i in np.flatnonzero(status < 0):
         if state[i] == _DONE:
-            out[i] = result(i, QPStatus.SOLVED, nu[i])
+            status[i], nu_out[i] = QPStatus.SOLVED, nu[i]
             continue
         e0, e1 = off[i], off[i + 1]
         # what the loop could not settle: the one-problem search, from here
@@ -215,10 +247,11 @@ def solve_batch(diag: np.ndarray, g: np.ndarray, h: np.ndarray, off: np.ndarray,
         res = solve_unit_rows(diag[i], np.zeros(n), g[e0:e1], h[e0:e1], ball=ball,
                               lam0=(lbox[i] if has_box else None, lam[e0:e1], lbnd[i]),
                               nu0=float(nu[i]), tol=tol, **kw)
-        res.qps += int(qps[i])
-        res.iterations += int(iters[i])
-        out[i] = res
-    return out  # type: ignore[return-value]
+        u[i], lam[e0:e1], lbox[i], lbnd[i] = res.u, res.lam_rows, res.lam_box, res.lam_bounds
+        status[i], nu_out[i] = res.status, res.nu
+        qps[i] += res.qps
+        iters[i] += res.iterations
+    return BatchAnswer(off, status, u, lam, lbox, lbnd, nu_out, qps, iters)
 
 
 @_compiled
@@ -273,6 +306,11 @@ def _newton_on_sets(diag, g, h, off, lb, ub, amat, alo, ahi, pen, lam, lbox, lbn
         free = np.ones(nx, dtype=np.bool_)
         xfix = np.zeros(nx)
         updates = 0
+        # the fixed set's work arrays, grown when more constraints are held
+        cap = max(1, min(m + nr, nx))
+        w, mat, low = np.empty((cap, nx)), np.empty((cap, cap)), np.empty((cap, cap))
+        rhs, y, res, dy = np.empty(cap), np.empty(cap), np.empty(cap), np.empty(cap)
+        wu, z, x = np.empty(cap), np.empty(cap), np.empty(nx)
         ref_x = np.zeros(nx)  # where the rows' slacks were last checked, and lower
         ref_sl = np.full(m + nr, -np.inf)  # bounds of them (none yet)
         for _ in range(max_steps):
@@ -304,8 +342,11 @@ def _newton_on_sets(diag, g, h, off, lb, ub, amat, alo, ahi, pen, lam, lbox, lbn
                     k += 1
             for j in range(n):
                 hx[j] = diag[i, j] + nu[i]
-            w = np.zeros((k, nx))
-            rhs = np.empty(k)
+            if k > cap:
+                cap = k
+                w, mat, low = np.empty((cap, nx)), np.empty((cap, cap)), np.empty((cap, cap))
+                rhs, y, res, dy = np.empty(cap), np.empty(cap), np.empty(cap), np.empty(cap)
+                wu, z = np.empty(cap), np.empty(cap)
             for a in range(k):
                 s = beta[a]
                 for j in range(nx):
@@ -313,9 +354,9 @@ def _newton_on_sets(diag, g, h, off, lb, ub, amat, alo, ahi, pen, lam, lbox, lbn
                         w[a, j] = vec[a, j] / hx[j]
                         s += w[a, j] * fx[j]
                     else:
+                        w[a, j] = 0.0
                         s -= vec[a, j] * xfix[j]
                 rhs[a] = s
-            mat = np.empty((k, k))
             for a in range(k):
                 for c in range(a + 1):
                     s = 0.0
@@ -323,12 +364,11 @@ def _newton_on_sets(diag, g, h, off, lb, ub, amat, alo, ahi, pen, lam, lbox, lbn
                         s += w[a, j] * vec[c, j]
                     mat[a, c] = s
                     mat[c, a] = s
-            chol, good = _cholesky(mat)
-            if not good:
+            if not _cholesky(mat, low, k):
                 state[i] = _STUCK if flags[i, 2] else _NEED_QP
                 break
-            y = _cho_solve(chol, rhs)
-            x = xfix.copy()
+            _cho_solve(low, k, rhs, y)
+            x[:] = xfix
             for j in range(nx):
                 if free[j]:
                     s = -fx[j]
@@ -337,13 +377,12 @@ def _newton_on_sets(diag, g, h, off, lb, ub, amat, alo, ahi, pen, lam, lbox, lbn
                     x[j] = s / hx[j]
             # one step of iterative refinement on the held constraints (their system is
             # ill-conditioned where slacks' small curvature meets large multipliers)
-            res = np.empty(k)
             for a in range(k):
                 s = beta[a]
                 for j in range(nx):
                     s -= vec[a, j] * x[j]
                 res[a] = s
-            dy = _cho_solve(chol, res)
+            _cho_solve(low, k, res, dy)
             for a in range(k):
                 y[a] += dy[a]
             for j in range(nx):
@@ -475,13 +514,12 @@ def _newton_on_sets(diag, g, h, off, lb, ub, amat, alo, ahi, pen, lam, lbox, lbn
                 break
             # the slope of ||u|| on this set: nu multiplies u only (P), so
             # dx_F = H_F^-1 (A_F^T z - P x_F) with M z = A_F H_F^-1 P x_F
-            wu = np.empty(k)
             for a in range(k):
                 s = 0.0
                 for j in range(n):
                     s += w[a, j] * x[j]
                 wu[a] = s
-            z = _cho_solve(chol, wu)
+            _cho_solve(low, k, wu, z)
             dr = 0.0
             for j in range(n):
                 if free[j]:
@@ -534,11 +572,9 @@ def _set_bound(lbox, lslack, i, n, e0, j, value):  # pragma: no cover - compiled
 
 
 @_compiled
-def _cholesky(mat):  # pragma: no cover - compiled
-    """Lower Cholesky factor of a small symmetric matrix, and whether it is positive
-    definite (relative to its diagonal)."""
-    k = mat.shape[0]
-    low = np.zeros((k, k))
+def _cholesky(mat, low, k):  # pragma: no cover - compiled
+    """The lower Cholesky factor of ``mat[:k, :k]`` (symmetric) into ``low``, and
+    whether it is positive definite (relative to its diagonal)."""
     top = 0.0
     for a in range(k):
         top = max(top, mat[a, a])
@@ -549,23 +585,23 @@ def _cholesky(mat):  # pragma: no cover - compiled
                 s -= low[a, j] * low[c, j]
             if a == c:
                 if not s > 1e-14 * top:
-                    return low, False
+                    return False
                 low[a, a] = math.sqrt(s)
             else:
                 low[a, c] = s / low[c, c]
-    return low, True
+    return True
 
 
 @_compiled
-def _cho_solve(low, rhs):  # pragma: no cover - compiled
-    k = rhs.shape[0]
-    x = rhs.copy()
+def _cho_solve(low, k, rhs, out):  # pragma: no cover - compiled
+    """``out[:k]`` solves ``low low^T out = rhs`` (the first ``k`` of each)."""
     for a in range(k):
+        s = rhs[a]
         for j in range(a):
-            x[a] -= low[a, j] * x[j]
-        x[a] /= low[a, a]
+            s -= low[a, j] * out[j]
+        out[a] = s / low[a, a]
     for a in range(k - 1, -1, -1):
+        s = out[a]
         for j in range(a + 1, k):
-            x[a] -= low[j, a] * x[j]
-        x[a] /= low[a, a]
-    return x
+            s -= low[j, a] * out[j]
+        out[a] = s / low[a, a]

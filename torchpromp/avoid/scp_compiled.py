@@ -9,7 +9,7 @@ tensor operations whatever the number of problems, which is most of the time whe
 few problems remain (the tail of every run, and every multi-start run), and it hands
 the rows to the subproblem solver through numpy. Here each step is three calls: the
 rows of every open problem in one compiled loop, their subproblems at once
-(:func:`~torchpromp.avoid.active_set.solve_batch`), and one compiled loop that takes
+(:func:`~torchpromp.avoid.active_set.solve_arrays`), and one compiled loop that takes
 the answers, evaluates the new iterates and decides acceptance and convergence.
 Answers equal the torch code's to rounding (the same operations in another order).
 """
@@ -99,11 +99,9 @@ def run(eng, pid: Tensor, u0: Tensor, on: Tensor, from_mean: bool,
         if alive.size:
             off = np.concatenate([[0], np.cumsum(cnt[alive])])
             diag = np.repeat(data.d2[None], alive.size, 0)
-            res = active_set.solve_batch(diag, g, h, off, b, lam0, st.nu[open_idx[alive]])
-            for a, x in zip(alive.tolist(), res, strict=True):
-                status[a], u_new[a], nu_new[a] = x.status, x.u, x.nu
-            if g.shape[0]:
-                lam = np.concatenate([x.lam_rows for x in res])
+            ans = active_set.solve_arrays(diag, g, h, off, b, lam0, st.nu[open_idx[alive]])
+            status[alive], u_new[alive], nu_new[alive] = ans.status, ans.u, ans.nu
+            lam = ans.lam_rows
         _advance(open_idx, pidx, status, u_new, nu_new, lam, cnt, cell, on_n, data.phi_t,
                  data.ell, data.q0, data.obs, data.m, data.dd, data.wv, eng.T, params,
                  *st.arrays())
@@ -337,7 +335,7 @@ def _rows(open_idx, pidx, u, q, f, act, lamw, obs, m, dd, amat, n_grid, margin,
         if m[c] > m[j_top]:
             j_top = c
     e[j_top] = m[j_top] / math.sqrt(m[j_top])
-    nv = np.empty(k)
+    nv, row = np.empty(k), np.empty(n)
     lat, lat_ok = np.zeros((n_o, k)), np.zeros(n_o, dtype=np.bool_)
     pos = 0
     for a in range(n_open):
@@ -360,29 +358,32 @@ def _rows(open_idx, pidx, u, q, f, act, lamw, obs, m, dd, amat, n_grid, margin,
                     for c in range(k):
                         nv[c] = m[c] * (q[i, c, t] - obs[p, o, c]) / fr
                 for c in range(n):
-                    g[pos, c] = nv[0] * amat[t, 0, c]
+                    row[c] = nv[0] * amat[t, 0, c]
                 for j in range(1, d):
                     for c in range(n):
-                        g[pos, c] += nv[j] * amat[t, j, c]
+                        row[c] += nv[j] * amat[t, j, c]
                 s2, gu = 0.0, 0.0
                 for c in range(n):
-                    s2 += g[pos, c] * g[pos, c]
-                    gu += g[pos, c] * u[i, c]
-                h[pos] = dd[p, o] * (1 + margin) - fr + gu
-                size[pos] = math.sqrt(s2)
-                big = max(big, size[pos])
+                    s2 += row[c] * row[c]
+                    gu += row[c] * u[i, c]
+                nr = math.sqrt(s2)
+                scale = 1.0 / nr if nr > 0.0 else 1.0
+                for c in range(n):  # at unit norm (the vanishing ones are dropped below)
+                    g[pos, c] = row[c] * scale
+                h[pos] = (dd[p, o] * (1 + margin) - fr + gu) * scale
+                size[pos] = nr
+                big = max(big, nr)
                 cell[pos] = t * n_o + o
                 lam0[pos] = lamw[i, o, t]
                 pos += 1
-        # unit rows; a vanishing row (the path cannot move there) is vacuous when met
-        # and proves the subproblem infeasible when not
+        # a vanishing row (the path cannot move there) is vacuous when met and proves
+        # the subproblem infeasible when not
         w = start
         for r_ in range(start, pos):
             if size[r_] > 1e-12 * (1 + big):
-                for c in range(n):
-                    g[w, c] = g[r_, c] / size[r_]
-                h[w] = h[r_] / size[r_]
-                cell[w], lam0[w] = cell[r_], lam0[r_]
+                if w < r_:
+                    g[w] = g[r_]
+                    h[w], cell[w], lam0[w] = h[r_], cell[r_], lam0[r_]
                 w += 1
             elif h[r_] > 0.0:
                 dead[a] = True
