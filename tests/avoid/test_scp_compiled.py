@@ -1,6 +1,7 @@
 """The compiled SCP (torchpromp.avoid.scp_compiled) against the engine's torch code on
 the same problems: the same verdicts, iterations, starts and merit histories, answers
-equal to rounding; and it serves exactly the problems it is made for."""
+equal to rounding (with and without the ball, shared or own covariances and
+clearances); and it serves exactly the problems it is made for."""
 
 from __future__ import annotations
 
@@ -56,28 +57,42 @@ def problems(p: tp.ProMP, n: int, n_obs: int, spread: float, seed: int) -> torch
     return ym + spread * torch.randn(n, n_obs, p.n_dof, generator=gen, dtype=F64)
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow,
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow,
                                                                  HealthCheck.function_scoped_fixture])
 @given(seed=st.integers(0, 10_000), n_obs=st.integers(1, 3),
-       b=st.sampled_from([0.5, 1.0, 3.0, 10.0]), spread=st.sampled_from([0.0, 0.03, 0.1]),
-       metric=st.sampled_from([None, [8.0, 1.0]]), objective=st.sampled_from(
-           ["euclidean", "mahalanobis"]), max_iter=st.sampled_from([2, 30]),
-       n_t=st.sampled_from([20, 60]))
+       b=st.sampled_from([None, 0.5, 1.0, 3.0, 10.0]),
+       spread=st.sampled_from([0.0, 0.03, 0.1]), metric=st.sampled_from([None, [8.0, 1.0]]),
+       objective=st.sampled_from(["euclidean", "mahalanobis"]),
+       max_iter=st.sampled_from([2, 30]), n_t=st.sampled_from([20, 60]),
+       own_cov=st.booleans(), own_clearance=st.booleans())
 def test_the_compiled_scp_equals_the_torch_scp(fig4_like, monkeypatch, seed, n_obs, b,  # noqa: F811
-                                               spread, metric, objective, max_iter, n_t):
+                                               spread, metric, objective, max_iter, n_t,
+                                               own_cov, own_clearance):
     """Random batches: every verdict (CLEAR, SOLVED, NOT_CONVERGED at a small
     ``max_iter``, INFEASIBLE with and without a proof, LOCALLY_INFEASIBLE after the
-    multi-start), iteration count, start count and merit history equal."""
-    obs = problems(fig4_like, 6, n_obs, spread, seed)
+    multi-start), iteration count, start count and merit history equal; with or
+    without the ball, one covariance or one per problem, one clearance or one per
+    problem."""
+    n = 6
+    obs = problems(fig4_like, n, n_obs, spread, seed)
     radii = torch.linspace(0.03, 0.07, n_obs, dtype=F64)
+    if own_clearance:
+        radii = radii * torch.linspace(0.5, 1.5, n, dtype=F64)[:, None, None]  # (n, 1, O)
     t = torch.linspace(0, 1, n_t, dtype=F64)
+    p = own_covariances(fig4_like, n) if own_cov else fig4_like
 
     def run():
-        return avoid(fig4_like, obs, radii, metric=metric, mode="trajectory", t=t,
-                     mahalanobis=b, objective=objective, max_iter=max_iter)
+        return avoid(p, obs, radii, metric=metric, mode="trajectory", t=t, mahalanobis=b,
+                     objective=objective, max_iter=max_iter)
     fast, slow, ran = both_ways(monkeypatch, run)
     assert ran
     assert_same(fast, slow)
+
+
+def own_covariances(p: tp.ProMP, n: int) -> tp.ProMP:
+    """``p`` with a covariance of its own per problem (scaled, so no two are equal)."""
+    scale = torch.linspace(0.5, 2.0, n, dtype=F64)[:, None, None]
+    return tp.ProMP(p.mean.expand(n, -1), p.cov * scale, p.basis)
 
 
 def test_the_compiled_scp_meets_every_verdict(fig4_like, monkeypatch):  # noqa: F811
@@ -117,28 +132,20 @@ def test_float32_problems_take_the_compiled_scp(fig4_like, monkeypatch):  # noqa
     assert err_fast <= 10 * err_slow + 1e-6
 
 
-@pytest.mark.parametrize("case", ["no ball", "points_fn", "limits", "own covariances",
-                                  "clarabel", "batched"])
+@pytest.mark.parametrize("case", ["points_fn", "limits", "clarabel", "batched"])
 def test_the_compiled_scp_serves_only_its_problems(fig4_like, monkeypatch, case):  # noqa: F811
-    """Without the ball, with a points map, joint limits, a covariance per problem or
-    another solver, the torch code runs."""
+    """With a points map, joint limits or another solver, the torch code runs."""
     from test_avoid import two_link
 
     obs = problems(fig4_like, 3, 2, 0.03, 7)
     kw = {"mode": "trajectory", "mahalanobis": 3.0}
-    p = fig4_like
-    if case == "no ball":
-        kw["mahalanobis"] = None
-    elif case == "points_fn":
+    if case == "points_fn":
         kw["points_fn"] = two_link
     elif case == "limits":
         kw["q_max"] = torch.full((2,), 0.5, dtype=F64)
-    elif case == "own covariances":
-        scale = torch.tensor([1.0, 2.0, 0.5], dtype=F64)[:, None, None]
-        p = tp.ProMP(fig4_like.mean.expand(3, -1), fig4_like.cov * scale, fig4_like.basis)
     else:
         kw["solver"] = case
     called = []
     monkeypatch.setattr(scp_compiled, "run", lambda *a, **k: called.append(1))
-    avoid(p, obs, torch.tensor([0.06, 0.04], dtype=F64), **kw)
+    avoid(fig4_like, obs, torch.tensor([0.06, 0.04], dtype=F64), **kw)
     assert not called

@@ -15,7 +15,10 @@ DAQP only where a set changes), all at once padded
 and convergence; finished problems leave the active set. Problems whose SCP stalls
 are restarted from each obstacle's own solution (multi-start) and the best feasible
 answer is kept. The iterates are computed in :mod:`~torchpromp.avoid.scp_iterates`,
-the subproblems' rows in :mod:`~torchpromp.avoid.scp_rows`.
+the subproblems' rows in :mod:`~torchpromp.avoid.scp_rows`. Where the path itself is
+the points and there are no joint limits (DAQP's subproblems), the same SCP runs
+compiled (:mod:`~torchpromp.avoid.scp_compiled`); the multi-start here is the same
+for both.
 """
 
 from __future__ import annotations

@@ -1,6 +1,8 @@
 """The trajectory-mode SCP (:class:`~torchpromp.avoid.scp._Engine`) compiled for the
-problems it serves most often: the path itself as the points (no ``points_fn``), the
-Mahalanobis ball, no joint limits, one covariance for the batch, DAQP's subproblems.
+problems it serves most often: the path itself as the points (no ``points_fn``), no
+joint limits, DAQP's subproblems; with or without the Mahalanobis ball, one
+covariance for the batch or one per problem (the job's avoidance, bench_avoid's
+Fig. 4 batch).
 
 The same algorithm as the engine's torch code, step for step (the same rows,
 thresholds, merit, acceptance, convergence and stall tests, the same warm starts);
@@ -8,10 +10,11 @@ only where the work runs differs. Per SCP step the torch code is a few hundred s
 tensor operations whatever the number of problems, which is most of the time where
 few problems remain (the tail of every run, and every multi-start run), and it hands
 the rows to the subproblem solver through numpy. Here each step is three calls: the
-rows of every open problem in one compiled loop, their subproblems at once
-(:func:`~torchpromp.avoid.active_set.solve_arrays`), and one compiled loop that takes
-the answers, evaluates the new iterates and decides acceptance and convergence.
-Answers equal the torch code's to rounding (the same operations in another order).
+rows of every open problem in one compiled loop, their subproblems (with the ball
+all at once, :func:`~torchpromp.avoid.active_set.solve_arrays`; without it one DAQP
+QP each, as the torch code), and one compiled loop that takes the answers,
+evaluates the new iterates and decides acceptance and convergence. Answers equal
+the torch code's to rounding (the same operations in another order).
 """
 
 from __future__ import annotations
@@ -31,20 +34,23 @@ __all__ = ["eligible", "run"]
 
 #: the compiled SCP where it applies (False: the torch code, for comparisons)
 ENABLED = True
+#: the most entries of the rows' maps kept per engine (float64: 256 MiB)
+_AMAT_MAX = 2**25
 
 
 def eligible(eng) -> bool:
     """Whether :func:`run` serves this engine's problems (module docstring)."""
-    return (ENABLED and eng.linear and eng.b is not None and eng.lo is None and eng.shared
-            and eng.qp is None)
+    return ENABLED and eng.linear and eng.lo is None and eng.qp is None
 
 
 class _Data:
     """The engine's data as float64 numpy arrays, made once per engine: ``phi (Ta, Nf)``
     and its transpose, ``ell (n, n)``, the mean paths dof-major ``q0 (nb, d, Ta)``,
     ``obs (nb, O, k)``, ``m (k,)``, the clearances
-    ``dd (nb, O)``, the rows' map ``amat (Ta, d, n)`` (``phi_t^T L_j``: a row on ``u``
-    is ``sum_j c_j amat[t, j]``), the objective's weights ``wv (n,)``."""
+    ``dd (nb, O)``, ``L (E, n, n)`` (``E = 1``: shared) and the rows' maps ``amat
+    (E, Ta, d, n)`` (``phi_t^T L_j``: a row on ``u`` is ``sum_j c_j amat[e, t, j]``;
+    none where they would be too large: then each row is made from ``L``), the
+    objective's weights ``wv (E, n)``."""
 
     def __init__(self, eng) -> None:
         f64 = torch.float64
@@ -52,14 +58,19 @@ class _Data:
         def np_(x: Tensor) -> np.ndarray:
             return np.ascontiguousarray(x.detach().to(f64).cpu().numpy())
 
-        self.phi, self.ell = np_(eng.phi), np_(eng.ell[0])
+        self.phi, self.ell = np_(eng.phi), np_(eng.ell)
         self.phi_t, self.q0 = np.ascontiguousarray(self.phi.T), np_(eng.q0c)
         self.obs, self.m = np_(eng.obs), np_(eng.m)
         self.dd = np_(eng.dd[:, 0, :])  # the identity map has one point
         nf, d = eng.nf, eng.d
-        self.amat = np.ascontiguousarray(np.einsum(
-            "tf,jfn->tjn", self.phi, self.ell.reshape(d, nf, -1)))
-        self.wv = np_(eng.wv[0])
+        e, n = self.ell.shape[0], self.ell.shape[-1]
+        if e * self.phi.shape[0] * d * n <= _AMAT_MAX:
+            amat = torch.einsum("tf,ejfn->etjn", eng.phi.to(f64), eng.ell.to(f64)
+                                .unflatten(1, (d, nf)))
+            self.amat = np.ascontiguousarray(amat.cpu().numpy())
+        else:  # too large to keep: each row from L itself
+            self.amat = np.zeros((0, self.phi.shape[0], d, n))
+        self.wv = np_(eng.wv)
         self.d2 = 2 * self.wv**2
 
 
@@ -76,7 +87,7 @@ def run(eng, pid: Tensor, u0: Tensor, on: Tensor, from_mean: bool,
     data = eng._cdata
     r, n = u0.shape
     ta, d, n_o = data.phi.shape[0], eng.d, data.dd.shape[1]
-    b = float(eng.b)
+    b = -1.0 if eng.b is None else float(eng.b)  # (-1: no ball)
     pidx = pid.cpu().numpy().astype(np.int64)
     on_n = on.cpu().numpy().astype(np.bool_)
     u = np.ascontiguousarray(u0.detach().to(torch.float64).cpu().numpy())
@@ -91,17 +102,21 @@ def run(eng, pid: Tensor, u0: Tensor, on: Tensor, from_mean: bool,
         st.it[open_idx] += 1
         g, h, cnt, cell, lam0, dead = _rows(
             open_idx, pidx, st.u, st.q, st.f, st.act, st.lamw, data.obs, data.m, data.dd,
-            data.amat, eng.T, eng.margin, common_first and step_i == 0)
+            data.amat, data.phi_t, data.ell, eng.T, eng.margin, common_first and step_i == 0)
         n_open = open_idx.size
         status = np.full(n_open, int(QPStatus.INFEASIBLE), dtype=np.int64)
         u_new, nu_new, lam = np.zeros((n_open, n)), np.zeros(n_open), np.zeros(g.shape[0])
         alive = np.flatnonzero(~dead)
         if alive.size:
             off = np.concatenate([[0], np.cumsum(cnt[alive])])
-            diag = np.repeat(data.d2[None], alive.size, 0)
-            ans = active_set.solve_arrays(diag, g, h, off, b, lam0, st.nu[open_idx[alive]])
-            status[alive], u_new[alive], nu_new[alive] = ans.status, ans.u, ans.nu
-            lam = ans.lam_rows
+            live = open_idx[alive]
+            diag = np.repeat(data.d2, alive.size, 0) if eng.shared else data.d2[pidx[live]]
+            if b > 0:  # with the ball: all at once, on their last active sets
+                ans = active_set.solve_arrays(diag, g, h, off, b, lam0, st.nu[live])
+                status[alive], u_new[alive], nu_new[alive] = ans.status, ans.u, ans.nu
+                lam = ans.lam_rows
+            else:  # one QP each: what DAQP alone does as fast, warm-started
+                _solve_each(diag, g, h, off, lam0, st.warm[live], alive, status, u_new, lam)
         _advance(open_idx, pidx, status, u_new, nu_new, lam, cnt, cell, on_n, data.phi_t,
                  data.ell, data.q0, data.obs, data.m, data.dd, data.wv, eng.T, params,
                  *st.arrays())
@@ -115,10 +130,27 @@ def run(eng, pid: Tensor, u0: Tensor, on: Tensor, from_mean: bool,
             "short": t(st.short, dt), "history": t(st.hist, dt)}
 
 
+def _solve_each(diag, g, h, off, lam0, warm, alive, status, u_new, lam) -> None:
+    """The plain subproblems one at a time by DAQP (as the engine's one-problem path:
+    warm-started from the last solve's multipliers where there was one), into
+    ``status``, ``u_new`` (at the places ``alive``) and ``lam``."""
+    from .daqp_qp import solve_unit_rows
+
+    zero = np.zeros(diag.shape[1])
+    o = off.tolist()
+    for j, a in enumerate(alive.tolist()):
+        e0, e1 = o[j], o[j + 1]
+        res = solve_unit_rows(diag[j], zero, g[e0:e1], h[e0:e1],
+                              lam0=(None, lam0[e0:e1], None) if warm[j] else None)
+        status[a], u_new[a] = res.status, res.u
+        lam[e0:e1] = res.lam_rows
+
+
 class _State:
     """A run's per-problem state (``R`` problems): the iterate ``u (R, n)``, its path
     ``q (R, d, Ta)`` and distances ``f (R, O, Ta)``, the rows held ``act (R, O, Ta)``,
-    the last solve's multipliers per row ``lamw (R, O, Ta)`` and the ball's ``nu``,
+    the last solve's multipliers per row ``lamw (R, O, Ta)`` and the ball's ``nu``
+    (``warm``: whether there was one),
     merit, penalty, largest clearance ``top`` and reach ``(R, O)``, accepted steps and
     their merits, iterations, status, whether open; the answers ``out_u``,
     ``feasible``, ``short``, ``iters`` and the merit history."""
@@ -127,6 +159,7 @@ class _State:
         self.u, self.q = np.zeros((r, n)), np.zeros((r, d, ta))
         self.f, self.act = np.zeros((r, n_o, ta)), np.zeros((r, n_o, ta), dtype=np.bool_)
         self.lamw, self.nu = np.zeros((r, n_o, ta)), np.zeros(r)
+        self.warm = np.zeros(r, dtype=np.bool_)
         self.merit, self.pen, self.top = np.zeros(r), np.zeros(r), np.zeros(r)
         self.reach = np.zeros((r, n_o))
         self.n_acc, self.it = np.zeros(r, dtype=np.int64), np.zeros(r, dtype=np.int64)
@@ -138,7 +171,8 @@ class _State:
         self.hist = np.full((r, max_iter + 1), math.nan)
 
     def arrays(self) -> tuple:
-        return (self.u, self.q, self.f, self.act, self.lamw, self.nu, self.merit, self.pen,
+        return (self.u, self.q, self.f, self.act, self.lamw, self.nu, self.warm, self.merit,
+                self.pen,
                 self.top, self.reach, self.n_acc, self.it, self.acc_hist, self.status,
                 self.open, self.out_u, self.feasible, self.short, self.iters, self.hist)
 
@@ -157,11 +191,12 @@ def _evaluate(u_i, p, on_i, phi_t, ell, q0, obs, m, q_i, f_i):  # pragma: no cov
     n = u_i.shape[0]
     nf, ta = phi_t.shape
     d, n_o, k = q_i.shape[0], f_i.shape[0], obs.shape[2]
+    e = p if ell.shape[0] > 1 else 0  # L (E, n, n): shared, or problem p's
     lu = np.zeros(n)
     for a in range(n):
         s = 0.0
         for c in range(n):
-            s += ell[a, c] * u_i[c]
+            s += ell[e, a, c] * u_i[c]
         lu[a] = s
     for j in range(d):
         for t in range(ta):
@@ -213,33 +248,48 @@ def _norm2(x):  # pragma: no cover - compiled
 
 
 @_compiled
-def _retire(i, p, dd, n_grid, params, u, q, f, act, lamw, nu, merit, pen, top, reach, n_acc,
+def _in_ball(u_i, b):  # pragma: no cover - compiled
+    """``||u_i|| <= b`` (to ``1e-6`` relative); always, without a ball (``b < 0``)."""
+    return b < 0.0 or math.sqrt(_norm2(u_i)) <= b * (1 + 1e-6)
+
+
+@_compiled
+def _objective(u_i, wv, p):  # pragma: no cover - compiled
+    """``||wv u_i||^2`` with problem ``p``'s weights (``wv (E, n)``, ``E = 1``: shared)."""
+    e = p if wv.shape[0] > 1 else 0
+    s = 0.0
+    for j in range(u_i.shape[0]):
+        s += (wv[e, j] * u_i[j]) ** 2
+    return s
+
+
+@_compiled
+def _retire(i, p, dd, n_grid, params, u, q, f, act, lamw, nu, warm, merit, pen, top, reach, n_acc,
             it, acc_hist, status, open_, out_u, feasible, short, iters,
             hist):  # pragma: no cover - compiled
     """Problem ``i``'s answer as it stands: ``u``, whether it keeps its contract
     (shortfall at most ``1e-7`` of its largest clearance, the ball), the grid's
     shortfall, its iterations."""
     _, worst, grid = _shortfall(f[i], act[i], dd[p], n_grid)
-    b = params[2]
     out_u[i] = u[i]
-    feasible[i] = worst <= 1e-7 * top[i] and math.sqrt(_norm2(u[i])) <= b * (1 + 1e-6)
+    feasible[i] = worst <= 1e-7 * top[i] and _in_ball(u[i], params[2])
     short[i] = grid
     iters[i] = it[i]
     open_[i] = False
 
 
 @_compiled
-def _retire_all(idx, dd, pidx, n_grid, params, u, q, f, act, lamw, nu, merit, pen, top, reach,
+def _retire_all(idx, dd, pidx, n_grid, params, u, q, f, act, lamw, nu, warm, merit, pen, top, reach,
                 n_acc, it, acc_hist, status, open_, out_u, feasible, short, iters,
                 hist):  # pragma: no cover - compiled
     for i in idx:
-        _retire(i, pidx[i], dd, n_grid, params, u, q, f, act, lamw, nu, merit, pen, top,
+        _retire(i, pidx[i], dd, n_grid, params, u, q, f, act, lamw, nu, warm, merit, pen, top,
                 reach, n_acc, it, acc_hist, status, open_, out_u, feasible, short, iters, hist)
 
 
 @_compiled
 def _start(pidx, u0, on, phi_t, ell, q0, obs, m, dd, wv, n_grid, from_mean, params, u, q, f,
-           act, lamw, nu, merit, pen, top, reach, n_acc, it, acc_hist, status, open_, out_u,
+           act, lamw, nu, warm, merit, pen, top, reach, n_acc, it, acc_hist, status, open_, out_u,
            feasible, short, iters, hist):  # pragma: no cover - compiled
     """The run's first iterates: rows within reach of the grid (``D (1 + margin)`` plus
     the largest ``D``) and check rows short of ``0.99 D`` held, the merit's penalty
@@ -260,17 +310,15 @@ def _start(pidx, u0, on, phi_t, ell, q0, obs, m, dd, wv, n_grid, from_mean, para
         for o in range(n_o):
             for t in range(f.shape[2]):
                 act[i, o, t] = f[i, o, t] < (reach[i, o] if t < n_grid else 0.99 * dd[p, o])
-        obj = 0.0
-        for j in range(wv.shape[0]):
-            obj += (wv[j] * u[i, j]) ** 2
+        obj = _objective(u[i], wv, p)
         viol, _, grid = _shortfall(f[i], act[i], dd[p], n_grid)
-        pen[i] = penalty * max(1.0, obj, b * b) / tp
+        pen[i] = penalty * max(1.0, obj, b * b if b > 0.0 else 1.0) / tp
         merit[i] = obj + pen[i] * viol
         hist[i, 0] = merit[i]
         acc_hist[i, -1] = merit[i]
         if grid <= 0.0 and from_mean:
             status[i] = _CLEAR
-            _retire(i, p, dd, n_grid, params, u, q, f, act, lamw, nu, merit, pen, top, reach,
+            _retire(i, p, dd, n_grid, params, u, q, f, act, lamw, nu, warm, merit, pen, top, reach,
                     n_acc, it, acc_hist, status, open_, out_u, feasible, short, iters, hist)
 
 
@@ -312,7 +360,7 @@ def _lateral(q_i, f_i, c_p, m, n_grid):  # pragma: no cover - compiled
 
 
 @_compiled
-def _rows(open_idx, pidx, u, q, f, act, lamw, obs, m, dd, amat, n_grid, margin,
+def _rows(open_idx, pidx, u, q, f, act, lamw, obs, m, dd, amat, phi_t, ell, n_grid, margin,
           common):  # pragma: no cover - compiled
     """The subproblems' rows of the open problems, as
     :meth:`~torchpromp.avoid.scp_rows.SubproblemRows.solve_daqp` builds them: the
@@ -321,7 +369,8 @@ def _rows(open_idx, pidx, u, q, f, act, lamw, obs, m, dd, amat, n_grid, margin,
     counts and which problems a vanishing row left infeasible."""
     n_open = open_idx.shape[0]
     n, k, n_o = u.shape[1], m.shape[0], dd.shape[1]
-    d = amat.shape[1]
+    d, nf = amat.shape[2], phi_t.shape[0]
+    n_maps = amat.shape[0]  # 1: shared, E: per problem, 0: none kept
     cnt = np.zeros(n_open, dtype=np.int64)
     for a in range(n_open):
         cnt[a] = act[open_idx[a]].sum()
@@ -357,11 +406,20 @@ def _rows(open_idx, pidx, u, q, f, act, lamw, obs, m, dd, amat, n_grid, margin,
                 else:
                     for c in range(k):
                         nv[c] = m[c] * (q[i, c, t] - obs[p, o, c]) / fr
-                for c in range(n):
-                    row[c] = nv[0] * amat[t, 0, c]
-                for j in range(1, d):
+                if n_maps:  # sum_j c_j phi_t^T L_j
+                    ea = p if n_maps > 1 else 0
                     for c in range(n):
-                        row[c] += nv[j] * amat[t, j, c]
+                        row[c] = nv[0] * amat[ea, t, 0, c]
+                    for j in range(1, d):
+                        for c in range(n):
+                            row[c] += nv[j] * amat[ea, t, j, c]
+                else:  # (c (x) phi_t)^T L, with problem p's own L
+                    row[:] = 0.0
+                    for j in range(d):
+                        for b_ in range(nf):
+                            w = nv[j] * phi_t[b_, t]
+                            for c in range(n):
+                                row[c] += w * ell[p, j * nf + b_, c]
                 s2, gu = 0.0, 0.0
                 for c in range(n):
                     s2 += row[c] * row[c]
@@ -394,7 +452,7 @@ def _rows(open_idx, pidx, u, q, f, act, lamw, obs, m, dd, amat, n_grid, margin,
 
 @_compiled
 def _advance(open_idx, pidx, qp_status, u_new, nu_new, lam, cnt, cell, on, phi_t, ell, q0, obs,
-             m, dd, wv, n_grid, params, u, q, f, act, lamw, nu, merit, pen, top, reach, n_acc,
+             m, dd, wv, n_grid, params, u, q, f, act, lamw, nu, warm, merit, pen, top, reach, n_acc,
              it, acc_hist, status, open_, out_u, feasible, short, iters,
              hist):  # pragma: no cover - compiled
     """One SCP step of the open problems from their subproblems' answers (as the
@@ -425,6 +483,7 @@ def _advance(open_idx, pidx, qp_status, u_new, nu_new, lam, cnt, cell, on, phi_t
             for r_ in range(pos, pos + rows):
                 lamw[i, cell[r_] % n_o, cell[r_] // n_o] = lam[r_]
             nu[i] = nu_new[a]
+            warm[i] = True
             un = u_new[a]
             _evaluate(un, p, on[i], phi_t, ell, q0, obs, m, qn, fn)
             missed = False
@@ -440,9 +499,7 @@ def _advance(open_idx, pidx, qp_status, u_new, nu_new, lam, cnt, cell, on, phi_t
                         if fn[o, t] < reach[i, o]:
                             act[i, o, t] = True
             viol, worst, _ = _shortfall(fn, act[i], dd[p], n_grid)
-            obj = 0.0
-            for j in range(n):
-                obj += (wv[j] * un[j]) ** 2
+            obj = _objective(un, wv, p)
             merit_n = obj + pen[i] * viol
             step = 0.0
             for j in range(n):
@@ -468,7 +525,7 @@ def _advance(open_idx, pidx, qp_status, u_new, nu_new, lam, cnt, cell, on, phi_t
                 r_n = math.sqrt(_norm2(un))
                 small = step <= tol * (1 + r_n) or (
                     it[i] > 1 and abs(gain) <= tol * max(abs(merit_n), 1e-12))
-                feas_now = worst <= 1e-7 * top[i] and r_n <= b * (1 + 1e-6)
+                feas_now = worst <= 1e-7 * top[i] and _in_ball(un, b)
                 if small:
                     status[i] = _SOLVED
                     done = True
@@ -477,5 +534,5 @@ def _advance(open_idx, pidx, qp_status, u_new, nu_new, lam, cnt, cell, on, phi_t
                     done = True
         pos += rows
         if done:
-            _retire(i, p, dd, n_grid, params, u, q, f, act, lamw, nu, merit, pen, top, reach,
+            _retire(i, p, dd, n_grid, params, u, q, f, act, lamw, nu, warm, merit, pen, top, reach,
                     n_acc, it, acc_hist, status, open_, out_u, feasible, short, iters, hist)
