@@ -149,3 +149,14 @@ def test_the_compiled_scp_serves_only_its_problems(fig4_like, monkeypatch, case)
     monkeypatch.setattr(scp_compiled, "run", lambda *a, **k: called.append(1))
     avoid(fig4_like, obs, torch.tensor([0.06, 0.04], dtype=F64), **kw)
     assert not called
+
+
+def test_warm_up_compiles_every_loop():
+    """``make setup``'s warm-up leaves the SCP's loops and the subproblem loop compiled
+    (loaded from numba's cache where one was written)."""
+    scp_compiled.warm_up()
+    from torchpromp.avoid import active_set
+
+    for fn in (scp_compiled._start, scp_compiled._rows, scp_compiled._advance,
+               scp_compiled._retire_all, active_set._newton_on_sets):
+        assert fn.signatures, fn

@@ -30,7 +30,7 @@ from .active_set import _compiled
 from .qp import QPStatus
 from .result import AvoidStatus
 
-__all__ = ["eligible", "run"]
+__all__ = ["eligible", "run", "warm_up"]
 
 #: the compiled SCP where it applies (False: the torch code, for comparisons)
 ENABLED = True
@@ -41,6 +41,23 @@ _AMAT_MAX = 2**25
 def eligible(eng) -> bool:
     """Whether :func:`run` serves this engine's problems (module docstring)."""
     return ENABLED and eng.linear and eng.lo is None and eng.qp is None
+
+
+def warm_up() -> None:
+    """Compile the compiled SCP and its subproblem loop for this machine (numba caches
+    the machine code next to the modules: about 25 s once, then about 0.5 s to load
+    per process), by solving two small problems with and without the ball. ``make
+    setup`` runs it, so that the first job or test does not wait for it."""
+    from ..basis import GaussianBasis
+    from ..prior import from_endpoints
+    from .api import avoid
+
+    f64 = torch.float64
+    p = from_endpoints(torch.zeros(2, dtype=f64), torch.ones(2, dtype=f64), GaussianBasis(8),
+                       prior_var=1e-2, fixed_t=[0.0, 1.0])
+    obs = p.mean_trajectory(torch.tensor([0.3, 0.6], dtype=f64))[None]  # on the mean
+    for b in (3.0, None):
+        avoid(p, obs, 0.05, mode="trajectory", mahalanobis=b)
 
 
 class _Data:
