@@ -1,6 +1,8 @@
 """The SCP's first start can run off along the covariance's near-null directions where a
 mean runs through an obstacle: a feasible but absurd answer (a loop of metres round
-the bottles at several m/s). Such an answer is retried from the other starts."""
+the bottles at several m/s). Such an answer is retried from the other starts. The rows
+between two overlapping clearances (scp_overlap) removed the cases of this shard, so
+the test makes them with the SCP's plain radial rows."""
 
 import importlib
 
@@ -13,6 +15,7 @@ from torchpromp.jobs.recipe import load_recipe
 from torchpromp.promp import ProMP
 
 scp = importlib.import_module("torchpromp.avoid.scp")
+scp_rows = importlib.import_module("torchpromp.avoid.scp_rows")
 
 
 @pytest.fixture(scope="module")
@@ -41,6 +44,7 @@ def _plane_speed(dist, weights, t):
 
 def test_wild_first_answers_are_retried_into_sane_reaches(shard, monkeypatch):
     shard_mod, model, dist, obs, radii, t = shard
+    monkeypatch.setattr(scp._Engine, "row_terms", scp_rows.SubproblemRows.row_terms)
     with torch.no_grad():
         monkeypatch.setattr(scp, "_WILD_U", float("inf"))  # the first start's answers
         w_first, _ = shard_mod._avoid(model, dist, obs, radii, t)

@@ -31,6 +31,7 @@ from .paper import _mdist
 from .qp import QPStatus, solve_qp
 from .result import AvoidResult, AvoidStatus
 from .scp_iterates import Iterates, _identity_points, _thr_rows
+from .scp_overlap import overlap_rows
 from .scp_rows import SubproblemRows
 
 #: L1 penalty on clearance shortfall, relative to the objective's scale (the start's
@@ -41,7 +42,9 @@ _PENALTY = 1e3
 _STALL_GAIN, _STALL_STEPS = 1e-3, 5
 # A first SCP answer with a component of u (standard deviations of the ProMP along an
 # eigen-direction of its covariance) above this is retried from the other starts: on
-# the default recipe the sane answers stay below 10, the far loops above 90.
+# the default recipe the sane answers stay below 10, the far loops above 90. Rare since
+# the rows between overlapping clearances (scp_overlap), still needed: 1 of 1000
+# problems of seeds 11, 12, 21, 31 ends its first start in a far loop, 118x longer.
 _WILD_U = 30.0
 
 
@@ -250,6 +253,7 @@ class _Engine(SubproblemRows, Iterates):
         self.nf = phi.shape[-1]
         self.n = ell.shape[-1]
         self.dd = None
+        self._rows_dd = None  # (R, P, O): the D's of the problems whose rows are built
         self.clearance = clearance
         self.shared = ell.shape[0] == 1
         if lo is not None:  # bound rows on the grid: A (T d, n), shared when L is
@@ -350,6 +354,7 @@ class _Engine(SubproblemRows, Iterates):
         ``status (R,)``, ``u (R, n)``, ``L u (R, n)`` (None where not known)."""
         pa, ua = s["pid"], s["u"]
         pts = self.points(s["q"], s["pts"])
+        self._rows_dd = self.dd.index_select(0, pa)  # the D's of row_terms' problems
         if self.qp is None:
             return self.solve_daqp(pa, ua, s["jac"], pts, s["obs"], s["f"], s["act"], common,
                                    s["d2"], s["rho"], s["pen"], s["gl"], warm)
@@ -366,6 +371,24 @@ class _Engine(SubproblemRows, Iterates):
             kw.update(trust_center=ua, trust_radius=s["rho"], penalty=s["pen"])
         sol = self.qp(s["d2"], torch.zeros_like(ua), g, h, mask, **kw)
         return sol.status, sol.u, None
+
+    def row_terms(self, jac, pts, obs, f, act, common: Tensor | None = None):
+        """:meth:`SubproblemRows.row_terms`, with one common normal for both rows at a
+        point between two overlapping clearances
+        (:func:`~torchpromp.avoid.scp_overlap.overlap_rows`; the identity map, not in
+        the sideways start). Their radial rows' wedge sent the first step from the
+        mean to ``|u|`` up to 2e6 (default recipe, seeds 11 and 21: 136 of 500 first
+        steps above 30, 103 MAX_ITER with the batched solver); with it none beyond 310
+        and none MAX_ITER, and multi-start on 1 of 1000 problems of seeds 11, 12, 21,
+        31 instead of 46 (every status the same; 37 answers 1-18 % shorter, one 2 %
+        longer, the others within 7e-4).
+        ``self._rows_dd`` holds the D's of the problems whose rows are built."""
+        terms = super().row_terms(jac, pts, obs, f, act, common)
+        if common is not None or not self.linear:
+            return terms
+        ri, ci, cnt, ti, pi, oi, fr, cj = terms  # identity map: cj is the normal
+        fr, cj = overlap_rows(pts, obs, f, self._rows_dd, self.m, ri, ti, pi, oi, fr, cj)
+        return ri, ci, cnt, ti, pi, oi, fr, cj
 
     def _step(self, s: dict, sel: Tensor | None, sol_u: Tensor, sol_lu: Tensor | None,
               on_all: bool, status: Tensor, hist: Tensor, done: Tensor) -> Tensor:

@@ -1,0 +1,76 @@
+"""Rows of the trajectory-mode SCP (:mod:`torchpromp.avoid.scp`) at points inside two
+overlapping clearances: one common normal for both obstacles.
+
+At a point ``p`` inside the clearances of obstacles ``a`` and ``b`` whose offsets
+``p - c_a`` and ``p - c_b`` make an obtuse angle (``p`` lies between the centres), the
+two radial tangent half-spaces face nearly opposite ways. Each is an inner
+approximation of its clearance, but their intersection is a thin wedge whose apex lies
+``~ D / sin(angle / 2)`` away: the subproblem's answer moves the path there, a far loop
+of tens to thousands of standard deviations (on the default recipe's overlapping
+obstacle pairs, the first step from the mean ran to ``|u| ~ 2e6``), and the SCP either
+walks back for many iterations or stays in a far local optimum. Both rows then take
+one normal ``n = M e / ||e||_M``, ``e`` the path's offset from the line of centres
+(M-orthogonal to it, summed over the problem's such points, so that the whole stretch
+goes round one side); ``||x||_M >= n^T x`` (Cauchy-Schwarz in the metric), so each row
+stays an inner half-space of its own clearance, ``n^T (p - c) >= D``, with its exact
+offset ``n^T (p_k - c)``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+__all__ = ["overlap_rows"]
+
+
+def overlap_rows(pts: Tensor, obs: Tensor, f: Tensor, dd: Tensor, m: Tensor, ri: Tensor,
+                 ti: Tensor, pi: Tensor, oi: Tensor, fr: Tensor,
+                 nrm: Tensor) -> tuple[Tensor, Tensor]:
+    """The rows' normals and offsets with the common normal at points between two
+    overlapping clearances (module docstring).
+
+    ``pts (R, Ta, P, k)`` the points, ``obs (R, O, k)`` the centres, ``f (R, Ta, P, O)``
+    the metric distances, ``dd (R, P, O)`` the clearances ``D``, ``m (k,)`` the metric's
+    diagonal; the rows: problem, time, point and obstacle indexes ``(Q,)``, offsets
+    ``fr (Q,)`` (the row is ``nrm^T (p - c) >= D``, ``fr = nrm^T (p_k - c)``) and
+    normals ``nrm (Q, k)``. Returns new ``fr``, ``nrm``; the inputs are not changed."""
+    n_o, k = obs.shape[1:]
+    if n_o < 2 or k < 2 or ri.numel() == 0:
+        return fr, nrm
+    inside = f < dd[:, None]  # (R, Ta, P, O)
+    fr, nrm = fr.clone(), nrm.clone()
+    for a in range(n_o):
+        for b in range(a + 1, n_o):
+            line = obs[:, b] - obs[:, a]  # (R, k)
+            da = pts - obs[:, None, None, a]  # (R, Ta, P, k)
+            # obtuse at p in the metric: <p - c_a, p - c_b>_M < 0
+            obtuse = ((da * m) * (da - line[:, None, None])).sum(-1) < 0
+            pair = inside[..., a] & inside[..., b] & obtuse  # (R, Ta, P)
+            hit = pair[ri, ti, pi] & ((oi == a) | (oi == b))  # (Q,)
+            if not bool(hit.any()):
+                continue
+            # the offset from the line of centres, M-orthogonal to it, summed over the
+            # problem's points between the two
+            ll = (line * m * line).sum(-1).clamp_min(1e-300)  # (R,)
+            along = (da * m * line[:, None, None]).sum(-1) / ll[:, None, None]
+            off = (da - along[..., None] * line[:, None, None]) * pair[..., None]
+            e = off.sum((1, 2))  # (R, k)
+            e = torch.where((e * m * e).sum(-1, keepdim=True) > 1e-300, e,
+                            _orthogonal(line, m))
+            n_e = m * e / (e * m * e).sum(-1, keepdim=True).sqrt()  # (R, k), ||.||_M* = 1
+            r = ri[hit]
+            nrm[hit] = n_e[r]
+            fr[hit] = (n_e[r] * (pts[r, ti[hit], pi[hit]] - obs[r, oi[hit]])).sum(-1)
+    return fr, nrm
+
+
+def _orthogonal(line: Tensor, m: Tensor) -> Tensor:
+    """Some direction ``(R, k)`` M-orthogonal to each ``line (R, k)`` (the path runs
+    exactly along the line of centres: either side will do): the coordinate axis
+    least aligned with it, its component along the line removed."""
+    k = line.shape[-1]
+    axis = torch.eye(k, dtype=line.dtype, device=line.device)[
+        (line.abs() * m.sqrt()).argmin(-1)]  # (R, k)
+    ll = (line * m * line).sum(-1, keepdim=True).clamp_min(1e-300)
+    return axis - (axis * m * line).sum(-1, keepdim=True) / ll * line
