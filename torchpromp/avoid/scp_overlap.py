@@ -39,6 +39,8 @@ def overlap_rows(pts: Tensor, obs: Tensor, f: Tensor, dd: Tensor, m: Tensor, ri:
     if n_o < 2 or k < 2 or ri.numel() == 0:
         return fr, nrm
     inside = f < dd[:, None]  # (R, Ta, P, O)
+    if not bool((inside.sum(-1) >= 2).any()):  # no point inside two (after the first steps)
+        return fr, nrm
     fr, nrm = fr.clone(), nrm.clone()
     for a in range(n_o):
         for b in range(a + 1, n_o):
