@@ -137,6 +137,14 @@ def test_the_first_step_stays_near_the_mean_where_the_radial_rows_wedge(shard,  
     for i in far.nonzero().squeeze(-1).tolist()[:3]:
         ref = _slsqp(dist[i], obs[i], clear[i], tg, w[i])
         assert float(obj[i]) <= ref * (1 + 1e-4) + 1e-9
+    # the padded rows of the other solvers take the same rows: the same answers
+    idx = far.nonzero().squeeze(-1)
+    for solver in ("clarabel", "batched"):
+        monkeypatch.setattr(shard_mod, "AVOID_SOLVER", solver)
+        with torch.no_grad():
+            w_s, status_s = shard_mod._avoid(model, dist[idx], obs[idx], radii[idx], t)
+        assert all(s == "SOLVED" for s in status_s)
+        torch.testing.assert_close(_objective(dist[idx], w_s), obj[idx], rtol=1e-5, atol=0)
 
 
 def _slsqp(dist, obs, clear, t, w0) -> float:
