@@ -21,7 +21,6 @@ from torchpromp.avoid.paper import _mdist
 from torchpromp.avoid.scp_overlap import overlap_rows
 
 scp = importlib.import_module("torchpromp.avoid.scp")
-scp_rows = importlib.import_module("torchpromp.avoid.scp_rows")
 F64 = torch.float64
 
 
@@ -108,7 +107,7 @@ def test_the_first_step_stays_near_the_mean_where_the_radial_rows_wedge(shard,  
     with torch.no_grad():
         # the radial rows (before this change): the first step runs off, and the first
         # start ends in far loops
-        monkeypatch.setattr(scp._Engine, "row_terms", scp_rows.SubproblemRows.row_terms)
+        monkeypatch.setattr(scp, "_OVERLAP_ROWS", False)
         seen = _first_steps(monkeypatch)
         w_radial, _ = shard_mod._avoid(model, dist, obs, radii, t)
         step_radial = seen[0]

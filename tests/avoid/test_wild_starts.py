@@ -15,7 +15,6 @@ from torchpromp.jobs.recipe import load_recipe
 from torchpromp.promp import ProMP
 
 scp = importlib.import_module("torchpromp.avoid.scp")
-scp_rows = importlib.import_module("torchpromp.avoid.scp_rows")
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +43,7 @@ def _plane_speed(dist, weights, t):
 
 def test_wild_first_answers_are_retried_into_sane_reaches(shard, monkeypatch):
     shard_mod, model, dist, obs, radii, t = shard
-    monkeypatch.setattr(scp._Engine, "row_terms", scp_rows.SubproblemRows.row_terms)
+    monkeypatch.setattr(scp, "_OVERLAP_ROWS", False)
     with torch.no_grad():
         monkeypatch.setattr(scp, "_WILD_U", float("inf"))  # the first start's answers
         w_first, _ = shard_mod._avoid(model, dist, obs, radii, t)

@@ -46,6 +46,9 @@ _STALL_GAIN, _STALL_STEPS = 1e-3, 5
 # the rows between overlapping clearances (scp_overlap), still needed: 1 of 1000
 # problems of seeds 11, 12, 21, 31 ends its first start in a far loop, 118x longer.
 _WILD_U = 30.0
+#: rows between two overlapping clearances share one normal (:meth:`_Engine.row_terms`;
+#: False: the plain radial rows, for comparisons)
+_OVERLAP_ROWS = True
 
 
 def _shared_cov(cov: Tensor, batch, n: int) -> Tensor | None:
@@ -384,7 +387,7 @@ class _Engine(SubproblemRows, Iterates):
         longer, the others within 7e-4).
         ``self._rows_dd`` holds the D's of the problems whose rows are built."""
         terms = super().row_terms(jac, pts, obs, f, act, common)
-        if common is not None or not self.linear:
+        if common is not None or not self.linear or not _OVERLAP_ROWS:
             return terms
         ri, ci, cnt, ti, pi, oi, fr, cj = terms  # identity map: cj is the normal
         fr, cj = overlap_rows(pts, obs, f, self._rows_dd, self.m, ri, ti, pi, oi, fr, cj)

@@ -14,6 +14,14 @@ one normal ``n = M e / ||e||_M``, ``e`` the path's offset from the line of centr
 goes round one side); ``||x||_M >= n^T x`` (Cauchy-Schwarz in the metric), so each row
 stays an inner half-space of its own clearance, ``n^T (p - c) >= D``, with its exact
 offset ``n^T (p_k - c)``.
+
+Measured first on the same problems (default recipe, seeds 11 and 21, 500 first steps,
+136 of them above ``|u| = 30``) and not kept: a floor ``D >= eps max D`` on the
+subproblem's Hessian (eps 0.1, 0.3, 1: 130, 121, 133 still above 30; the objective is
+``||w - mu||^2`` whatever ``L``, so ``D``'s range is only the parametrisation, and the
+step is long in ``w`` too); a ball ``||u|| <= 10`` or ``30`` on the first step (the
+rows have no point in it for 459 and 183 of the 500); the elastic SCP with a trust
+region (no far loop, but 347 of 500 answers more than 1e-3 longer, 30x the time).
 """
 
 from __future__ import annotations
