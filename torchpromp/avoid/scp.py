@@ -44,7 +44,7 @@ _STALL_GAIN, _STALL_STEPS = 1e-3, 5
 # eigen-direction of its covariance) above this is retried from the other starts: on
 # the default recipe the sane answers stay below 10, the far loops above 90. Rare since
 # the rows between overlapping clearances (scp_overlap), still needed: 1 of 1000
-# problems of seeds 11, 12, 21, 31 ends its first start in a far loop, 118x longer.
+# problems of seeds 11, 12, 21, 31 ends its first start in a far loop, 119x longer.
 _WILD_U = 30.0
 #: rows between two overlapping clearances share one normal (:meth:`_Engine.row_terms`;
 #: False: the plain radial rows, for comparisons)
@@ -383,8 +383,8 @@ class _Engine(SubproblemRows, Iterates):
         mean to ``|u|`` up to 2e6 (default recipe, seeds 11 and 21: 136 of 500 first
         steps above 30, 103 MAX_ITER with the batched solver); with it none beyond 310
         and none MAX_ITER, and multi-start on 1 of 1000 problems of seeds 11, 12, 21,
-        31 instead of 46 (every status the same; 37 answers 1-18 % shorter, one 2 %
-        longer, the others within 7e-4).
+        31 instead of 44 (every status the same; 37 answers 0.1-18 % shorter, two
+        0.1-2.4 % longer, the others within 1e-3; scripts/bench_first_step.py).
         ``self._rows_dd`` holds the D's of the problems whose rows are built."""
         terms = super().row_terms(jac, pts, obs, f, act, common)
         if common is not None or not self.linear or not _OVERLAP_ROWS:
