@@ -39,12 +39,14 @@ def _radial_rows(pts, obs, m):
 
 @settings(max_examples=60, deadline=None)
 @given(r=st.integers(1, 4), n_o=st.integers(2, 3), k=st.integers(2, 3),
-       ta=st.integers(1, 8), seed=st.integers(0, 2**31 - 1))
+       ta=st.integers(1, 8), slab=st.booleans(), seed=st.integers(0, 2**31 - 1))
 def test_overlap_rows_are_inner_half_spaces_with_one_normal_between_the_centres(
-        r, n_o, k, ta, seed):
+        r, n_o, k, ta, slab, seed):
     gen = torch.Generator().manual_seed(seed)
     n_p = 2
     m = 0.5 + torch.rand(k, generator=gen, dtype=F64) * 2
+    if slab:  # a zero weight, as a slab metric has
+        m[0] = 0.0
     obs = torch.randn(r, n_o, k, generator=gen, dtype=F64) * 0.3
     # points near the centres' middle: many lie between two of them
     pts = obs.mean(1)[:, None, None] + torch.randn(r, ta, n_p, k, generator=gen,
@@ -69,7 +71,11 @@ def test_overlap_rows_are_inner_half_spaces_with_one_normal_between_the_centres(
     between = (obtuse & inside[:, :, None] & inside[:, None, :] &
                (mine[:, :, None] | mine[:, None, :])).flatten(1).any(-1)
     changed = (nrm_n != nrm).any(-1) | (fr_n != fr)
-    assert torch.equal(changed, between)
+    assert torch.isfinite(nrm_n).all() and torch.isfinite(fr_n).all()
+    assert not bool((changed & ~between).any())
+    if not slab:  # every such row has a side (with a zero weight it may have none)
+        assert torch.equal(changed, between)
+    between = changed
     if n_o == 2:  # one pair: both rows of a point take the same normal, across the line
         line = obs[ri, 1] - obs[ri, 0]
         across = (nrm_n[between] * line[between]).sum(-1)
@@ -78,6 +84,29 @@ def test_overlap_rows_are_inner_half_spaces_with_one_normal_between_the_centres(
         for q in between.nonzero().squeeze(-1).tolist():
             twin = (key == key[q]) & (oi != oi[q])
             torch.testing.assert_close(nrm_n[twin], nrm_n[q].expand(1, k))
+
+
+def test_a_path_along_the_line_of_centres_goes_round_one_side():
+    # two overlapping discs on the x axis, a path along that axis through both: the
+    # offsets from the line sum to zero, the common normal is still across the line
+    m = torch.tensor([1.0, 4.0], dtype=F64)
+    obs = torch.tensor([[[-0.1, 0.0], [0.1, 0.0]]], dtype=F64)  # (1, 2, 2)
+    x = torch.linspace(-0.3, 0.3, 12, dtype=F64)  # no point on a centre
+    pts = torch.stack([x, torch.zeros_like(x)], -1)[None, :, None]  # (1, 12, 1, 2)
+    dd = torch.full((1, 1, 2), 0.25, dtype=F64)
+    f = _mdist(pts.unsqueeze(-2) - obs[:, None, None], m)
+    ri, ti, pi, oi, fr, nrm = _radial_rows(pts, obs, m)
+    fr_n, nrm_n = overlap_rows(pts, obs, f, dd, m, ri, ti, pi, oi, fr, nrm)
+    between = (x.abs() < 0.1 - 1e-12)[ti]  # strictly between the centres
+    assert bool(between.any())
+    # radial: the two rows of such a point face exactly opposite ways (no point meets both
+    # within any distance); common: one unit normal across the line, offset 0
+    torch.testing.assert_close(nrm_n[between, 0], torch.zeros_like(nrm_n[between, 0]))
+    torch.testing.assert_close((nrm_n[between].square() / m).sum(-1),
+                               torch.ones_like(fr_n[between]))
+    torch.testing.assert_close(fr_n[between], torch.zeros_like(fr_n[between]))
+    assert torch.equal(nrm_n[~between], nrm[~between]) and torch.equal(fr_n[~between],
+                                                                     fr[~between])
 
 
 def _first_steps(monkeypatch):

@@ -49,6 +49,7 @@ def overlap_rows(pts: Tensor, obs: Tensor, f: Tensor, dd: Tensor, m: Tensor, ri:
     inside = f < dd[:, None]  # (R, Ta, P, O)
     if not bool((inside.sum(-1) >= 2).any()):  # no point inside two (after the first steps)
         return fr, nrm
+    tiny = torch.finfo(pts.dtype).tiny
     fr, nrm = fr.clone(), nrm.clone()
     for a in range(n_o):
         for b in range(a + 1, n_o):
@@ -62,25 +63,30 @@ def overlap_rows(pts: Tensor, obs: Tensor, f: Tensor, dd: Tensor, m: Tensor, ri:
                 continue
             # the offset from the line of centres, M-orthogonal to it, summed over the
             # problem's points between the two
-            ll = (line * m * line).sum(-1).clamp_min(1e-300)  # (R,)
-            along = (da * m * line[:, None, None]).sum(-1) / ll[:, None, None]
+            ll = (line * m * line).sum(-1)  # (R,)
+            along = (da * m * line[:, None, None]).sum(-1) / ll.clamp_min(tiny)[:, None, None]
             off = (da - along[..., None] * line[:, None, None]) * pair[..., None]
             e = off.sum((1, 2))  # (R, k)
-            e = torch.where((e * m * e).sum(-1, keepdim=True) > 1e-300, e,
-                            _orthogonal(line, m))
-            n_e = m * e / (e * m * e).sum(-1, keepdim=True).sqrt()  # (R, k), ||.||_M* = 1
+            flat = (e * m * e).sum(-1) <= 1e-24 * ll  # the stretch runs along the line
+            e = torch.where(flat[:, None], _orthogonal(line, m, tiny), e)
+            ee = (e * m * e).sum(-1)
+            # no side with a length in the metric (a slab metric's zero weights): radial
+            hit &= (ee > 1e-24 * ll)[ri]
+            if not bool(hit.any()):
+                continue
+            n_e = m * e / ee.clamp_min(tiny).sqrt()[:, None]  # (R, k), ||.||_M* = 1
             r = ri[hit]
             nrm[hit] = n_e[r]
             fr[hit] = (n_e[r] * (pts[r, ti[hit], pi[hit]] - obs[r, oi[hit]])).sum(-1)
     return fr, nrm
 
 
-def _orthogonal(line: Tensor, m: Tensor) -> Tensor:
+def _orthogonal(line: Tensor, m: Tensor, tiny: float) -> Tensor:
     """Some direction ``(R, k)`` M-orthogonal to each ``line (R, k)`` (the path runs
-    exactly along the line of centres: either side will do): the coordinate axis
-    least aligned with it, its component along the line removed."""
+    along the line of centres: either side will do): the coordinate axis least aligned
+    with it in the metric, its component along the line removed."""
     k = line.shape[-1]
     axis = torch.eye(k, dtype=line.dtype, device=line.device)[
         (line.abs() * m.sqrt()).argmin(-1)]  # (R, k)
-    ll = (line * m * line).sum(-1, keepdim=True).clamp_min(1e-300)
+    ll = (line * m * line).sum(-1, keepdim=True).clamp_min(tiny)
     return axis - (axis * m * line).sum(-1, keepdim=True) / ll * line
