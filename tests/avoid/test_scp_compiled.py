@@ -6,6 +6,7 @@ clearances); and it serves exactly the problems it is made for."""
 from __future__ import annotations
 
 import copy
+import importlib
 
 import pytest
 import torch
@@ -160,3 +161,35 @@ def test_warm_up_compiles_every_loop():
     for fn in (scp_compiled._start, scp_compiled._rows, scp_compiled._advance,
                scp_compiled._retire_all, active_set._newton_on_sets):
         assert fn.signatures, fn
+
+
+@pytest.mark.parametrize("metric", [None, [8.0, 1.0], [1.0, 0.0]])
+@pytest.mark.parametrize("b", [None, 3.0])
+def test_the_compiled_scp_takes_the_overlap_rows(fig4_like, monkeypatch, metric, b):  # noqa: F811
+    """Two overlapping clearances across the mean (the rows between them share one
+    normal, scp_overlap), and a slab metric (whose rows stay radial): the compiled SCP
+    equals the torch code, with the overlap rows and without, and without the ball
+    they change its steps (they are taken)."""
+    scp = importlib.import_module("torchpromp.avoid.scp")
+    gen = torch.Generator().manual_seed(11)
+    n = 8
+    tc = torch.rand(n, generator=gen, dtype=F64) * 0.5 + 0.25
+    centre = fig4_like.mean_trajectory(tc)  # (n, 2)
+    side = 0.03 * torch.randn(n, 2, generator=gen, dtype=F64)
+    obs = torch.stack([centre + side, centre - side], 1)  # (n, 2, 2): either side of it
+    radii = torch.tensor([0.06, 0.05], dtype=F64)
+
+    def run():
+        return avoid(fig4_like, obs, radii, metric=metric, mode="trajectory", mahalanobis=b)
+    fast, slow, ran = both_ways(monkeypatch, run)
+    assert ran
+    assert_same(fast, slow)
+    monkeypatch.setattr(scp, "_OVERLAP_ROWS", False)
+    radial, radial_slow, _ = both_ways(monkeypatch, run)
+    assert_same(radial, radial_slow)
+    # (a slab: no side has a length in its metric, its rows stay radial; with the ball
+    # these first steps are infeasible with either rows, and the starts after them
+    # meet no such point)
+    if metric != [1.0, 0.0] and b is None:
+        h, h_radial = fast.info["merit_history"], radial.info["merit_history"]
+        assert not torch.allclose(h.nan_to_num(), h_radial.nan_to_num(), rtol=1e-6)

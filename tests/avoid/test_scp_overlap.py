@@ -21,6 +21,7 @@ from torchpromp.avoid.paper import _mdist
 from torchpromp.avoid.scp_overlap import overlap_rows
 
 scp = importlib.import_module("torchpromp.avoid.scp")
+scp_compiled = importlib.import_module("torchpromp.avoid.scp_compiled")
 F64 = torch.float64
 
 
@@ -122,6 +123,14 @@ def _first_steps(monkeypatch):
         return st_, u, lu
 
     monkeypatch.setattr(scp._Engine, "_subproblems", record)
+    advance = scp_compiled._advance  # the compiled SCP: its first step's answers
+
+    def record_compiled(open_idx, pidx, qp_status, u_new, *rest):
+        if not seen:
+            seen.append(torch.from_numpy(np.abs(u_new).max(-1)))
+        return advance(open_idx, pidx, qp_status, u_new, *rest)
+
+    monkeypatch.setattr(scp_compiled, "_advance", record_compiled)
     return seen
 
 

@@ -278,7 +278,8 @@ class _Engine(SubproblemRows, Iterates):
         whole, and it shrinks only when problems finish."""
         if scp_compiled.eligible(self):
             return _verdicts(scp_compiled.run(self, pid, u0, on, from_mean, common_first,
-                                              _PENALTY, _STALL_GAIN, _STALL_STEPS))
+                                              _PENALTY, _STALL_GAIN, _STALL_STEPS,
+                                              _OVERLAP_ROWS))
         r = u0.shape[0]
         dev, dt = u0.device, u0.dtype
         T, linear = self.T, self.linear

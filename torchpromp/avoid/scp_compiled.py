@@ -92,10 +92,12 @@ class _Data:
 
 
 def run(eng, pid: Tensor, u0: Tensor, on: Tensor, from_mean: bool,
-        common_first: bool, penalty: float, stall_gain: float, stall_steps: int) -> dict:
+        common_first: bool, penalty: float, stall_gain: float, stall_steps: int,
+        overlap: bool = True) -> dict:
     """:meth:`~torchpromp.avoid.scp._Engine.run` for problems ``pid``, from ``u0
-    (R, n)``, obstacles ``on (R, O)``; the same dictionary of answers, the verdicts
-    not yet mapped (the caller does)."""
+    (R, n)``, obstacles ``on (R, O)``; ``overlap``: the rows between two overlapping
+    clearances share one normal (:mod:`~torchpromp.avoid.scp_overlap`). The same
+    dictionary of answers, the verdicts not yet mapped (the caller does)."""
     if eng.dd is None:  # the clearances are checked and laid out by the first evaluation
         eng.evaluate(pid[:1], u0[:1], on[:1])
     if getattr(eng, "_cdata", None) is None:
@@ -119,7 +121,8 @@ def run(eng, pid: Tensor, u0: Tensor, on: Tensor, from_mean: bool,
         st.it[open_idx] += 1
         g, h, cnt, cell, lam0, dead = _rows(
             open_idx, pidx, st.u, st.q, st.f, st.act, st.lamw, data.obs, data.m, data.dd,
-            data.amat, data.phi_t, data.ell, eng.T, eng.margin, common_first and step_i == 0)
+            data.amat, data.phi_t, data.ell, eng.T, eng.margin, common_first and step_i == 0,
+            overlap)
         n_open = open_idx.size
         status = np.full(n_open, int(QPStatus.INFEASIBLE), dtype=np.int64)
         u_new, nu_new, lam = np.zeros((n_open, n)), np.zeros(n_open), np.zeros(g.shape[0])
@@ -377,8 +380,80 @@ def _lateral(q_i, f_i, c_p, m, n_grid):  # pragma: no cover - compiled
 
 
 @_compiled
+def _overlaps(q_i, f_i, c_p, dd_p, m):  # pragma: no cover - compiled
+    """At points between two overlapping clearances, one normal for both rows (see
+    :mod:`~torchpromp.avoid.scp_overlap`): per obstacle pair ``(a, b)``, ``a < b`` in
+    order, the common normal ``(pairs, k)`` and where it applies ``(pairs, Ta)``, and
+    whether any point lies inside two clearances at all."""
+    n_o, ta = f_i.shape
+    k = c_p.shape[1]
+    n_pairs = n_o * (n_o - 1) // 2
+    normal = np.zeros((n_pairs, k))
+    between = np.zeros((n_pairs, ta), dtype=np.bool_)
+    two = False
+    for t in range(ta):
+        inside = 0
+        for o in range(n_o):
+            if f_i[o, t] < dd_p[o]:
+                inside += 1
+        if inside >= 2:
+            two = True
+            break
+    if not two:
+        return normal, between, False
+    tiny = np.finfo(np.float64).tiny
+    line, e, da = np.empty(k), np.empty(k), np.empty(k)
+    pair = 0
+    for a in range(n_o):
+        for b in range(a + 1, n_o):
+            ll = 0.0
+            for c in range(k):
+                line[c] = c_p[b, c] - c_p[a, c]
+                ll += line[c] * m[c] * line[c]
+            e[:] = 0.0
+            hit = False
+            for t in range(ta):
+                if not (f_i[a, t] < dd_p[a] and f_i[b, t] < dd_p[b]):
+                    continue
+                obtuse, along = 0.0, 0.0
+                for c in range(k):
+                    da[c] = q_i[c, t] - c_p[a, c]
+                    obtuse += da[c] * m[c] * (da[c] - line[c])
+                    along += da[c] * m[c] * line[c]
+                if not obtuse < 0.0:
+                    continue
+                between[pair, t] = True
+                hit = True
+                along /= max(ll, tiny)
+                for c in range(k):
+                    e[c] += da[c] - along * line[c]
+            if hit:
+                ee = 0.0
+                for c in range(k):
+                    ee += e[c] * m[c] * e[c]
+                if ee <= 1e-24 * ll:  # the stretch runs along the line: either side
+                    j = 0
+                    for c in range(1, k):
+                        if abs(line[c]) * math.sqrt(m[c]) < abs(line[j]) * math.sqrt(m[j]):
+                            j = c
+                    for c in range(k):
+                        e[c] = -(m[j] * line[j]) / max(ll, tiny) * line[c]
+                    e[j] += 1.0
+                    ee = 0.0
+                    for c in range(k):
+                        ee += e[c] * m[c] * e[c]
+                if ee > 1e-24 * ll:
+                    for c in range(k):
+                        normal[pair, c] = m[c] * e[c] / math.sqrt(max(ee, tiny))
+                else:  # no side with a length in the metric (a slab's zero weights)
+                    between[pair, :] = False
+            pair += 1
+    return normal, between, True
+
+
+@_compiled
 def _rows(open_idx, pidx, u, q, f, act, lamw, obs, m, dd, amat, phi_t, ell, n_grid, margin,
-          common):  # pragma: no cover - compiled
+          common, overlap):  # pragma: no cover - compiled
     """The subproblems' rows of the open problems, as
     :meth:`~torchpromp.avoid.scp_rows.SubproblemRows.solve_daqp` builds them: the
     tangent half-spaces ``g u >= h`` of the held rows at unit norm, problem after
@@ -403,12 +478,15 @@ def _rows(open_idx, pidx, u, q, f, act, lamw, obs, m, dd, amat, phi_t, ell, n_gr
     e[j_top] = m[j_top] / math.sqrt(m[j_top])
     nv, row = np.empty(k), np.empty(n)
     lat, lat_ok = np.zeros((n_o, k)), np.zeros(n_o, dtype=np.bool_)
+    ov, ov_at, ov_any = np.zeros((0, k)), np.zeros((0, 1), dtype=np.bool_), False
     pos = 0
     for a in range(n_open):
         i = open_idx[a]
         p = pidx[i]
         if common:
             lat, lat_ok = _lateral(q[i], f[i], obs[p], m, n_grid)
+        elif overlap and n_o > 1 and k > 1:
+            ov, ov_at, ov_any = _overlaps(q[i], f[i], obs[p], dd[p], m)
         start = pos
         big = 0.0
         for t in range(f.shape[2]):
@@ -423,6 +501,16 @@ def _rows(open_idx, pidx, u, q, f, act, lamw, obs, m, dd, amat, phi_t, ell, n_gr
                 else:
                     for c in range(k):
                         nv[c] = m[c] * (q[i, c, t] - obs[p, o, c]) / fr
+                if ov_any:  # between two overlapping clearances
+                    pair = 0
+                    for a_ in range(n_o):
+                        for b_ in range(a_ + 1, n_o):
+                            if (o == a_ or o == b_) and ov_at[pair, t]:
+                                nv[:] = ov[pair]
+                                fr = 0.0
+                                for c in range(k):
+                                    fr += nv[c] * (q[i, c, t] - obs[p, o, c])
+                            pair += 1
                 if n_maps:  # sum_j c_j phi_t^T L_j
                     ea = p if n_maps > 1 else 0
                     for c in range(n):
