@@ -126,30 +126,33 @@ def seven_dof() -> tp.ProMP:
 def _solver_clock():
     """CPU seconds spent inside the per-subproblem solvers while in the block (DAQP's
     ``solve_unit_rows``, the ball search included; the batched subproblems'
-    ``solve_batch``; Clarabel's ``ClarabelQP.solve``): ``clock["solver"]``. The
-    rest of a call is the SCP's own work."""
+    ``solve_arrays``; Clarabel's ``ClarabelQP.solve``; a solver inside another counts
+    once): ``clock["solver"]``. The rest of a call is the SCP's own work."""
     from torchpromp.avoid import active_set, clarabel_qp, daqp_qp
 
-    clock = {"solver": 0.0}
+    clock = {"solver": 0.0, "depth": 0}
 
     def timed(fn):
         def inner(*a, **kw):
+            clock["depth"] += 1
             c0 = time.process_time()
             try:
                 return fn(*a, **kw)
             finally:
-                clock["solver"] += time.process_time() - c0
+                clock["depth"] -= 1
+                if not clock["depth"]:
+                    clock["solver"] += time.process_time() - c0
         return inner
 
-    saved = daqp_qp.solve_unit_rows, clarabel_qp.ClarabelQP.solve, active_set.solve_batch
+    saved = daqp_qp.solve_unit_rows, clarabel_qp.ClarabelQP.solve, active_set.solve_arrays
     daqp_qp.solve_unit_rows = timed(saved[0])
     clarabel_qp.ClarabelQP.solve = timed(saved[1])
-    active_set.solve_batch = timed(saved[2])
+    active_set.solve_arrays = timed(saved[2])
     try:
         yield clock
     finally:
         daqp_qp.solve_unit_rows, clarabel_qp.ClarabelQP.solve, \
-            active_set.solve_batch = saved
+            active_set.solve_arrays = saved
 
 
 def _timed(run, solver, k):

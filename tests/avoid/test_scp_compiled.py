@@ -193,3 +193,34 @@ def test_the_compiled_scp_takes_the_overlap_rows(fig4_like, monkeypatch, metric,
     if metric != [1.0, 0.0] and b is None:
         h, h_radial = fast.info["merit_history"], radial.info["merit_history"]
         assert not torch.allclose(h.nan_to_num(), h_radial.nan_to_num(), rtol=1e-6)
+
+
+def test_the_compiled_loops_stay_in_bounds(tmp_path):
+    """The compiled loops with numba's bounds checks on (their own compile, in a cache
+    of their own), on problems of every path they serve: Fig. 4's with the ball and
+    the multi-start, own covariances without it, and the WAM's elastic rows with the
+    box (the subproblem loop). An index out of bounds raises there instead of writing
+    past an array (which corrupted the heap once: a work array's size shared a name
+    with the step's cap)."""
+    import os
+    import subprocess
+    import sys
+
+    code = """
+import sys, torch
+sys.path.insert(0, "tests/avoid"); sys.path.insert(0, "scripts")
+import bench_avoid as B
+from test_scp_compiled import own_covariances, problems
+p, obs = B.fig4_problems(24, seed=3)
+radii = torch.tensor([0.06, 0.04], dtype=torch.float64)
+B.avoid(p, obs, radii, mode="trajectory", mahalanobis=3.0)
+B.avoid(own_covariances(p, 24), obs, radii, mode="trajectory")
+B.bench_wam(3, 1)
+print("in bounds")
+"""
+    env = {**os.environ, "NUMBA_BOUNDSCHECK": "1", "NUMBA_CACHE_DIR": str(tmp_path),
+           "OMP_NUM_THREADS": "1"}
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    out = subprocess.run([sys.executable, "-c", code], cwd=root, env=env,
+                         capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0 and "in bounds" in out.stdout, out.stderr[-3000:]

@@ -307,10 +307,10 @@ def _newton_on_sets(diag, g, h, off, lb, ub, amat, alo, ahi, pen, lam, lbox, lbn
         xfix = np.zeros(nx)
         updates = 0
         # the fixed set's work arrays, grown when more constraints are held
-        cap = max(1, min(m + nr, nx))
-        w, mat, low = np.empty((cap, nx)), np.empty((cap, cap)), np.empty((cap, cap))
-        rhs, y, res, dy = np.empty(cap), np.empty(cap), np.empty(cap), np.empty(cap)
-        wu, z, x = np.empty(cap), np.empty(cap), np.empty(nx)
+        room = max(1, min(m + nr, nx))
+        w, mat, low = np.empty((room, nx)), np.empty((room, room)), np.empty((room, room))
+        rhs, y, res, dy = np.empty(room), np.empty(room), np.empty(room), np.empty(room)
+        wu, z, x = np.empty(room), np.empty(room), np.empty(nx)
         ref_x = np.zeros(nx)  # where the rows' slacks were last checked, and lower
         ref_sl = np.full(m + nr, -np.inf)  # bounds of them (none yet)
         for _ in range(max_steps):
@@ -342,11 +342,11 @@ def _newton_on_sets(diag, g, h, off, lb, ub, amat, alo, ahi, pen, lam, lbox, lbn
                     k += 1
             for j in range(n):
                 hx[j] = diag[i, j] + nu[i]
-            if k > cap:
-                cap = k
-                w, mat, low = np.empty((cap, nx)), np.empty((cap, cap)), np.empty((cap, cap))
-                rhs, y, res, dy = np.empty(cap), np.empty(cap), np.empty(cap), np.empty(cap)
-                wu, z = np.empty(cap), np.empty(cap)
+            if k > room:
+                room = k
+                w, mat, low = np.empty((room, nx)), np.empty((room, room)), np.empty((room, room))
+                rhs, y, res, dy = np.empty(room), np.empty(room), np.empty(room), np.empty(room)
+                wu, z = np.empty(room), np.empty(room)
             for a in range(k):
                 s = beta[a]
                 for j in range(nx):
