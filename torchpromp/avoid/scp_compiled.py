@@ -61,13 +61,13 @@ def warm_up() -> None:
 
 
 class _Data:
-    """The engine's data as float64 numpy arrays, made once per engine: ``phi (Ta, Nf)``
-    and its transpose, ``ell (n, n)``, the mean paths dof-major ``q0 (nb, d, Ta)``,
-    ``obs (nb, O, k)``, ``m (k,)``, the clearances
-    ``dd (nb, O)``, ``L (E, n, n)`` (``E = 1``: shared) and the rows' maps ``amat
-    (E, Ta, d, n)`` (``phi_t^T L_j``: a row on ``u`` is ``sum_j c_j amat[e, t, j]``;
-    none where they would be too large: then each row is made from ``L``), the
-    objective's weights ``wv (E, n)``."""
+    """The engine's data as float64 numpy arrays, made once per engine: the basis
+    ``phi (Ta, Nf)`` and its transpose, ``L`` as ``ell (E, n, n)`` (``E = 1``:
+    shared), the mean paths dof-major ``q0 (nb, d, Ta)``, ``obs (nb, O, k)``, ``m
+    (k,)``, the clearances ``dd (nb, O)``, the rows' maps ``amat (E, Ta, d, n)``
+    (``phi_t^T L_j``: a row on ``u`` is ``sum_j c_j amat[e, t, j]``; none where they
+    would be too large, then each row is made from ``L``), the objective's weights
+    ``wv (E, n)`` and the subproblems' Hessian diagonals ``d2 (E, n)``."""
 
     def __init__(self, eng) -> None:
         f64 = torch.float64
@@ -111,6 +111,7 @@ def run(eng, pid: Tensor, u0: Tensor, on: Tensor, from_mean: bool,
     on_n = on.cpu().numpy().astype(np.bool_)
     u = np.ascontiguousarray(u0.detach().to(torch.float64).cpu().numpy())
     st = _State(r, n, ta, d, n_o, eng.max_iter, stall_steps)
+    # the scalars the loops read: margin, tol, the ball (-1: none), penalty, stall gain
     params = np.array([eng.margin, eng.tol, b, penalty, stall_gain])
     _start(pidx, u, on_n, data.phi_t, data.ell, data.q0, data.obs, data.m, data.dd, data.wv,
            eng.T, from_mean, params, *st.arrays())
@@ -170,10 +171,10 @@ class _State:
     """A run's per-problem state (``R`` problems): the iterate ``u (R, n)``, its path
     ``q (R, d, Ta)`` and distances ``f (R, O, Ta)``, the rows held ``act (R, O, Ta)``,
     the last solve's multipliers per row ``lamw (R, O, Ta)`` and the ball's ``nu``
-    (``warm``: whether there was one),
-    merit, penalty, largest clearance ``top`` and reach ``(R, O)``, accepted steps and
-    their merits, iterations, status, whether open; the answers ``out_u``,
-    ``feasible``, ``short``, ``iters`` and the merit history."""
+    (``warm``: whether there was a last solve), merit, penalty, largest clearance
+    ``top`` and reach ``(R, O)``, accepted steps and their merits, iterations,
+    status, whether open; the answers ``out_u``, ``feasible``, ``short``, ``iters``
+    and the merit history."""
 
     def __init__(self, r, n, ta, d, n_o, max_iter, stall_steps) -> None:
         self.u, self.q = np.zeros((r, n)), np.zeros((r, d, ta))
@@ -191,10 +192,11 @@ class _State:
         self.hist = np.full((r, max_iter + 1), math.nan)
 
     def arrays(self) -> tuple:
+        """The arrays in the compiled loops' argument order."""
         return (self.u, self.q, self.f, self.act, self.lamw, self.nu, self.warm, self.merit,
-                self.pen,
-                self.top, self.reach, self.n_acc, self.it, self.acc_hist, self.status,
-                self.open, self.out_u, self.feasible, self.short, self.iters, self.hist)
+                self.pen, self.top, self.reach, self.n_acc, self.it, self.acc_hist,
+                self.status, self.open, self.out_u, self.feasible, self.short, self.iters,
+                self.hist)
 
 
 # AvoidStatus and QPStatus codes, for the compiled code
