@@ -21,7 +21,7 @@ $(STAMP): pyproject.toml Makefile
 	# the [lerobot] extra above).
 	$(PIP) install --quiet --no-deps lerobot==0.4.4
 	# numba compiles the avoidance engine's loops once per machine (about 25 s)
-	$(PY) -c "from torchpromp.avoid.scp_compiled import warm_up; warm_up()"
+	$(PY) -c "from torchpromp.avoid.precompile import warm_up; warm_up()"
 	touch $(STAMP)
 
 # The main job on its built-in default: the WAM reach recipe (datasets/wam_reach.toml).

@@ -24,11 +24,13 @@ import importlib
 import json
 import time
 
+import numpy as np
 import torch
 
 from torchpromp.avoid.qp import QPStatus
 
 scp = importlib.import_module("torchpromp.avoid.scp")
+scp_compiled = importlib.import_module("torchpromp.avoid.scp_compiled")
 F64 = torch.float64
 
 
@@ -58,10 +60,12 @@ def shard_problems(n: int, seed: int):
 
 class _Probe:
     """Counts the engine's subproblems and records its first step's answers (the
-    first ``_subproblems`` call of the first start) and the last avoid() result."""
+    first ``_subproblems`` call of the first start, or the compiled SCP's first
+    ``_advance``) and the last avoid() result."""
 
     def __init__(self, shard_mod):
         self.orig_sub, self.orig_avoid = scp._Engine._subproblems, shard_mod.avoid
+        self.orig_advance = scp_compiled._advance
         self.shard_mod = shard_mod
         self.reset()
 
@@ -79,16 +83,27 @@ class _Probe:
                 probe.first = (st.clone(), u.abs().amax(-1), obj)
             return st, u, lu
 
+        def advance(open_idx, pidx, st, u, *rest):
+            probe.n_sub += open_idx.size
+            if probe.first is None:
+                wv = rest[11]  # the objective's weights (E, n): 1/2 u^T diag(2 wv^2) u
+                w = wv[pidx[open_idx]] if wv.shape[0] > 1 else wv
+                probe.first = (torch.from_numpy(st.copy()), torch.from_numpy(
+                    np.abs(u).max(-1)), torch.from_numpy(((w * u) ** 2).sum(-1)))
+            return probe.orig_advance(open_idx, pidx, st, u, *rest)
+
         def avoid(*a, **k):
             probe.result = probe.orig_avoid(*a, **k)
             return probe.result
 
         scp._Engine._subproblems = sub
+        scp_compiled._advance = advance
         self.shard_mod.avoid = avoid
         return self
 
     def __exit__(self, *exc):
         scp._Engine._subproblems = self.orig_sub
+        scp_compiled._advance = self.orig_advance
         self.shard_mod.avoid = self.orig_avoid
         return False
 
@@ -140,6 +155,9 @@ def main() -> None:
         args.n, args.seeds, args.solvers = 8, [11], ["daqp"]
     torch.set_num_threads(1)
     problems = [shard_problems(args.n, s) for s in args.seeds]
+    # warm-up (numba loads its compiled loops once per process): not in the first timing
+    model, dist, obs, radii, t = problems[0]
+    measure([(model, dist[:2], obs[:2], radii[:2], t)], "radial", args.solvers[0])
     out = []
     for solver in args.solvers:
         ref = None

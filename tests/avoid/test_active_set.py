@@ -15,6 +15,7 @@ from test_daqp import assert_feasible, clarabel_one, fig4_like, objective, two_o
 from torchpromp.avoid import active_set as AS
 from torchpromp.avoid import avoid, scp_compiled, scp_rows
 from torchpromp.avoid import daqp_qp as D
+from torchpromp.avoid.compiled import compiled
 from torchpromp.avoid.qp import QPStatus
 
 F64 = torch.float64
@@ -275,4 +276,4 @@ def test_the_compiled_loop_runs_where_its_cache_cannot_be_written():
     exec("def f(x):\n    return x + 1\n", ns)
     with pytest.raises(RuntimeError, match="cannot cache"):
         njit(cache=True)(ns["f"])
-    assert AS._compiled(ns["f"])(2) == 3
+    assert compiled(ns["f"])(2) == 3

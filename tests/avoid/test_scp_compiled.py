@@ -155,10 +155,11 @@ def test_the_compiled_scp_serves_only_its_problems(fig4_like, monkeypatch, case)
 def test_warm_up_compiles_every_loop():
     """``make setup``'s warm-up leaves the SCP's loops and the subproblem loop compiled
     (loaded from numba's cache where one was written)."""
-    scp_compiled.warm_up()
-    from torchpromp.avoid import active_set
+    from torchpromp.avoid import active_set, precompile, scp_compiled_rows
 
-    for fn in (scp_compiled._start, scp_compiled._rows, scp_compiled._advance,
+    precompile.warm_up()
+
+    for fn in (scp_compiled._start, scp_compiled_rows.rows, scp_compiled._advance,
                scp_compiled._retire_all, active_set._newton_on_sets):
         assert fn.signatures, fn
 

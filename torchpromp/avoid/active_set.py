@@ -30,8 +30,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
+from .compiled import cho_solve, cholesky, compiled
 from .daqp_qp import (
     _EPS_SLACK,
     BALL_TOL,
@@ -54,15 +54,6 @@ MAX_UPDATES = 20
 _OPTIMAL, _INFEASIBLE = 1, -1
 # per-problem states of the compiled loop
 _OPEN, _DONE, _NEED_QP, _NEED_CHECK, _STUCK = 0, 1, 2, 3, 4
-
-
-def _compiled(fn):
-    """``numba.njit``, its machine code cached next to this module (or in the user's
-    cache folder); compiled in every process where neither can be written."""
-    try:
-        return njit(cache=True, nogil=True)(fn)
-    except RuntimeError:  # numba: no writable place for its cache
-        return njit(nogil=True)(fn)
 
 
 @dataclass
@@ -254,7 +245,7 @@ def solve_arrays(diag: np.ndarray, g: np.ndarray, h: np.ndarray, off: np.ndarray
     return BatchAnswer(off, status, u, lam, lbox, lbnd, nu_out, qps, iters)
 
 
-@_compiled
+@compiled
 def _newton_on_sets(diag, g, h, off, lb, ub, amat, alo, ahi, pen, lam, lbox, lbnd, lslack,
                     nu, lo, hi, flags, state, u_out, b, has_box, elastic, tol, ball_tol,
                     eps_slack, max_steps, max_updates):  # pragma: no cover - compiled
@@ -364,10 +355,10 @@ def _newton_on_sets(diag, g, h, off, lb, ub, amat, alo, ahi, pen, lam, lbox, lbn
                         s += w[a, j] * vec[c, j]
                     mat[a, c] = s
                     mat[c, a] = s
-            if not _cholesky(mat, low, k):
+            if not cholesky(mat, low, k):
                 state[i] = _STUCK if flags[i, 2] else _NEED_QP
                 break
-            _cho_solve(low, k, rhs, y)
+            cho_solve(low, k, rhs, y)
             x[:] = xfix
             for j in range(nx):
                 if free[j]:
@@ -382,7 +373,7 @@ def _newton_on_sets(diag, g, h, off, lb, ub, amat, alo, ahi, pen, lam, lbox, lbn
                 for j in range(nx):
                     s -= vec[a, j] * x[j]
                 res[a] = s
-            _cho_solve(low, k, res, dy)
+            cho_solve(low, k, res, dy)
             for a in range(k):
                 y[a] += dy[a]
             for j in range(nx):
@@ -519,7 +510,7 @@ def _newton_on_sets(diag, g, h, off, lb, ub, amat, alo, ahi, pen, lam, lbox, lbn
                 for j in range(n):
                     s += w[a, j] * x[j]
                 wu[a] = s
-            _cho_solve(low, k, wu, z)
+            cho_solve(low, k, wu, z)
             dr = 0.0
             for j in range(n):
                 if free[j]:
@@ -562,46 +553,10 @@ def _newton_on_sets(diag, g, h, off, lb, ub, amat, alo, ahi, pen, lam, lbox, lbn
             nu[i] = step
 
 
-@_compiled
+@compiled
 def _set_bound(lbox, lslack, i, n, e0, j, value):  # pragma: no cover - compiled
     """Simple bound ``j`` of problem ``i``'s ``x = (u, e)``: the box's, or a slack's."""
     if j < n:
         lbox[i, j] = value
     else:
         lslack[e0 + j - n] = value
-
-
-@_compiled
-def _cholesky(mat, low, k):  # pragma: no cover - compiled
-    """The lower Cholesky factor of ``mat[:k, :k]`` (symmetric) into ``low``, and
-    whether it is positive definite (relative to its diagonal)."""
-    top = 0.0
-    for a in range(k):
-        top = max(top, mat[a, a])
-    for a in range(k):
-        for c in range(a + 1):
-            s = mat[a, c]
-            for j in range(c):
-                s -= low[a, j] * low[c, j]
-            if a == c:
-                if not s > 1e-14 * top:
-                    return False
-                low[a, a] = math.sqrt(s)
-            else:
-                low[a, c] = s / low[c, c]
-    return True
-
-
-@_compiled
-def _cho_solve(low, k, rhs, out):  # pragma: no cover - compiled
-    """``out[:k]`` solves ``low low^T out = rhs`` (the first ``k`` of each)."""
-    for a in range(k):
-        s = rhs[a]
-        for j in range(a):
-            s -= low[a, j] * out[j]
-        out[a] = s / low[a, a]
-    for a in range(k - 1, -1, -1):
-        s = out[a]
-        for j in range(a + 1, k):
-            s -= low[j, a] * out[j]
-        out[a] = s / low[a, a]

@@ -15,10 +15,8 @@ DAQP only where a set changes), all at once padded
 and convergence; finished problems leave the active set. Problems whose SCP stalls
 are restarted from each obstacle's own solution (multi-start) and the best feasible
 answer is kept. The iterates are computed in :mod:`~torchpromp.avoid.scp_iterates`,
-the subproblems' rows in :mod:`~torchpromp.avoid.scp_rows`. Where the path itself is
-the points and there are no joint limits (DAQP's subproblems), the same SCP runs
-compiled (:mod:`~torchpromp.avoid.scp_compiled`); the multi-start here is the same
-for both.
+the subproblems' rows in :mod:`~torchpromp.avoid.scp_rows`; without a points map and
+joint limits (DAQP's subproblems) each run is compiled: :mod:`.scp_compiled`.
 """
 
 from __future__ import annotations
@@ -50,8 +48,7 @@ _STALL_GAIN, _STALL_STEPS = 1e-3, 5
 # the rows between overlapping clearances (scp_overlap), still needed: 1 of 1000
 # problems of seeds 11, 12, 21, 31 ends its first start in a far loop, 119x longer.
 _WILD_U = 30.0
-#: rows between two overlapping clearances share one normal (:meth:`_Engine.row_terms`;
-#: False: the plain radial rows, for comparisons)
+#: rows between two overlapping clearances share one normal (False: radial, to compare)
 _OVERLAP_ROWS = True
 
 
@@ -379,15 +376,10 @@ class _Engine(SubproblemRows, Iterates):
 
     def row_terms(self, jac, pts, obs, f, act, common: Tensor | None = None):
         """:meth:`SubproblemRows.row_terms`, with one common normal for both rows at a
-        point between two overlapping clearances
-        (:func:`~torchpromp.avoid.scp_overlap.overlap_rows`; the identity map, not in
-        the sideways start). Their radial rows' wedge sent the first step from the
-        mean to ``|u|`` up to 2e6 (default recipe, seeds 11 and 21: 136 of 500 first
-        steps above 30, 103 MAX_ITER with the batched solver); with it none beyond 310
-        and none MAX_ITER, and multi-start on 1 of 1000 problems of seeds 11, 12, 21,
-        31 instead of 44 (every status the same; 37 answers 0.1-18 % shorter, two
-        0.1-2.4 % longer, the others within 1e-3; scripts/bench_first_step.py).
-        ``self._rows_dd`` holds the D's of the problems whose rows are built."""
+        point between two overlapping clearances (the identity map, not in the
+        sideways start; :mod:`~torchpromp.avoid.scp_overlap` says why and what it
+        changed). ``self._rows_dd`` holds the D's of the problems whose rows are
+        built."""
         terms = super().row_terms(jac, pts, obs, f, act, common)
         if common is not None or not self.linear or not _OVERLAP_ROWS:
             return terms

@@ -13,7 +13,11 @@ one normal ``n = M e / ||e||_M``, ``e`` the path's offset from the line of centr
 (M-orthogonal to it, summed over the problem's such points, so that the whole stretch
 goes round one side); ``||x||_M >= n^T x`` (Cauchy-Schwarz in the metric), so each row
 stays an inner half-space of its own clearance, ``n^T (p - c) >= D``, with its exact
-offset ``n^T (p_k - c)``.
+offset ``n^T (p_k - c)``. With it (default recipe, seeds 11, 12, 21, 31, 1,000
+problems): first steps below ``|u| = 310`` (2e6 before), none MAX_ITER with the batched
+solver (103 on seeds 11 and 21), multi-start on 1 problem instead of 44, every status
+the same, 37 answers 0.1-18 % shorter and two 0.1-2.4 % longer
+(``scripts/bench_first_step.py``).
 
 Measured first on the same problems (default recipe, seeds 11 and 21, 500 first steps,
 136 of them above ``|u| = 30``) and not kept: a floor ``D >= eps max D`` on the
