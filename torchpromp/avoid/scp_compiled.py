@@ -125,7 +125,8 @@ def run(eng, pid: Tensor, u0: Tensor, on: Tensor, from_mean: bool,
         _advance(open_idx, pidx, status, u_new, nu_new, lam, cnt, cell, on_n, data.phi_t,
                  data.ell, data.q0, data.obs, data.m, data.dd, data.wv, eng.T, params,
                  *st.arrays())
-    _retire_all(np.flatnonzero(st.open), data.dd, pidx, eng.T, params, *st.arrays())
+    _retire_all(np.flatnonzero(st.open), pidx, data.dd, eng.T, b, st.u, st.f, st.act, st.top,
+                st.it, st.open, st.out_u, st.feasible, st.short, st.iters)
 
     def t(x, dtype=None):
         return torch.as_tensor(x, device=dev, dtype=dtype)
@@ -270,27 +271,25 @@ def _objective(u_i, wv, p):  # pragma: no cover - compiled
 
 
 @compiled
-def _retire(i, p, dd, n_grid, params, u, q, f, act, lamw, nu, warm, merit, pen, top, reach, n_acc,
-            it, acc_hist, status, open_, out_u, feasible, short, iters,
-            hist):  # pragma: no cover - compiled
+def _retire(i, p, dd, n_grid, b, u, f, act, top, it, open_, out_u, feasible, short,
+            iters):  # pragma: no cover - compiled
     """Problem ``i``'s answer as it stands: ``u``, whether it keeps its contract
-    (shortfall at most ``1e-7`` of its largest clearance, the ball), the grid's
-    shortfall, its iterations."""
+    (shortfall at most ``1e-7`` of its largest clearance, the ball ``b``), the grid's
+    shortfall, its iterations; it leaves the open problems."""
     _, worst, grid = _shortfall(f[i], act[i], dd[p], n_grid)
     out_u[i] = u[i]
-    feasible[i] = worst <= 1e-7 * top[i] and _in_ball(u[i], params[2])
+    feasible[i] = worst <= 1e-7 * top[i] and _in_ball(u[i], b)
     short[i] = grid
     iters[i] = it[i]
     open_[i] = False
 
 
 @compiled
-def _retire_all(idx, dd, pidx, n_grid, params, u, q, f, act, lamw, nu, warm, merit, pen, top, reach,
-                n_acc, it, acc_hist, status, open_, out_u, feasible, short, iters,
-                hist):  # pragma: no cover - compiled
+def _retire_all(idx, pidx, dd, n_grid, b, u, f, act, top, it, open_, out_u, feasible, short,
+                iters):  # pragma: no cover - compiled
     for i in idx:
-        _retire(i, pidx[i], dd, n_grid, params, u, q, f, act, lamw, nu, warm, merit, pen, top,
-                reach, n_acc, it, acc_hist, status, open_, out_u, feasible, short, iters, hist)
+        _retire(i, pidx[i], dd, n_grid, b, u, f, act, top, it, open_, out_u, feasible, short,
+                iters)
 
 
 @compiled
@@ -324,8 +323,8 @@ def _start(pidx, u0, on, phi_t, ell, q0, obs, m, dd, wv, n_grid, from_mean, para
         acc_hist[i, -1] = merit[i]
         if grid <= 0.0 and from_mean:
             status[i] = _CLEAR
-            _retire(i, p, dd, n_grid, params, u, q, f, act, lamw, nu, warm, merit, pen, top, reach,
-                    n_acc, it, acc_hist, status, open_, out_u, feasible, short, iters, hist)
+            _retire(i, p, dd, n_grid, b, u, f, act, top, it, open_, out_u, feasible, short,
+                    iters)
 
 
 @compiled
@@ -412,5 +411,5 @@ def _advance(open_idx, pidx, qp_status, u_new, nu_new, lam, cnt, cell, on, phi_t
                     done = True
         pos += rows
         if done:
-            _retire(i, p, dd, n_grid, params, u, q, f, act, lamw, nu, warm, merit, pen, top, reach,
-                    n_acc, it, acc_hist, status, open_, out_u, feasible, short, iters, hist)
+            _retire(i, p, dd, n_grid, b, u, f, act, top, it, open_, out_u, feasible, short,
+                    iters)

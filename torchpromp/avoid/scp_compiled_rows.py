@@ -195,9 +195,9 @@ def rows(open_idx, pidx, u, q, f, act, lamw, obs, m, dd, amat, phi_t, ell, n_gri
                     row[:] = 0.0
                     for j in range(d):
                         for b_ in range(nf):
-                            w = nv[j] * phi_t[b_, t]
+                            wt = nv[j] * phi_t[b_, t]
                             for c in range(n):
-                                row[c] += w * ell[p, j * nf + b_, c]
+                                row[c] += wt * ell[p, j * nf + b_, c]
                 s2, gu = 0.0, 0.0
                 for c in range(n):
                     s2 += row[c] * row[c]
